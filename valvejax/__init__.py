@@ -1,0 +1,36 @@
+"""valvejax: a differentiable hydraulic proportional valve with LuGre friction."""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from .effects import AbstractEffect as AbstractEffect, Ctx as Ctx, EFFECTS as EFFECTS  # noqa: E402
+from .effects import make_effect as make_effect, register_effect as register_effect  # noqa: E402
+from .effects import SensorLag as SensorLag  # noqa: E402
+from .friction import (  # noqa: E402
+    AbstractFriction as AbstractFriction, Coulomb as Coulomb, CoulombViscous as CoulombViscous,
+    LuGre as LuGre, NoFriction as NoFriction, Stribeck as Stribeck, Viscous as Viscous,
+)
+from .outputs import AbstractOutput as AbstractOutput, FlowOutput as FlowOutput  # noqa: E402
+from .outputs import PressureOutput as PressureOutput  # noqa: E402
+from .params import (  # noqa: E402
+    get_param as get_param, get_params as get_params, load_valve as load_valve,
+    param_names as param_names, save_valve as save_valve, set_params as set_params,
+    thesis as thesis, valve_from_dict as valve_from_dict, valve_to_dict as valve_to_dict,
+)
+from .signals import (  # noqa: E402
+    AbstractDrive as AbstractDrive, AbstractPWM as AbstractPWM, AbstractSignal as AbstractSignal,
+    AveragedPWM as AveragedPWM, Chirp as Chirp, CurrentDrive as CurrentDrive,
+    FourierPWM as FourierPWM, PiecewiseLinear as PiecewiseLinear, Sampled as Sampled,
+    Sine as Sine, SineDither as SineDither, SwitchedPWM as SwitchedPWM,
+    VoltageDrive as VoltageDrive, protocol as protocol, pwm_ripple_amplitude as pwm_ripple_amplitude,
+    ramp as ramp, staircase as staircase, step as step, thesis_exp as thesis_exp,
+    thesis_sim as thesis_sim,
+)
+from .solve import (  # noqa: E402
+    Adaptive as Adaptive, FixedStep as FixedStep, SimulationError as SimulationError,
+    Solution as Solution, check as check, simulate as simulate, simulate_batch as simulate_batch,
+)
+from .valve import Valve as Valve, evaluate as evaluate  # noqa: E402
+
+__version__ = "0.1.0"

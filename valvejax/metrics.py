@@ -1,0 +1,166 @@
+"""Hysteresis, vibration and step-response metrics (contract.md), exact and
+differentiable.
+
+All functions take sampled arrays (time in s, command in V, output in its
+unit) and return percentages of the output span where stated. The exact
+metrics use a hard max; `hysteresis_smooth` replaces it by a softmax-weighted
+mean (temperature `tau`, in percentage points) for gradient-based losses.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NO_DITHER_WINDOW_S = 0.020
+
+
+def period_average(ts, y, period):
+    """Centred moving average of y over one `period` (s), computed exactly for
+    any period from the cumulative trapezoid integral (not restricted to a
+    whole number of samples). Near the ends the window shrinks."""
+    ts = jnp.asarray(ts)
+    y = jnp.asarray(y)
+    Y = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (y[1:] + y[:-1]) * jnp.diff(ts))])
+    a = jnp.clip(ts - period / 2, ts[0], ts[-1])
+    b = jnp.clip(ts + period / 2, ts[0], ts[-1])
+    return (jnp.interp(b, ts, Y) - jnp.interp(a, ts, Y)) / (b - a)
+
+
+def segments(u_cmd, rel_tol=1e-3):
+    """Masks (rising, falling, hold) of the command (numpy, from its slope)."""
+    u = np.asarray(u_cmd, dtype=float)
+    du = np.gradient(u)
+    tol = rel_tol * max(np.max(np.abs(du)), 1e-300)
+    rising, falling = du > tol, du < -tol
+    return rising, falling, ~(rising | falling)
+
+
+def _branch(u, y, mask, grid):
+    idx = np.flatnonzero(mask)
+    order = idx[np.argsort(u[idx], kind="stable")]
+    return jnp.interp(jnp.asarray(grid), jnp.asarray(u[order]), jnp.asarray(y)[order])
+
+
+def hysteresis_curves(u_cmd, y, *, lo=0.05, hi=0.95, n=181):
+    """The rising and falling output curves on a command grid covering
+    lo..hi of the command range. Returns (grid, up, down)."""
+    u = np.asarray(u_cmd, dtype=float)
+    rising, falling, _ = segments(u)
+    if not rising.any() or not falling.any():
+        raise ValueError("the command has no rising and falling segment: cannot measure hysteresis")
+    umin, umax = float(u.min()), float(u.max())
+    grid = umin + (umax - umin) * np.linspace(lo, hi, n)
+    return grid, _branch(u, y, rising, grid), _branch(u, y, falling, grid)
+
+
+def _prep(ts, y, period):
+    return period_average(ts, y, period) if period else jnp.asarray(y)
+
+
+def hysteresis_gaps(ts, u_cmd, y, period=None, **kw):
+    """Gaps |up - down| in % of the output span along the command grid."""
+    ya = _prep(ts, y, period)
+    _, up, down = hysteresis_curves(u_cmd, ya, **kw)
+    span = jnp.max(ya) - jnp.min(ya)
+    return 100.0 * jnp.abs(up - down) / span
+
+
+def hysteresis_pct(ts, u_cmd, y, period=None, **kw):
+    """Parker's hysteresis: the largest rising/falling gap, % of span, over
+    5-95 % of the command range, after averaging over one dither `period`."""
+    return jnp.max(hysteresis_gaps(ts, u_cmd, y, period, **kw))
+
+
+def mean_gap_pct(ts, u_cmd, y, period=None, **kw):
+    """The mean rising/falling gap, % of span."""
+    return jnp.mean(hysteresis_gaps(ts, u_cmd, y, period, **kw))
+
+
+def hysteresis_smooth(ts, u_cmd, y, period=None, tau=0.25, **kw):
+    """Differentiable hysteresis (%): softmax(gaps/tau)-weighted mean of the
+    gaps. Below the exact max by at most ~tau log(n) points, -> max as tau -> 0.
+    The |.| of the gap is smoothed at 1e-3 points."""
+    ya = _prep(ts, y, period)
+    _, up, down = hysteresis_curves(u_cmd, ya, **kw)
+    span = jnp.max(ya) - jnp.min(ya)
+    d = 100.0 * (up - down) / span
+    g = jnp.sqrt(d * d + 1e-6)
+    w = jax.nn.softmax(g / tau)
+    return jnp.sum(w * g)
+
+
+def hold_mask(ts, u_cmd, window):
+    """Samples in steady holds of the command, at least window/2 inside them."""
+    _, _, hold = segments(u_cmd)
+    t = np.asarray(ts)
+    m = hold.copy()
+    # trim half a window at each edge of every hold run
+    edges = np.flatnonzero(np.diff(hold.astype(int)) != 0)
+    for e in edges:
+        m &= np.abs(t - 0.5 * (t[e] + t[e + 1])) > window / 2
+    m &= (t - t[0] > window / 2) & (t[-1] - t > window / 2)
+    return m
+
+
+def vibration_pct(ts, u_cmd, y, period=None):
+    """RMS of y minus its moving average over one dither period (20 ms
+    without dither) during the steady holds, % of the output span."""
+    window = period if period else NO_DITHER_WINDOW_S
+    y = jnp.asarray(y)
+    ya = period_average(ts, y, window)
+    m = jnp.asarray(hold_mask(ts, u_cmd, window))
+    span = jnp.max(ya) - jnp.min(ya)
+    r = jnp.where(m, y - ya, 0.0)
+    ms = jnp.sum(r * r) / jnp.maximum(jnp.sum(m), 1)
+    return 100.0 * jnp.sqrt(ms + 1e-30) / span
+
+
+def step_metrics(ts, y, t_step=0.0, band=0.02):
+    """Rise time (10-90 %), settling time (within `band` of the final value
+    for good), overshoot (% of the step) and final value of a step response."""
+    t = np.asarray(ts)
+    y = np.asarray(y)
+    k0 = np.searchsorted(t, t_step)
+    y0 = y[k0]
+    tail = max(3, len(y) // 20)
+    yf = float(np.mean(y[-tail:]))
+    dy = yf - y0
+    if abs(dy) < 1e-12:
+        return dict(rise_time_s=np.nan, settling_time_s=np.nan, overshoot_pct=0.0, final=yf)
+    r = (y - y0) / dy
+    after = np.arange(len(t)) >= k0
+    t10 = t[np.flatnonzero(after & (r >= 0.1))[0]]
+    t90 = t[np.flatnonzero(after & (r >= 0.9))[0]]
+    outside = np.flatnonzero(after & (np.abs(r - 1) > band))
+    t_set = (t[outside[-1] + 1] if outside.size and outside[-1] + 1 < len(t) else t[k0]) - t_step
+    overshoot = max(0.0, float(np.max(r[after]) - 1.0)) * 100.0
+    return dict(rise_time_s=float(t90 - t10), settling_time_s=float(t_set), overshoot_pct=overshoot, final=yf)
+
+
+def threshold_pct(ts, u_cmd, y, period=None, level=0.01):
+    """Reversal threshold: the command change after the top reversal needed
+    before the output has fallen by `level` of its span, % of command range."""
+    u = np.asarray(u_cmd)
+    ya = np.asarray(_prep(ts, y, period))
+    _, falling, _ = segments(u)
+    k = np.flatnonzero(falling)
+    if k.size == 0:
+        raise ValueError("no falling segment: cannot measure the threshold")
+    k0 = k[0]
+    span = ya.max() - ya.min()
+    moved = np.flatnonzero((np.arange(len(u)) >= k0) & (ya[k0] - ya >= level * span))
+    if moved.size == 0:
+        return float("nan")
+    return float(100.0 * (u[k0] - u[moved[0]]) / (u.max() - u.min()))
+
+
+def summarize(sol, period=None):
+    """hysteresis_pct, mean_gap_pct, vibration_pct, threshold_pct of a
+    ramp `Solution` (period: the dither period in s, or None)."""
+    ts, u, q = np.asarray(sol.ts), np.asarray(sol.u_cmd), sol.q
+    return dict(
+        hysteresis_pct=float(hysteresis_pct(ts, u, q, period)),
+        mean_gap_pct=float(mean_gap_pct(ts, u, q, period)),
+        vibration_pct=float(vibration_pct(ts, u, q, period)),
+        threshold_pct=float(threshold_pct(ts, u, q, period)),
+    )

@@ -1,0 +1,194 @@
+"""Presets, flat parameter names (contract.md), units, bounds and valve files.
+
+Every scalar parameter of a valve has a flat name: the core ones (`m`, `R`,
+`L`, `alpha`, `k`, `C`, `Vmax`), the friction ones (`Fc`, `Fs`, `vs`,
+`sigma0`, `sigma1`, `sigma2`), the output ones (`Kq`, or `Kp`, `p0`) and the
+effects' as `<effect>.<param>` (e.g. `sensor_lag.tau`).
+"""
+
+import json
+import os
+import tempfile
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .effects import EFFECTS, effect_params, make_effect
+from .friction import FRICTION_MODELS, LuGre
+from .outputs import FlowOutput, PressureOutput
+from .valve import Valve
+
+CORE = ("m", "R", "L", "alpha", "k", "C", "Vmax")
+FRICTION = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
+
+UNITS = {
+    "m": "kg", "R": "Ohm", "L": "H", "alpha": "N/A", "k": "N/m", "C": "N s/m",
+    "Vmax": "V", "Fc": "N", "Fs": "N", "vs": "m/s", "sigma0": "N/m",
+    "sigma1": "N s/m", "sigma2": "N s/m", "Kq": "(L/min)/m", "Kp": "bar/m", "p0": "bar",
+}
+
+# Physical bounds (lower, upper), used by identification's reparametrisation.
+BOUNDS = {
+    "m": (1e-3, 10.0), "R": (0.1, 1e4), "L": (1e-4, 10.0), "alpha": (0.1, 1e3),
+    "k": (10.0, 1e7), "C": (0.0, 1e3), "Fc": (1e-5, 100.0), "Fs": (1e-5, 100.0),
+    "vs": (1e-7, 1.0), "sigma0": (1e2, 1e9), "sigma1": (1e-2, 1e6),
+    "sigma2": (0.0, 1e3), "Kq": (1.0, 1e9), "Kp": (1.0, 1e10), "p0": (-1e3, 1e3),
+    "Vmax": (1.0, 1e3),
+}
+
+# Thesis Table 1 / Appendix 1.
+THESIS = dict(m=0.4, R=100.0, L=0.1, alpha=20.0, k=17000.0, C=0.2, Kq=1e5,
+              Fc=0.1, Fs=0.2, vs=1e-4, sigma0=1e5, sigma1=470.0, sigma2=0.2, Vmax=12.0)
+
+
+def _f(x):
+    return jnp.asarray(x, dtype=float)
+
+
+def thesis(output: str = "flow") -> Valve:
+    """The `thesis` preset (Table 1): LuGre friction, flow output Q = Kq x.
+
+    output="pressure" gives the AP04G2YR relief-valve pressure map instead.
+    """
+    p = THESIS
+    fr = LuGre(Fc=_f(p["Fc"]), Fs=_f(p["Fs"]), vs=_f(p["vs"]), sigma0=_f(p["sigma0"]),
+               sigma1=_f(p["sigma1"]), sigma2=_f(p["sigma2"]))
+    out = FlowOutput(Kq=_f(p["Kq"])) if output == "flow" else PressureOutput(Kp=_f(350.0 / (2.4 / 17000.0)), p0=_f(0.0))
+    return Valve(m=_f(p["m"]), R=_f(p["R"]), L=_f(p["L"]), alpha=_f(p["alpha"]),
+                 k=_f(p["k"]), C=_f(p["C"]), friction=fr, output=out, Vmax=_f(p["Vmax"]))
+
+
+PRESETS = {"thesis": thesis}
+
+
+def _where(valve: Valve, name: str):
+    """A function locating parameter `name` inside `valve` (for eqx.tree_at)."""
+    if name in CORE:
+        return lambda vl: getattr(vl, name)
+    if "." in name:
+        eff, par = name.split(".", 1)
+        idx = [e.name for e in valve.effects].index(eff) if eff in [e.name for e in valve.effects] else None
+        if idx is None:
+            raise KeyError(f"valve has no effect {eff!r} (parameter {name!r})")
+        if not hasattr(valve.effects[idx], par):
+            raise KeyError(f"effect {eff!r} has no parameter {par!r}")
+        return lambda vl: getattr(vl.effects[idx], par)
+    if hasattr(valve.friction, name) and name not in ("n_states",):
+        return lambda vl: getattr(vl.friction, name)
+    if hasattr(valve.output, name) and name not in ("name", "unit"):
+        return lambda vl: getattr(vl.output, name)
+    raise KeyError(f"unknown parameter {name!r}; this valve has {param_names(valve)}")
+
+
+def param_names(valve: Valve) -> list[str]:
+    """All flat parameter names of `valve`."""
+    import dataclasses
+
+    names = list(CORE)
+    for obj in (valve.friction, valve.output):
+        names += [f.name for f in dataclasses.fields(obj) if not f.metadata.get("static", False)]
+    for e in valve.effects:
+        names += [f"{e.name}.{k}" for k in effect_params(e)]
+    return names
+
+
+def get_param(valve: Valve, name: str):
+    return _where(valve, name)(valve)
+
+
+def get_params(valve: Valve, names=None) -> dict:
+    names = param_names(valve) if names is None else names
+    return {n: get_param(valve, n) for n in names}
+
+
+def set_params(valve: Valve, values: dict) -> Valve:
+    """A copy of `valve` with the named parameters replaced (traceable)."""
+    for name, val in values.items():
+        valve = eqx.tree_at(_where(valve, name), valve, jnp.asarray(val, dtype=float))
+    return valve
+
+
+def valve_to_dict(valve: Valve, preset: str = "thesis", extra: dict | None = None) -> dict:
+    """The contract's valve-file dictionary."""
+    core = {n: float(get_param(valve, n)) for n in param_names(valve) if "." not in n}
+    d = {"preset": preset, "friction": _friction_name(valve), "output": valve.output.name,
+         "params": core,
+         "effects": {e.name: effect_params(e) for e in valve.effects}}
+    if extra:
+        d.update(extra)
+    return d
+
+
+def _friction_name(valve):
+    for k, cls in FRICTION_MODELS.items():
+        if type(valve.friction) is cls:
+            return k
+    return type(valve.friction).__name__
+
+
+def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
+    """Build a valve from the contract's valve-file dictionary."""
+    preset = d.get("preset", "thesis")
+    if preset not in PRESETS:
+        raise ValueError(f"{source}: unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    out = d.get("output", "q")
+    valve = PRESETS[preset]("pressure" if out == "p" or out == "pressure" else "flow")
+    fname = d.get("friction", "lugre")
+    if fname != "lugre":
+        if fname not in FRICTION_MODELS:
+            raise ValueError(f"{source}: unknown friction model {fname!r}; known: {sorted(FRICTION_MODELS)}")
+        cls = FRICTION_MODELS[fname]
+        import dataclasses
+        fields = [f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)]
+        fr = cls(**{k: _f(d.get("params", {}).get(k, THESIS.get(k, 0.0))) for k in fields})
+        valve = eqx.tree_at(lambda a: a.friction, valve, fr)
+    for name, pars in (d.get("effects") or {}).items():
+        if name not in EFFECTS:
+            raise ValueError(f"{source}: unknown effect {name!r}; known: {sorted(EFFECTS)}")
+        valve = valve.with_effect(make_effect(name, **(pars or {})))
+    params = d.get("params", {}) or {}
+    known = set(param_names(valve))
+    bad = [k for k in params if k not in known]
+    if bad:
+        raise ValueError(f"{source}: unknown parameter(s) {bad}; known: {sorted(known)}")
+    for k, val in params.items():
+        try:
+            fv = float(val)
+        except (TypeError, ValueError):
+            raise ValueError(f"{source}: parameter {k!r} is not a number: {val!r}") from None
+        if not jnp.isfinite(fv):
+            raise ValueError(f"{source}: parameter {k!r} is not finite: {val!r}")
+    return set_params(valve, {k: float(v) for k, v in params.items()})
+
+
+def load_valve(path: str | os.PathLike | None) -> Valve:
+    """Read a valve file (JSON, contract.md); None gives the thesis preset."""
+    if path is None:
+        return thesis()
+    try:
+        with open(path, encoding="utf-8") as fh:
+            d = json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    return valve_from_dict(d, source=str(path))
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write JSON to `path` atomically (temp file + rename)."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(obj, fh, indent=2, default=float)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_valve(valve: Valve, path, preset: str = "thesis", extra: dict | None = None) -> None:
+    write_json_atomic(path, valve_to_dict(valve, preset, extra))

@@ -1,0 +1,237 @@
+"""Integration with diffrax (float64): solver, step control, adjoints,
+batching and failure reporting.
+
+Two methods, chosen from measurements on this problem (experiments/bench_simulate.py):
+
+- `Adaptive`: Tsit5 with a PI controller (pcoeff = icoeff = 0.3) on a state
+  scaled by per-state magnitudes (so one atol means 1e-? of a typical i, x, v,
+  z), every corner of the drive declared in `jump_ts`. Fast without dither,
+  when the solver can take long steps between stick-slip events.
+- `FixedStep`: classical RK4 at dt = 1e-4 s in `lax.scan`. With dither the
+  solution oscillates all the time and an adaptive solver pays for error
+  control and rejected steps without gaining step length.
+
+`simulate` picks `FixedStep` when the drive has dither or PWM ripple, else
+`Adaptive` (method="auto"). Failures (max steps, non-finite state) raise
+`SimulationError` in eager use and are reported per element in
+`Solution.status` under jit/vmap (`throw=False`).
+"""
+
+import math
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .signals import AbstractDrive
+from .valve import Valve, evaluate
+
+STATUS = {0: "ok", 1: "maximum number of solver steps reached", 2: "non-finite state", 3: "solver failed"}
+
+
+class SimulationError(RuntimeError):
+    """The solver failed (see the message)."""
+
+
+class AbstractMethod(eqx.Module):
+    """How to integrate."""
+
+
+class Adaptive(AbstractMethod):
+    """Tsit5 + PI step control on the scaled state; tolerances in scaled units."""
+
+    rtol: float = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-6)
+    pcoeff: float = eqx.field(static=True, default=0.3)
+    icoeff: float = eqx.field(static=True, default=0.3)
+    max_steps: int = eqx.field(static=True, default=400_000)
+    dtmax: float | None = eqx.field(static=True, default=None)
+    solver: str = eqx.field(static=True, default="tsit5")
+
+
+class FixedStep(AbstractMethod):
+    """Classical RK4 at constant dt (s), in `lax.scan`."""
+
+    dt: float = eqx.field(static=True, default=1e-4)
+
+
+class Solution(eqx.Module):
+    """Sampled trajectories (SI; q in the output's unit) and solver status.
+
+    status: 0 ok, 1 max steps, 2 non-finite, 3 other failure (see STATUS).
+    """
+
+    ts: jnp.ndarray
+    u_cmd: jnp.ndarray
+    u: jnp.ndarray
+    i: jnp.ndarray
+    x: jnp.ndarray
+    v: jnp.ndarray
+    z: jnp.ndarray
+    q: jnp.ndarray
+    F: jnp.ndarray
+    ys: jnp.ndarray
+    status: jnp.ndarray
+    n_steps: jnp.ndarray
+
+    @property
+    def ok(self):
+        return self.status == 0
+
+
+def output_times(t1: float, fs: float) -> np.ndarray:
+    """0, 1/fs, ..., t1 (s)."""
+    n = int(round(t1 * fs))
+    return np.arange(n + 1) / fs
+
+
+def _scaled_rhs(t, ys, args):
+    valve, drive, scale = args
+    dy, _ = evaluate(valve, drive, t, ys * scale)
+    return dy / scale
+
+
+def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint):
+    scale = valve.state_scale()
+    solver = {"tsit5": dfx.Tsit5(), "dopri5": dfx.Dopri5(), "dopri8": dfx.Dopri8(),
+              "kvaerno5": dfx.Kvaerno5()}[method.solver]
+    pid = dfx.PIDController(rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
+                            icoeff=method.icoeff, dtmax=method.dtmax)
+    corners = drive.corners
+    ctrl = dfx.ClipStepSizeController(pid, jump_ts=jnp.asarray(corners, dtype=float)) if corners else pid
+    adj = dfx.ForwardMode() if adjoint == "forward" else dfx.RecursiveCheckpointAdjoint()
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(_scaled_rhs), solver, t0=ts[0], t1=ts[-1], dt0=1e-5, y0=y0 / scale,
+        args=(valve, drive, scale), saveat=dfx.SaveAt(ts=ts), stepsize_controller=ctrl,
+        max_steps=method.max_steps, adjoint=adj, throw=False,
+    )
+    ys = sol.ys * scale
+    res = sol.result
+    status = jnp.where(res == dfx.RESULTS.successful, 0,
+                       jnp.where(res == dfx.RESULTS.max_steps_reached, 1, 3))
+    return ys, status, sol.stats["num_steps"]
+
+
+def _rk4(valve, drive, ts, y0, method: FixedStep, h_out: float):
+    scale = valve.state_scale()
+    n_sub = max(1, int(round(h_out / method.dt)))
+    h = h_out / n_sub
+    args = (valve, drive, scale)
+
+    def f(t, y):
+        return _scaled_rhs(t, y, args)
+
+    def substep(carry, _):
+        t, y = carry
+        k1 = f(t, y)
+        k2 = f(t + h / 2, y + h / 2 * k1)
+        k3 = f(t + h / 2, y + h / 2 * k2)
+        k4 = f(t + h, y + h * k3)
+        return (t + h, y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)), None
+
+    @jax.checkpoint
+    def block(y, t0):
+        (_, y1), _ = jax.lax.scan(substep, (t0, y), None, length=n_sub)
+        return y1
+
+    def outer(y, t0):
+        y1 = block(y, t0)
+        return y1, y1
+
+    t0s = ts[:-1]
+    ys0 = y0 / scale
+    _, ys = jax.lax.scan(outer, ys0, t0s)
+    ys = jnp.concatenate([ys0[None], ys]) * scale
+    return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
+
+
+@eqx.filter_jit
+def _simulate(valve: Valve, drive: AbstractDrive, ts, y0, method, adjoint, h_out: float):
+    ts_j = jnp.asarray(ts)
+    if isinstance(method, FixedStep):
+        ys, status, n = _rk4(valve, drive, ts_j, y0, method, h_out)
+    else:
+        ys, status, n = _adaptive(valve, drive, ts_j, y0, method, adjoint)
+    _, obs = jax.vmap(lambda t, y: evaluate(valve, drive, t, y))(ts_j, ys)
+    finite = jnp.all(jnp.isfinite(ys))
+    status = jnp.where((status == 0) & ~finite, 2, status)
+    u_cmd = jax.vmap(drive.command)(ts_j)
+    return Solution(ts=ts_j, u_cmd=u_cmd, u=obs["u"], i=obs["i"], x=obs["x"], v=obs["v"],
+                    z=obs["z"], q=obs["q"], F=obs["F"], ys=ys, status=status, n_steps=n)
+
+
+def choose_method(drive: AbstractDrive) -> AbstractMethod:
+    """FixedStep when the drive oscillates (dither or PWM ripple), else Adaptive."""
+    return FixedStep() if drive.dither_period is not None else Adaptive()
+
+
+def simulate(valve: Valve, drive: AbstractDrive, *, fs: float = 1000.0, ts=None, y0=None,
+             method: AbstractMethod | str = "auto", adjoint: str = "forward", throw: bool = True) -> Solution:
+    """Simulate `valve` under `drive`, sampled at `fs` Hz from 0 to drive.t1
+    (or at the given `ts`, which must be uniform, s).
+
+    adjoint: "forward" (ForwardMode: jacfwd/jvp, least squares) or "reverse"
+    (recursive checkpointing: grad of scalar losses). `FixedStep` supports both.
+    throw=True raises `SimulationError` on failure when called eagerly; under
+    jit/vmap read `Solution.status` (see `check`).
+    """
+    if ts is None:
+        ts = output_times(drive.t1, fs)
+    ts = np.asarray(ts, dtype=float)
+    if ts.ndim != 1 or len(ts) < 2:
+        raise ValueError("ts must be a 1-D array of at least two times")
+    if method == "auto":
+        method = choose_method(drive)
+    elif method == "adaptive":
+        method = Adaptive()
+    elif method == "fixed":
+        method = FixedStep()
+    if adjoint not in ("forward", "reverse"):
+        raise ValueError(f"adjoint must be 'forward' or 'reverse', not {adjoint!r}")
+    if isinstance(method, FixedStep):
+        d = np.diff(ts)
+        if not np.allclose(d, d[0], rtol=1e-9, atol=0):
+            raise ValueError("FixedStep needs uniformly spaced ts")
+    if y0 is None:
+        y0 = valve.init_state(i0=drive.current(ts[0]) if drive.current_driven else 0.0)
+    sol = _simulate(valve, drive, ts, y0, method, adjoint, float(ts[1] - ts[0]))
+    if throw:
+        check(sol)
+    return sol
+
+
+def check(sol: Solution) -> Solution:
+    """Raise `SimulationError` if any element of `sol` failed (eager only)."""
+    status = sol.status
+    if isinstance(status, jax.core.Tracer):
+        return sol
+    st = np.asarray(status)
+    if np.any(st != 0):
+        bad = np.flatnonzero(st.reshape(-1) != 0)
+        codes = sorted(set(int(c) for c in st.reshape(-1)[bad]))
+        msg = "; ".join(STATUS[c] for c in codes)
+        where = "" if st.ndim == 0 else f" in batch element(s) {bad[:10].tolist()}"
+        raise SimulationError(f"simulation failed{where}: {msg}")
+    return sol
+
+
+def simulate_batch(valves: Valve, drive: AbstractDrive, **kw) -> Solution:
+    """vmap `simulate` over a batch of valves (leading axis on every array
+    leaf); never raises: check `Solution.status` per element."""
+    kw = dict(kw, throw=False)
+    fs = kw.pop("fs", 1000.0)
+    ts = kw.pop("ts", None)
+    if ts is None:
+        ts = output_times(drive.t1, fs)
+    method = kw.pop("method", "auto")
+    if method == "auto":
+        method = choose_method(drive)
+    adjoint = kw.pop("adjoint", "forward")
+
+    def one(vl):
+        y0 = vl.init_state(i0=drive.current(ts[0]) if drive.current_driven else 0.0)
+        return _simulate(vl, drive, np.asarray(ts), y0, method, adjoint, float(ts[1] - ts[0]))
+
+    return eqx.filter_vmap(one)(valves)

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 NO_DITHER_WINDOW_S = 0.020
+HOLD_SETTLE_S = 0.100  # transients after a corner or step are not vibration
 
 
 def period_average(ts, y, period):
@@ -89,16 +90,27 @@ def hysteresis_smooth(ts, u_cmd, y, period=None, tau=0.25, **kw):
     return jnp.sum(w * g)
 
 
-def hold_mask(ts, u_cmd, window):
-    """Samples in steady holds of the command, at least window/2 inside them."""
-    _, _, hold = segments(u_cmd)
+def hold_mask(ts, u_cmd, window, settle=HOLD_SETTLE_S):
+    """Samples in the steady holds of the command: from `settle` s after a
+    hold starts (transients are not vibration) to window/2 before it ends.
+    A step in the command (a jump between samples) starts a new hold."""
+    u = np.asarray(u_cmd, dtype=float)
+    _, _, hold = segments(u)
     t = np.asarray(ts)
-    m = hold.copy()
-    # trim half a window at each edge of every hold run
-    edges = np.flatnonzero(np.diff(hold.astype(int)) != 0)
-    for e in edges:
-        m &= np.abs(t - 0.5 * (t[e] + t[e + 1])) > window / 2
-    m &= (t - t[0] > window / 2) & (t[-1] - t > window / 2)
+    jump = np.zeros_like(hold)
+    jump[1:] = np.abs(np.diff(u)) > 1e-9 * max(np.ptp(u), 1e-300)
+    m = np.zeros_like(hold)
+    k, n = 0, len(t)
+    while k < n:
+        if not hold[k]:
+            k += 1
+            continue
+        j = k + 1
+        while j < n and hold[j] and not jump[j]:
+            j += 1
+        start, end = t[k], t[j - 1]
+        m[k:j] = (t[k:j] >= start + max(settle, window / 2)) & (t[k:j] <= end - window / 2)
+        k = j
     return m
 
 

@@ -1,0 +1,91 @@
+"""`valvejax simulate`: simulate a valve under a protocol, write
+simulation.csv (t,u_cmd,u,i,x,v,z,q) and summary.json."""
+
+import os
+
+import numpy as np
+
+from .. import load_valve, metrics, simulate
+from ..params import write_json_atomic
+from ..signals import FourierPWM, SineDither, VoltageDrive, protocol
+from .common import add_out, add_valve, write_csv_atomic
+
+
+def add_parser(sub):
+    p = sub.add_parser("simulate", help="simulate a valve under a protocol",
+                       description="Simulate a valve; write simulation.csv and summary.json.")
+    add_valve(p)
+    p.add_argument("--protocol", default="thesis-sim",
+                   help="thesis-sim | thesis-exp | step:V[:T] | sine:OFFSET:AMP:HZ:T | "
+                   "chirp:OFFSET:AMP:F0:F1:T | staircase:V1,V2,...[:HOLD] (V, s, Hz)")
+    p.add_argument("--dither-amplitude", type=float, default=0.0, help="dither amplitude, %% of Vmax")
+    p.add_argument("--dither-frequency", type=float, default=100.0, help="dither frequency, Hz")
+    p.add_argument("--pwm-frequency", type=float, default=None,
+                   help="low-frequency PWM carrier, Hz (default: high-frequency PWM, averaged)")
+    p.add_argument("--fs", type=float, default=1000.0, help="output sampling rate, Hz")
+    add_out(p)
+    p.set_defaults(run=run)
+    return p
+
+
+def build_drive(valve, args):
+    cmd = protocol(args.protocol, Vmax=float(valve.Vmax))
+    if args.dither_amplitude < 0 or args.dither_frequency <= 0:
+        raise ValueError("dither amplitude must be >= 0 % and frequency > 0 Hz")
+    dither = SineDither(float(args.dither_amplitude), float(args.dither_frequency), float(valve.Vmax)) \
+        if args.dither_amplitude > 0 else None
+    kw = {}
+    if args.pwm_frequency is not None:
+        if args.pwm_frequency <= 0:
+            raise ValueError("--pwm-frequency must be > 0 Hz")
+        kw["pwm"] = FourierPWM(Vsupply=float(valve.Vmax), frequency_hz=float(args.pwm_frequency))
+    return VoltageDrive(cmd, dither, **kw)
+
+
+def simulate_to(out, valve, drive, fs, protocol_name):
+    sol = simulate(valve, drive, fs=fs)
+    cols = ["t", "u_cmd", "u", "i", "x", "v", "z", "q"]
+    data = np.column_stack([np.asarray(getattr(sol, "ts" if c == "t" else c)) for c in cols])
+    os.makedirs(out, exist_ok=True)
+    write_csv_atomic(os.path.join(out, "simulation.csv"), cols, (["%.9g" % v for v in row] for row in data))
+    summary = {"protocol": protocol_name, "output": valve.output.name, "output_unit": valve.output.unit}
+    period = drive.dither_period
+    try:
+        summary.update(metrics.summarize(sol, period))
+    except ValueError as exc:  # e.g. a step has no falling branch
+        summary.update(hysteresis_pct=None, vibration_pct=float(metrics.vibration_pct(sol.ts, sol.u_cmd, sol.q, period)),
+                       note=str(exc))
+    summary["n_steps"] = int(sol.n_steps)
+    write_json_atomic(os.path.join(out, "summary.json"), summary)
+    return sol, summary
+
+
+def run(args):
+    valve = load_valve(args.valve)
+    drive = build_drive(valve, args)
+    _, s = simulate_to(args.out, valve, drive, args.fs, args.protocol)
+    h = s.get("hysteresis_pct")
+    print(f"simulated {args.protocol} ({drive.t1:g} s): hysteresis "
+          f"{'n/a' if h is None else f'{h:.2f} %'}, vibration {s['vibration_pct']:.3f} % "
+          f"-> {os.path.join(args.out, 'simulation.csv')}")
+    return 0
+
+
+def demo_step(out_dir, ctx):
+    """Simulate the thesis valve without and with 2 % 100 Hz dither."""
+    from .. import thesis
+    from ..plots.simulate import plot_hysteresis
+
+    valve = thesis()
+    res = {}
+    sols = {}
+    for label, dither in [("no dither", None), ("2 % 100 Hz", SineDither(2.0, 100.0))]:
+        drive = VoltageDrive(protocol("thesis-sim"), dither)
+        sub = os.path.join(out_dir, "simulate", label.replace(" ", "").replace("%", "pct"))
+        sol, s = simulate_to(sub, valve, drive, 2000.0, "thesis-sim")
+        sols[label] = (sol, drive.dither_period)
+        res[label] = s
+    plot_hysteresis(sols, os.path.join(out_dir, "simulate", "hysteresis.png"))
+    lines = [f"thesis valve, thesis-sim: hysteresis {s['hysteresis_pct']:.2f} % ({k})" for k, s in res.items()]
+    ctx["thesis_valve"] = valve
+    return {"summary": lines, "figures": ["simulate/hysteresis.png"], "results": res}

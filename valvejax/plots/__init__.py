@@ -1,0 +1,5 @@
+"""Figures (matplotlib, Agg backend). They take results and compute nothing new."""
+
+import matplotlib
+
+matplotlib.use("Agg")

@@ -4,15 +4,16 @@ batching and failure reporting.
 Two methods, chosen from measurements on this problem (experiments/bench_simulate.py):
 
 - `Adaptive`: Tsit5 with a PI controller (pcoeff = icoeff = 0.3) on a state
-  scaled by per-state magnitudes (so one atol means 1e-? of a typical i, x, v,
-  z), every corner of the drive declared in `jump_ts`. Fast without dither,
-  when the solver can take long steps between stick-slip events.
-- `FixedStep`: classical RK4 at dt = 1e-4 s in `lax.scan`. With dither the
-  solution oscillates all the time and an adaptive solver pays for error
-  control and rejected steps without gaining step length.
+  scaled by per-state magnitudes (0.1 A, 1e-4 m, 1e-3 m/s, 1e-6 m: one atol
+  is then a per-state absolute tolerance), every corner of the drive declared
+  in `jump_ts`. Fast without dither, when the solver can take long steps
+  between stick-slip events (thesis-sim: ~6300 steps).
+- `FixedStep`: classical RK4 at constant dt in `lax.scan` (checkpointed per
+  output sample for reverse mode). With dither the solution oscillates all the
+  time and an adaptive solver pays for error control and rejected steps
+  without gaining step length (2 % 100 Hz: 109k adaptive steps vs 60k RK4).
 
-`simulate` picks `FixedStep` when the drive has dither or PWM ripple, else
-`Adaptive` (method="auto"). Failures (max steps, non-finite state) raise
+`simulate(method="auto")` picks between them by `choose_method`. Failures (max steps, non-finite state) raise
 `SimulationError` in eager use and are reported per element in
 `Solution.status` under jit/vmap (`throw=False`).
 """
@@ -42,8 +43,8 @@ class AbstractMethod(eqx.Module):
 class Adaptive(AbstractMethod):
     """Tsit5 + PI step control on the scaled state; tolerances in scaled units."""
 
-    rtol: float = eqx.field(static=True, default=1e-6)
-    atol: float = eqx.field(static=True, default=1e-6)
+    rtol: float = eqx.field(static=True, default=1e-8)
+    atol: float = eqx.field(static=True, default=1e-8)
     pcoeff: float = eqx.field(static=True, default=0.3)
     icoeff: float = eqx.field(static=True, default=0.3)
     max_steps: int = eqx.field(static=True, default=400_000)
@@ -54,7 +55,7 @@ class Adaptive(AbstractMethod):
 class FixedStep(AbstractMethod):
     """Classical RK4 at constant dt (s), in `lax.scan`."""
 
-    dt: float = eqx.field(static=True, default=1e-4)
+    dt: float = eqx.field(static=True, default=2.5e-4)
 
 
 class Solution(eqx.Module):
@@ -163,8 +164,30 @@ def _simulate(valve: Valve, drive: AbstractDrive, ts, y0, method, adjoint, h_out
 
 
 def choose_method(drive: AbstractDrive) -> AbstractMethod:
-    """FixedStep when the drive oscillates (dither or PWM ripple), else Adaptive."""
-    return FixedStep() if drive.dither_period is not None else Adaptive()
+    """The measured best (experiments/bench_simulate.py, tests/test_reference.py).
+
+    - Adaptive Tsit5, rtol = atol = 1e-8 on the scaled state, when the drive
+      does not oscillate, or is current-driven, or its command jumps (a step
+      makes the slip fast and an explicit fixed step unstable). 1e-6 moved one
+      stick-slip event of thesis-sim and changed the flow by 9 % of its span.
+    - FixedStep RK4 at 2.5e-4 s with sinusoidal dither (<= 1/10 of a 350 Hz
+      period; flow within 4e-4 of the span of a DOP853 reference at 300 Hz),
+      and at 1/(6 f_pwm n_harmonics) with FourierPWM, whose harmonics reach
+      n_harmonics f_pwm.
+    """
+    from .signals import FourierPWM, PiecewiseLinear, SwitchedPWM, VoltageDrive
+
+    if not isinstance(drive, VoltageDrive) or drive.dither_period is None:
+        return Adaptive()
+    cmd = drive.cmd
+    if isinstance(cmd, PiecewiseLinear) and len(set(cmd.times)) < len(cmd.times):
+        return Adaptive()
+    dt = 2.5e-4
+    if isinstance(drive.pwm, FourierPWM):
+        dt = min(dt, 1.0 / (6.0 * float(drive.pwm.frequency_hz) * drive.pwm.n_harmonics))
+    if isinstance(drive.pwm, SwitchedPWM):
+        dt = min(dt, 1.0 / (200.0 * float(drive.pwm.frequency_hz)))
+    return FixedStep(dt)
 
 
 def simulate(valve: Valve, drive: AbstractDrive, *, fs: float = 1000.0, ts=None, y0=None,

@@ -1,0 +1,712 @@
+"""Output-error identification of friction (and any other) parameters from
+ramp logs, with Gauss-Newton uncertainty and identifiability advice.
+
+The model is simulated over the whole log (driven by the measured current,
+or by the voltage when the log has none, see `logs.log_drive`) and compared
+with the measured output. Residuals are scaled by each log's output span:
+
+    r_k(theta) = (y_model,k(theta) + o_k - y_k) / span_k
+
+with o_k an optional per-log sensor offset (a nuisance term). Parameters are
+reparametrised onto R by their physical bounds (`params.BOUNDS`): log-scale
+sigmoid for positive bounds, `hi sigmoid(theta)` when the lower bound is 0,
+linear sigmoid otherwise. The solver is Levenberg-Marquardt (Nielsen's
+damping update, Marquardt scaling) written as one `lax.while_loop` under one
+`eqx.filter_jit`; each iteration takes the residual and its forward-mode
+Jacobian (`jax.jacfwd`, ForwardMode through diffrax) in one pass. It was
+measured against `optimistix.LevenbergMarquardt` (experiments/bench_identify.py).
+
+Uncertainty: cov = s^2 (J^T J)^-1 with s^2 = cost / (n - p) (the Gauss-Newton
+covariance) and, because stick-slip timing errors make residuals correlated
+in time, a Newey-West (Bartlett kernel) sandwich covariance that accounts for
+it; `stderr` is the larger of the two for each parameter (`stderr_iid` and
+`stderr_hac` are both kept).
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics
+from .logs import Log, log_drive, log_method, lowpass
+from .params import BOUNDS, get_param, param_names, set_params
+from .solve import _simulate
+
+LUGRE = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
+
+# Bounds of effect parameters not in params.BOUNDS: (lower, upper, start when
+# the valve holds the null value). Effects may instead define a ClassVar
+# `bounds = {"param": (lo, hi)}` and `guess = {"param": value}`.
+EFFECT_BOUNDS = {"sensor_lag.tau": (0.0, 1.0, 2e-3)}
+
+ADVICE = {
+    "Fc": "a slow full ramp up and down with holds (the loop width sets Fc)",
+    "Fs": "a slow ramp with stick-slip, or a reversal from rest (breakaway sets Fs)",
+    "vs": "ramps at several speeds (the Stribeck curve needs a range of spool velocities)",
+    "sigma0": "small reversals (a few % of the range) or dither: pre-sliding stiffness shows only there",
+    "sigma1": "dither or faster small reversals (bristle damping acts at high frequency)",
+    "sigma2": "faster ramps (viscous friction grows with spool velocity)",
+    "Kq": "a log whose output spans the full range",
+    "Kp": "a log whose output spans the full range",
+    "p0": "a log that starts from zero current",
+}
+REL_SE_LIMIT = 0.3  # relative standard error above which a parameter is not identifiable
+
+
+class FitResult(eqx.Module):
+    """The result of `fit` (physical units; per-log lists in the order of the logs).
+
+    values, stderr: fitted parameters and standard errors; corr: their
+    correlation matrix (order of `names`); fit_pct = 100 (1 - NRMSE) per log
+    (MATLAB `compare`); residuals: measured minus model; sigma: noise std in
+    the output's unit (first log's span); cost: sum of squared residuals
+    (output units); bic = n log(cost/n) + p log n; identifiable: name -> bool;
+    advice: what test would determine the rest; hysteresis_measured/model: %
+    of span per log; offsets: per-log sensor offsets (output unit).
+    """
+
+    valve: object
+    names: tuple
+    values: dict
+    stderr: dict
+    corr: np.ndarray
+    fit_pct: list
+    nrmse: list
+    residuals: list
+    y_model: list
+    sigma: float
+    n_data: int
+    cost: float
+    converged: bool
+    message: str
+    n_iter: int
+    identifiable: dict
+    advice: list
+    hysteresis_measured: list
+    hysteresis_model: list
+    bic: float
+    offsets: list
+    offsets_stderr: list
+    stderr_iid: dict
+    stderr_hac: dict
+    rel_stderr: dict
+    initial: dict
+    n_starts: int
+    time_s: float
+    log_paths: list
+
+    def summary(self) -> str:
+        """A few lines for humans."""
+        lines = [f"{'converged' if self.converged else 'NOT converged'}: {self.message} "
+                 f"({self.n_iter} iterations, {self.n_starts} start(s), {self.time_s:.1f} s)"]
+        for n in self.names:
+            flag = "" if self.identifiable[n] else "  (not identifiable)"
+            lines.append(f"  {n:>14s} = {self.values[n]:.5g} +- {self.stderr[n]:.2g}{flag}")
+        for k, p in enumerate(self.log_paths):
+            lines.append(f"  {p}: fit {self.fit_pct[k]:.2f} %, hysteresis measured "
+                         f"{self.hysteresis_measured[k]:.2f} % vs model {self.hysteresis_model[k]:.2f} %")
+        lines += [f"  advice: {a}" for a in self.advice]
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        """Standard errors and fit statistics (json-able), for the valve file."""
+        return {
+            "fitted": list(self.names), "stderr": dict(self.stderr), "stderr_iid": dict(self.stderr_iid),
+            "stderr_hac": dict(self.stderr_hac),
+            "correlation": np.asarray(self.corr).tolist(), "identifiable": dict(self.identifiable),
+            "advice": list(self.advice), "fit_pct": list(self.fit_pct), "nrmse": list(self.nrmse),
+            "sigma": self.sigma, "n_data": self.n_data, "cost": self.cost, "bic": self.bic,
+            "converged": self.converged, "message": self.message, "n_iter": self.n_iter,
+            "n_starts": self.n_starts, "hysteresis_measured_pct": list(self.hysteresis_measured),
+            "hysteresis_model_pct": list(self.hysteresis_model), "offsets": list(self.offsets),
+            "offsets_stderr": list(self.offsets_stderr), "initial": dict(self.initial),
+            "logs": list(self.log_paths), "time_s": self.time_s,
+        }
+
+
+# ------------------------------------------------------ reparametrisation
+
+
+def bounds_of(valve, name: str):
+    """(lower, upper, start-if-null) for a flat parameter name."""
+    if name in BOUNDS:
+        lo, hi = BOUNDS[name]
+        return float(lo), float(hi), None
+    if name in EFFECT_BOUNDS:
+        return EFFECT_BOUNDS[name]
+    if "." in name:
+        eff, par = name.split(".", 1)
+        try:
+            e = valve.effect(eff)
+        except KeyError:
+            e = None
+        b = getattr(type(e), "bounds", None) if e is not None else None
+        if isinstance(b, dict) and par in b:
+            g = getattr(type(e), "guess", {}) or {}
+            lo, hi = b[par]
+            return float(lo), float(hi), g.get(par)
+    v = float(get_param(valve, name))
+    if v > 0:
+        return v * 1e-4, v * 1e4, None
+    if v < 0:
+        return v * 1e4, -v * 1e4, None
+    raise ValueError(f"no bounds known for parameter {name!r} (its value is 0); give the effect a `bounds` "
+                     f"ClassVar or fix it")
+
+
+class Transform(eqx.Module):
+    """theta (R^p) <-> physical values, per parameter: kind 0 log-sigmoid on
+    [lo, hi] (lo > 0), 1 hi*sigmoid (lo == 0), 2 linear sigmoid on [lo, hi]."""
+
+    kind: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def to_phys(self, th):
+        s = jax.nn.sigmoid(th)
+        llo, lhi = jnp.log(jnp.maximum(self.lo, 1e-300)), jnp.log(jnp.maximum(self.hi, 1e-300))
+        p_log = jnp.exp(llo + (lhi - llo) * s)
+        p_zero = self.hi * s
+        p_lin = self.lo + (self.hi - self.lo) * s
+        return jnp.where(self.kind == 0, p_log, jnp.where(self.kind == 1, p_zero, p_lin))
+
+    def to_theta(self, p):
+        p = np.asarray(p, dtype=float)
+        lo, hi, kind = np.asarray(self.lo), np.asarray(self.hi), np.asarray(self.kind)
+        eps = 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_log = (np.log(np.clip(p, lo * (1 + eps), hi * (1 - eps))) - np.log(np.maximum(lo, 1e-300))) / \
+                (np.log(hi) - np.log(np.maximum(lo, 1e-300)))
+            s_zero = np.clip(p, hi * 1e-12, hi * (1 - eps)) / hi
+            s_lin = (np.clip(p, lo + eps * (hi - lo), hi - eps * (hi - lo)) - lo) / (hi - lo)
+        s = np.where(kind == 0, s_log, np.where(kind == 1, s_zero, s_lin))
+        s = np.clip(s, 1e-12, 1 - 1e-12)
+        return np.log(s) - np.log1p(-s)
+
+
+def make_transform(valve, names) -> tuple[Transform, dict]:
+    kinds, los, his, starts = [], [], [], {}
+    for n in names:
+        lo, hi, start = bounds_of(valve, n)
+        kinds.append(0 if lo > 0 else 1 if lo == 0 else 2)
+        los.append(lo)
+        his.append(hi)
+        v = float(get_param(valve, n))
+        if start is not None and not (lo < v < hi):
+            starts[n] = float(start)
+    return Transform(np.asarray(kinds), np.asarray(los, float), np.asarray(his, float)), starts
+
+
+# ------------------------------------------------------------ the model
+
+
+class _Problem(eqx.Module):
+    """Everything the residual needs for one set of logs (arrays are leaves)."""
+
+    valve: object
+    drives: tuple
+    ts: tuple
+    ys: tuple
+    spans: tuple
+    y0s: tuple
+    methods: tuple = eqx.field(static=True)
+    hs: tuple = eqx.field(static=True)
+    names: tuple = eqx.field(static=True)
+    n_off: int = eqx.field(static=True)
+    transform: Transform
+
+
+def _model_outputs(prob: _Problem, th_phys):
+    """Simulated outputs of every log at physical-coordinate theta."""
+    p = prob.transform.to_phys(th_phys)
+    vl = set_params(prob.valve, {n: p[k] for k, n in enumerate(prob.names)})
+    outs, bad = [], jnp.asarray(False)
+    for d, t, y0, m, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
+        sol = _simulate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), m, "forward", h)
+        outs.append(sol.q)
+        bad = bad | (sol.status != 0)
+    return tuple(outs), bad
+
+
+def _res_and_jac(prob: _Problem, theta):
+    """Scaled residual vector (model + offset - measured)/span and its Jacobian."""
+    p = len(prob.names)
+    th_phys, offs = theta[:p], theta[p:]
+
+    def f(tp):
+        outs, bad = _model_outputs(prob, tp)
+        q = jnp.concatenate([o / s for o, s in zip(outs, prob.spans)])
+        return q, (q, bad)
+
+    Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(th_phys)
+    yk = jnp.concatenate([y / s for y, s in zip(prob.ys, prob.spans)])
+    r = q - yk
+    if prob.n_off:
+        cols = []
+        for k, (y, s) in enumerate(zip(prob.ys, prob.spans)):
+            cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(1.0 / s))
+        E = jnp.concatenate(cols)
+        r = r + E @ offs
+        J = jnp.concatenate([Jp, E], axis=1)
+    else:
+        J = Jp
+    r = jnp.where(bad, jnp.nan, r)
+    return r, J
+
+
+class _LMState(eqx.Module):
+    theta: jnp.ndarray
+    r: jnp.ndarray
+    J: jnp.ndarray
+    cost: jnp.ndarray
+    lam: jnp.ndarray
+    nu: jnp.ndarray
+    it: jnp.ndarray
+    code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start
+
+
+LM_CODES = {1: "relative cost reduction below ftol", 2: "relative step below xtol",
+            3: "gradient below gtol", 4: "maximum number of iterations reached",
+            5: "no acceptable step (damping exhausted)", 6: "the model failed at the starting point"}
+
+
+@eqx.filter_jit
+def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, gtol: float):
+    """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)."""
+    r0, J0 = _res_and_jac(prob, theta0)
+    c0 = jnp.sum(r0 * r0)
+    ok0 = jnp.isfinite(c0) & jnp.all(jnp.isfinite(J0))
+    H0 = J0.T @ J0
+    lam0 = 1e-3 * jnp.max(jnp.diag(H0))
+    s0 = _LMState(theta0, r0, J0, c0, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.where(ok0, 0, 6))
+
+    def cond(s):
+        return s.code == 0
+
+    def body(s):
+        g = s.J.T @ s.r
+        H = s.J.T @ s.J
+        D = jnp.maximum(jnp.diag(H), 1e-12 * jnp.max(jnp.diag(H)) + 1e-300)
+        A = H + s.lam * jnp.diag(D)
+        delta = -jnp.linalg.solve(A, g)
+        th_t = s.theta + delta
+        r_t, J_t = _res_and_jac(prob, th_t)
+        c_t = jnp.sum(r_t * r_t)
+        pred = -(2.0 * g @ delta + delta @ H @ delta)
+        rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
+        fin = jnp.isfinite(c_t) & jnp.all(jnp.isfinite(J_t))
+        acc = fin & (rho > 1e-4)
+        lam_acc = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        lam = jnp.where(acc, lam_acc, s.lam * s.nu)
+        nu = jnp.where(acc, 2.0, 2.0 * s.nu)
+        theta = jnp.where(acc, th_t, s.theta)
+        r = jnp.where(acc, r_t, s.r)
+        J = jnp.where(acc, J_t, s.J)
+        cost = jnp.where(acc, c_t, s.cost)
+        it = s.it + 1
+        small_f = acc & ((s.cost - c_t) <= ftol * s.cost)
+        small_x = acc & (jnp.linalg.norm(delta) <= xtol * (jnp.linalg.norm(s.theta) + xtol))
+        g_new = J.T @ r
+        small_g = jnp.max(jnp.abs(g_new)) <= gtol * jnp.maximum(cost, 1e-300)
+        code = jnp.where(small_f, 1, jnp.where(small_x, 2, jnp.where(small_g, 3, 0)))
+        code = jnp.where((code == 0) & (lam > 1e16), 5, code)
+        code = jnp.where((code == 0) & (it >= max_iter), 4, code)
+        return _LMState(theta, r, J, cost, lam, nu, it, code)
+
+    return jax.lax.while_loop(cond, body, s0)
+
+
+# ------------------------------------------------------ geometry / guess
+
+
+def _drive_signal(log: Log):
+    """The drive variable of the loop: current (A) if logged, else u/R-like command (V)."""
+    return (np.asarray(log.i), "i") if log.i is not None else (np.asarray(log.u), "u")
+
+
+def loop_geometry(log: Log, valve) -> dict:
+    """Hysteresis-loop geometry from a log: the horizontal gap between the
+    rising and falling branches (in the drive variable, A or V), the
+    branches' slope (output per A or V) and intercept, and the median
+    stick-slip jump height (output units) on the rising branch."""
+    from .logs import detect_segments
+
+    fs = log.fs
+    x, var = _drive_signal(log)
+    xf = lowpass(x, fs, 5.0) if fs > 20 else x
+    yf = lowpass(np.asarray(log.y), fs, 20.0) if fs > 80 else np.asarray(log.y)
+    segs = detect_segments(log.t, log.u)
+    up = np.zeros(log.n, bool)
+    dn = np.zeros(log.n, bool)
+    for s in segs:
+        if s.kind == "rising":
+            up[s.start:s.stop] = True
+        elif s.kind == "falling":
+            dn[s.start:s.stop] = True
+    ylo, yhi = np.percentile(yf, 1), np.percentile(yf, 99)
+    span = max(yhi - ylo, 1e-300)
+    levels = ylo + span * np.linspace(0.25, 0.75, 21)
+
+    def branch_x(mask):
+        yy, xx = yf[mask], xf[mask]
+        o = np.argsort(yy)
+        return np.interp(levels, yy[o], xx[o])
+
+    out = {"variable": var, "gap": None, "slope": None, "intercept": None, "jump": None}
+    if up.any() and dn.any():
+        xu, xd = branch_x(up), branch_x(dn)
+        out["gap"] = float(np.median(xd - xu))  # falling branch sits at larger drive for equal output
+        xm = 0.5 * (xu + xd)
+        A = np.vstack([xm, np.ones_like(xm)]).T
+        sl, ic = np.linalg.lstsq(A, levels, rcond=None)[0]
+        out["slope"], out["intercept"] = float(sl), float(ic)
+    # stick-slip jumps: increments over 20 ms on the rising branch far above the median rise
+    y = np.asarray(log.y)
+    w = max(1, int(round(0.02 * fs)))
+    if up.sum() > 4 * w:
+        idx = np.flatnonzero(up)
+        dy = y[np.minimum(idx + w, log.n - 1)] - y[idx]
+        med = np.median(np.abs(dy)) + 1e-300
+        big = dy > max(10 * med, 0.05 * span)
+        if big.any():
+            # one height per jump: the max of each run of flagged samples
+            runs = np.split(dy[big], np.flatnonzero(np.diff(idx[big]) > w) + 1)
+            out["jump"] = float(np.median([r.max() for r in runs]))
+            out["n_jumps"] = len(runs)
+    return out
+
+
+def initial_guess(valve, logs, names) -> dict:
+    """Starting values from the loop geometry (per log, then the median):
+    Fc = alpha * gap / 2 (current-driven; the gap in V is divided by R),
+    Fs = Fc + k * jump / (2 dy/dx) from the stick-slip jump height (a
+    released spring-mass jumps by about 2 (Fs - Fc)/k), Kq or Kp from the
+    branch slope, p0 from the intercept. Others stay at the valve's value."""
+    alpha, k, R = float(valve.alpha), float(valve.k), float(valve.R)
+    dydx = float(jax.grad(lambda xx: valve.output(xx))(jnp.asarray(1e-5)))
+    fcs, fss, slopes, ics = [], [], [], []
+    for lg in logs:
+        try:
+            g = loop_geometry(lg, valve)
+        except Exception:  # geometry is a guess only
+            continue
+        if g["gap"] is None or not np.isfinite(g["gap"]) or g["gap"] <= 0:
+            continue
+        gap_A = g["gap"] if g["variable"] == "i" else g["gap"] / R
+        fc = alpha * gap_A / 2.0
+        fcs.append(fc)
+        if g.get("jump"):
+            fss.append(fc + k * g["jump"] / (2.0 * abs(dydx)))
+        sl = g["slope"] if g["variable"] == "i" else g["slope"] * R
+        slopes.append(sl)
+        ics.append(g["intercept"])
+    guess = {}
+    if fcs:
+        fc = float(np.median(fcs))
+        guess["Fc"] = fc
+        guess["Fs"] = float(np.median(fss)) if fss else 1.5 * fc
+        if guess["Fs"] <= fc * 1.05:
+            guess["Fs"] = 1.2 * fc
+    if slopes:
+        gain = float(np.median(slopes))  # output per A = dydx * alpha / k
+        if "Kq" in names:
+            guess["Kq"] = abs(gain) * k / alpha
+        if "Kp" in names:
+            guess["Kp"] = abs(gain) * k / alpha
+        if "p0" in names:
+            guess["p0"] = float(np.median(ics))
+    return {n: v for n, v in guess.items() if n in names or n in ("Fc", "Fs")}
+
+
+# ---------------------------------------------------------------- fitting
+
+
+def _as_logs(logs):
+    if isinstance(logs, Log):
+        return [logs]
+    logs = list(logs)
+    if not logs or not all(isinstance(lg, Log) for lg in logs):
+        raise TypeError("logs must be a Log or a non-empty list of Logs")
+    return logs
+
+
+def _check_names(valve, names):
+    known = param_names(valve)
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ValueError(f"cannot fit unknown parameter(s) {bad}; this valve has {known}"
+                         + ("; add the effect first (--effects NAME)" if any("." in b for b in bad) else ""))
+    if len(set(names)) != len(names):
+        raise ValueError(f"parameter names repeat: {list(names)}")
+
+
+def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto") -> _Problem:
+    """The least-squares problem of `fit` (for `residual_fn` and batching)."""
+    logs = _as_logs(logs)
+    names = tuple(names)
+    _check_names(valve, names)
+    tr, _ = make_transform(valve, names)
+    drives, ts, ys, spans, y0s, methods, hs = [], [], [], [], [], [], []
+    for lg in logs:
+        if lg.output != valve.output.name:
+            raise ValueError(f"{lg.path}: the log's output is {lg.output!r} but the valve's is {valve.output.name!r}; "
+                             "use a valve file with the matching output")
+        d = log_drive(lg, current_cutoff_hz=current_cutoff_hz)
+        drives.append(d)
+        t = jnp.asarray(lg.t)
+        ts.append(t)
+        y = np.asarray(lg.y)
+        ys.append(jnp.asarray(y))
+        spans.append(float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0)
+        y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
+        methods.append(log_method(lg))
+        hs.append(float(lg.t[1] - lg.t[0]))
+    return _Problem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
+                    y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
+                    n_off=len(logs) if offsets else 0, transform=tr)
+
+
+def residual_fn(valve, logs, names, *, offsets=False, current_cutoff_hz="auto"):
+    """theta -> stacked scaled residuals (model + offsets - measured)/span, theta
+    in the fit's internal coordinates (see `Transform`; offsets appended in
+    units of each log's span). Returns (fn, theta_at_valve)."""
+    prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
+    th0 = np.concatenate([prob.transform.to_theta([float(get_param(valve, n)) for n in names]),
+                          np.zeros(prob.n_off)])
+
+    @jax.jit
+    def fn(theta):
+        return _res_and_jac(prob, theta)[0]
+
+    return fn, th0
+
+
+def model_output(valve, log: Log, current_cutoff_hz="auto"):
+    """The simulated output of `valve` driven as in `log`, at log.t (numpy)."""
+    from .logs import simulate_log
+
+    return np.asarray(simulate_log(valve, log, current_cutoff_hz=current_cutoff_hz).q)
+
+
+def _start_theta(prob, valve, names, guess, starts_null):
+    vals = []
+    for n in names:
+        v = guess.get(n, starts_null.get(n, float(get_param(valve, n))))
+        vals.append(v)
+    return np.asarray(prob.transform.to_theta(vals))
+
+
+def _multistart_points(names, base: dict, n: int, seed: int = 0):
+    """Deterministic spread of starts: factors of 1/3..3 on vs, sigma0, sigma1
+    (log-uniform, seeded) and 0.7..1.4 on Fc, Fs."""
+    rng = np.random.default_rng(seed)
+    pts = []
+    for _ in range(n):
+        d = dict(base)
+        for nm in names:
+            if nm in ("vs", "sigma0", "sigma1", "sigma2") and nm in d:
+                d[nm] = d[nm] * float(np.exp(rng.uniform(np.log(1 / 3), np.log(3))))
+            elif nm in ("Fc", "Fs") and nm in d:
+                d[nm] = d[nm] * float(np.exp(rng.uniform(np.log(0.7), np.log(1.4))))
+        if "Fs" in d and "Fc" in d and d["Fs"] < d["Fc"]:
+            d["Fs"] = 1.1 * d["Fc"]
+        pts.append(d)
+    return pts
+
+
+def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60, joint=None,
+        guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
+        current_cutoff_hz="auto", min_fit_pct: float = 80.0) -> FitResult:
+    """Fit `params` (flat names, effect parameters as "effect.param") of
+    `valve` to one log or jointly to several logs of one valve (shared
+    physics, a per-log output offset when `offsets`).
+
+    The start comes from the loop geometry (`initial_guess`) when `guess`,
+    else from `valve`. multistart: None = extra starts only when the first
+    does not converge or fits worse than `min_fit_pct`; an int = that many
+    extra seeded starts always; 0 = never. The best start wins. `joint` is
+    accepted for symmetry with the CLI (a list of logs is always joint).
+    """
+    t_start = _time.perf_counter()
+    logs = _as_logs(logs)
+    names = tuple(params)
+    prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
+    _, starts_null = make_transform(valve, names)
+    g0 = initial_guess(valve, logs, names) if guess else {}
+    base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
+    off0 = np.zeros(prob.n_off)
+    starts = [base]
+    if isinstance(multistart, int) and multistart > 0:
+        starts += _multistart_points(names, base, multistart)
+
+    def run(d):
+        th0 = np.concatenate([prob.transform.to_theta([d[n] for n in names]), off0])
+        return _lm_solve(prob, jnp.asarray(th0), int(max_iter), float(ftol), float(xtol), float(gtol))
+
+    results = [run(d) for d in starts]
+    best = min(results, key=lambda s: float(s.cost) if np.isfinite(float(s.cost)) else np.inf)
+    if multistart is None and not _good(best, prob, min_fit_pct):
+        for d in _multistart_points(names, base, 4):
+            results.append(run(d))
+            best = min(results, key=lambda s: float(s.cost) if np.isfinite(float(s.cost)) else np.inf)
+            if _good(best, prob, min_fit_pct):
+                break
+    return _finish(prob, logs, names, best, len(results), base, t_start, max_iter)
+
+
+def _fit_pct_from_state(s, prob):
+    r = np.asarray(s.r)
+    out, k0 = [], 0
+    for y, sp in zip(prob.ys, prob.spans):
+        n = y.shape[0]
+        rk = r[k0:k0 + n] * sp
+        yk = np.asarray(y)
+        out.append(100.0 * (1.0 - np.linalg.norm(rk) / max(np.linalg.norm(yk - yk.mean()), 1e-300)))
+        k0 += n
+    return out
+
+
+def _good(s, prob, min_fit_pct):
+    c = int(s.code)
+    return c in (1, 2, 3) and np.isfinite(float(s.cost)) and min(_fit_pct_from_state(s, prob)) >= min_fit_pct
+
+
+def hac_covariance(J, r, lags: int):
+    """Newey-West sandwich covariance of least-squares estimates (Bartlett
+    kernel, `lags` lags): H^-1 S H^-1 with H = J^T J and S the long-run
+    covariance of the scores J_t r_t."""
+    J = np.asarray(J)
+    r = np.asarray(r)
+    G = J * r[:, None]
+    S = G.T @ G
+    for lag in range(1, lags + 1):
+        w = 1.0 - lag / (lags + 1.0)
+        C = G[lag:].T @ G[:-lag]
+        S += w * (C + C.T)
+    Hi = np.linalg.pinv(J.T @ J)
+    return Hi @ S @ Hi
+
+
+def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitResult:
+    p = len(names)
+    theta = np.asarray(s.theta)
+    J = np.asarray(s.J)
+    r = np.asarray(s.r)
+    n = r.shape[0]
+    m = theta.shape[0]
+    code = int(s.code)
+    converged = code in (1, 2, 3)
+    tr = prob.transform
+    phys = np.asarray(tr.to_phys(jnp.asarray(theta[:p])))
+    # d phys / d theta (diagonal)
+    dpd = np.asarray(jax.vmap(jax.grad(lambda t, k: tr.to_phys(t)[k], argnums=0), in_axes=(None, 0))(
+        jnp.asarray(theta[:p]), jnp.arange(p)))
+    dpd = np.diag(dpd) if dpd.ndim == 2 else dpd
+    cost_scaled = float(np.sum(r * r)) if np.all(np.isfinite(r)) else float("nan")
+    s2 = cost_scaled / max(n - m, 1)
+    H = J.T @ J
+    cov_iid = s2 * np.linalg.pinv(H) if np.all(np.isfinite(H)) else np.full((m, m), np.nan)
+    # residual correlation time -> Newey-West lags (per log, use the longest)
+    lags = 0
+    k0 = 0
+    for y in prob.ys:
+        nk = y.shape[0]
+        lags = max(lags, _corr_lags(r[k0:k0 + nk]))
+        k0 += nk
+    cov_hac = hac_covariance(J, r, lags) if np.all(np.isfinite(J)) else np.full((m, m), np.nan)
+    D = np.concatenate([dpd, np.asarray(prob.spans)]) if prob.n_off else dpd
+    cov_iid_p = cov_iid * np.outer(D, D)
+    cov_hac_p = cov_hac * np.outer(D, D)
+    se_iid = np.sqrt(np.maximum(np.diag(cov_iid_p), 0))
+    se_hac = np.sqrt(np.maximum(np.diag(cov_hac_p), 0))
+    se = np.maximum(se_iid, se_hac)
+    cov = cov_hac_p if np.all(se_hac >= se_iid) else cov_iid_p
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = (cov / np.outer(sd, sd))[:p, :p]
+    values = {nm: float(phys[k]) for k, nm in enumerate(names)}
+    stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
+    rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}
+    s_th = np.sqrt(np.maximum(np.diag(np.maximum(cov_iid, 0) if False else cov_iid), 0))[:p]
+    ident, advice = {}, []
+    for k, nm in enumerate(names):
+        sk = float(jax.nn.sigmoid(theta[k]))
+        at_bound = sk < 1e-6 or sk > 1 - 1e-6
+        ok = np.isfinite(rel[nm]) and rel[nm] <= REL_SE_LIMIT and not at_bound and np.isfinite(s_th[k])
+        ident[nm] = bool(ok)
+        if not ok:
+            why = "it sits at its bound" if at_bound else f"relative standard error {rel[nm]:.2g}"
+            advice.append(f"{nm} is not identifiable from these logs ({why}); to determine it, record "
+                          f"{ADVICE.get(nm, 'a test that excites it')}")
+    for a in range(p):
+        for b in range(a + 1, p):
+            if abs(corr[a, b]) > 0.98 and ident[names[a]] and ident[names[b]]:
+                advice.append(f"{names[a]} and {names[b]} are strongly correlated ({corr[a, b]:+.3f}); "
+                              "their combination is better determined than either")
+    vl = set_params(prob.valve, values)
+    fitp, nrmse, resid, ymod, hm, hmod, offs, offs_se = [], [], [], [], [], [], [], []
+    k0 = 0
+    total_cost = 0.0
+    for j, (lg, y, sp) in enumerate(zip(logs, prob.ys, prob.spans)):
+        nk = y.shape[0]
+        rk = r[k0:k0 + nk] * sp  # model + offset - measured
+        k0 += nk
+        yk = np.asarray(y)
+        e = -rk
+        resid.append(e)
+        off = float(theta[p + j] * sp) if prob.n_off else 0.0
+        offs.append(off)
+        offs_se.append(float(se[p + j]) if prob.n_off else 0.0)
+        ym = yk + rk - off  # the model without the offset
+        ymod.append(ym)
+        nr = float(np.linalg.norm(rk) / max(np.linalg.norm(yk - yk.mean()), 1e-300))
+        nrmse.append(nr)
+        fitp.append(100.0 * (1.0 - nr))
+        total_cost += float(np.sum(rk * rk))
+        hm.append(_hyst(lg, yk - off))
+        hmod.append(_hyst(lg, ym))
+    sigma = float(math.sqrt(s2) * prob.spans[0])
+    bic = float(n * math.log(max(total_cost, 1e-300) / n) + m * math.log(n))
+    msg = LM_CODES.get(code, "running")
+    if not converged:
+        msg = "did not converge: " + msg + " (try --fit with fewer parameters, a better --valve start, or more logs)"
+    return FitResult(valve=vl, names=names, values=values, stderr=stderr, corr=corr, fit_pct=fitp, nrmse=nrmse,
+                     residuals=resid, y_model=ymod, sigma=sigma, n_data=int(n), cost=total_cost,
+                     converged=converged, message=msg, n_iter=int(s.it), identifiable=ident, advice=advice,
+                     hysteresis_measured=hm, hysteresis_model=hmod, bic=bic, offsets=offs, offsets_stderr=offs_se,
+                     stderr_iid={nm: float(se_iid[k]) for k, nm in enumerate(names)},
+                     stderr_hac={nm: float(se_hac[k]) for k, nm in enumerate(names)}, rel_stderr=rel,
+                     initial=dict(initial), n_starts=int(n_starts), time_s=_time.perf_counter() - t_start,
+                     log_paths=[lg.path for lg in logs])
+
+
+def _corr_lags(r, max_lags: int = 200):
+    """Newey-West lags: where the residual autocorrelation first drops below 0.1 (times 2)."""
+    r = np.asarray(r) - np.mean(r)
+    n = r.shape[0]
+    if n < 10:
+        return 0
+    f = np.fft.rfft(r, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    ac = ac / max(ac[0], 1e-300)
+    below = np.flatnonzero(ac[: max_lags + 1] < 0.1)
+    lag = int(below[0]) if below.size else max_lags
+    return min(2 * lag, max_lags, n - 1)
+
+
+def _hyst(lg: Log, y):
+    """Hysteresis (% of span) of an output over the log's command, the output
+    low-passed at 20 Hz (the thesis's processing) and averaged over the dither period."""
+    try:
+        yy = np.asarray(y)
+        if lg.fs > 80:
+            yy = lowpass(yy, lg.fs, 20.0)
+        u = lowpass(np.asarray(lg.u), lg.fs, 5.0) if lg.fs > 20 else np.asarray(lg.u)
+        return float(metrics.hysteresis_pct(np.asarray(lg.t), u, yy, lg.dither_period))
+    except Exception:
+        return float("nan")

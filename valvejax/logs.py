@@ -1,0 +1,561 @@
+"""Measured ramp logs: reading, validation, preprocessing, segment detection.
+
+A `Log` holds uniform samples of time t (s), command voltage u (V), coil
+current i (A, optional) and one output y (flow `q` in L/min or pressure `p`
+in bar), plus the CSV's `#` metadata lines and notes on what was done to it
+(resampling). Readers validate everything and raise `LogError` naming the
+file, the column and the first bad row (contract.md, "Measured log").
+
+Preprocessing (thesis section 8.1 and Appendix): zero-phase Butterworth
+low-pass (`lowpass`, 5th order, filtfilt), averaging over one dither period
+(`dither_average`), detection of rising, falling and hold segments from the
+command (`detect_segments`) and of the dither frequency (`detect_dither_hz`).
+
+`log_drive` turns a log into the drive of a simulation: the measured current
+(zero-phase low-passed, see `current_for_drive`) when the log has one, the
+voltage otherwise; `simulate_log` simulates a valve over a log at `log.t`.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from typing import NamedTuple
+
+import equinox as eqx
+import numpy as np
+
+# Plausible physical ranges (edges of the contract's units). Values beyond
+# them are almost always a unit mistake (mA for A, Pa for bar, ms for s).
+RANGES = {
+    "u": (-100.0, 100.0),  # V
+    "i": (-20.0, 20.0),  # A (a proportional solenoid draws < 5 A)
+    "q": (-1e4, 1e4),  # L/min
+    "p": (-50.0, 2000.0),  # bar
+}
+UNIT_HINTS = {
+    "u": "V (is it in mV?)",
+    "i": "A (is it in mA? divide by 1000)",
+    "q": "L/min (is it in mL/min or m^3/s?)",
+    "p": "bar (is it in Pa or psi? 1 bar = 1e5 Pa = 14.5 psi)",
+}
+UNEVEN_REL_TOL = 0.01  # a time step further than 1 % from the median is uneven
+THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
+
+
+class LogError(ValueError):
+    """A log that cannot be used; the message names the file, the column and
+    the first bad row (1-based data row, and the line of the file)."""
+
+
+class Log(eqx.Module):
+    """A validated, uniformly sampled ramp log (SI; output in its unit).
+
+    t: time (s); u: command voltage (V); i: coil current (A) or None; y: the
+    output; output: "q" (flow, L/min) or "p" (pressure, bar); path: where it
+    came from; meta: the `#` metadata lines; notes: what was done to it;
+    dither_hz: the dither frequency detected in the current or command (Hz),
+    or None.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    i: np.ndarray | None
+    y: np.ndarray
+    output: str = eqx.field(static=True, default="q")
+    path: str = eqx.field(static=True, default="<array>")
+    meta: tuple = eqx.field(static=True, default=())
+    notes: tuple = eqx.field(static=True, default=())
+    dither_hz: float | None = eqx.field(static=True, default=None)
+
+    @property
+    def n(self) -> int:
+        return int(np.shape(self.t)[0])
+
+    @property
+    def fs(self) -> float:
+        """Sampling rate (Hz)."""
+        return float((self.n - 1) / (float(self.t[-1]) - float(self.t[0])))
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1]) - float(self.t[0])
+
+    @property
+    def name(self) -> str:
+        return os.path.basename(self.path)
+
+    @property
+    def dither_period(self) -> float | None:
+        return None if self.dither_hz is None else 1.0 / self.dither_hz
+
+    def metadata(self) -> dict:
+        """`# key: value` (or `key=value`) metadata lines as a dict of strings."""
+        out = {}
+        for line in self.meta:
+            s = line.lstrip("#").strip()
+            for sep in (":", "="):
+                if sep in s:
+                    k, v = s.split(sep, 1)
+                    out[k.strip()] = v.strip()
+                    break
+        return out
+
+
+# ---------------------------------------------------------------- reading
+
+
+def _detect_delimiter(header: str) -> str:
+    counts = {d: header.count(d) for d in (",", ";", "\t")}
+    best = max(counts, key=counts.get)
+    return best if counts[best] > 0 else ","
+
+
+def _output_kind(colname: str) -> str:
+    c = colname.strip().lower()
+    if c in ("p", "pressure") or "press" in c or c.startswith("p_") or "bar" in c:
+        return "p"
+    return "q"
+
+
+def read_log(path, *, time: str = "t", voltage: str = "u", current: str | None = None,
+             output: str | None = None, output_kind: str | None = None,
+             resample: bool = True) -> Log:
+    """Read and validate a ramp-log CSV (contract.md).
+
+    Delimiter `,` `;` or tab is detected; with `;` or tab a decimal comma is
+    accepted; a UTF-8 BOM and CRLF are fine; `#` lines before the header are
+    kept as metadata. Column names: `time`, `voltage`, `current` (default:
+    `i` when present; a name given explicitly must exist) and `output`
+    (default: `q`, else `p`). `output_kind` ("q" or "p") defaults to what the
+    output's name suggests. Uneven sampling is resampled to the median step
+    and reported in `Log.notes`.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such log file")
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise LogError(f"{path}: not a UTF-8 text file ({exc})") from None
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    meta, k = [], 0
+    while k < len(lines) and (lines[k].startswith("#") or not lines[k].strip()):
+        if lines[k].startswith("#"):
+            meta.append(lines[k].rstrip())
+        k += 1
+    if k >= len(lines):
+        raise LogError(f"{path}: no header row (the file is empty or only has '#' lines)")
+    header_line = k + 1
+    delim = _detect_delimiter(lines[k])
+    names = [c.strip().strip('"').strip() for c in lines[k].split(delim)]
+    body = [(ln_no, ln) for ln_no, ln in enumerate(lines[k + 1:], start=header_line + 1) if ln.strip()]
+    if not body:
+        raise LogError(f"{path}: no data rows after the header (line {header_line})")
+    rows = []
+    for ln_no, ln in body:
+        cells = [c.strip().strip('"').strip() for c in ln.split(delim)]
+        rows.append((ln_no, cells))
+    decimal_comma = delim in (";", "\t")
+
+    def column(name, role):
+        if name not in names:
+            raise LogError(f"{path}: missing column {name!r} ({role}); the header (line {header_line}) has "
+                           f"{names}; map another name with --{role} / {role}=...")
+        j = names.index(name)
+        vals = np.empty(len(rows))
+        for r, (ln_no, cells) in enumerate(rows):
+            cell = cells[j] if j < len(cells) else ""
+            if decimal_comma:
+                cell = cell.replace(",", ".")
+            try:
+                v = float(cell)
+            except ValueError:
+                what = "an empty cell" if cell == "" else f"non-numeric cell {cell!r}"
+                raise LogError(f"{path}: column {name!r}, row {r + 1} (line {ln_no}): {what}") from None
+            if not np.isfinite(v):
+                raise LogError(f"{path}: column {name!r}, row {r + 1} (line {ln_no}): value {cell!r} is not finite")
+            vals[r] = v
+        return vals
+
+    if output is None:
+        output = "q" if "q" in names else "p" if "p" in names else None
+        if output is None:
+            raise LogError(f"{path}: missing output column: neither 'q' (flow) nor 'p' (pressure) in the header "
+                           f"(line {header_line}) {names}; name it with --output COLUMN")
+    cur_name = current if current is not None else ("i" if "i" in names else None)
+    t = column(time, "time")
+    u = column(voltage, "voltage")
+    i = column(cur_name, "current") if cur_name is not None else None
+    y = column(output, "output")
+    kind = output_kind or _output_kind(output)
+    line_of = [ln for ln, _ in rows]
+    return _validated(path, t, u, i, y, kind, tuple(meta),
+                      colnames=dict(t=time, u=voltage, i=cur_name, y=output), line_of=line_of,
+                      resample=resample)
+
+
+def log_from_arrays(t, u, y, i=None, output: str = "q", path: str = "<array>", meta=(),
+                    resample: bool = True) -> Log:
+    """A validated `Log` from arrays: t (s), u (V), y (output), i (A) or None."""
+    def arr(x, name):
+        a = np.asarray(x, dtype=float).reshape(-1)
+        return a
+    t, u, y = arr(t, "t"), arr(u, "u"), arr(y, "y")
+    i = None if i is None else arr(i, "i")
+    for name, a in (("u", u), ("y", y), ("i", i)):
+        if a is not None and a.shape != t.shape:
+            raise LogError(f"{path}: column {name!r} has {a.shape[0]} values but 't' has {t.shape[0]}")
+    for name, a in (("t", t), ("u", u), ("i", i), ("y", y)):
+        if a is not None and not np.all(np.isfinite(a)):
+            r = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {a[r]!r} is not finite")
+    if output not in ("q", "p"):
+        raise LogError(f"{path}: output must be 'q' (flow) or 'p' (pressure), not {output!r}")
+    return _validated(path, t, u, i, y, output, tuple(meta), colnames=dict(t="t", u="u", i="i", y=output),
+                      line_of=None, resample=resample)
+
+
+def log_from_dataframe(df, *, time: str = "t", voltage: str = "u", current: str | None = None,
+                       output: str | None = None, output_kind: str | None = None,
+                       path: str = "<DataFrame>", resample: bool = True) -> Log:
+    """A validated `Log` from a pandas DataFrame (same column rules as `read_log`)."""
+    cols = [str(c) for c in df.columns]
+    if output is None:
+        output = "q" if "q" in cols else "p" if "p" in cols else None
+        if output is None:
+            raise LogError(f"{path}: missing output column: neither 'q' nor 'p' in {cols}")
+    cur = current if current is not None else ("i" if "i" in cols else None)
+    data = {}
+    for role, name in (("time", time), ("voltage", voltage), ("current", cur), ("output", output)):
+        if name is None:
+            continue
+        if name not in cols:
+            raise LogError(f"{path}: missing column {name!r} ({role}); the DataFrame has {cols}")
+        import pandas as pd
+
+        raw = df[name]
+        num = pd.to_numeric(raw, errors="coerce")
+        bad = np.flatnonzero(num.isna().to_numpy() & ~raw.isna().to_numpy())
+        if bad.size:
+            r = int(bad[0])
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: non-numeric cell {raw.iloc[r]!r}")
+        a = num.to_numpy(dtype=float)
+        if not np.all(np.isfinite(a)):
+            r = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {a[r]!r} is not finite")
+        data[role] = a
+    kind = output_kind or _output_kind(output)
+    return _validated(path, data["time"], data["voltage"], data.get("current"), data["output"], kind, (),
+                      colnames=dict(t=time, u=voltage, i=cur, y=output), line_of=None, resample=resample)
+
+
+def _where(r, line_of):
+    return f"row {r + 1}" + (f" (line {line_of[r]})" if line_of is not None else "")
+
+
+def _validated(path, t, u, i, y, kind, meta, *, colnames, line_of, resample) -> Log:
+    """Check time, ranges and ramps; resample uneven sampling."""
+    tn = colnames["t"]
+    if t.shape[0] < 10:
+        raise LogError(f"{path}: only {t.shape[0]} data rows; a ramp log needs many more")
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        r = int(bad[0]) + 1
+        what = "duplicated" if dt[bad[0]] == 0 else "decreasing"
+        raise LogError(f"{path}: column {tn!r}, {_where(r, line_of)}: {what} time "
+                       f"({t[r - 1]!r} then {t[r]!r}); time must be strictly increasing")
+    checks = [("u", u, colnames["u"]), ("i", i, colnames["i"]), (kind, y, colnames["y"])]
+    for role, a, cname in checks:
+        if a is None:
+            continue
+        lo, hi = RANGES[role]
+        out = np.flatnonzero((a < lo) | (a > hi))
+        if out.size:
+            r = int(out[0])
+            raise LogError(f"{path}: column {cname!r}, {_where(r, line_of)}: value {a[r]:g} is outside the "
+                           f"physical range [{lo:g}, {hi:g}] {UNIT_HINTS[role]}")
+    dur = t[-1] - t[0]
+    if dur > 1e5:
+        raise LogError(f"{path}: column {tn!r}: the log lasts {dur:g} s; is time in ms? (it must be in s)")
+    notes = []
+    med = float(np.median(dt))
+    if np.max(np.abs(dt - med)) > UNEVEN_REL_TOL * med:
+        if not resample:
+            r = int(np.flatnonzero(np.abs(dt - med) > UNEVEN_REL_TOL * med)[0]) + 1
+            raise LogError(f"{path}: column {tn!r}, {_where(r, line_of)}: uneven sampling (step {dt[r - 1]:g} s, "
+                           f"median {med:g} s)")
+        n = int(np.floor(dur / med + 1e-9)) + 1
+        tu = t[0] + np.arange(n) * med
+        notes.append(f"resampled from uneven sampling (steps {dt.min():.3g}..{dt.max():.3g} s, "
+                     f"{t.shape[0]} samples) to a uniform {1 / med:.6g} Hz ({n} samples) by linear interpolation")
+        u = np.interp(tu, t, u)
+        y = np.interp(tu, t, y)
+        i = None if i is None else np.interp(tu, t, i)
+        t = tu
+    else:
+        t = t[0] + np.arange(t.shape[0]) * (dur / (t.shape[0] - 1))  # exactly uniform
+    segs = detect_segments(t, u)
+    if not has_full_ramp(segs, u):
+        raise LogError(f"{path}: column {colnames['u']!r}: no complete ramp (the command must rise over at least "
+                       f"half its range and fall back; found {describe_segments(segs)})")
+    src = i if i is not None else u
+    f_d = detect_dither_hz(t, src)
+    if f_d is not None:
+        notes.append(f"dither detected at {f_d:.4g} Hz in the {'current' if i is not None else 'command'}")
+    return Log(t=t, u=u, i=i, y=y, output=kind, path=str(path), meta=tuple(meta), notes=tuple(notes),
+               dither_hz=f_d)
+
+
+def write_log(path, log: Log, fmt: str = "%.7g") -> None:
+    """Write a log as the contract's CSV (metadata lines, then t,u[,i],q|p), atomically."""
+    import tempfile
+
+    path = os.fspath(path)
+    cols = ["t", "u"] + (["i"] if log.i is not None else []) + [log.output]
+    data = [np.asarray(log.t), np.asarray(log.u)] + ([np.asarray(log.i)] if log.i is not None else []) + \
+        [np.asarray(log.y)]
+    buf = io.StringIO()
+    for m in log.meta:
+        buf.write((m if m.startswith("#") else "# " + m) + "\n")
+    buf.write(",".join(cols) + "\n")
+    np.savetxt(buf, np.column_stack(data), fmt=fmt, delimiter=",")
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".csv")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(buf.getvalue())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# ---------------------------------------------------------- preprocessing
+
+
+def lowpass(y, fs: float, cutoff_hz: float, order: int = 5):
+    """Zero-phase Butterworth low-pass (filtfilt, second-order sections), as in
+    the thesis (`butter(5, fc/(fs/2))`, `filtfilt`). Returns y unchanged when
+    the cutoff is at or above Nyquist."""
+    from scipy.signal import butter, sosfiltfilt
+
+    y = np.asarray(y, dtype=float)
+    wn = cutoff_hz / (fs / 2.0)
+    if wn >= 1.0:
+        return y.copy()
+    sos = butter(order, wn, output="sos")
+    return sosfiltfilt(sos, y)
+
+
+def dither_average(t, y, period_s: float):
+    """The centred average of y over one dither period (s) (metrics.period_average)."""
+    from .metrics import period_average
+
+    return np.asarray(period_average(np.asarray(t), np.asarray(y), float(period_s)))
+
+
+class Segment(NamedTuple):
+    """A run of the command: kind "rising" | "falling" | "hold", samples
+    [start, stop), and the command (V) at both ends."""
+
+    kind: str
+    start: int
+    stop: int
+    u0: float
+    u1: float
+
+
+def detect_segments(t, u, *, min_duration_s: float = 0.05, slope_frac: float = 0.1) -> list[Segment]:
+    """Rising, falling and hold segments of the command u (V) over t (s).
+
+    The command is first low-passed (zero-phase, 5 Hz, removing dither and
+    noise); a sample is rising/falling where the slope exceeds `slope_frac`
+    of the largest |slope|; runs shorter than `min_duration_s` are merged
+    into their neighbours.
+    """
+    t = np.asarray(t, dtype=float)
+    u = np.asarray(u, dtype=float)
+    fs = (len(t) - 1) / (t[-1] - t[0])
+    us = lowpass(u, fs, 5.0) if fs > 20.0 else u
+    du = np.gradient(us, t)
+    top = np.max(np.abs(du))
+    span = np.ptp(us)
+    if top <= 0 or span <= 0:
+        return [Segment("hold", 0, len(t), float(u[0]), float(u[-1]))]
+    lab = np.where(du > slope_frac * top, 1, np.where(du < -slope_frac * top, -1, 0))
+    runs = _runs(lab)
+    min_n = max(1, int(round(min_duration_s * fs)))
+    changed = True
+    while changed and len(runs) > 1:
+        changed = False
+        for k, (v, a, b) in enumerate(runs):
+            if b - a < min_n:
+                nb = runs[k - 1] if k > 0 else runs[k + 1]
+                lab[a:b] = nb[0]
+                runs = _runs(lab)
+                changed = True
+                break
+    names = {1: "rising", -1: "falling", 0: "hold"}
+    return [Segment(names[v], a, b, float(us[a]), float(us[b - 1])) for v, a, b in runs]
+
+
+def _runs(lab):
+    edges = np.flatnonzero(np.diff(lab)) + 1
+    starts = np.concatenate([[0], edges])
+    stops = np.concatenate([edges, [len(lab)]])
+    return [(int(lab[a]), int(a), int(b)) for a, b in zip(starts, stops)]
+
+
+def has_full_ramp(segs: list[Segment], u) -> bool:
+    """True when a rise over >= half the command range is followed by a fall
+    over >= half of it (one complete ramp up and down)."""
+    span = float(np.ptp(np.asarray(u)))
+    if span <= 0:
+        return False
+    rose = False
+    for s in segs:
+        if s.kind == "rising" and s.u1 - s.u0 >= 0.5 * span:
+            rose = True
+        if s.kind == "falling" and rose and s.u0 - s.u1 >= 0.5 * span:
+            return True
+    return False
+
+
+def describe_segments(segs: list[Segment]) -> str:
+    return ", ".join(f"{s.kind} {s.u0:.3g}->{s.u1:.3g} V" for s in segs[:8]) + (" ..." if len(segs) > 8 else "")
+
+
+def detect_dither_hz(t, x, *, f_min_hz: float = 20.0, prominence: float = 30.0) -> float | None:
+    """The dither frequency (Hz) of x: the largest spectral peak above
+    f_min_hz of x minus its 5 Hz low-pass, if it stands `prominence` times
+    above the median of the spectrum there; else None."""
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    fs = (len(t) - 1) / (t[-1] - t[0])
+    if fs < 4 * f_min_hz or len(t) < 256:
+        return None
+    r = x - lowpass(x, fs, 5.0)
+    spec = np.abs(np.fft.rfft(r * np.hanning(len(r)))) ** 2
+    f = np.fft.rfftfreq(len(r), 1.0 / fs)
+    band = f >= f_min_hz
+    if not band.any():
+        return None
+    sb = spec[band]
+    k = int(np.argmax(sb))
+    med = float(np.median(sb)) + 1e-300
+    if sb[k] < prominence * med:
+        return None
+    # refine by the centroid of the peak's three bins
+    kk = np.flatnonzero(band)[k]
+    lo, hi = max(kk - 1, 0), min(kk + 2, len(f))
+    return float(np.sum(f[lo:hi] * spec[lo:hi]) / np.sum(spec[lo:hi]))
+
+
+# ------------------------------------------------------------- simulation
+
+
+def current_for_drive(log: Log, cutoff_hz: float | str | None = "auto"):
+    """The measured current (A) as used to drive the model: zero-phase
+    5th-order Butterworth low-pass. "auto": 20 Hz (the thesis's cutoff)
+    without dither, 3x the dither frequency with dither (capped below
+    Nyquist); None: unfiltered."""
+    if log.i is None:
+        raise ValueError(f"{log.path}: the log has no current column")
+    fc = current_cutoff_hz(log, cutoff_hz)
+    return np.asarray(log.i) if fc is None else lowpass(log.i, log.fs, fc)
+
+
+def current_cutoff_hz(log: Log, cutoff_hz="auto"):
+    if cutoff_hz is None:
+        return None
+    if cutoff_hz == "auto":
+        fc = THESIS_CUTOFF_HZ if log.dither_hz is None else 3.0 * log.dither_hz
+        return fc if fc < 0.45 * log.fs else None
+    return float(cutoff_hz)
+
+
+def log_drive(log: Log, dither_frequency_hz: float | None = None, current_cutoff_hz: float | str | None = "auto"):
+    """The drive of a log: `CurrentDrive` from the (filtered) measured current
+    when the log has one, else `VoltageDrive(Sampled(t, u))` through the coil
+    equation. dither_frequency_hz defaults to the detected one."""
+    from .signals import CurrentDrive, Sampled, VoltageDrive
+
+    fd = log.dither_hz if dither_frequency_hz is None else dither_frequency_hz
+    t = np.asarray(log.t)
+    if log.i is not None:
+        return CurrentDrive(Sampled(t, current_for_drive(log, current_cutoff_hz)), Sampled(t, np.asarray(log.u)),
+                            dither_frequency_hz=fd)
+    return VoltageDrive(Sampled(t, np.asarray(log.u)))
+
+
+def log_method(log: Log):
+    """Adaptive Tsit5 for smooth drives; fixed-step RK4 (dt <= 1/(20 f_d)) when
+    the log has dither, where adaptive steps gain nothing (solve.py)."""
+    from .solve import Adaptive, FixedStep
+
+    if log.dither_hz is None:
+        return Adaptive()
+    h = 1.0 / log.fs
+    n_sub = max(1, int(np.ceil(h / min(1e-4, 1.0 / (40.0 * log.dither_hz)))))
+    return FixedStep(dt=h / n_sub)
+
+
+def simulate_log(valve, log: Log, *, drive=None, current_cutoff_hz="auto", **simulate_kw):
+    """Simulate `valve` driven as in `log` (see `log_drive`), sampled at log.t."""
+    from .solve import simulate
+
+    drive = log_drive(log, current_cutoff_hz=current_cutoff_hz) if drive is None else drive
+    simulate_kw.setdefault("method", log_method(log))
+    return simulate(valve, drive, ts=np.asarray(log.t), **simulate_kw)
+
+
+# -------------------------------------------------------------- synthetic
+
+
+def synthetic_log(valve, cmd, *, fs: float = 1000.0, current: bool = True, noise_i_A: float = 1e-4,
+                  noise_y: float = 0.03, offset_y: float = 0.0, dither=None, seed: int = 0,
+                  path: str = "<synthetic>", meta=(), method=None) -> Log:
+    """A ramp log simulated from known parameters, with measurement noise.
+
+    current=True: a current-controlled amplifier, the coil current follows
+    (cmd(t) + dither(t)) / R exactly and is logged with Gaussian noise of std
+    `noise_i_A` (A); current=False: a voltage amplifier (coil equation), no
+    current column. The output gets Gaussian noise of std `noise_y` (its unit)
+    and a sensor offset `offset_y`. `dither` is a `SineDither` or None. Put a
+    `sensor_lag` effect on `valve` to model a filtering sensor.
+    """
+    from .signals import CurrentDrive, Sampled, VoltageDrive
+    from .solve import FixedStep, output_times, simulate
+
+    ts = output_times(cmd.t1, fs)
+    if current:
+        # a fine grid keeps the prescribed current (ramp + dither) exact to < 1e-6 A
+        tf = output_times(cmd.t1, max(20.0 * fs, 20_000.0 if dither is not None else fs))
+        uf = np.asarray(jax_map(cmd, tf))
+        if dither is not None:
+            uf = uf + np.asarray(jax_map(dither, tf))
+        drive = CurrentDrive(Sampled(tf, uf / float(valve.R)), cmd)
+    else:
+        drive = VoltageDrive(cmd, dither)
+    if method is None:
+        method = FixedStep(dt=min(1e-4, 1.0 / (40.0 * float(dither.frequency_hz)))) if dither is not None else "auto"
+    sol = simulate(valve, drive, ts=ts, method=method)
+    rng = np.random.default_rng(seed)
+    y = np.asarray(sol.q) + offset_y + rng.normal(0.0, noise_y, ts.shape)
+    u = np.asarray(sol.u_cmd)
+    i = np.asarray(sol.i) + rng.normal(0.0, noise_i_A, ts.shape) if current else None
+    return log_from_arrays(ts, u, y, i=i, output=valve.output.name, path=path, meta=meta)
+
+
+def jax_map(sig, ts):
+    """Evaluate a signal at many times (vmap)."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.vmap(sig)(jnp.asarray(ts))

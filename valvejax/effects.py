@@ -55,6 +55,7 @@ class AbstractEffect(eqx.Module):
     n_states: ClassVar[int] = 0
     # Metadata used by diagnosis (all optional for a user's own effect):
     typical: ClassVar[dict] = {}  # a realistic strength {param: value (SI)}
+    bounds: ClassVar[dict] = {}  # {param: (lower, upper)} for refits (identify.bounds_of)
     nonnegative: ClassVar[tuple] = ()  # parameters that must stay >= 0
     score: ClassVar[str] = "derivative"  # or "secant" (degenerate derivative at null)
     needs_voltage_drive: ClassVar[bool] = False  # invisible in current-driven logs
@@ -104,7 +105,11 @@ EFFECTS: dict[str, type] = {}
 
 
 def register_effect(cls):
-    """Class decorator: make an effect available by its `name`."""
+    """Class decorator: make an effect available by its `name`. An effect
+    with `typical` values gets them as `guess` (where identify.fit starts a
+    parameter whose null value sits on its bound)."""
+    if cls.typical and "guess" not in cls.__dict__:
+        cls.guess = dict(cls.typical)
     EFFECTS[cls.name] = cls
     return cls
 
@@ -199,6 +204,7 @@ class MagneticHysteresis(AbstractEffect):
     name: ClassVar[str] = "magnetic_hysteresis"
     n_states: ClassVar[int] = 2
     typical: ClassVar[dict] = {"w": 2e-3}
+    bounds: ClassVar[dict] = {"w": (0.0, 0.05)}
     nonnegative: ClassVar[tuple] = ("w",)
     signature: ClassVar[str] = "output lower on rising, higher on falling current; loop wider at all levels"
 
@@ -233,6 +239,7 @@ class ForceSaturation(AbstractEffect):
     s: float
     name: ClassVar[str] = "force_saturation"
     typical: ClassVar[dict] = {"s": 0.3}
+    bounds: ClassVar[dict] = {"s": (0.0, 20.0)}
     nonnegative: ClassVar[tuple] = ("s",)
     signature: ClassVar[str] = "gain falls at high current (output below the model near full command)"
 
@@ -257,6 +264,7 @@ class StrokeForce(AbstractEffect):
     kx: float
     name: ClassVar[str] = "stroke_force"
     typical: ClassVar[dict] = {"kx": 1000.0}
+    bounds: ClassVar[dict] = {"kx": (-5000.0, 5000.0)}
     signature: ClassVar[str] = "static gain curves with position (output-vs-command convex or concave)"
 
     @classmethod
@@ -281,6 +289,7 @@ class FlowForce(AbstractEffect):
     dp_bar: float = eqx.field(static=True, default=100.0)
     name: ClassVar[str] = "flow_force"
     typical: ClassVar[dict] = {"Kf": 17.0}
+    bounds: ClassVar[dict] = {"Kf": (-100.0, 100.0)}
     signature: ClassVar[str] = "lower gain with a narrower hysteresis band (an extra spring)"
 
     @classmethod
@@ -306,6 +315,7 @@ class Overlap(AbstractEffect):
     eps_x: float = eqx.field(static=True, default=1e-8)
     name: ClassVar[str] = "overlap"
     typical: ClassVar[dict] = {"xd": 1.4e-5}
+    bounds: ClassVar[dict] = {"xd": (0.0, 1e-4)}
     nonnegative: ClassVar[tuple] = ("xd",)
     signature: ClassVar[str] = "flat zero output at low command, then an offset"
 
@@ -336,6 +346,7 @@ class SensorLag(AbstractEffect):
     name: ClassVar[str] = "sensor_lag"
     n_states: ClassVar[int] = 2
     typical: ClassVar[dict] = {"tau": 0.02}
+    bounds: ClassVar[dict] = {"tau": (0.0, 1.0)}
     nonnegative: ClassVar[tuple] = ("tau",)
     signature: ClassVar[str] = "output late on ramps: residual proportional to -dy/dt"
 
@@ -371,6 +382,7 @@ class CoilDrift(AbstractEffect):
     rate: float
     name: ClassVar[str] = "coil_drift"
     typical: ClassVar[dict] = {"rate": 5e-3}
+    bounds: ClassVar[dict] = {"rate": (-0.05, 0.05)}
     needs_voltage_drive: ClassVar[bool] = True
     signature: ClassVar[str] = "gain falls with time (voltage-driven logs only)"
 
@@ -394,6 +406,7 @@ class PositionFriction(AbstractEffect):
     kx: float
     name: ClassVar[str] = "position_friction"
     typical: ClassVar[dict] = {"kx": 3000.0}
+    bounds: ClassVar[dict] = {"kx": (-20000.0, 20000.0)}
     signature: ClassVar[str] = "hysteresis band widens (or narrows) with position"
 
     @classmethod
@@ -420,6 +433,7 @@ class PressureFriction(AbstractEffect):
     x_full: float = eqx.field(static=True, default=1.4e-4)
     name: ClassVar[str] = "pressure_friction"
     typical: ClassVar[dict] = {"kp": 5e-3}
+    bounds: ClassVar[dict] = {"kp": (-0.05, 0.05)}
     signature: ClassVar[str] = "hysteresis band widens at high pressure (high output)"
 
     @classmethod
@@ -448,6 +462,7 @@ class PWMRipple(AbstractEffect):
     frequency_hz: float = eqx.field(static=True, default=200.0)
     name: ClassVar[str] = "pwm_ripple"
     typical: ClassVar[dict] = {"A": 2e-3}
+    bounds: ClassVar[dict] = {"A": (0.0, 0.05)}
     nonnegative: ClassVar[tuple] = ("A",)
     score: ClassVar[str] = "secant"
     signature: ClassVar[str] = "measured hysteresis smaller than the model's (dither-like)"

@@ -361,7 +361,7 @@ def loop_geometry(log: Log, valve) -> dict:
     out = {"variable": var, "gap": None, "slope": None, "intercept": None, "jump": None}
     if up.any() and dn.any():
         xu, xd = branch_x(up), branch_x(dn)
-        out["gap"] = float(np.median(xd - xu))  # falling branch sits at larger drive for equal output
+        out["gap"] = float(np.median(xu - xd))  # the rising branch needs more drive (+Fc) for equal output
         xm = 0.5 * (xu + xd)
         A = np.vstack([xm, np.ones_like(xm)]).T
         sl, ic = np.linalg.lstsq(A, levels, rcond=None)[0]
@@ -457,7 +457,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto") 
         if lg.output != valve.output.name:
             raise ValueError(f"{lg.path}: the log's output is {lg.output!r} but the valve's is {valve.output.name!r}; "
                              "use a valve file with the matching output")
-        d = log_drive(lg, current_cutoff_hz=current_cutoff_hz)
+        d = log_drive(lg, cutoff_hz=current_cutoff_hz)
         drives.append(d)
         t = jnp.asarray(lg.t)
         ts.append(t)

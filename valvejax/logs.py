@@ -23,7 +23,10 @@ import os
 from typing import NamedTuple
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
+
+from .signals import AbstractSignal
 
 # Plausible physical ranges (edges of the contract's units). Values beyond
 # them are almost always a unit mistake (mA for A, Pa for bar, ms for s).
@@ -431,29 +434,27 @@ def describe_segments(segs: list[Segment]) -> str:
     return ", ".join(f"{s.kind} {s.u0:.3g}->{s.u1:.3g} V" for s in segs[:8]) + (" ..." if len(segs) > 8 else "")
 
 
-def detect_dither_hz(t, x, *, f_min_hz: float = 20.0, prominence: float = 30.0) -> float | None:
-    """The dither frequency (Hz) of x: the largest spectral peak above
-    f_min_hz of x minus its 5 Hz low-pass, if it stands `prominence` times
-    above the median of the spectrum there; else None."""
+def detect_dither_hz(t, x, *, f_min_hz: float = 30.0, min_fraction: float = 0.3) -> float | None:
+    """The dither frequency (Hz) of x, or None: the largest spectral peak above
+    f_min_hz of x minus its 10 Hz low-pass, counted as dither when the peak
+    (+-2 bins) holds at least `min_fraction` of the power above f_min_hz (a
+    sinusoid does; noise and ramp corners do not)."""
     t = np.asarray(t, dtype=float)
     x = np.asarray(x, dtype=float)
     fs = (len(t) - 1) / (t[-1] - t[0])
     if fs < 4 * f_min_hz or len(t) < 256:
         return None
-    r = x - lowpass(x, fs, 5.0)
+    r = x - lowpass(x, fs, 10.0)
     spec = np.abs(np.fft.rfft(r * np.hanning(len(r)))) ** 2
     f = np.fft.rfftfreq(len(r), 1.0 / fs)
-    band = f >= f_min_hz
-    if not band.any():
+    band = np.flatnonzero(f >= f_min_hz)
+    if band.size < 8:
         return None
-    sb = spec[band]
-    k = int(np.argmax(sb))
-    med = float(np.median(sb)) + 1e-300
-    if sb[k] < prominence * med:
+    kk = band[int(np.argmax(spec[band]))]
+    lo, hi = max(kk - 2, band[0]), min(kk + 3, len(f))
+    total = float(np.sum(spec[band])) + 1e-300
+    if np.sum(spec[lo:hi]) < min_fraction * total:
         return None
-    # refine by the centroid of the peak's three bins
-    kk = np.flatnonzero(band)[k]
-    lo, hi = max(kk - 1, 0), min(kk + 2, len(f))
     return float(np.sum(f[lo:hi] * spec[lo:hi]) / np.sum(spec[lo:hi]))
 
 
@@ -480,7 +481,7 @@ def current_cutoff_hz(log: Log, cutoff_hz="auto"):
     return float(cutoff_hz)
 
 
-def log_drive(log: Log, dither_frequency_hz: float | None = None, current_cutoff_hz: float | str | None = "auto"):
+def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: float | str | None = "auto"):
     """The drive of a log: `CurrentDrive` from the (filtered) measured current
     when the log has one, else `VoltageDrive(Sampled(t, u))` through the coil
     equation. dither_frequency_hz defaults to the detected one."""
@@ -489,9 +490,41 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, current_cutoff
     fd = log.dither_hz if dither_frequency_hz is None else dither_frequency_hz
     t = np.asarray(log.t)
     if log.i is not None:
-        return CurrentDrive(Sampled(t, current_for_drive(log, current_cutoff_hz)), Sampled(t, np.asarray(log.u)),
-                            dither_frequency_hz=fd)
+        fc = current_cutoff_hz(log, cutoff_hz)
+        i_f = current_for_drive(log, cutoff_hz)
+        # a cubic spline on knots 10x the cutoff apart keeps the filtered current to ~1e-4 of
+        # its band and is C2, so the adaptive solver does not stop at every sample's kink
+        step = 1 if fc is None else max(1, int(log.fs / (10.0 * fc)))
+        cur = Spline.through(t[::step] if (log.n - 1) % step == 0 else np.append(t[::step], t[-1]),
+                             i_f[::step] if (log.n - 1) % step == 0 else np.append(i_f[::step], i_f[-1]))
+        return CurrentDrive(cur, Sampled(t, np.asarray(log.u)), dither_frequency_hz=fd)
     return VoltageDrive(Sampled(t, np.asarray(log.u)))
+
+
+class Spline(AbstractSignal):
+    """A C2 cubic spline through samples (knots ts in s, static count);
+    `coef` (4, n-1) are the per-interval polynomial coefficients in
+    (t - ts[k]), highest power first (scipy's CubicSpline, not-a-knot)."""
+
+    ts: jnp.ndarray
+    coef: jnp.ndarray
+
+    @classmethod
+    def through(cls, ts, ys):
+        from scipy.interpolate import CubicSpline
+
+        cs = CubicSpline(np.asarray(ts, float), np.asarray(ys, float))
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(cs.c, dtype=float))
+
+    def __call__(self, t):
+        k = jnp.clip(jnp.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.shape[0] - 2)
+        d = t - self.ts[k]
+        c = self.coef[:, k]
+        return ((c[0] * d + c[1]) * d + c[2]) * d + c[3]
+
+    @property
+    def t1(self):
+        return float(np.asarray(self.ts)[-1])
 
 
 def log_method(log: Log):
@@ -510,7 +543,7 @@ def simulate_log(valve, log: Log, *, drive=None, current_cutoff_hz="auto", **sim
     """Simulate `valve` driven as in `log` (see `log_drive`), sampled at log.t."""
     from .solve import simulate
 
-    drive = log_drive(log, current_cutoff_hz=current_cutoff_hz) if drive is None else drive
+    drive = log_drive(log, cutoff_hz=current_cutoff_hz) if drive is None else drive
     simulate_kw.setdefault("method", log_method(log))
     return simulate(valve, drive, ts=np.asarray(log.t), **simulate_kw)
 
@@ -548,7 +581,8 @@ def synthetic_log(valve, cmd, *, fs: float = 1000.0, current: bool = True, noise
     sol = simulate(valve, drive, ts=ts, method=method)
     rng = np.random.default_rng(seed)
     y = np.asarray(sol.q) + offset_y + rng.normal(0.0, noise_y, ts.shape)
-    u = np.asarray(sol.u_cmd)
+    # current mode: the logged u is the command; voltage mode: the voltage applied (with its dither)
+    u = np.asarray(sol.u_cmd) if current else np.asarray(sol.u)
     i = np.asarray(sol.i) + rng.normal(0.0, noise_i_A, ts.shape) if current else None
     return log_from_arrays(ts, u, y, i=i, output=valve.output.name, path=path, meta=meta)
 

@@ -1,36 +1,47 @@
 """The dither loss: hysteresis + w * vibration (+ resonance and limit penalties),
 smooth and differentiable in dither amplitude, dither frequency and PWM frequency.
 
-The loss is evaluated on a ramp protocol (by default `thesis_sim(scale=0.4)`,
-6 s; experiments/bench_optimise.py shows it ranks settings like the full 15 s
-protocol) and averaged over `n_phases` equally spaced dither phases. Why the
-phase average: the phase of the dither at the moment the spool breaks away
-at a ramp reversal is 2 pi f t_rev + phase, so d/df of a single-phase loss
-carries terms ~ 2 pi t_rev that oscillate with f; over a long run they
-largely cancel, but a single run's gradient can be dominated by them. The
-engineer cannot choose that phase anyway, so the quantity to minimise is the
-expectation over it; K equally spaced phases integrate it exactly for the
-first K-1 harmonics of the phase dependence (tests/test_optimise.py checks
-the gradient against central finite differences over several Hz).
+Why a dedicated, dither-locked integration. With the core's fixed step
+(RK4, dt = 1e-4 s) the loss is smooth in frequency on the scale of 0.01-10
+Hz, but its derivative by automatic differentiation is not that slope: at
+2 %-100 Hz on `thesis_sim(scale=0.4)` AD gives dH/df = -0.41 %/Hz while
+central differences over 0.1-8 Hz give +0.041 (experiments/results/
+optimise_gradients.md). The cause is the time grid: the spool velocity
+crosses zero twice per dither period, the smoothed |v| of LuGre has its
+kink there (eps_v = 1e-9 m/s, far below what one step resolves), and the
+step error at each crossing depends on where the crossing falls inside its
+step. Changing f moves the k-th crossing by ~t_k/f, so the discrete loss is
+a fine saw-tooth in f (period ~1e-3 Hz) whose local slope, summed over
+thousands of crossings, is systematically off; longer runs make it worse.
+Averaging over dither phases does not remove it (measured: same -0.41 with
+1, 4 and 8 phases). Here the time grid is instead locked to the dither:
+`samples_per_period * substeps` RK4 steps per dither period, so every
+crossing falls at the same place in its step whatever f is, and the loss is
+smooth in f down to the finest scale (AD = central differences, tested).
+The reported numbers are re-simulated with the core `simulate`.
 
-Terms (all in percentage points):
+The output is averaged over exactly one dither period (a trapezoid over
+`samples_per_period` samples: exact for the ripple's harmonics), the rising
+and falling branches are read at the times the ramp passes 5-95 % of the
+command range, and the holds are weighted by smooth windows in time, so all
+terms are smooth in f. The loss is also averaged over `n_phases` equally
+spaced dither phases (the engineer cannot choose the phase at a reversal;
+the expectation over it is what matters).
 
-- `hysteresis`: `metrics.hysteresis_smooth` of the output averaged over one
-  dither period (and over one PWM period with low-frequency PWM);
-- `vibration`: as `metrics.vibration_pct` (RMS ripple during the holds, % of
-  span), with the hold mask computed once for the longest period in range;
-- `oscillation`: RMS ripple of the output over the whole run, ramps included
-  (the spool's oscillation amplitude: with Q = Kq x it is the spool's ripple
-  in % of its stroke); weight `w_osc`, 0 by default;
-- `resonance`: sum over the linearisation's lightly damped modes
-  (damping ratio < 1/sqrt(2)) of exp(-((f - f_n) / (width f_n))^2 / 2),
-  weight `w_res`: the rule "dither away from the natural frequency" for
-  resonances the ramp protocol does not excite;
-- `limit`: w_limit * relu(vibration - vibration_limit)^2 / vibration_limit^2,
-  a soft barrier that keeps the recommendation acceptable.
+Terms (percentage points): `hysteresis` (softmax-smoothed largest gap, as
+`metrics.hysteresis_smooth`), `vibration` (RMS ripple during the holds, %
+of span, as `metrics.vibration_pct`), `oscillation` (RMS ripple over the
+whole run, ramps included: the spool's oscillation amplitude, since Q = Kq x;
+weight `w_osc`, 0 by default), `resonance` (sum over the linearisation's
+lightly damped modes of exp(-((f - f_n)/(width f_n))^2 / 2), weight `w_res`:
+the rule "dither away from the natural frequency" for resonances the ramp
+does not excite) and `limit` (w_limit relu(vib - 0.9 limit)^2 / limit^2, a
+soft barrier keeping the recommendation acceptable).
 
-loss = hysteresis + w * vibration + w_osc * oscillation + w_res * resonance + limit.
+loss = hysteresis + w vibration + w_osc oscillation + w_res resonance + limit.
 """
+
+import math
 
 import equinox as eqx
 import jax
@@ -38,8 +49,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
-from .signals import FourierPWM, SineDither, VoltageDrive, thesis_sim
-from .solve import FixedStep, simulate
+from .signals import FourierPWM, PiecewiseLinear, SineDither, VoltageDrive, thesis_sim
+from .valve import evaluate
 
 DEFAULT_WEIGHT = 10.0
 DEFAULT_VIBRATION_LIMIT_PCT = 0.1
@@ -48,49 +59,66 @@ DEFAULT_VIBRATION_LIMIT_PCT = 0.1
 class LossConfig(eqx.Module):
     """How the loss is computed (all static).
 
-    weight: w, % hysteresis per % vibration; protocol_scale: `thesis_sim`
-    scale of the loss protocol; fs: output rate (Hz); dt: RK4 step (s);
-    n_phases: dither phases averaged; tau: softmax temperature of the smooth
-    hysteresis (points); vibration_limit_pct: the acceptability limit (% RMS);
-    w_limit: weight of the soft barrier above it; w_osc, w_res, res_width:
-    see the module docstring; natural_hz: the modes' natural frequencies (Hz)
-    penalised by the resonance term (set by `optimise`, from
-    `characteristics`); min_period_s: the longest dither/PWM period in range
-    (s), used for the hold mask.
+    weight: w (% hysteresis per % vibration); vibration_limit_pct: the
+    acceptability limit (% RMS); w_limit: weight of the barrier, which
+    starts at barrier_fraction * limit (a margin for the difference between
+    the loss protocol and the full evaluation protocol);
+    w_osc, w_res, res_width: see the module docstring; natural_hz: natural
+    frequencies (Hz) of lightly damped modes for the resonance term;
+    protocol_scale: `thesis_sim` scale of the loss protocol; n_phases: dither
+    phases averaged; tau: softmax temperature (points); samples_per_period,
+    substeps: the locked grid (RK4 steps per period = their product);
+    f_max_hz: the highest locked frequency (sizes the output buffer);
+    lock: "dither" (grid locked to the dither) or "pwm" (to the PWM carrier).
     """
 
     weight: float = eqx.field(static=True, default=DEFAULT_WEIGHT)
-    protocol_scale: float = eqx.field(static=True, default=0.4)
-    fs: float = eqx.field(static=True, default=4000.0)
-    dt: float = eqx.field(static=True, default=1e-4)
-    n_phases: int = eqx.field(static=True, default=4)
-    tau: float = eqx.field(static=True, default=0.25)
     vibration_limit_pct: float = eqx.field(static=True, default=DEFAULT_VIBRATION_LIMIT_PCT)
-    w_limit: float = eqx.field(static=True, default=10.0)
+    w_limit: float = eqx.field(static=True, default=1000.0)
+    barrier_fraction: float = eqx.field(static=True, default=0.9)
     w_osc: float = eqx.field(static=True, default=0.0)
     w_res: float = eqx.field(static=True, default=2.0)
     res_width: float = eqx.field(static=True, default=0.1)
     natural_hz: tuple = eqx.field(static=True, default=())
-    max_period_s: float = eqx.field(static=True, default=1.0 / 50.0)
+    protocol_scale: float = eqx.field(static=True, default=0.4)
+    n_phases: int = eqx.field(static=True, default=2)
+    tau: float = eqx.field(static=True, default=0.25)
+    samples_per_period: int = eqx.field(static=True, default=16)
+    substeps: int = eqx.field(static=True, default=4)
+    f_max_hz: float = eqx.field(static=True, default=400.0)
+    lock: str = eqx.field(static=True, default="dither")
 
 
 class Protocol:
-    """The loss protocol: command, output times (s), the command samples (V)
-    and the hold mask. Concrete numpy data, deliberately not a PyTree: jitted
-    functions treat it as a static argument (hashed by identity)."""
+    """A ramp protocol read for the loss: the command, its end time (s), the
+    times (s) at which the rising and the falling ramp pass each point of the
+    5-95 % command grid, and the hold intervals (s). Concrete numpy data, not
+    a PyTree: jitted functions take it as a static argument (hashed by id)."""
 
-    def __init__(self, cmd, ts, u_cmd, hold):
-        self.cmd, self.ts, self.u_cmd, self.hold = cmd, ts, u_cmd, hold
+    def __init__(self, cmd: PiecewiseLinear, lo=0.05, hi=0.95, n=181):
+        times = np.asarray(cmd.times, dtype=float)
+        vals = np.asarray(cmd.values, dtype=float)
+        dv = np.diff(vals)
+        dt = np.diff(times)
+        rise = [k for k in range(len(dv)) if dv[k] > 0 and dt[k] > 0]
+        fall = [k for k in range(len(dv)) if dv[k] < 0 and dt[k] > 0]
+        if len(rise) != 1 or len(fall) != 1:
+            raise ValueError("the loss protocol must have exactly one rising and one falling ramp "
+                             f"(got {len(rise)} and {len(fall)})")
+        r, f = rise[0], fall[0]
+        umin, umax = float(vals.min()), float(vals.max())
+        self.grid = umin + (umax - umin) * np.linspace(lo, hi, n)
+        self.t_up = np.interp(self.grid, vals[r:r + 2], times[r:r + 2])
+        self.t_down = np.interp(self.grid, vals[f:f + 2][::-1], times[f:f + 2][::-1])
+        self.holds = tuple((float(times[k]), float(times[k + 1])) for k in range(len(dv))
+                           if dv[k] == 0 and dt[k] > 0)
+        self.cmd = cmd
+        self.t1 = float(times[-1])
 
 
-def make_protocol(Vmax=12.0, scale=0.4, fs=4000.0, max_period_s=1.0 / 50.0, cmd=None) -> Protocol:
-    """The ramp protocol of the loss (default `thesis_sim(Vmax, scale)`)."""
-    cmd = thesis_sim(float(Vmax), scale) if cmd is None else cmd
-    n = int(round(cmd.t1 * fs))
-    ts = np.arange(n + 1) / fs
-    u = np.asarray(jax.vmap(cmd)(jnp.asarray(ts)))
-    hold = metrics.hold_mask(ts, u, max_period_s)
-    return Protocol(cmd=cmd, ts=ts, u_cmd=u, hold=hold)
+def make_protocol(Vmax=12.0, scale=0.4) -> Protocol:
+    """The default loss protocol: `thesis_sim(Vmax, scale)`."""
+    return Protocol(thesis_sim(float(Vmax), scale))
 
 
 def dither_drive(cmd, amplitude_pct, frequency_hz, *, phase=0.0, pwm_frequency_hz=None, Vmax=12.0):
@@ -102,22 +130,81 @@ def dither_drive(cmd, amplitude_pct, frequency_hz, *, phase=0.0, pwm_frequency_h
     return VoltageDrive(cmd, d, FourierPWM(Vsupply=Vmax, frequency_hz=pwm_frequency_hz))
 
 
-def ripple_average(ts, y, frequency_hz, pwm_frequency_hz=None):
-    """y averaged over one dither period, then over one PWM period: a moving
-    average over T removes every harmonic of 1/T, so the cascade removes both."""
-    ya = metrics.period_average(ts, y, 1.0 / frequency_hz)
-    if pwm_frequency_hz is not None:
-        ya = metrics.period_average(ts, ya, 1.0 / pwm_frequency_hz)
-    return ya
+def locked_simulate(valve, drive, t1, lock_hz, n_out_max, samples_per_period=16, substeps=4):
+    """RK4 on a grid locked to `lock_hz`: samples every 1/(lock_hz
+    samples_per_period) s, `substeps` RK4 steps between samples, from 0 to at
+    least t1 (s). Forward-mode differentiable (a `lax.while_loop`, whose trip
+    count depends on lock_hz). Returns (t, q, x, n) with n the index of the
+    last computed sample; later entries repeat the last state."""
+    scale = valve.state_scale()
+    dts = 1.0 / (lock_hz * samples_per_period)
+    h = dts / substeps
+    n_out = jnp.minimum(jnp.ceil(t1 / dts).astype(int), n_out_max)
+    y0 = valve.init_state() / scale
+
+    def f(t, y):
+        dy, _ = evaluate(valve, drive, t, y * scale)
+        return dy / scale
+
+    def substep(c, _):
+        t, y = c
+        k1 = f(t, y)
+        k2 = f(t + h / 2, y + h / 2 * k1)
+        k3 = f(t + h / 2, y + h / 2 * k2)
+        k4 = f(t + h, y + h * k3)
+        return (t + h, y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)), None
+
+    buf = jnp.zeros((n_out_max + 1, y0.shape[0]), dtype=y0.dtype).at[0].set(y0)
+
+    def body(c):
+        j, y, b = c
+        (_, y1), _ = jax.lax.scan(substep, (j * dts, y), None, length=substeps)
+        return j + 1, y1, b.at[j + 1].set(y1)
+
+    _, y_last, buf = jax.lax.while_loop(lambda c: c[0] < n_out, body, (0, y0, buf))
+    idx = jnp.arange(n_out_max + 1)
+    buf = jnp.where((idx > n_out)[:, None], y_last[None, :], buf)
+    ts = idx * dts
+    ys = buf * scale
+    _, obs = jax.vmap(lambda t, y: evaluate(valve, drive, t, y))(ts, ys)
+    return ts, obs["q"], obs["x"], n_out
 
 
-def vibration_smooth(y, ya, hold):
-    """RMS of y - ya over the `hold` mask, % of the span of ya (as
-    `metrics.vibration_pct`, differentiable in everything)."""
-    m = jnp.asarray(hold)
-    span = jnp.max(ya) - jnp.min(ya)
-    r = jnp.where(m, y - ya, 0.0)
-    return 100.0 * jnp.sqrt(jnp.sum(r * r) / jnp.maximum(jnp.sum(m), 1) + 1e-30) / span
+def _window(t, a, b, s=2e-3):
+    """Smooth indicator of a <= t <= b (edges of width s seconds)."""
+    return jax.nn.sigmoid((t - a) / s) * jax.nn.sigmoid((b - t) / s)
+
+
+def n_out_max(proto: Protocol, cfg: LossConfig) -> int:
+    return int(math.ceil(proto.t1 * cfg.f_max_hz * cfg.samples_per_period)) + 2
+
+
+def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
+    drive = dither_drive(proto.cmd, a, f, phase=phase, pwm_frequency_hz=fp, Vmax=valve.Vmax)
+    lock = f if (cfg.lock == "dither" or fp is None) else fp
+    ts, q, _, n = locked_simulate(valve, drive, proto.t1, lock, n_out_max(proto, cfg),
+                                  cfg.samples_per_period, cfg.substeps)
+    qa = metrics.period_average(ts, q, 1.0 / f)
+    if fp is not None:
+        qa = metrics.period_average(ts, qa, 1.0 / fp)
+    valid = jnp.arange(ts.shape[0]) <= n
+    span = jnp.max(jnp.where(valid, qa, -jnp.inf)) - jnp.min(jnp.where(valid, qa, jnp.inf))
+    up = jnp.interp(jnp.asarray(proto.t_up), ts, qa)
+    down = jnp.interp(jnp.asarray(proto.t_down), ts, qa)
+    d = 100.0 * (up - down) / span
+    g = jnp.sqrt(d * d + 1e-6)
+    hyst = jnp.sum(jax.nn.softmax(g / cfg.tau) * g)
+    period = 1.0 / f if fp is None else jnp.maximum(1.0 / f, 1.0 / fp)
+    w = jnp.zeros_like(ts)
+    for (a0, b0) in proto.holds:
+        w = w + _window(ts, a0 + metrics.HOLD_SETTLE_S, b0 - period / 2)
+    w = jnp.where(valid, w, 0.0)
+    r2 = (q - qa) ** 2
+    vib = 100.0 * jnp.sqrt(jnp.sum(w * r2) / jnp.maximum(jnp.sum(w), 1e-9) + 1e-30) / span
+    wv = valid.astype(q.dtype)
+    osc = 100.0 * jnp.sqrt(jnp.sum(wv * r2) / jnp.sum(wv) + 1e-30) / span
+    ok = jnp.all(jnp.isfinite(q))
+    return jnp.stack([hyst, vib, osc]), ok
 
 
 def resonance_penalty(frequency_hz, natural_hz, width=0.1):
@@ -128,31 +215,20 @@ def resonance_penalty(frequency_hz, natural_hz, width=0.1):
     return out
 
 
-def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
-    drive = dither_drive(proto.cmd, a, f, phase=phase, pwm_frequency_hz=fp, Vmax=valve.Vmax)
-    sol = simulate(valve, drive, ts=proto.ts, method=FixedStep(cfg.dt), throw=False)
-    ya = ripple_average(proto.ts, sol.q, f, fp)
-    h = metrics.hysteresis_smooth(proto.ts, proto.u_cmd, ya, None, tau=cfg.tau)
-    vib = vibration_smooth(sol.q, ya, proto.hold)
-    span = jnp.max(ya) - jnp.min(ya)
-    osc = 100.0 * jnp.sqrt(jnp.mean((sol.q - ya) ** 2) + 1e-30) / span
-    return jnp.stack([h, vib, osc]), sol.status
-
-
 def loss_terms(valve, proto: Protocol, cfg: LossConfig, amplitude_pct, frequency_hz, pwm_frequency_hz=None):
     """The loss and its terms (percentage points), averaged over the dither
-    phases. Returns a dict: loss, hysteresis, vibration, oscillation,
-    resonance, limit, status (0 ok; the largest failure code otherwise)."""
+    phases: dict of loss, hysteresis, vibration, oscillation, resonance,
+    limit, ok (False if the state went non-finite)."""
     phases = 2 * jnp.pi * jnp.arange(cfg.n_phases) / cfg.n_phases
-    vals, status = jax.vmap(lambda p: _one_phase(valve, proto, cfg, amplitude_pct, frequency_hz,
-                                                 pwm_frequency_hz, p))(phases)
+    vals, ok = jax.vmap(lambda p: _one_phase(valve, proto, cfg, amplitude_pct, frequency_hz,
+                                             pwm_frequency_hz, p))(phases)
     h, vib, osc = jnp.mean(vals, axis=0)
     res = resonance_penalty(frequency_hz, cfg.natural_hz, cfg.res_width)
     lim = cfg.vibration_limit_pct
-    limit = cfg.w_limit * jax.nn.relu(vib - lim) ** 2 / lim**2
+    limit = cfg.w_limit * jax.nn.relu(vib - cfg.barrier_fraction * lim) ** 2 / lim**2
     loss = h + cfg.weight * vib + cfg.w_osc * osc + cfg.w_res * res + limit
     return dict(loss=loss, hysteresis=h, vibration=vib, oscillation=osc, resonance=res, limit=limit,
-                status=jnp.max(status))
+                ok=jnp.all(ok))
 
 
 def loss_value(valve, proto, cfg, amplitude_pct, frequency_hz, pwm_frequency_hz=None):

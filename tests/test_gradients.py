@@ -1,0 +1,83 @@
+"""Gradients through the solver against central finite differences of
+converged solves, in forward mode (jacfwd) and reverse mode (checkpointed)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import valvejax as vj
+
+TS = vj.solve.output_times(0.6, 1000.0)
+CMD = vj.thesis_sim(scale=0.04)  # 0.6 s ramp up/down
+
+
+def _loss_model(theta, adjoint="forward", method="auto"):
+    """Mean square flow over a short ramp, as a function of (Fc, k, sigma1)."""
+    vl = vj.set_params(vj.thesis(), {"Fc": theta[0], "k": theta[1], "sigma1": theta[2]})
+    sol = vj.simulate(vl, vj.VoltageDrive(CMD), ts=TS, adjoint=adjoint, method=method, throw=False)
+    return jnp.mean(sol.q ** 2)
+
+
+TS_D = vj.solve.output_times(0.4, 1000.0)
+CMD_D = vj.PiecewiseLinear((0.0, 0.4), jnp.asarray([3.0, 9.0]))
+
+
+def _loss_dither(theta, adjoint="forward", method="auto"):
+    """Mean square flow on a dithered 3->9 V ramp, in (amplitude %, frequency Hz).
+
+    A ramp without holds and a small dither: the spool keeps sliding. With
+    larger dither (5 %) or holds it sits at the edge of sticking every period
+    and the frequency derivative of a sampled loss varies by tens of % with
+    the step size (measured: -0.006 .. -0.039 for dt 2.5e-4 .. 2.5e-5 s); issue
+    5's loss averages over the dither phase for that reason."""
+    d = vj.SineDither(theta[0], theta[1])
+    sol = vj.simulate(vj.thesis(), vj.VoltageDrive(CMD_D, d), ts=TS_D, adjoint=adjoint,
+                      method=method, throw=False)
+    return jnp.mean(sol.q ** 2)
+
+
+def _fd(f, theta, rel=1e-5):
+    g = []
+    for j in range(len(theta)):
+        h = rel * abs(theta[j])
+        e = np.zeros(len(theta))
+        e[j] = h
+        g.append((float(f(theta + e)) - float(f(theta - e))) / (2 * h))
+    return np.array(g)
+
+
+THETA_M = np.array([0.1, 17000.0, 470.0])
+THETA_D = np.array([1.0, 100.0])
+
+
+def test_model_parameter_gradient_forward_mode_matches_fd():
+    """Adaptive Tsit5 + ForwardMode: jacfwd vs FD of tight-tolerance solves."""
+    g_ad = np.asarray(jax.jacfwd(lambda th: _loss_model(th))(jnp.asarray(THETA_M)))
+    fd_method = vj.Adaptive(rtol=1e-11, atol=1e-11)
+    g_fd = _fd(lambda th: _loss_model(jnp.asarray(th), method=fd_method), THETA_M)
+    np.testing.assert_allclose(g_ad, g_fd, rtol=2e-3)
+
+
+def test_dither_gradient_forward_and_reverse_match_fd():
+    f = jax.jit(lambda th: _loss_dither(th))
+    g_fwd = np.asarray(jax.jacfwd(f)(jnp.asarray(THETA_D)))
+    g_rev = np.asarray(jax.grad(lambda th: _loss_dither(th, "reverse"))(jnp.asarray(THETA_D)))
+    g_fd = _fd(lambda th: f(jnp.asarray(th)), THETA_D, rel=1e-7)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
+    np.testing.assert_allclose(g_fwd, g_fd, rtol=2e-3)
+    # and the discrete gradient has converged in the step size
+    fine = jax.jit(lambda th: _loss_dither(th, method=vj.FixedStep(5e-5)))
+    g_fine = np.asarray(jax.jacfwd(fine)(jnp.asarray(THETA_D)))
+    np.testing.assert_allclose(g_fwd[0], g_fine[0], rtol=2e-3)
+    np.testing.assert_allclose(g_fwd[1], g_fine[1], rtol=0.15)
+
+
+@pytest.mark.slow
+def test_model_parameter_gradient_reverse_mode_matches_fd():
+    """RecursiveCheckpointAdjoint does not differentiate the step-size
+    choice, ForwardMode does: both agree with FD to 1e-3."""
+    g_r = np.asarray(jax.grad(lambda th: _loss_model(th, "reverse"))(jnp.asarray(THETA_M)))
+    fd_method = vj.Adaptive(rtol=1e-11, atol=1e-11)
+    g_fd = _fd(lambda th: _loss_model(jnp.asarray(th), method=fd_method), THETA_M)
+    np.testing.assert_allclose(g_r, g_fd, rtol=2e-3)

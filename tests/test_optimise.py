@@ -1,0 +1,138 @@
+"""Dither loss gradients, bounds, the optimiser against a grid, robust
+settings, and the recommendation re-simulated independently."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import valvejax as vj
+from valvejax import metrics
+from valvejax import optimise as O
+from valvejax.loss import LossConfig, loss_terms, make_protocol
+
+CFG = LossConfig(protocol_scale=0.2, n_phases=1)
+
+
+@pytest.fixture(scope="module")
+def proto():
+    return make_protocol(12.0, 0.2)
+
+
+def _terms_fn(valve, proto, cfg):
+    def f(x):
+        t = loss_terms(valve, proto, cfg, x[0], x[1])
+        return jnp.stack([t["hysteresis"], t["vibration"], t["loss"]])
+    return jax.jit(f), jax.jit(jax.jacfwd(f))
+
+
+@pytest.mark.parametrize("point", [(2.0, 100.0), (5.0, 60.0), (6.0, 150.0)])
+def test_gradient_matches_central_differences(proto, point):
+    """AD (forward mode) against central differences over 1 Hz and 0.1 % of
+    amplitude (several hundred dither periods of phase shift: the trend, not
+    the local wiggle), for hysteresis, vibration and the loss."""
+    vl = vj.thesis()
+    f, J = _terms_fn(vl, proto, CFG)
+    x = jnp.asarray(point)
+    j = np.asarray(J(x))
+    for k, h in ((0, 0.1), (1, 1.0)):
+        e = np.zeros(2)
+        e[k] = h
+        fd = (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h)
+        for term in range(3):
+            assert j[term, k] == pytest.approx(fd[term], rel=0.1, abs=2e-3 * (1 if k == 0 else 0.05)), \
+                (point, "amplitude" if k == 0 else "frequency", term, j[term, k], fd[term])
+
+
+def test_frequency_gradient_is_smooth_at_two_scales(proto):
+    """The locked loss has the same frequency slope over 0.01 Hz and 4 Hz."""
+    f, J = _terms_fn(vj.thesis(), proto, CFG)
+    x = jnp.asarray([2.0, 100.0])
+    g = float(J(x)[0, 1])
+    for h in (0.01, 4.0):
+        e = jnp.asarray([0.0, h])
+        fd = (float(f(x + e)[0]) - float(f(x - e)[0])) / (2 * h)
+        assert g == pytest.approx(fd, rel=0.1)
+
+
+def test_locked_loss_agrees_with_core_simulation(proto):
+    """Hysteresis and vibration of the loss's locked integrator against the
+    core `simulate` + `metrics` on the same protocol."""
+    vl = vj.thesis()
+    f, _ = _terms_fn(vl, proto, LossConfig(protocol_scale=0.2, n_phases=1, tau=0.02))
+    for a, fr in [(2.0, 100.0), (6.0, 200.0)]:
+        h, vib, _ = np.asarray(f(jnp.asarray([a, fr])))
+        _, m = O.resimulate(vl, a, fr, cmd=vj.thesis_sim(scale=0.2), dt=2.5e-5)
+        assert h == pytest.approx(m["hysteresis_pct"], abs=0.15)
+        assert vib == pytest.approx(m["vibration_pct"], rel=0.1)
+
+
+def test_bounds_by_reparametrisation():
+    b = O.Bounds(amplitude=(1.0, 3.0), frequency=(80.0, 120.0))
+    for th in ([-50.0, 50.0], [50.0, -50.0], [0.0, 0.0]):
+        a, f = O.to_setting(jnp.asarray(th), b)
+        assert 1.0 <= float(a) <= 3.0 and 80.0 <= float(f) <= 120.0
+    th = O.to_theta((2.5, 90.0), b)
+    a, f = O.to_setting(th, b)
+    assert float(a) == pytest.approx(2.5) and float(f) == pytest.approx(90.0)
+    with pytest.raises(ValueError, match="low < high"):
+        O.Bounds(amplitude=(3.0, 1.0))
+
+
+@pytest.fixture(scope="module")
+def grid_and_opt(proto):
+    vl = vj.thesis()
+    b = O.Bounds(amplitude=(0.0, 10.0), frequency=(50.0, 350.0))
+    amps, freqs = np.linspace(1, 10, 10), np.linspace(50, 350, 13)
+    grid = O.dither_map(vl, amps, freqs, cfg=CFG, proto=proto)
+    res = O.optimise(vl, bounds=b, cfg=CFG, proto=proto, n_starts=2, max_iter=12)
+    return grid, res, b
+
+
+def test_optimiser_matches_or_beats_dense_grid(grid_and_opt):
+    grid, res, b = grid_and_opt
+    best_grid = float(np.min(grid["loss"]))
+    assert res.loss <= 1.02 * best_grid
+    assert res.n_map_evals + res.n_grad_evals < grid["loss"].size
+
+
+def test_optimiser_paths_stay_in_bounds_and_stop(grid_and_opt):
+    _, res, b = grid_and_opt
+    for p in res.paths:
+        assert np.all(p[:, 0] >= b.amplitude[0]) and np.all(p[:, 0] <= b.amplitude[1])
+        assert np.all(p[:, 1] >= b.frequency[0]) and np.all(p[:, 1] <= b.frequency[1])
+    assert all(("no relative improvement" in r) or ("max_iter" in r) for r in res.stop_reasons)
+    # the best loss seen on each path is not above its start (best point kept)
+    assert res.loss <= min(float(l[0]) for l in res.path_losses) + 1e-12
+
+
+def test_robust_worst_case_over_two_valves(proto):
+    v1 = vj.thesis()
+    v2 = vj.set_params(v1, {"Fc": 0.15, "Fs": 0.3})
+    kw = dict(cfg=CFG, proto=proto, map_amplitudes=[4.0, 8.0], map_frequencies=[100.0, 200.0], n_starts=1,
+              max_iter=2)
+    res = O.optimise([v1, v2], robust="worst", **kw)
+    singles = [float(loss_terms(v, proto, CFG, res.amplitude_pct, res.frequency_hz)["loss"]) for v in (v1, v2)]
+    assert res.loss == pytest.approx(max(singles), rel=1e-6)
+    res_mean = O.optimise([v1, v2], robust="mean", **kw)
+    singles = [float(loss_terms(v, proto, CFG, res_mean.amplitude_pct, res_mean.frequency_hz)["loss"])
+               for v in (v1, v2)]
+    assert res_mean.loss == pytest.approx(np.mean(singles), rel=1e-6)
+
+
+def test_recommendation_resimulated_independently():
+    vl = vj.thesis()
+    rec, res, extras = O.recommend(vl, quick=True)
+    b = O.Bounds()
+    assert b.amplitude[0] <= rec["amplitude_pct"] <= b.amplitude[1]
+    assert b.frequency[0] <= rec["frequency_hz"] <= b.frequency[1]
+    # independent re-simulation with the core model and the exact metric
+    cmd = vj.thesis_sim(scale=0.2)
+    drive = vj.VoltageDrive(cmd, vj.SineDither(rec["amplitude_pct"], rec["frequency_hz"]))
+    sol = vj.simulate(vl, drive, fs=4000.0, method=vj.FixedStep(1e-4))
+    h = float(metrics.hysteresis_pct(sol.ts, sol.u_cmd, sol.q, 1 / rec["frequency_hz"]))
+    assert rec["hysteresis_pct"] == pytest.approx(h, abs=0.05)
+    assert rec["hysteresis_pct"] < rec["baseline_hysteresis_pct"]
+    for key in ("amplitude_pct", "frequency_hz", "hysteresis_pct", "vibration_pct", "baseline_hysteresis_pct",
+                "natural_frequency_hz", "cutoff_frequency_hz"):
+        assert np.isfinite(rec[key])

@@ -1,0 +1,660 @@
+"""Which physical effect is missing? Score tests at the fitted model, refits
+of the leaders, a verdict, and logs with a hidden effect to test it on.
+
+The steps (issue 4):
+
+1. `refit(valve, logs, names)`: a least-squares fit (output error, a
+   per-log offset) that diagnosis uses for the baseline and for each
+   confirmation. It is a compact Levenberg-Marquardt loop around one jitted
+   residual+Jacobian step, with the model integrated by fixed-step RK4 at
+   dt = 1e-4 s (`DIAG_METHOD`) and forward-mode Jacobians (`jax.jacfwd`).
+   `identify.fit` is the user-facing fit (adaptive steps, multistart,
+   advice); diagnosis refits up to a dozen models, and on this 2-core CPU
+   `identify.fit` took 13-165 s per 6 s log while this loop takes a few
+   seconds, and forward-mode derivatives through the adaptive solver with
+   declared corners were found to blow up (1e34) after the first stick-slip
+   event while RK4's match finite differences. Parameter coordinates are
+   `identify.make_transform`'s (the physical bounds), so both fit the same
+   problem.
+2. `score_tests(fit, logs, candidates)`: the Lagrange-multiplier (score)
+   test of every candidate at its null value, with no refit: with the
+   residual r, J_theta (fitted parameters and offsets) and J_eta (the
+   effect's parameters at null), all prewhitened by an AR(p) model of the
+   baseline residual (order by BIC, per log),
+
+       LM = r' M J_eta (J_eta' M J_eta)^-1 J_eta' M r / s^2,  M = I - P_theta,
+
+   chi^2 with dim(eta) d.o.f. All candidates are added to the valve at once
+   (they are exactly off at null), so one Jacobian gives every J_eta.
+   Effects whose derivative at null carries no information (`score =
+   "secant"`, e.g. pwm_ripple) use the secant direction to their typical
+   strength instead: a directional LM test, still chi^2 under H0.
+3. `diagnose(valve, logs)`: ranks the candidates by LM statistic, refits
+   the leaders with the effect on (likelihood ratio on the prewhitened
+   residuals, Delta BIC, NRMSE after) and gives the verdict: the leader
+   when its score test and its likelihood ratio are significant at `alpha`
+   after a Bonferroni correction over the candidates, BIC falls by more than
+   10 and the NRMSE falls by at least `min_gain` (relative); otherwise None,
+   with what the residual correlates with (`compare.residual_signature`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from .effects import EFFECTS, LIBRARY, effect_params, make_effect
+from .params import get_param, set_params
+from .solve import FixedStep
+
+DIAG_METHOD = FixedStep(1e-4)
+LUGRE = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
+
+
+def _as_logs(logs):
+    from .logs import Log
+
+    if isinstance(logs, Log):
+        return [logs]
+    logs = list(logs)
+    if not logs or not all(isinstance(lg, Log) for lg in logs):
+        raise TypeError("logs must be a Log or a non-empty list of Logs")
+    return logs
+
+
+def _span(y):
+    y = np.asarray(y)
+    return float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0
+
+
+def _drives(logs):
+    from .logs import log_drive
+
+    return [log_drive(lg) for lg in logs]
+
+
+def _outputs(valve, logs, drives, method=DIAG_METHOD):
+    """Simulated outputs of every log (tuple of arrays), and a failure flag."""
+    from .solve import simulate
+
+    outs, bad = [], jnp.asarray(False)
+    for lg, d in zip(logs, drives):
+        sol = simulate(valve, d, ts=np.asarray(lg.t), method=method, throw=False)
+        outs.append(sol.q)
+        bad = bad | (sol.status != 0) | ~jnp.all(jnp.isfinite(sol.q))
+    return tuple(outs), bad
+
+
+# --------------------------------------------------------------- refitting
+
+
+@dataclasses.dataclass
+class Refit:
+    """A least-squares fit (diagnosis's own, see module docstring).
+
+    valve: the fitted valve; names: fitted parameters; values: their values;
+    offsets: per-log output offsets (output unit); residuals: measured minus
+    model minus offset, per log (output unit); nrmse, fit_pct per log
+    (fit = 100 (1 - NRMSE), NRMSE = |r| / |y - mean y|); cost: sum of squared
+    residuals (output units); bic = n log(cost/n) + p log n; J: Jacobian of
+    the scaled residual (per span) in the fit coordinates, offsets last.
+    """
+
+    valve: object
+    names: tuple
+    values: dict
+    offsets: list
+    residuals: list
+    y_model: list
+    nrmse: list
+    fit_pct: list
+    cost: float
+    bic: float
+    n_data: int
+    converged: bool
+    n_iter: int
+    message: str
+    theta: np.ndarray
+    J: np.ndarray
+    spans: list
+
+    def to_dict(self) -> dict:
+        return {"names": list(self.names), "values": dict(self.values), "offsets": list(self.offsets),
+                "nrmse": list(self.nrmse), "fit_pct": list(self.fit_pct), "cost": self.cost, "bic": self.bic,
+                "n_data": self.n_data, "converged": self.converged, "n_iter": self.n_iter,
+                "message": self.message}
+
+
+class _Problem(eqx.Module):
+    valve: object
+    drives: tuple
+    ys: tuple
+    spans: tuple
+    transform: object
+    names: tuple = eqx.field(static=True)
+    tss: tuple = eqx.field(static=True)
+
+    def outputs(self, th):
+        p = self.transform.to_phys(th)
+        vl = set_params(self.valve, {n: p[k] for k, n in enumerate(self.names)})
+        from .solve import simulate
+
+        outs, bad = [], jnp.asarray(False)
+        for d, ts in zip(self.drives, self.tss):
+            sol = simulate(vl, d, ts=np.asarray(ts), method=DIAG_METHOD, throw=False)
+            outs.append(sol.q)
+            bad = bad | (sol.status != 0)
+        return outs, bad
+
+    def residual(self, theta):
+        """(model + offset - y)/span, stacked over the logs."""
+        p = len(self.names)
+        outs, bad = self.outputs(theta[:p])
+        r = jnp.concatenate([(o + theta[p + k] * s - y) / s
+                             for k, (o, y, s) in enumerate(zip(outs, self.ys, self.spans))])
+        return jnp.where(bad | ~jnp.all(jnp.isfinite(r)), jnp.nan, r)
+
+
+@eqx.filter_jit
+def _res(prob, theta):
+    return prob.residual(theta)
+
+
+@eqx.filter_jit
+def _res_jac(prob, theta):
+    r = prob.residual(theta)
+    return r, jax.jacfwd(prob.residual)(theta)
+
+
+def _problem(valve, logs, names):
+    from .identify import make_transform
+
+    tr, starts = make_transform(valve, names)
+    ys = tuple(jnp.asarray(np.asarray(lg.y, dtype=float)) for lg in logs)
+    spans = tuple(_span(lg.y) for lg in logs)
+    tss = tuple(tuple(float(t) for t in np.asarray(lg.t)) for lg in logs)
+    prob = _Problem(valve=valve, drives=tuple(_drives(logs)), ys=ys, spans=spans, transform=tr,
+                    names=tuple(names), tss=tss)
+    return prob, starts
+
+
+def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: float = 1e-7,
+          xtol: float = 1e-9) -> Refit:
+    """Least-squares fit of `names` (flat names, effects as "effect.param")
+    and one output offset per log, starting from `valve` (an effect
+    parameter at its null value on a bound starts at the effect's `guess`).
+    Levenberg-Marquardt with Nielsen's damping update; returns `Refit`."""
+    logs = _as_logs(logs)
+    names = tuple(names)
+    prob, starts = _problem(valve, logs, names)
+    p0 = [starts.get(n, float(get_param(valve, n))) for n in names]
+    off0 = np.zeros(len(logs)) if offsets0 is None else np.asarray(offsets0, float) / np.asarray(prob.spans)
+    theta = np.concatenate([np.asarray(prob.transform.to_theta(p0)), off0])
+    r, J = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(theta)))
+    if not np.all(np.isfinite(r)):
+        raise ValueError("refit: the model fails at the starting parameters")
+    cost = float(r @ r)
+    lam, nu = 1e-3 * float(np.max(np.diag(J.T @ J))), 2.0
+    code, it = "maximum number of iterations reached", 0
+    converged = False
+    for it in range(1, max_iter + 1):
+        g = J.T @ r
+        H = J.T @ J
+        D = np.maximum(np.diag(H), 1e-12 * np.max(np.diag(H)) + 1e-300)
+        try:
+            delta = -np.linalg.solve(H + lam * np.diag(D), g)
+        except np.linalg.LinAlgError:
+            delta = -np.linalg.lstsq(H + lam * np.diag(D), g, rcond=None)[0]
+        th_t = theta + delta
+        r_t = np.asarray(_res(prob, jnp.asarray(th_t)))
+        c_t = float(r_t @ r_t) if np.all(np.isfinite(r_t)) else np.inf
+        pred = -(2.0 * g @ delta + delta @ H @ delta)
+        rho = (cost - c_t) / max(pred, 1e-300)
+        if np.isfinite(c_t) and rho > 1e-4:
+            small_f = (cost - c_t) <= ftol * cost
+            small_x = np.linalg.norm(delta) <= xtol * (np.linalg.norm(theta) + xtol)
+            theta, cost = th_t, c_t
+            r, J = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(theta)))
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            if small_f or small_x:
+                code, converged = ("relative cost reduction below ftol" if small_f else "relative step below xtol"), True
+                break
+        else:
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e16:
+                code, converged = "no acceptable step (at a minimum within precision)", True
+                break
+    return _make_refit(prob, logs, names, theta, r, J, converged, it, code)
+
+
+def _make_refit(prob, logs, names, theta, r, J, converged, it, message):
+    p = len(names)
+    phys = np.asarray(prob.transform.to_phys(jnp.asarray(theta[:p])))
+    values = {n: float(phys[k]) for k, n in enumerate(names)}
+    valve = set_params(prob.valve, values)
+    res, ymod, nr, fp, offs = [], [], [], [], []
+    k0, cost = 0, 0.0
+    for k, (lg, s) in enumerate(zip(logs, prob.spans)):
+        n = lg.n
+        rk = -r[k0:k0 + n] * s  # measured - model - offset
+        k0 += n
+        y = np.asarray(lg.y, float)
+        off = float(theta[p + k] * s)
+        offs.append(off)
+        res.append(rk)
+        ymod.append(y - rk - off)
+        e = float(np.linalg.norm(rk) / max(np.linalg.norm(y - y.mean()), 1e-300))
+        nr.append(e)
+        fp.append(100.0 * (1.0 - e))
+        cost += float(rk @ rk)
+    n_all = int(r.shape[0])
+    m = int(theta.shape[0])
+    bic = float(n_all * math.log(max(cost, 1e-300) / n_all) + m * math.log(n_all))
+    return Refit(valve=valve, names=tuple(names), values=values, offsets=offs, residuals=res, y_model=ymod,
+                 nrmse=nr, fit_pct=fp, cost=cost, bic=bic, n_data=n_all, converged=bool(converged),
+                 n_iter=int(it), message=message, theta=np.asarray(theta), J=np.asarray(J),
+                 spans=list(prob.spans))
+
+
+def evaluate_fit(valve, logs, offsets=None) -> dict:
+    """NRMSE and fit % of `valve` on (held-out) logs, with the per-log output
+    offset re-estimated (the mean residual) unless `offsets` are given."""
+    logs = _as_logs(logs)
+    outs, bad = _outputs(valve, logs, _drives(logs))
+    if bool(bad):
+        raise ValueError("evaluate_fit: the simulation failed")
+    nr, fp, res = [], [], []
+    for k, (lg, o) in enumerate(zip(logs, outs)):
+        y = np.asarray(lg.y, float)
+        e = y - np.asarray(o)
+        off = float(np.mean(e)) if offsets is None else float(offsets[k])
+        e = e - off
+        v = float(np.linalg.norm(e) / max(np.linalg.norm(y - y.mean()), 1e-300))
+        nr.append(v)
+        fp.append(100 * (1 - v))
+        res.append(e)
+    return {"nrmse": nr, "fit_pct": fp, "residuals": res}
+
+
+# ------------------------------------------------------- AR prewhitening
+
+
+def ar_fit(r, p_max: int = 30):
+    """AR(p) model of a residual series by least squares, p in 0..p_max by
+    BIC. Returns (coefficients a_1..a_p, innovation variance)."""
+    r = np.asarray(r, float) - np.mean(r)
+    n = r.shape[0]
+    p_max = int(min(p_max, max(n // 20, 0)))
+    best = (np.inf, np.zeros(0), float(r @ r / max(n, 1)))
+    X = np.column_stack([r[p_max - k:n - k] for k in range(1, p_max + 1)]) if p_max else np.zeros((n, 0))
+    yy = r[p_max:]
+    m = yy.shape[0]
+    for p in range(0, p_max + 1):
+        if p == 0:
+            a = np.zeros(0)
+            e = yy
+        else:
+            a = np.linalg.lstsq(X[:, :p], yy, rcond=None)[0]
+            e = yy - X[:, :p] @ a
+        s2 = float(e @ e / m)
+        bic = m * math.log(max(s2, 1e-300)) + p * math.log(m)
+        if bic < best[0]:
+            best = (bic, a, s2)
+    return best[1], best[2]
+
+
+def ar_whiten(a, x):
+    """e_t = x_t - sum_k a_k x_{t-k} for t >= p (along axis 0)."""
+    x = np.asarray(x, float)
+    p = len(a)
+    if p == 0:
+        return x
+    out = x[p:].copy()
+    for k in range(1, p + 1):
+        out -= a[k - 1] * x[p - k:x.shape[0] - k]
+    return out
+
+
+class Whitener:
+    """Per-log AR(p) prewhitening fitted to the baseline residuals (scaled)."""
+
+    def __init__(self, residuals_scaled: list, p_max: int = 30):
+        self.models = [ar_fit(r, p_max) for r in residuals_scaled]
+        self.sizes = [len(r) for r in residuals_scaled]
+
+    @property
+    def orders(self):
+        return [len(a) for a, _ in self.models]
+
+    def __call__(self, x):
+        """Whiten a stacked vector or matrix (rows = stacked samples)."""
+        parts, k0 = [], 0
+        for (a, _), n in zip(self.models, self.sizes):
+            parts.append(ar_whiten(a, x[k0:k0 + n]))
+            k0 += n
+        return np.concatenate(parts)
+
+    def effective_n(self, n):
+        """Effective sample size of a stacked series (sum over logs)."""
+        out = 0.0
+        for (a, _), nk in zip(self.models, self.sizes):
+            out += nk * max(1.0 - float(np.sum(a)), 1e-3) ** 2
+        return out
+
+
+# ------------------------------------------------------------ score tests
+
+
+def _eta_names(valve, candidates):
+    """(effect, param) pairs of the candidates, in order."""
+    pairs = []
+    for name in candidates:
+        cls = EFFECTS[name]
+        for par in effect_params(cls.null()):
+            pairs.append((name, par))
+    return pairs
+
+
+def _eta_scale(name, par):
+    v = EFFECTS[name].typical.get(par)
+    return float(v) if v else 1.0
+
+
+class _EtaProblem(eqx.Module):
+    """Outputs as a function of the candidates' parameters (scaled by their
+    typical values), all candidates on the valve, the fitted ones fixed."""
+
+    valve: object
+    drives: tuple
+    spans: tuple
+    full: tuple = eqx.field(static=True)
+    scales: tuple = eqx.field(static=True)
+    tss: tuple = eqx.field(static=True)
+
+    def __call__(self, a):
+        from .solve import simulate
+
+        vl = set_params(self.valve, {n: a[k] * s for k, (n, s) in enumerate(zip(self.full, self.scales))})
+        outs = []
+        for d, ts, sp in zip(self.drives, self.tss, self.spans):
+            outs.append(simulate(vl, d, ts=np.asarray(ts), method=DIAG_METHOD, throw=False).q / sp)
+        return jnp.concatenate(outs)
+
+
+@eqx.filter_jit
+def _eta_jac(prob, a):
+    return jax.jacfwd(prob)(a)
+
+
+@eqx.filter_jit
+def _eta_out(prob, a):
+    return prob(a)
+
+
+def _with_null(valve, candidates):
+    for name in candidates:
+        valve = valve.with_effect(EFFECTS[name].null())
+    return valve
+
+
+@dataclasses.dataclass
+class ScoreTest:
+    effect: str
+    statistic: float
+    dof: int
+    p_value: float
+    mode: str
+    testable: bool
+    note: str = ""
+
+
+def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None = None):
+    """LM (score) test of each candidate effect at the fitted model `fit`
+    (no refit). Returns (list of ScoreTest in the candidates' order, whitener)."""
+    logs = _as_logs(logs)
+    present = {e.name for e in fit.valve.effects}
+    if candidates is None:
+        candidates = [n for n in _library_order() if n not in present]
+    candidates = [c for c in candidates if c not in present]
+    unknown = [c for c in candidates if c not in EFFECTS]
+    if unknown:
+        raise ValueError(f"unknown candidate effect(s) {unknown}; known: {sorted(EFFECTS)}")
+    spans = fit.spans
+    r_scaled = np.concatenate([res / s for res, s in zip(fit.residuals, spans)])  # measured - model
+    if whitener is None:
+        whitener = Whitener([res / s for res, s in zip(fit.residuals, spans)])
+    pairs = _eta_names(fit.valve, candidates)
+    full = tuple(f"{e}.{p}" for e, p in pairs)
+    scales = tuple(_eta_scale(e, p) for e, p in pairs)
+    vall = _with_null(fit.valve, candidates)
+    tss = tuple(tuple(float(t) for t in np.asarray(lg.t)) for lg in logs)
+    prob = _EtaProblem(valve=vall, drives=tuple(_drives(logs)), spans=tuple(spans), full=full, scales=scales,
+                       tss=tss)
+    a0 = jnp.zeros(len(full))
+    Jeta = np.asarray(_eta_jac(prob, a0))  # d(model/span)/d(a)
+    f0 = None
+    voltage_driven = all(lg.i is None for lg in logs)
+    X = whitener(fit.J)  # d(model+offset)/d theta per span, fit coordinates
+    rw = whitener(r_scaled)
+    Q, _ = np.linalg.qr(X)
+    rm = rw - Q @ (Q.T @ rw)
+    dof_res = max(len(rw) - X.shape[1], 1)
+    s2 = float(rm @ rm) / dof_res
+    out = []
+    for name in candidates:
+        cols = [k for k, (e, _) in enumerate(pairs) if e == name]
+        cls = EFFECTS[name]
+        mode = getattr(cls, "score", "derivative")
+        if mode == "secant":
+            if f0 is None:
+                f0 = np.asarray(_eta_out(prob, a0))
+            Z = np.column_stack([np.asarray(_eta_out(prob, a0.at[k].set(1.0))) - f0 for k in cols])
+        else:
+            Z = Jeta[:, cols]
+        note = ""
+        if getattr(cls, "needs_voltage_drive", False) and not voltage_driven:
+            note = "not testable: current-driven logs bypass the coil equation"
+        Zw = whitener(Z)
+        Zm = Zw - Q @ (Q.T @ Zw)
+        g = Zm.T @ rm
+        G = Zm.T @ Zm
+        if not np.all(np.isfinite(G)) or np.max(np.abs(np.diag(G))) < 1e-20 * max(float(rm @ rm), 1e-300):
+            out.append(ScoreTest(name, 0.0, len(cols), 1.0, mode, False, note or "no effect on the output here"))
+            continue
+        lm = float(g @ np.linalg.lstsq(G, g, rcond=None)[0]) / s2
+        out.append(ScoreTest(name, lm, len(cols), float(stats.chi2.sf(lm, len(cols))), mode, not note, note))
+    return out, whitener
+
+
+def _library_order():
+    extra = [n for n in EFFECTS if n not in LIBRARY]
+    return list(LIBRARY) + extra
+
+
+# ------------------------------------------------------------ diagnosis
+
+
+@dataclasses.dataclass
+class Diagnosis:
+    """The result of `diagnose`: `ranking` (best first, dicts with effect,
+    statistic, p_value, nrmse_before, nrmse_after, ...), `verdict` (an
+    effect name or None), the baseline and the confirming refits."""
+
+    ranking: list
+    verdict: str | None
+    verdict_text: str
+    baseline: Refit
+    refits: dict
+    whitening_orders: list
+    signature: dict
+    alpha: float
+    notes: list
+
+    def to_dict(self) -> dict:
+        return {"ranking": self.ranking, "verdict": self.verdict, "verdict_text": self.verdict_text,
+                "alpha": self.alpha, "baseline": self.baseline.to_dict(),
+                "refits": {k: v.to_dict() for k, v in self.refits.items()},
+                "whitening_ar_orders": self.whitening_orders, "residual_signature": self.signature,
+                "notes": self.notes}
+
+    @property
+    def best_fit(self) -> Refit:
+        """The refit with the verdict's effect on (the baseline if none)."""
+        return self.refits[self.verdict] if self.verdict else self.baseline
+
+
+def _total_nrmse(fit: Refit, logs):
+    num = sum(float(r @ r) for r in fit.residuals)
+    den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in logs)
+    return math.sqrt(num / max(den, 1e-300))
+
+
+def effect_names_of(name: str):
+    return [f"{name}.{p}" for p in effect_params(EFFECTS[name].null())]
+
+
+def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 3, alpha: float = 0.01,
+             min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40) -> Diagnosis:
+    """Rank every candidate effect for `valve` (a fitted model) on `logs`.
+
+    The baseline is refitted (from `valve`, so at an exact least-squares
+    optimum) unless `baseline` is given; every candidate gets a score test;
+    the `n_confirm` leaders are refitted with the effect on. Verdict: see the
+    module docstring. `names`: the fitted parameters (plus those of effects
+    already on the valve)."""
+    from .compare import residual_signature
+
+    logs = _as_logs(logs)
+    names = tuple(names) + tuple(n for e in valve.effects for n in effect_names_of(e.name)
+                                 if n not in names and e.name in EFFECTS)
+    base = baseline if baseline is not None else refit(valve, logs, names, max_iter=max_iter)
+    tests, wh = score_tests(base, logs, candidates)
+    m = max(len(tests), 1)
+    nr0 = _total_nrmse(base, logs)
+    order = sorted(tests, key=lambda t: (not t.testable, -t.statistic))
+    refits, conf = {}, {}
+    r0w = wh(np.concatenate([r / s for r, s in zip(base.residuals, base.spans)]))
+    ssr0 = float(r0w @ r0w)
+    n_w = len(r0w)
+    s2 = ssr0 / max(n_w - base.J.shape[1], 1)
+    for t in order[:n_confirm]:
+        if not t.testable:
+            continue
+        vl = base.valve.with_effect(EFFECTS[t.effect].null())
+        try:
+            rf = refit(vl, logs, names + tuple(effect_names_of(t.effect)), offsets0=base.offsets,
+                       max_iter=max_iter)
+        except ValueError as exc:
+            conf[t.effect] = {"error": str(exc)}
+            continue
+        r1w = wh(np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)]))
+        ssr1 = float(r1w @ r1w)
+        lr = max((ssr0 - ssr1) / s2, 0.0)
+        d = t.dof
+        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)),
+                          "delta_bic": float(n_w * math.log(max(ssr1, 1e-300) / ssr0) + d * math.log(n_w)),
+                          "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
+                                                                            effect_names_of(t.effect)}}
+        refits[t.effect] = rf
+    ranking = []
+    for t in order:
+        c = conf.get(t.effect, {})
+        ranking.append({"effect": t.effect, "statistic": t.statistic, "p_value": t.p_value,
+                        "p_value_adjusted": min(1.0, t.p_value * m), "dof": t.dof, "score": t.mode,
+                        "testable": t.testable, "nrmse_before": nr0, "nrmse_after": c.get("nrmse_after"),
+                        "lr": c.get("lr"), "lr_p_value": c.get("lr_p_value"), "delta_bic": c.get("delta_bic"),
+                        "params_after": c.get("params"), "note": t.note})
+    verdict, text, notes = None, "", []
+    supported = [r for r in ranking if _supported(r, m, alpha, min_gain)]
+    if supported:
+        best = min(supported, key=lambda r: r["nrmse_after"])
+        verdict = best["effect"]
+        text = (f"{verdict} is supported: score statistic {best['statistic']:.1f} (p = {best['p_value']:.2g}), "
+                f"likelihood ratio {best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}; NRMSE "
+                f"{100 * nr0:.2f} % -> {100 * best['nrmse_after']:.2f} %")
+    else:
+        weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
+                and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]
+        text = "no candidate effect is supported by the data"
+        if weak:
+            w = min(weak, key=lambda r: r["nrmse_after"])
+            text += (f"; WEAK improvement only: {w['effect']} lowers the NRMSE from {100 * nr0:.2f} % to "
+                     f"{100 * w['nrmse_after']:.2f} % (less than {100 * min_gain:.0f} %): it does not explain "
+                     "the misfit")
+    final = refits[verdict] if verdict else base
+    sig = residual_signature(final, logs)
+    if verdict is None:
+        text += f". The residual correlates most with {sig['strongest']} ({sig['strongest_text']})"
+    if not all(lg.i is None for lg in logs):
+        notes.append("coil_drift is not testable on current-driven logs (the coil equation is bypassed)")
+    return Diagnosis(ranking=ranking, verdict=verdict, verdict_text=text, baseline=base, refits=refits,
+                     whitening_orders=wh.orders, signature=sig, alpha=alpha, notes=notes)
+
+
+def _supported(r, m, alpha, min_gain):
+    if r["nrmse_after"] is None or r["lr_p_value"] is None:
+        return False
+    return (r["p_value"] * m < alpha and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10
+            and r["nrmse_after"] <= (1.0 - min_gain) * r["nrmse_before"])
+
+
+# ------------------------------------------------- data with a hidden effect
+
+
+def hidden_effect_log(effect=None, *, valve=None, cmd=None, fs: float = 500.0, noise_pct: float = 0.5,
+                      filter_hz: float | None = 50.0, offset: float = 0.0, friction=None, seed: int = 0,
+                      path: str = "<hidden>", method=FixedStep(5e-5)):
+    """A voltage-driven ramp log from a valve with a hidden `effect` (an
+    effect instance, a name at its typical strength, or None), with noise.
+
+    The truth: `valve` (thesis) with `friction` overrides (default Fc = 0.12,
+    Fs = 0.24 N: not the preset, so the fit has work to do), simulated by
+    RK4 at 5e-5 s (finer than diagnosis's 1e-4 s). Measurement: Gaussian
+    noise of std `noise_pct` % of the output span, then a first-order
+    low-pass at `filter_hz` (the sensor's electronics; the noise std after
+    the filter is `noise_pct`), and an `offset`.
+    """
+    from .effects import typical_effect
+    from .logs import log_from_arrays
+    from .params import thesis
+    from .signals import VoltageDrive, thesis_exp
+    from .solve import output_times, simulate
+
+    vl = thesis() if valve is None else valve
+    vl = set_params(vl, {"Fc": 0.12, "Fs": 0.24} if friction is None else friction)
+    if isinstance(effect, str):
+        effect = typical_effect(effect)
+    if effect is not None:
+        vl = vl.with_effect(effect)
+    cmd = thesis_exp(scale=0.2) if cmd is None else cmd
+    ts = output_times(cmd.t1, fs)
+    sol = simulate(vl, VoltageDrive(cmd), ts=ts, method=method)
+    q = np.asarray(sol.q)
+    rng = np.random.default_rng(seed)
+    span = float(q.max() - q.min())
+    w = rng.normal(0.0, 1.0, ts.shape)
+    if filter_hz:
+        from scipy.signal import lfilter
+
+        c = math.exp(-2 * math.pi * filter_hz / fs)
+        w = lfilter([1 - c], [1, -c], w)
+        w = w / math.sqrt((1 - c) ** 2 / (1 - c * c))
+    y = q + offset + noise_pct / 100.0 * span * w
+    meta = (f"# hidden effect: {effect.name if effect is not None else 'none'}",
+            f"# noise: {noise_pct} % of span, first-order filter {filter_hz} Hz, seed {seed}")
+    return log_from_arrays(ts, np.asarray(sol.u_cmd), y, output=vl.output.name, path=path, meta=meta)
+
+
+def noise_floor(log, noise_pct: float) -> float:
+    """The NRMSE a perfect model would reach on a `hidden_effect_log`."""
+    y = np.asarray(log.y)
+    span = float(np.ptp(y))
+    return noise_pct / 100.0 * span / float(np.std(y))

@@ -12,11 +12,17 @@ from valvejax import optimise as O
 from valvejax.loss import LossConfig, loss_terms, make_protocol
 
 CFG = LossConfig(protocol_scale=0.2, n_phases=1)
+CFG4 = LossConfig(protocol_scale=0.2, n_phases=4)
 
 
 @pytest.fixture(scope="module")
 def proto():
     return make_protocol(12.0, 0.2)
+
+
+@pytest.fixture(scope="module")
+def fns(proto):
+    return _terms_fn(vj.thesis(), proto, CFG4)
 
 
 def _terms_fn(valve, proto, cfg):
@@ -27,12 +33,12 @@ def _terms_fn(valve, proto, cfg):
 
 
 @pytest.mark.parametrize("point", [(2.0, 100.0), (5.0, 60.0), (6.0, 150.0)])
-def test_gradient_matches_central_differences(proto, point):
-    """AD (forward mode) against central differences over 1 Hz and 0.1 % of
-    amplitude (several hundred dither periods of phase shift: the trend, not
-    the local wiggle), for hysteresis, vibration and the loss."""
-    vl = vj.thesis()
-    f, J = _terms_fn(vl, proto, CFG)
+def test_gradient_matches_central_differences(fns, point):
+    """AD (forward mode) of the 4-phase loss against central differences over
+    1 Hz and 0.1 % of amplitude (1 Hz shifts the dither phase at the end of
+    the 3 s run by 3 turns: the trend, not a local wiggle), for hysteresis,
+    vibration and the loss."""
+    f, J = fns
     x = jnp.asarray(point)
     j = np.asarray(J(x))
     for k, h in ((0, 0.1), (1, 1.0)):
@@ -40,19 +46,19 @@ def test_gradient_matches_central_differences(proto, point):
         e[k] = h
         fd = (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h)
         for term in range(3):
-            assert j[term, k] == pytest.approx(fd[term], rel=0.1, abs=2e-3 * (1 if k == 0 else 0.05)), \
+            assert j[term, k] == pytest.approx(fd[term], rel=0.1, abs=1e-3 if k == 0 else 2e-5), \
                 (point, "amplitude" if k == 0 else "frequency", term, j[term, k], fd[term])
 
 
-def test_frequency_gradient_is_smooth_at_two_scales(proto):
-    """The locked loss has the same frequency slope over 0.01 Hz and 4 Hz."""
-    f, J = _terms_fn(vj.thesis(), proto, CFG)
+def test_frequency_gradient_is_smooth_at_three_scales(fns):
+    """The loss has the same frequency slope over 1e-4 Hz, 0.1 Hz and 4 Hz."""
+    f, J = fns
     x = jnp.asarray([2.0, 100.0])
-    g = float(J(x)[0, 1])
-    for h in (0.01, 4.0):
+    g = np.asarray(J(x))[:, 1]
+    for h in (1e-4, 0.1, 4.0):
         e = jnp.asarray([0.0, h])
-        fd = (float(f(x + e)[0]) - float(f(x - e)[0])) / (2 * h)
-        assert g == pytest.approx(fd, rel=0.1)
+        fd = (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h)
+        assert np.allclose(g[:2], fd[:2], rtol=0.1, atol=2e-5), (h, g, fd)
 
 
 def test_locked_loss_agrees_with_core_simulation(proto):
@@ -62,7 +68,7 @@ def test_locked_loss_agrees_with_core_simulation(proto):
     f, _ = _terms_fn(vl, proto, LossConfig(protocol_scale=0.2, n_phases=1, tau=0.02))
     for a, fr in [(2.0, 100.0), (6.0, 200.0)]:
         h, vib, _ = np.asarray(f(jnp.asarray([a, fr])))
-        _, m = O.resimulate(vl, a, fr, cmd=vj.thesis_sim(scale=0.2), dt=2.5e-5)
+        _, m = O.resimulate(vl, a, fr, cmd=vj.thesis_sim(scale=0.2), dt=5e-5)
         assert h == pytest.approx(m["hysteresis_pct"], abs=0.15)
         assert vib == pytest.approx(m["vibration_pct"], rel=0.1)
 
@@ -106,18 +112,30 @@ def test_optimiser_paths_stay_in_bounds_and_stop(grid_and_opt):
     assert res.loss <= min(float(l[0]) for l in res.path_losses) + 1e-12
 
 
-def test_robust_worst_case_over_two_valves(proto):
+def test_robust_map_objective_is_worst_or_mean_over_valves(proto):
+    v1 = vj.thesis()
+    v2 = vj.set_params(v1, {"Fc": 0.15, "Fs": 0.3})
+    kw = dict(cfg=CFG, proto=proto, map_amplitudes=[4.0, 8.0], map_frequencies=[100.0, 200.0], n_starts=0)
+    worst = O.optimise([v1, v2], robust="worst", **kw)
+    mean = O.optimise([v1, v2], robust="mean", **kw)
+    m1 = O.dither_map(v1, [4.0, 8.0], [100.0, 200.0], cfg=CFG, proto=proto)["loss"]
+    m2 = O.dither_map(v2, [4.0, 8.0], [100.0, 200.0], cfg=CFG, proto=proto)["loss"]
+    assert np.allclose(worst.map["objective"], np.maximum(m1, m2))
+    assert np.allclose(mean.map["objective"], (m1 + m2) / 2)
+    assert worst.loss == pytest.approx(np.maximum(m1, m2).min())
+
+
+@pytest.mark.slow
+def test_robust_refinement_over_two_valves(proto):
     v1 = vj.thesis()
     v2 = vj.set_params(v1, {"Fc": 0.15, "Fs": 0.3})
     kw = dict(cfg=CFG, proto=proto, map_amplitudes=[4.0, 8.0], map_frequencies=[100.0, 200.0], n_starts=1,
-              max_iter=2)
-    res = O.optimise([v1, v2], robust="worst", **kw)
-    singles = [float(loss_terms(v, proto, CFG, res.amplitude_pct, res.frequency_hz)["loss"]) for v in (v1, v2)]
-    assert res.loss == pytest.approx(max(singles), rel=1e-6)
-    res_mean = O.optimise([v1, v2], robust="mean", **kw)
-    singles = [float(loss_terms(v, proto, CFG, res_mean.amplitude_pct, res_mean.frequency_hz)["loss"])
-               for v in (v1, v2)]
-    assert res_mean.loss == pytest.approx(np.mean(singles), rel=1e-6)
+              max_iter=3)
+    for robust, agg in (("worst", max), ("mean", np.mean)):
+        res = O.optimise([v1, v2], robust=robust, **kw)
+        singles = [float(loss_terms(v, proto, CFG, res.amplitude_pct, res.frequency_hz)["loss"]) for v in (v1, v2)]
+        assert res.loss == pytest.approx(agg(singles), rel=1e-6)
+        assert res.loss <= float(res.map["objective"].min()) + 1e-12
 
 
 def test_recommendation_resimulated_independently():

@@ -33,4 +33,21 @@ from .solve import (  # noqa: E402
 )
 from .valve import Valve as Valve, evaluate as evaluate  # noqa: E402
 
+# dither optimisation (optimise.py, loss.py, characteristics.py)
+from .characteristics import characteristics as valve_characteristics, linearise as linearise  # noqa: E402
+from .characteristics import sweep_check as sweep_check  # noqa: E402
+from .loss import LossConfig as LossConfig, loss_terms as loss_terms  # noqa: E402
+from .optimise import (  # noqa: E402
+    Bounds as Bounds, OptimiseResult as OptimiseResult, dither_map as dither_map, optimise as optimise_dither,
+    recommend as recommend, resimulate as resimulate, valves_from_fit as valves_from_fit,
+)
+
 __version__ = "0.1.0"
+
+# identification (issue 3)
+from .logs import Log as Log, LogError as LogError, read_log as read_log, write_log as write_log  # noqa: E402
+from .logs import log_from_arrays as log_from_arrays, log_from_dataframe as log_from_dataframe  # noqa: E402
+from .logs import log_drive as log_drive, simulate_log as simulate_log, shipped_log as shipped_log  # noqa: E402
+from .logs import synthetic_log as synthetic_log, detect_segments as detect_segments  # noqa: E402
+from .identify import LUGRE as LUGRE, FitResult as FitResult, fit as fit  # noqa: E402
+from .identify import residual_fn as residual_fn, model_output as model_output  # noqa: E402

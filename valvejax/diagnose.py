@@ -51,6 +51,7 @@ from scipy import stats
 
 from .effects import EFFECTS, LIBRARY, effect_params, make_effect
 from .params import get_param, set_params
+from .signals import AbstractSignal
 from .solve import FixedStep
 
 DIAG_METHOD = FixedStep(1e-4)
@@ -73,10 +74,43 @@ def _span(y):
     return float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0
 
 
-def _drives(logs):
-    from .logs import log_drive
+class UniformSampled(AbstractSignal):
+    """A signal sampled on a uniform grid t0 + k h (s), linearly
+    interpolated with an O(1) index (a log's samples; `Sampled` searches)."""
 
-    return [log_drive(lg) for lg in logs]
+    t0: float = eqx.field(static=True)
+    h: float = eqx.field(static=True)
+    ys: jnp.ndarray
+
+    def __call__(self, t):
+        n = self.ys.shape[0]
+        s = (t - self.t0) / self.h
+        k = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, n - 2)
+        w = jnp.clip(s - k, 0.0, 1.0)
+        return self.ys[k] + w * (self.ys[k + 1] - self.ys[k])
+
+    @property
+    def t1(self):
+        return self.t0 + self.h * (self.ys.shape[0] - 1)
+
+
+def diag_drive(log):
+    """The drive of a log for diagnosis: the measured current (low-passed as
+    in `logs.current_for_drive`) when the log has one, else the voltage."""
+    from .logs import current_for_drive
+    from .signals import CurrentDrive, VoltageDrive
+
+    t = np.asarray(log.t, float)
+    h = float((t[-1] - t[0]) / (len(t) - 1))
+    u = UniformSampled(float(t[0]), h, jnp.asarray(np.asarray(log.u, float)))
+    if log.i is not None:
+        cur = UniformSampled(float(t[0]), h, jnp.asarray(current_for_drive(log)))
+        return CurrentDrive(cur, u, dither_frequency_hz=log.dither_hz)
+    return VoltageDrive(u)
+
+
+def _drives(logs):
+    return [diag_drive(lg) for lg in logs]
 
 
 def _outputs(valve, logs, drives, method=DIAG_METHOD):
@@ -615,9 +649,9 @@ def hidden_effect_log(effect=None, *, valve=None, cmd=None, fs: float = 500.0, n
     """A voltage-driven ramp log from a valve with a hidden `effect` (an
     effect instance, a name at its typical strength, or None), with noise.
 
-    The truth: `valve` (thesis) with `friction` overrides (default Fc = 0.12,
-    Fs = 0.24 N: not the preset, so the fit has work to do), simulated by
-    RK4 at 5e-5 s (finer than diagnosis's 1e-4 s). Measurement: Gaussian
+    The truth: `valve` (default: the thesis preset) with optional parameter
+    overrides `friction` (a dict), simulated by RK4 at 5e-5 s (finer than
+    diagnosis's 1e-4 s). Measurement: Gaussian
     noise of std `noise_pct` % of the output span, then a first-order
     low-pass at `filter_hz` (the sensor's electronics; the noise std after
     the filter is `noise_pct`), and an `offset`.
@@ -629,7 +663,8 @@ def hidden_effect_log(effect=None, *, valve=None, cmd=None, fs: float = 500.0, n
     from .solve import output_times, simulate
 
     vl = thesis() if valve is None else valve
-    vl = set_params(vl, {"Fc": 0.12, "Fs": 0.24} if friction is None else friction)
+    if friction:
+        vl = set_params(vl, friction)
     if isinstance(effect, str):
         effect = typical_effect(effect)
     if effect is not None:

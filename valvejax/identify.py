@@ -56,7 +56,8 @@ ADVICE = {
     "Kp": "a log whose output spans the full range",
     "p0": "a log that starts from zero current",
 }
-REL_SE_LIMIT = 0.3  # relative standard error above which a parameter is not identifiable
+REL_SE_LIMIT = 0.3
+JUMP_GAP_SHARE = 0.25  # relative standard error above which a parameter is not identifiable
 
 
 class FitResult(eqx.Module):
@@ -220,6 +221,7 @@ class _Problem(eqx.Module):
     names: tuple = eqx.field(static=True)
     n_off: int = eqx.field(static=True)
     transform: Transform
+    smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
 
 
 def _model_outputs(prob: _Problem, th_phys):
@@ -234,18 +236,50 @@ def _model_outputs(prob: _Problem, th_phys):
     return tuple(outs), bad
 
 
+def _smoother(prob):
+    w = jnp.asarray(prob.smooth_s)
+
+    def sm(t, y):
+        return jnp.where(w > 0, metrics.period_average(t, y, jnp.where(w > 0, w, 1.0)), y)
+
+    return sm
+
+
+def _offset_matrix(prob):
+    cols = []
+    for k, (y, s) in enumerate(zip(prob.ys, prob.spans)):
+        cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(1.0 / s))
+    return jnp.concatenate(cols)
+
+
+def _residual(prob: _Problem, theta):
+    """Scaled residual vector (model + offset - measured)/span (primal only)."""
+    p = len(prob.names)
+    sm = _smoother(prob)
+    outs, bad = _model_outputs(prob, theta[:p])
+    r = jnp.concatenate([(sm(t, o) - sm(t, y)) / s for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans)])
+    if prob.n_off:
+        r = r + _offset_matrix(prob) @ theta[p:]
+    return jnp.where(bad, jnp.nan, r)
+
+
 def _res_and_jac(prob: _Problem, theta):
     """Scaled residual vector (model + offset - measured)/span and its Jacobian."""
     p = len(prob.names)
     th_phys, offs = theta[:p], theta[p:]
 
+    w = jnp.asarray(prob.smooth_s)
+
+    def sm(t, y):
+        return jnp.where(w > 0, metrics.period_average(t, y, jnp.where(w > 0, w, 1.0)), y)
+
     def f(tp):
         outs, bad = _model_outputs(prob, tp)
-        q = jnp.concatenate([o / s for o, s in zip(outs, prob.spans)])
+        q = jnp.concatenate([sm(t, o) / s for t, o, s in zip(prob.ts, outs, prob.spans)])
         return q, (q, bad)
 
     Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(th_phys)
-    yk = jnp.concatenate([y / s for y, s in zip(prob.ys, prob.spans)])
+    yk = jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)])
     r = q - yk
     if prob.n_off:
         cols = []
@@ -296,12 +330,13 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         A = H + s.lam * jnp.diag(D)
         delta = -jnp.linalg.solve(A, g)
         th_t = s.theta + delta
-        r_t, J_t = _res_and_jac(prob, th_t)
+        r_t = _residual(prob, th_t)  # primal only; the Jacobian only for accepted steps
         c_t = jnp.sum(r_t * r_t)
         pred = -(2.0 * g @ delta + delta @ H @ delta)
         rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
-        fin = jnp.isfinite(c_t) & jnp.all(jnp.isfinite(J_t))
-        acc = fin & (rho > 1e-4)
+        acc0 = jnp.isfinite(c_t) & (rho > 1e-4)
+        r_t, J_t = jax.lax.cond(acc0, lambda: _res_and_jac(prob, th_t), lambda: (s.r, s.J))
+        acc = acc0 & jnp.all(jnp.isfinite(J_t)) & jnp.all(jnp.isfinite(r_t))
         lam_acc = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         lam = jnp.where(acc, lam_acc, s.lam * s.nu)
         nu = jnp.where(acc, 2.0, 2.0 * s.nu)
@@ -315,7 +350,9 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         g_new = J.T @ r
         small_g = jnp.max(jnp.abs(g_new)) <= gtol * jnp.maximum(cost, 1e-300)
         code = jnp.where(small_f, 1, jnp.where(small_x, 2, jnp.where(small_g, 3, 0)))
-        code = jnp.where((code == 0) & (lam > 1e16), 5, code)
+        # six rejections in a row: converged (1) if the model predicts < ftol relative gain, else stuck (5)
+        flat = pred <= 1e-3 * s.cost  # the quadratic model promises < 0.1 %: rough at this scale, done
+        code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, 5), code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
         return _LMState(theta, r, J, cost, lam, nu, it, code)
 
@@ -384,9 +421,13 @@ def loop_geometry(log: Log, valve) -> dict:
 
 def initial_guess(valve, logs, names) -> dict:
     """Starting values from the loop geometry (per log, then the median):
-    Fc = alpha * gap / 2 (current-driven; the gap in V is divided by R),
-    Fs = Fc + k * jump / (2 dy/dx) from the stick-slip jump height (a
-    released spring-mass jumps by about 2 (Fs - Fc)/k), Kq or Kp from the
+    the loop's mean half-width as a force F_gap = alpha * gap / 2 (the gap
+    in V is divided by R), Fs - Fc = k * jump / (2 dy/dx) from the
+    stick-slip jump height (a released spring-mass jumps by about
+    2 (Fs - Fc)/k), and Fc = F_gap - JUMP_GAP_SHARE (Fs - Fc): with stick-slip
+    the loop is wider than 2 Fc/alpha because the spool sticks while the
+    force climbs towards Fs (the share 0.25 was measured on simulated
+    thesis-valve ramps, experiments/make_data.py). Kq or Kp from the
     branch slope, p0 from the intercept. Others stay at the valve's value."""
     alpha, k, R = float(valve.alpha), float(valve.k), float(valve.R)
     dydx = float(jax.grad(lambda xx: valve.output(xx))(jnp.asarray(1e-5)))
@@ -399,10 +440,14 @@ def initial_guess(valve, logs, names) -> dict:
         if g["gap"] is None or not np.isfinite(g["gap"]) or g["gap"] <= 0:
             continue
         gap_A = g["gap"] if g["variable"] == "i" else g["gap"] / R
-        fc = alpha * gap_A / 2.0
-        fcs.append(fc)
+        f_gap = alpha * gap_A / 2.0  # the mean half-width of the loop, as a force (N)
         if g.get("jump"):
-            fss.append(fc + k * g["jump"] / (2.0 * abs(dydx)))
+            d = k * g["jump"] / (2.0 * abs(dydx))  # Fs - Fc from the jump height
+            fc = max(f_gap - JUMP_GAP_SHARE * d, 0.2 * f_gap)
+            fss.append(fc + d)
+        else:
+            fc = f_gap
+        fcs.append(fc)
         sl = g["slope"] if g["variable"] == "i" else g["slope"] * R
         slopes.append(sl)
         ics.append(g["intercept"])
@@ -522,7 +567,8 @@ def _multistart_points(names, base: dict, n: int, seed: int = 0):
 
 def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60, joint=None,
         guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
-        current_cutoff_hz="auto", min_fit_pct: float = 80.0) -> FitResult:
+        current_cutoff_hz="auto", min_fit_pct: float = 90.0,
+        smoothing_s=()) -> FitResult:
     """Fit `params` (flat names, effect parameters as "effect.param") of
     `valve` to one log or jointly to several logs of one valve (shared
     physics, a per-log output offset when `offsets`).
@@ -532,6 +578,11 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
     does not converge or fits worse than `min_fit_pct`; an int = that many
     extra seeded starts always; 0 = never. The best start wins. `joint` is
     accepted for symmetry with the CLI (a list of logs is always joint).
+
+    Continuation (off by default; measured not to help the 6-parameter fit): stick-slip makes the full-bandwidth cost rugged (a jump
+    misplaced by a few ms costs as much as a wrong Fc), so the fit first
+    matches model and data both averaged over `smoothing_s` windows (s,
+    widest first), each stage starting from the last, then the raw outputs.
     """
     t_start = _time.perf_counter()
     logs = _as_logs(logs)
@@ -546,8 +597,15 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
         starts += _multistart_points(names, base, multistart)
 
     def run(d):
-        th0 = np.concatenate([prob.transform.to_theta([d[n] for n in names]), off0])
-        return _lm_solve(prob, jnp.asarray(th0), int(max_iter), float(ftol), float(xtol), float(gtol))
+        th = jnp.asarray(np.concatenate([prob.transform.to_theta([d[n] for n in names]), off0]))
+        n_it = 0
+        for w in tuple(smoothing_s) + (0.0,):
+            pw = eqx.tree_at(lambda pr: pr.smooth_s, prob, jnp.asarray(float(w)))
+            st = _lm_solve(pw, th, int(max_iter), float(ftol), float(xtol), float(gtol))
+            n_it += int(st.it)
+            if np.isfinite(float(st.cost)):
+                th = st.theta
+        return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
 
     results = [run(d) for d in starts]
     best = min(results, key=lambda s: float(s.cost) if np.isfinite(float(s.cost)) else np.inf)

@@ -593,3 +593,9 @@ def jax_map(sig, ts):
     import jax.numpy as jnp
 
     return jax.vmap(sig)(jnp.asarray(ts))
+
+
+def shipped_log(name: str = "ramp_valve_A.csv") -> Log:
+    """A synthetic log shipped in valvejax/data/ (see its README.md)."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", name)
+    return read_log(path)

@@ -170,7 +170,10 @@ def locked_simulate(valve, drive, t1, lock_hz, n_out_max, samples_per_period=16,
     return ts, obs["q"], obs["x"], n_out
 
 
-def _window(t, a, b, s=2e-3):
+EDGE_S = 1e-3
+
+
+def _window(t, a, b, s=EDGE_S):
     """Smooth indicator of a <= t <= b (edges of width s seconds)."""
     return jax.nn.sigmoid((t - a) / s) * jax.nn.sigmoid((b - t) / s)
 
@@ -195,13 +198,16 @@ def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
     g = jnp.sqrt(d * d + 1e-6)
     hyst = jnp.sum(jax.nn.softmax(g / cfg.tau) * g)
     period = 1.0 / f if fp is None else jnp.maximum(1.0 / f, 1.0 / fp)
+    # smooth windows (edges EDGE_S wide) that end 8 edges before the last
+    # half period of each hold, so the discrete end of the run never shows
+    end = period / 2 + 8 * EDGE_S
     w = jnp.zeros_like(ts)
     for (a0, b0) in proto.holds:
-        w = w + _window(ts, a0 + metrics.HOLD_SETTLE_S, b0 - period / 2)
+        w = w + _window(ts, a0 + metrics.HOLD_SETTLE_S, b0 - end)
     w = jnp.where(valid, w, 0.0)
     r2 = (q - qa) ** 2
     vib = 100.0 * jnp.sqrt(jnp.sum(w * r2) / jnp.maximum(jnp.sum(w), 1e-9) + 1e-30) / span
-    wv = valid.astype(q.dtype)
+    wv = jnp.where(valid, _window(ts, metrics.HOLD_SETTLE_S, proto.t1 - end), 0.0)
     osc = 100.0 * jnp.sqrt(jnp.sum(wv * r2) / jnp.sum(wv) + 1e-30) / span
     ok = jnp.all(jnp.isfinite(q))
     return jnp.stack([hyst, vib, osc]), ok

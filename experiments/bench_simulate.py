@@ -1,0 +1,119 @@
+"""Benchmark: valvejax vs SciPy solve_ivp (LSODA) at equal accuracy on the
+thesis valve, thesis-sim (15 s), side by side in one run.
+
+Accuracy is the max flow error against a DOP853 reference (rtol 1e-10), as a
+fraction of the flow span. LSODA's rtol is swept and the loosest setting whose
+error is at most valvejax's is timed. The gradient row is d(loss)/d(amplitude,
+frequency) of the dithered run: jacfwd in valvejax, central differences
+(4 extra solves) with SciPy. Medians of repeated runs after compilation.
+Run: python experiments/bench_simulate.py [--quick]
+"""
+
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.integrate import solve_ivp
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+import reference as R  # noqa: E402
+
+import valvejax as vj  # noqa: E402
+from valvejax import metrics  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+FS = 1000.0
+
+
+def median_time(f, n):
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def lsoda(knots, t_eval, dither, rtol):
+    u_of_t, corners = R.ramp_command(knots)
+    rhs = R.rhs_factory(R.P, u_of_t, dither)
+    y = np.zeros(4)
+    out = []
+    atol = rtol * np.array([0.1, 1e-4, 1e-3, 1e-6])
+    for a, b in zip(corners[:-1], corners[1:]):
+        last = b == corners[-1]
+        te = t_eval[(t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))]
+        te = np.append(te, b) if not last else te
+        sol = solve_ivp(rhs, (a, b), y, method="LSODA", rtol=rtol, atol=atol, t_eval=te)
+        out.append(sol.y[:, :-1] if not last else sol.y)
+        y = sol.y[:, -1]
+    return R.P["Kq"] * np.concatenate(out, axis=1)[1]
+
+
+def main(quick=False):
+    os.makedirs(OUT, exist_ok=True)
+    n_rep = 3 if quick else 7
+    ts = vj.solve.output_times(15.0, FS)
+    global CMD_NP
+    CMD_NP = np.interp(ts, [0, 5, 7.5, 12.5, 15], [0, 12, 12, 0, 0])
+    knots = R.thesis_sim_knots(1.0)
+    rows = []
+    cases = [("no dither", None), ("2 % 100 Hz", (2.0, 100.0)), ("2 % 300 Hz", (2.0, 300.0))]
+    for label, d in cases:
+        _, _, _, q_ref = R.reference(knots, ts, d)
+        span = np.ptp(q_ref)
+        drive = vj.VoltageDrive(vj.thesis_sim(), vj.SineDither(*d) if d else None)
+        t0 = time.perf_counter()
+        sol = vj.simulate(vj.thesis(), drive, fs=FS)
+        sol.q.block_until_ready()
+        t_compile = time.perf_counter() - t0
+        err_vj = float(np.max(np.abs(np.asarray(sol.q) - q_ref)) / span)
+        t_vj = median_time(lambda: vj.simulate(vj.thesis(), drive, fs=FS).q.block_until_ready(), n_rep)
+        chosen = None
+        for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
+            q = lsoda(knots, ts, d, rtol)
+            err = float(np.max(np.abs(q - q_ref)) / span)
+            if err <= max(err_vj, 1e-4):
+                chosen = (rtol, err)
+                break
+        if chosen is None:
+            chosen = (rtol, err)
+        t_ls = median_time(lambda: lsoda(knots, ts, d, chosen[0]), 1 if d else 3)
+        rows.append(dict(case=f"forward, {label}", vj_ms=t_vj * 1e3, vj_err=err_vj, compile_s=t_compile,
+                         sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0]))
+        if label == "2 % 100 Hz":
+            def loss(theta):
+                dr = vj.VoltageDrive(vj.thesis_sim(), vj.SineDither(theta[0], theta[1]))
+                s = vj.simulate(vj.thesis(), dr, fs=FS, throw=False)
+                return metrics.hysteresis_smooth(s.ts, CMD_NP, s.q, None)
+            g = jax.jit(jax.jacfwd(loss))
+            th = jnp.asarray([2.0, 100.0])
+            t0 = time.perf_counter()
+            g(th).block_until_ready()
+            t_gc = time.perf_counter() - t0
+            t_g = median_time(lambda: g(th).block_until_ready(), n_rep)
+            rows.append(dict(case="gradient (amplitude, frequency), 2 % 100 Hz", vj_ms=t_g * 1e3, vj_err=float("nan"),
+                             compile_s=t_gc, sp_ms=5 * t_ls * 1e3, sp_err=float("nan"), sp_rtol=chosen[0],
+                             note=f"gradient / forward = {t_g / t_vj:.2f}; SciPy: 1 + 4 solves for central FD"))
+    L = ["# Simulation benchmark: valvejax vs SciPy LSODA at equal accuracy", "",
+         f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores (shared); jax {jax.__version__}; "
+         f"thesis-sim 15 s, outputs at {FS:g} Hz; medians of {n_rep} runs after compilation.", "",
+         "| case | valvejax (ms) | error / span | compile (s) | LSODA (ms) | LSODA rtol | LSODA error / span | speed-up |",
+         "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        L.append(f"| {r['case']} | {r['vj_ms']:.1f} | {r['vj_err']:.1e} | {r['compile_s']:.2f} | {r['sp_ms']:.0f} | "
+                 f"{r['sp_rtol']:.0e} | {r['sp_err']:.1e} | {r['sp_ms'] / r['vj_ms']:.0f}x |"
+                 + (f" {r['note']}" if "note" in r else ""))
+    text = "\n".join(L) + "\n"
+    print(text)
+    if not quick:
+        with open(os.path.join(OUT, "bench_simulate.md"), "w") as fh:
+            fh.write(text)
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)

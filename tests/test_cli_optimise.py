@@ -1,0 +1,64 @@
+"""`valvejax optimise` end to end (quick mode) and its demo step."""
+
+import json
+import os
+
+import pytest
+
+from valvejax import cli
+from valvejax._cli import optimise as cli_opt
+
+KEYS = ("amplitude_pct", "frequency_hz", "hysteresis_pct", "vibration_pct", "baseline_hysteresis_pct",
+        "natural_frequency_hz", "cutoff_frequency_hz")
+
+
+def test_cli_optimise_writes_recommendation(tmp_path, capsys):
+    out = tmp_path / "opt"
+    # default ranges and weight given explicitly (same compiled loss as the other quick tests)
+    rc = cli.main(["optimise", "--quick", "--amplitude-range", "0,10", "--frequency-range", "50,350",
+                   "--weight", "10", "--out", str(out)])
+    assert rc == 0
+    rec = json.loads((out / "recommendation.json").read_text())
+    for k in KEYS:
+        assert isinstance(rec[k], float), k
+    assert 0.0 <= rec["amplitude_pct"] <= 10.0 and 50.0 <= rec["frequency_hz"] <= 350.0
+    assert rec["loss"]["weight"] == 10.0
+    assert rec["map_csv"] == "map.csv" and set(rec["figures"]) == {"map.png", "loops.png"}
+    for f in ("map.csv", "map.png", "loops.png", "summary.txt"):
+        assert (out / f).stat().st_size > 0
+    header = (out / "map.csv").read_text().splitlines()[0]
+    assert header == "amplitude_pct,frequency_hz,hysteresis_pct,vibration_pct,loss,acceptable"
+    assert "recommended dither" in capsys.readouterr().out
+
+
+def test_cli_ranges_are_parsed_into_bounds():
+    p = cli.build_parser()
+    args = p.parse_args(["optimise", "--amplitude-range", "1,8", "--frequency-range", "60,300", "--pwm",
+                         "--pwm-range", "100,200"])
+    b = cli_opt._bounds(args)
+    assert b.amplitude == (1.0, 8.0) and b.frequency == (60.0, 300.0) and b.pwm == (100.0, 200.0)
+    assert args.pwm
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--amplitude-range", "5,1"], "LOW < HIGH"),
+    (["--frequency-range", "abc"], "LOW,HIGH"),
+    (["--weight", "-1"], "--weight"),
+    (["--valve", "does-not-exist.json"], "does-not-exist"),
+])
+def test_cli_optimise_bad_input_exits_1(tmp_path, capsys, argv, msg):
+    rc = cli.main(["optimise", "--quick", "--out", str(tmp_path)] + argv)
+    assert rc == 1
+    assert msg in capsys.readouterr().err
+
+
+def test_demo_step_uses_identified_valve(tmp_path):
+    import valvejax as vj
+
+    valve = vj.set_params(vj.thesis(), {"Fc": 0.15, "Fs": 0.3})
+    ctx = {"quick": True, "identified_valve": valve}
+    r = cli_opt.demo_step(str(tmp_path), ctx)
+    assert r["summary"][0].startswith("identified valve")
+    for f in r["figures"]:
+        assert os.path.exists(tmp_path / f)
+    assert ctx["recommendation"]["hysteresis_pct"] < r["results"]["baseline_hysteresis_pct"]

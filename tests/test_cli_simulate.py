@@ -1,0 +1,37 @@
+"""`valvejax simulate` and `--help` per contract.md."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from valvejax.cli import main
+
+
+def test_help_lists_commands(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "simulate" in out and "demo" in out
+
+
+def test_simulate_writes_contract_files(tmp_path):
+    rc = main(["simulate", "--protocol", "staircase:0,6,12,6,0:0.15", "--dither-amplitude", "2",
+               "--dither-frequency", "100", "--fs", "1000", "--out", str(tmp_path)])
+    assert rc == 0
+    with open(tmp_path / "simulation.csv") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["t", "u_cmd", "u", "i", "x", "v", "z", "q"]
+    assert len(rows) == 1 + 751
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert "hysteresis_pct" in s and "vibration_pct" in s and s["vibration_pct"] > 0
+
+
+def test_usage_error_exit_2_and_bad_value_exit_1(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "valvejax.cli", "simulate", "--fs", "abc"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert main(["simulate", "--protocol", "ramp", "--out", str(tmp_path)]) == 1

@@ -1,0 +1,156 @@
+"""Reading, validating and preprocessing ramp logs (contract.md, "Measured log")."""
+
+import numpy as np
+import pytest
+
+import valvejax as vj
+from valvejax import logs
+
+HEADER = "t,u,i,q\n"
+
+
+def _ramp_rows(n=400, fs=200.0, unit_i=1.0):
+    t = np.arange(n) / fs
+    u = np.interp(t, [0, 0.5, 1.0, 1.5, 2.0], [0, 12, 12, 0, 0])
+    i = u / 100.0 * unit_i
+    q = 10 * u / 12
+    return t, u, i, q
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_bytes(text.encode("utf-8") if isinstance(text, str) else text)
+    return str(p)
+
+
+def _csv(t, u, i, q, delim=",", fmt="{:.6g}", header=HEADER, meta=""):
+    rows = [delim.join(fmt.format(v) for v in r) for r in zip(t, u, i, q)]
+    return meta + header.replace(",", delim) + "\n".join(rows) + "\n"
+
+
+def test_read_good_log_with_metadata(tmp_path):
+    t, u, i, q = _ramp_rows()
+    p = _write(tmp_path, "a.csv", _csv(t, u, i, q, meta="# valve: test\n# fs: 200\n"))
+    lg = vj.read_log(p)
+    assert lg.n == len(t) and lg.output == "q" and lg.i is not None
+    assert lg.meta == ("# valve: test", "# fs: 200") and lg.metadata()["valve"] == "test"
+    assert abs(lg.fs - 200.0) < 1e-9
+
+
+def test_semicolon_decimal_comma_bom_crlf(tmp_path):
+    t, u, i, q = _ramp_rows()
+    text = _csv(t, u, i, q, delim=";").replace(".", ",").replace("\n", "\r\n")
+    p = _write(tmp_path, "b.csv", b"\xef\xbb\xbf" + text.encode())
+    lg = vj.read_log(p)
+    np.testing.assert_allclose(lg.u, u, atol=1e-5)
+
+
+def test_column_mapping_and_no_current(tmp_path):
+    t, u, i, q = _ramp_rows()
+    text = "time\tvolt\tflow\n" + "\n".join(f"{a}\t{b}\t{c}" for a, b, c in zip(t, u, q))
+    p = _write(tmp_path, "c.csv", text)
+    lg = vj.read_log(p, time="time", voltage="volt", output="flow")
+    assert lg.i is None and lg.output == "q"
+    drive = vj.log_drive(lg)
+    assert isinstance(drive, vj.VoltageDrive)
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda s: s.replace("t,u,i,q", "t,u,i,flow"), r"missing output column"),
+    (lambda s: s.replace("t,u,i,q", "time,u,i,q"), r"missing column 't'"),
+    (lambda s: s.replace("\n0.05,", "\n0.05x,", 1), r"column 't', row 11 \(line 12\): non-numeric cell '0.05x'"),
+    (lambda s: _replace_row(s, 20, "0.095,nan,0.01,1"), r"column 'u', row 20 \(line 21\): value 'nan' is not finite"),
+    (lambda s: _replace_row(s, 30, "0.145,1,0.01,inf"), r"column 'q', row 30 \(line 31\): value 'inf' is not finite"),
+    (lambda s: _replace_row(s, 40, "0.19,2,0.02,1"), r"column 't', row 40 \(line 41\): duplicated time"),
+    (lambda s: _replace_row(s, 40, "0.1,2,0.02,1"), r"column 't', row 40 \(line 41\): decreasing time"),
+])
+def test_bad_inputs_name_file_column_row(tmp_path, mutate, match):
+    t, u, i, q = _ramp_rows()
+    p = _write(tmp_path, "bad.csv", mutate(_csv(t, u, i, q)))
+    with pytest.raises(vj.LogError, match=match) as e:
+        vj.read_log(p)
+    assert "bad.csv" in str(e.value)
+
+
+def _replace_row(s, r, new):
+    lines = s.split("\n")
+    lines[r] = new  # lines[0] is the header, so data row r is lines[r]
+    return "\n".join(lines)
+
+
+def test_current_in_mA_is_rejected(tmp_path):
+    t, u, i, q = _ramp_rows(unit_i=1000.0)
+    p = _write(tmp_path, "ma.csv", _csv(t, u, i, q))
+    with pytest.raises(vj.LogError, match=r"column 'i', row \d+ .*outside the physical range.*mA"):
+        vj.read_log(p)
+
+
+def test_no_complete_ramp(tmp_path):
+    t = np.arange(400) / 200.0
+    u = np.interp(t, [0, 1.0, 2.0], [0, 12, 12])  # up only
+    p = _write(tmp_path, "up.csv", _csv(t, u, u / 100, u))
+    with pytest.raises(vj.LogError, match=r"up.csv: column 'u': no complete ramp"):
+        vj.read_log(p)
+
+
+def test_uneven_sampling_is_resampled_and_reported(tmp_path):
+    t, u, i, q = _ramp_rows()
+    rng = np.random.default_rng(0)
+    tj = t + rng.uniform(-0.3, 0.3, t.shape) / 200.0
+    tj[0] = 0.0
+    p = _write(tmp_path, "uneven.csv", _csv(np.sort(tj), u, i, q))
+    lg = vj.read_log(p)
+    assert any("resampled from uneven sampling" in n for n in lg.notes)
+    assert np.allclose(np.diff(lg.t), np.diff(lg.t)[0])
+
+
+def test_arrays_and_dataframe():
+    pd = pytest.importorskip("pandas")
+    t, u, i, q = _ramp_rows()
+    lg = vj.log_from_arrays(t, u, q, i=i)
+    assert lg.n == len(t)
+    df = pd.DataFrame({"t": t, "u": u, "i": i, "q": q})
+    assert vj.log_from_dataframe(df).n == len(t)
+    df["q"] = df["q"].astype(object)
+    df.loc[5, "q"] = "abc"
+    with pytest.raises(vj.LogError, match=r"column 'q', row 6: non-numeric cell 'abc'"):
+        vj.log_from_dataframe(df)
+    with pytest.raises(vj.LogError, match=r"column 'u', row 3: value nan is not finite"):
+        vj.log_from_arrays(t, np.where(np.arange(len(t)) == 2, np.nan, u), q)
+
+
+def test_segments_several_ramps_and_dither_detection():
+    t = np.arange(0, 6, 1e-3)
+    u = np.interp(t, [0, 1, 1.5, 2.5, 3, 4, 4.5, 5.5, 6], [0, 12, 12, 0, 0, 12, 12, 0, 0])
+    kinds = [s.kind for s in logs.detect_segments(t, u)]
+    assert kinds == ["rising", "hold", "falling", "hold", "rising", "hold", "falling", "hold"]
+    ud = u + 0.3 * np.sin(2 * np.pi * 100 * t)
+    assert abs(logs.detect_dither_hz(t, ud) - 100.0) < 1.0
+    assert logs.detect_dither_hz(t, u + np.random.default_rng(0).normal(0, 0.01, t.shape)) is None
+    kinds_d = [s.kind for s in logs.detect_segments(t, ud)]
+    assert kinds_d == kinds
+    avg = logs.dither_average(t, ud, 0.01)
+    assert np.max(np.abs(avg - u)[500:-500]) < 0.05
+
+
+def test_lowpass_is_zero_phase():
+    t = np.arange(0, 2, 1e-3)
+    x = np.sin(2 * np.pi * 2 * t)
+    y = logs.lowpass(x + 0.1 * np.sin(2 * np.pi * 200 * t), 1000.0, 20.0)
+    assert np.max(np.abs(y - x)[200:-200]) < 0.01
+
+
+def test_write_read_roundtrip(tmp_path):
+    t, u, i, q = _ramp_rows()
+    lg = vj.log_from_arrays(t, u, q, i=i, meta=("# a: 1",))
+    vj.write_log(tmp_path / "w.csv", lg)
+    lg2 = vj.read_log(tmp_path / "w.csv")
+    np.testing.assert_allclose(lg2.y, lg.y, rtol=1e-6)
+    assert lg2.meta == ("# a: 1",)
+
+
+def test_shipped_logs_read():
+    for name in ("ramp_valve_A.csv", "ramp_valve_A_fast.csv", "ramp_valve_A_dither.csv"):
+        lg = vj.shipped_log(name)
+        assert lg.i is not None and lg.output == "q"
+    assert vj.shipped_log("ramp_valve_A_dither.csv").dither_hz == pytest.approx(100.0, abs=1.0)

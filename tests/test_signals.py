@@ -1,0 +1,76 @@
+"""Protocols, dither and PWM."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import valvejax as vj
+from valvejax.valve import thesis_valve
+
+
+def test_thesis_protocols_follow_contract():
+    s = vj.thesis_sim()
+    assert s.t1 == 15.0 and s.corners == (5.0, 7.5, 12.5)
+    assert [float(s(t)) for t in (0.0, 2.5, 5.0, 6.0, 10.0, 14.0)] == [0.0, 6.0, 12.0, 12.0, 6.0, 0.0]
+    e = vj.thesis_exp()
+    assert e.t1 == 30.0 and e.corners == (5.0, 10.0, 20.0, 25.0)
+    assert [float(e(t)) for t in (2.0, 7.5, 15.0, 22.5, 27.0)] == [0.0, 6.0, 12.0, 6.0, 0.0]
+
+
+def test_step_is_a_declared_jump():
+    st = vj.step(2.0, 0.01, 0.1)
+    assert st.corners == (0.01,)
+    assert float(st(0.00999)) == 0.0 and float(st(0.01)) == 2.0
+
+
+def test_protocol_parser():
+    assert vj.protocol("step:4").t1 == 0.1
+    assert float(vj.protocol("sine:6:1:10:2")(0.025)) == pytest.approx(7.0)
+    assert vj.protocol("staircase:0,2,4:0.1").t1 == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="unknown protocol"):
+        vj.protocol("ramp")
+    with pytest.raises(ValueError, match="bad protocol"):
+        vj.protocol("sine:1:2")
+
+
+def test_dither_units():
+    d = vj.SineDither(5.0, 100.0)
+    assert float(d(1 / 400.0)) == pytest.approx(0.6)  # 5 % of 12 V at the crest
+
+
+def test_fourier_pwm_mean_is_duty_times_supply():
+    p = vj.FourierPWM(frequency_hz=200.0)
+    t = jnp.linspace(0, 1 / 200.0, 2001)[:-1]
+    for u in (1.5, 6.0, 10.0):
+        m = float(jnp.mean(jax.vmap(lambda tt: p(tt, u))(t)))
+        assert m == pytest.approx(u, rel=1e-6)
+
+
+def test_switched_pwm_current_ripple_matches_rl_formula_and_falls_with_frequency():
+    """Coil current ripple under a switched PWM vs the RL formula (thesis 5.1)."""
+    vl = thesis_valve(friction=vj.NoFriction())
+    vl = vj.set_params(vl, {"alpha": 1e-3})  # decouple the back-EMF
+    ripples = []
+    for f in (100.0, 200.0, 400.0):
+        drive = vj.VoltageDrive(vj.PiecewiseLinear((0.0, 0.1), jnp.asarray([3.0, 3.0])),
+                                pwm=vj.SwitchedPWM(frequency_hz=f))
+        sol = vj.simulate(vl, drive, fs=20000.0, method=vj.FixedStep(1e-6))
+        i = np.asarray(sol.i)[np.asarray(sol.ts) > 0.06]
+        pp = i.max() - i.min()
+        ref = float(vj.pwm_ripple_amplitude(0.25, f, 100.0, 0.1))
+        assert pp == pytest.approx(ref, rel=0.05)
+        ripples.append(pp)
+    assert ripples[0] > ripples[1] > ripples[2]
+
+
+def test_fourier_pwm_reproduces_switched_ripple():
+    vl = vj.set_params(thesis_valve(friction=vj.NoFriction()), {"alpha": 1e-3})
+    cmd = vj.PiecewiseLinear((0.0, 0.1), jnp.asarray([6.0, 6.0]))
+    out = []
+    for pwm, m in ((vj.SwitchedPWM(frequency_hz=150.0), vj.FixedStep(1e-6)),
+                   (vj.FourierPWM(frequency_hz=150.0, n_harmonics=24), vj.FixedStep(1e-5))):
+        sol = vj.simulate(vl, vj.VoltageDrive(cmd, pwm=pwm), fs=20000.0, method=m)
+        i = np.asarray(sol.i)[np.asarray(sol.ts) > 0.06]
+        out.append(i.max() - i.min())
+    assert out[1] == pytest.approx(out[0], rel=0.05)

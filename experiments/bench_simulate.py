@@ -61,6 +61,7 @@ def main(quick=False):
     global CMD_NP
     CMD_NP = np.interp(ts, [0, 5, 7.5, 12.5, 15], [0, 12, 12, 0, 0])
     knots = R.thesis_sim_knots(1.0)
+    jnp.sin(jnp.ones(3)).block_until_ready()  # JAX start-up is not compile time
     rows = []
     cases = [("no dither", None), ("2 % 100 Hz", (2.0, 100.0)), ("2 % 300 Hz", (2.0, 300.0))]
     for label, d in cases:
@@ -74,10 +75,10 @@ def main(quick=False):
         err_vj = float(np.max(np.abs(np.asarray(sol.q) - q_ref)) / span)
         t_vj = median_time(lambda: vj.simulate(vj.thesis(), drive, fs=FS).q.block_until_ready(), n_rep)
         chosen = None
-        for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
+        for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11, 1e-12):
             q = lsoda(knots, ts, d, rtol)
             err = float(np.max(np.abs(q - q_ref)) / span)
-            if err <= max(err_vj, 1e-4):
+            if err <= max(err_vj, 1e-5):  # equal accuracy (1e-5 of span: the reference's own level)
                 chosen = (rtol, err)
                 break
         if chosen is None:

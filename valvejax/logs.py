@@ -214,7 +214,7 @@ def log_from_arrays(t, u, y, i=None, output: str = "q", path: str = "<array>", m
     for name, a in (("t", t), ("u", u), ("i", i), ("y", y)):
         if a is not None and not np.all(np.isfinite(a)):
             r = int(np.flatnonzero(~np.isfinite(a))[0])
-            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {a[r]!r} is not finite")
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {float(a[r])} is not finite")
     if output not in ("q", "p"):
         raise LogError(f"{path}: output must be 'q' (flow) or 'p' (pressure), not {output!r}")
     return _validated(path, t, u, i, y, output, tuple(meta), colnames=dict(t="t", u="u", i="i", y=output),
@@ -248,7 +248,7 @@ def log_from_dataframe(df, *, time: str = "t", voltage: str = "u", current: str 
         a = num.to_numpy(dtype=float)
         if not np.all(np.isfinite(a)):
             r = int(np.flatnonzero(~np.isfinite(a))[0])
-            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {a[r]!r} is not finite")
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {float(a[r])} is not finite")
         data[role] = a
     kind = output_kind or _output_kind(output)
     return _validated(path, data["time"], data["voltage"], data.get("current"), data["output"], kind, (),

@@ -52,7 +52,7 @@ def gradient_table(valve, scale, points):
     rows = []
     for name, (f, J) in [("naive: core FixedStep 1e-4 s, 1 phase", naive_core_loss(valve, scale)),
                          ("locked grid, 1 phase", locked_loss(valve, scale, 1)),
-                         ("locked grid, 4 phases (default)", locked_loss(valve, scale, 4))]:
+                         ("locked grid, 4 phases", locked_loss(valve, scale, 4)), ("locked grid, 2 phases (default)", locked_loss(valve, scale, 2))]:
         for p in points:
             x = jnp.asarray(p)
             g = np.asarray(J(x))

@@ -153,6 +153,23 @@ def main():
         L.append(f"| {label} | {th:g} % | {g['max_vs_command']:.2f} % | {g['mean_vs_command']:.2f} % | "
                  f"{g['max_filtered_20Hz']:.2f} % | {g['max_vs_current_filtered']:.2f} % | {vib:.3f} | {dt:.2f} |")
     L += ["", "![loops](fig27_30_dither_loops.png)", "", "![staircase](fig24_25_staircase_stickslip.png)", ""]
+    F_span = 20.0 * 12.0 / 100.0  # alpha * Vmax / R, N
+    nod = dres[0][2]
+    L += ["## Why the no-dither hysteresis differs from the thesis", "",
+          f"- Bounds from the friction levels: a spool that slides on both branches lags by Fc, a gap of "
+          f"2 Fc / (alpha Vmax / R) = {200 * 0.1 / F_span:.1f} % of the span; one that sticks until break-away "
+          f"lags by up to Fs, {200 * 0.2 / F_span:.1f} %. Our staircase (stick-slip, {slips} slips per ramp) "
+          f"reaches the break-away bound at the stair edges: max gap {nod['max_vs_command']:.1f} % "
+          f"(above 2 Fs/F because the spool also sticks short of both ends, which shrinks the output span), mean gap {nod['mean_vs_command']:.1f} %.",
+          "- The thesis's 8 % equals the sliding (Coulomb) bound. Neither its low-pass filter "
+          f"({nod['max_filtered_20Hz']:.1f} % after the Appendix-1 Butterworth) nor plotting against the current "
+          f"({nod['max_vs_current_filtered']:.1f} %) explains the difference; the thesis does not give its "
+          "gap read-out, solver or tolerances. A gap read between the stair centre lines, or a simulation whose "
+          "spool never fully sticks, would give about 2 Fc/F. We do not tune the model to match.",
+          "- With dither: " + "; ".join(f"{lab} {g['max_vs_command']:.1f} % vs thesis {th:g} %"
+                                         for lab, th, g, *_ in dres[1:])
+          + ". The trends of Table 2 (more amplitude: less hysteresis; 200 Hz: more than 100 Hz at the same "
+          "amplitude) are reproduced; absolute values at 5 % are smaller in the model.", ""]
     L += ["## PWM ripple as dither (Fig. 16-17)", "",
           "Peak-to-peak coil-current ripple (mA, detrended) on a 0-12 V ramp over 1 s, at duty 25 %, 50 %, 75 %; "
           "RL formula (`pwm_ripple_amplitude`, 100 Hz): " + ", ".join(

@@ -52,6 +52,7 @@ def test_cli_optimise_bad_input_exits_1(tmp_path, capsys, argv, msg):
     assert msg in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demo_step_uses_identified_valve(tmp_path):
     import valvejax as vj
 

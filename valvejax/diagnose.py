@@ -7,7 +7,8 @@ The steps (issue 4):
    per-log offset) that diagnosis uses for the baseline and for each
    confirmation. It is a compact Levenberg-Marquardt loop around one jitted
    residual+Jacobian step, with the model integrated by fixed-step RK4 at
-   dt = 1e-4 s (`DIAG_METHOD`) and forward-mode Jacobians (`jax.jacfwd`).
+   dt = 2.5e-4 s (`DIAG_METHOD`; within 1e-5 of the span of a 2.5e-5 s
+   solution for every library effect on the test logs) and forward-mode Jacobians (`jax.jacfwd`).
    `identify.fit` is the user-facing fit (adaptive steps, multistart,
    advice); diagnosis refits up to a dozen models, and on this 2-core CPU
    `identify.fit` took 13-165 s per 6 s log while this loop takes a few
@@ -54,7 +55,7 @@ from .params import get_param, set_params
 from .signals import AbstractSignal
 from .solve import FixedStep
 
-DIAG_METHOD = FixedStep(1e-4)
+DIAG_METHOD = FixedStep(2.5e-4)
 LUGRE = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
 
 
@@ -218,11 +219,15 @@ def _problem(valve, logs, names):
     return prob, starts
 
 
-def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: float = 1e-7,
+START_FACTORS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)
+
+
+def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: float = 1e-6,
           xtol: float = 1e-9) -> Refit:
     """Least-squares fit of `names` (flat names, effects as "effect.param")
     and one output offset per log, starting from `valve` (an effect
-    parameter at its null value on a bound starts at the effect's `guess`).
+    parameter at its null value on a bound starts at the best of
+    START_FACTORS times the effect's `guess`, by cost).
     Levenberg-Marquardt with Nielsen's damping update; returns `Refit`."""
     logs = _as_logs(logs)
     names = tuple(names)
@@ -230,6 +235,19 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
     p0 = [starts.get(n, float(get_param(valve, n))) for n in names]
     off0 = np.zeros(len(logs)) if offsets0 is None else np.asarray(offsets0, float) / np.asarray(prob.spans)
     theta = np.concatenate([np.asarray(prob.transform.to_theta(p0)), off0])
+    for n in starts:  # a parameter starting off its null bound: pick the best of a few sizes
+        k = names.index(n)
+        best = (np.inf, theta)
+        for f in START_FACTORS:
+            pk = list(p0)
+            pk[k] = f * starts[n]
+            th = np.concatenate([np.asarray(prob.transform.to_theta(pk)), off0])
+            rr = np.asarray(_res(prob, jnp.asarray(th)))
+            c = float(rr @ rr) if np.all(np.isfinite(rr)) else np.inf
+            if c < best[0]:
+                best = (c, th)
+        theta = best[1]
+        p0 = list(np.asarray(prob.transform.to_phys(jnp.asarray(theta[:len(names)]))))
     r, J = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(theta)))
     if not np.all(np.isfinite(r)):
         raise ValueError("refit: the model fails at the starting parameters")
@@ -476,12 +494,8 @@ def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None 
     Jeta = np.asarray(_eta_jac(prob, a0))  # d(model/span)/d(a)
     f0 = None
     voltage_driven = all(lg.i is None for lg in logs)
-    X = whitener(fit.J)  # d(model+offset)/d theta per span, fit coordinates
-    rw = whitener(r_scaled)
-    Q, _ = np.linalg.qr(X)
-    rm = rw - Q @ (Q.T @ rw)
-    dof_res = max(len(rw) - X.shape[1], 1)
-    s2 = float(rm @ rm) / dof_res
+    sizes = [lg.n for lg in logs]
+    Xr = fit.J  # d(model + offset)/d theta per span, fit coordinates (offsets last)
     out = []
     for name in candidates:
         cols = [k for k, (e, _) in enumerate(pairs) if e == name]
@@ -496,16 +510,51 @@ def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None 
         note = ""
         if getattr(cls, "needs_voltage_drive", False) and not voltage_driven:
             note = "not testable: current-driven logs bypass the coil equation"
-        Zw = whitener(Z)
-        Zm = Zw - Q @ (Q.T @ Zw)
-        g = Zm.T @ rm
-        G = Zm.T @ Zm
-        if not np.all(np.isfinite(G)) or np.max(np.abs(np.diag(G))) < 1e-20 * max(float(rm @ rm), 1e-300):
+        if not np.all(np.isfinite(Z)) or np.max(np.abs(Z)) < 1e-12:
             out.append(ScoreTest(name, 0.0, len(cols), 1.0, mode, False, note or "no effect on the output here"))
             continue
-        lm = float(g @ np.linalg.lstsq(G, g, rcond=None)[0]) / s2
+        lm = _lm_statistic(r_scaled, Xr, Z, sizes)
         out.append(ScoreTest(name, lm, len(cols), float(stats.chi2.sf(lm, len(cols))), mode, not note, note))
     return out, whitener
+
+
+def _lm_statistic(r, X, Z, sizes, p_max: int = 30):
+    """The prewhitened LM statistic of adding columns Z to a fit with
+    Jacobian X and residual r (stacked logs of `sizes`). The AR(p) noise
+    model is fitted, per log, to the residual left after regressing r on
+    [X, Z], so that the effect's own signature is not whitened away; under
+    H0 this is a consistent estimate of the noise process."""
+    A = np.column_stack([X, Z])
+    full = r - A @ np.linalg.lstsq(A, r, rcond=None)[0]
+    parts, k0 = [], 0
+    for n in sizes:
+        parts.append(full[k0:k0 + n])
+        k0 += n
+    wh = Whitener(parts, p_max)
+    rw, Xw, Zw = wh(r), wh(X), wh(Z)
+    Q, _ = np.linalg.qr(Xw)
+    rm = rw - Q @ (Q.T @ rw)
+    Zm = Zw - Q @ (Q.T @ Zw)
+    g = Zm.T @ rm
+    G = Zm.T @ Zm
+    s2 = float(rm @ rm) / max(len(rm) - X.shape[1], 1)
+    return float(g @ np.linalg.lstsq(G, g, rcond=None)[0]) / max(s2, 1e-300)
+
+
+def _lr_statistic(r0, r1, sizes, d, p_max: int = 30):
+    """Likelihood ratio of two nested least-squares fits on residuals
+    prewhitened by the AR(p) model of the larger model's residual r1:
+    (SSR0 - SSR1) / s1^2, and Delta BIC = n log(SSR1/SSR0) + d log n."""
+    parts, k0 = [], 0
+    for n in sizes:
+        parts.append(r1[k0:k0 + n])
+        k0 += n
+    wh = Whitener(parts, p_max)
+    w0, w1 = wh(r0), wh(r1)
+    s0, s1 = float(w0 @ w0), float(w1 @ w1)
+    n = len(w1)
+    lr = max((s0 - s1) / max(s1 / n, 1e-300), 0.0)
+    return lr, float(n * math.log(max(s1, 1e-300) / max(s0, 1e-300)) + d * math.log(n)), wh.orders
 
 
 def _library_order():
@@ -575,26 +624,25 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 3, a
     nr0 = _total_nrmse(base, logs)
     order = sorted(tests, key=lambda t: (not t.testable, -t.statistic))
     refits, conf = {}, {}
-    r0w = wh(np.concatenate([r / s for r, s in zip(base.residuals, base.spans)]))
-    ssr0 = float(r0w @ r0w)
-    n_w = len(r0w)
-    s2 = ssr0 / max(n_w - base.J.shape[1], 1)
+    r0 = np.concatenate([r / s for r, s in zip(base.residuals, base.spans)])
+    sizes = [lg.n for lg in logs]
     for t in order[:n_confirm]:
         if not t.testable:
             continue
         vl = base.valve.with_effect(EFFECTS[t.effect].null())
+        en = tuple(effect_names_of(t.effect))
         try:
-            rf = refit(vl, logs, names + tuple(effect_names_of(t.effect)), offsets0=base.offsets,
-                       max_iter=max_iter)
+            # stage 1: the effect (and offsets) alone, the rest at the baseline: a smooth problem;
+            # stage 2: everything (stick-slip makes the joint cost rough far from the optimum)
+            rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
+            rf = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
         except ValueError as exc:
             conf[t.effect] = {"error": str(exc)}
             continue
-        r1w = wh(np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)]))
-        ssr1 = float(r1w @ r1w)
-        lr = max((ssr0 - ssr1) / s2, 0.0)
+        r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
         d = t.dof
-        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)),
-                          "delta_bic": float(n_w * math.log(max(ssr1, 1e-300) / ssr0) + d * math.log(n_w)),
+        lr, dbic, _ = _lr_statistic(r0, r1, sizes, d)
+        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic,
                           "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
                                                                             effect_names_of(t.effect)}}
         refits[t.effect] = rf

@@ -308,7 +308,10 @@ class Overlap(AbstractEffect):
     x_out = dead_zone(x, xd): no output until |x| > xd (m), then x -/+ xd.
 
     xd (m); 0 is off (smoothed at eps_x = 1e-8 m, static). A 10 % overlap
-    of the thesis valve is 1.4e-5 m.
+    of the thesis valve is 1.4e-5 m. The derivative at xd = 0 is -sign(x):
+    an output offset wherever the spool is off zero, nearly collinear with
+    the fitted sensor offset, so the score test uses the secant direction to
+    the typical overlap (`score = "secant"`).
     """
 
     xd: float
@@ -318,6 +321,7 @@ class Overlap(AbstractEffect):
     bounds: ClassVar[dict] = {"xd": (0.0, 1e-4)}
     nonnegative: ClassVar[tuple] = ("xd",)
     signature: ClassVar[str] = "flat zero output at low command, then an offset"
+    score: ClassVar[str] = "secant"
 
     @classmethod
     def null(cls):

@@ -41,6 +41,7 @@ soft barrier keeping the recommendation acceptable).
 loss = hysteresis + w vibration + w_osc oscillation + w_res resonance + limit.
 """
 
+import functools
 import math
 
 import equinox as eqx
@@ -117,8 +118,15 @@ class Protocol:
 
 
 def make_protocol(Vmax=12.0, scale=0.4) -> Protocol:
-    """The default loss protocol: `thesis_sim(Vmax, scale)`."""
-    return Protocol(thesis_sim(float(Vmax), scale))
+    """The default loss protocol: `thesis_sim(Vmax, scale)`. Cached, so that
+    repeated calls reuse one object and jitted functions (which hash a
+    Protocol by identity) are not recompiled."""
+    return _cached_protocol(float(Vmax), float(scale))
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_protocol(Vmax, scale):
+    return Protocol(thesis_sim(Vmax, scale))
 
 
 def dither_drive(cmd, amplitude_pct, frequency_hz, *, phase=0.0, pwm_frequency_hz=None, Vmax=12.0):

@@ -1,0 +1,74 @@
+"""`valvejax compare LOG --valve F`: measured vs model, residual tests,
+errors by regime; figures and comparison.json in --out."""
+
+import os
+
+from ..params import load_valve, write_json_atomic
+from .common import add_out, add_valve
+
+
+def add_log_columns(p):
+    p.add_argument("--time", default="t", help="time column (s)")
+    p.add_argument("--voltage", default="u", help="command voltage column (V)")
+    p.add_argument("--current", default=None, help="current column (A); default 'i' when present")
+    p.add_argument("--output", default=None, help="output column; default 'q', else 'p'")
+
+
+def read_logs(paths, args):
+    """Read every log; return (logs, errors) where errors are messages of the bad ones."""
+    from ..logs import read_log
+
+    logs, errors = [], []
+    for p in paths:
+        try:
+            logs.append(read_log(p, time=args.time, voltage=args.voltage, current=args.current, output=args.output))
+        except (ValueError, FileNotFoundError) as exc:
+            errors.append(str(exc))
+    return logs, errors
+
+
+def add_parser(sub):
+    p = sub.add_parser("compare", help="compare a model with a measured log",
+                       description="Measured vs model in time and as hysteresis loops; fit %%, hysteresis, "
+                       "threshold and slope measured vs model; residual autocorrelation and command-residual "
+                       "cross-correlation with 99 %% bounds; residuals by regime; the residual spectrum. "
+                       "Writes comparison.json and figures into --out.")
+    p.add_argument("log", metavar="LOG", help="ramp log CSV (contract.md)")
+    add_valve(p, required=True)
+    add_log_columns(p)
+    p.add_argument("--no-offset", action="store_true", help="do not remove the mean residual (sensor offset)")
+    add_out(p)
+    p.set_defaults(run=run)
+    return p
+
+
+def compare_to(out, valve, logs, prefix="", offset=True):
+    """Run `compare`, write comparison.json and figures; return (result, figures)."""
+    from ..compare import compare, comparison_json
+    from ..plots.diagnose import plot_compare, plot_regimes
+
+    c = compare(valve, logs, offset=offset)
+    os.makedirs(out, exist_ok=True)
+    write_json_atomic(os.path.join(out, f"{prefix}comparison.json"), comparison_json(c))
+    figs = []
+    for k, lg in enumerate(logs):
+        tag = f"{prefix}{os.path.splitext(os.path.basename(lg.path))[0]}"
+        figs.append(plot_compare(c, os.path.join(out, f"{tag}_compare.png"), k, title=lg.path))
+        figs.append(plot_regimes(c, os.path.join(out, f"{tag}_regimes.png"), k))
+    return c, figs
+
+
+def run(args):
+    valve = load_valve(args.valve)
+    logs, errors = read_logs([args.log], args)
+    if errors:
+        raise ValueError(errors[0])
+    c, figs = compare_to(args.out, valve, logs, offset=not args.no_offset)
+    r = c["logs"][0]
+    s = c["residual_signature"]
+    print(f"{args.log}: fit {r['fit_pct']:.2f} %, hysteresis measured {r['measured']['hysteresis_pct']:.2f} % vs "
+          f"model {r['model']['hysteresis_pct']:.2f} %; residual "
+          f"{'white' if r['autocorrelation']['white'] else 'NOT white'} "
+          f"({100 * r['autocorrelation']['outside_fraction']:.0f} % of lags outside the 99 % bound); "
+          f"correlates most with {s['strongest_text']} -> {os.path.join(args.out, 'comparison.json')}")
+    return 0

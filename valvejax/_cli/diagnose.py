@@ -1,0 +1,114 @@
+"""`valvejax diagnose LOG... --valve F`: rank the candidate effects by score
+tests, confirm the leaders by refitting, give a verdict. Writes
+diagnosis.json (contract: `ranking` of {effect, statistic, p_value,
+nrmse_before, nrmse_after}, best first, and `verdict`), the valve with the
+verdict's effect added (diagnosed.valve.json) and figures into --out."""
+
+import os
+import time
+
+from ..params import load_valve, save_valve, write_json_atomic
+from .common import add_out, add_valve
+from .compare import add_log_columns, read_logs
+
+
+def add_parser(sub):
+    p = sub.add_parser("diagnose", help="find the physical effect a fitted model is missing",
+                       description="Score (Lagrange-multiplier) tests of every candidate effect at the fitted "
+                       "model (residuals prewhitened by an AR model), refits of the leaders with the effect on "
+                       "(likelihood ratio, Delta BIC, NRMSE after) and a verdict. Writes diagnosis.json, "
+                       "diagnosed.valve.json and figures into --out.")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="ramp log CSV files of one valve (fitted jointly)")
+    add_valve(p, required=True)
+    add_log_columns(p)
+    p.add_argument("--fit", default="Fc,Fs,vs,sigma0,sigma1,sigma2",
+                   help="parameters refitted with each candidate (default: LuGre)")
+    p.add_argument("--candidates", default="", help="comma-separated effects to test (default: all registered)")
+    p.add_argument("--confirm", type=int, default=3, help="how many leaders to refit (default 3)")
+    p.add_argument("--alpha", type=float, default=0.01, help="family-wise significance level (default 0.01)")
+    p.add_argument("--max-iter", type=int, default=40, help="Levenberg-Marquardt iterations per refit")
+    add_out(p)
+    p.set_defaults(run=run)
+    return p
+
+
+def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=0.01, max_iter=40):
+    """Run `diagnose`, write diagnosis.json, diagnosed.valve.json and figures."""
+    from ..diagnose import diagnose
+    from ..plots.diagnose import plot_ranking
+
+    dg = diagnose(valve, logs, names=names, candidates=candidates, n_confirm=n_confirm, alpha=alpha,
+                  max_iter=max_iter)
+    os.makedirs(out, exist_ok=True)
+    d = dg.to_dict()
+    d["logs"] = [lg.path for lg in logs]
+    write_json_atomic(os.path.join(out, "diagnosis.json"), d)
+    save_valve(dg.best_fit.valve, os.path.join(out, "diagnosed.valve.json"),
+               extra={"diagnosis": {"verdict": dg.verdict, "fit": dg.best_fit.to_dict()}})
+    figs = [plot_ranking(dg, os.path.join(out, "ranking.png"))]
+    return dg, figs
+
+
+def run(args):
+    valve = load_valve(args.valve)
+    if args.confirm < 0 or not 0 < args.alpha < 1:
+        raise ValueError("--confirm must be >= 0 and --alpha in (0, 1)")
+    logs, errors = read_logs(args.logs, args)
+    for e in errors:
+        print(f"skipped: {e}")
+    if not logs:
+        raise ValueError("no readable log")
+    names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
+    cands = [c.strip() for c in args.candidates.split(",") if c.strip()] or None
+    t0 = time.perf_counter()
+    dg, _ = diagnose_to(args.out, valve, logs, names=names, candidates=cands, n_confirm=args.confirm,
+                        alpha=args.alpha, max_iter=args.max_iter)
+    print(f"diagnosed {len(logs)} log(s) in {time.perf_counter() - t0:.0f} s: {dg.verdict_text}")
+    for r in dg.ranking[:5]:
+        after = "" if r["nrmse_after"] is None else f", NRMSE after {100 * r['nrmse_after']:.2f} %"
+        print(f"  {r['effect']:20s} LM {r['statistic']:9.1f}  p {r['p_value']:.2g}{after}")
+    print(f"-> {os.path.join(args.out, 'diagnosis.json')}")
+    return 1 if errors else 0
+
+
+DEMO_EFFECT = "sensor_lag"
+
+
+def demo_step(out_dir, ctx):
+    """Compare the thesis valve with a shipped log that has a hidden effect,
+    diagnose, add the effect, refit, and show the error falling."""
+    from ..diagnose import refit
+    from ..journal import Journal
+    from ..logs import read_log
+    from ..params import thesis
+    from ..plots.diagnose import plot_journal
+    from .compare import compare_to
+
+    quick = bool(ctx.get("quick"))
+    sub = os.path.join(out_dir, "diagnose")
+    here = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data")
+    lg = read_log(os.path.join(here, f"hidden_{DEMO_EFFECT}.csv"))
+    ho = read_log(os.path.join(here, f"hidden_{DEMO_EFFECT}_heldout.csv"))
+    valve = thesis()  # the model the user has: the thesis valve (its friction is refitted below)
+    names = ("Fc", "Fs") if quick else ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
+    base = refit(valve, lg, names, max_iter=15 if quick else 40)
+    c, figs = compare_to(sub, base.valve, [lg], prefix="before_")
+    dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=1 if quick else 2, max_iter=15 if quick else 40)
+    j = Journal()
+    j.record("baseline (LuGre)", base, lg, heldout=ho)
+    if dg.verdict:
+        j.record(f"+ {dg.verdict}", dg.best_fit, lg, heldout=ho)
+    j.save(os.path.join(sub, "journal.json"))
+    figs = figs + f2 + [plot_journal(j, os.path.join(sub, "journal.png"))]
+    rel = [os.path.relpath(f, out_dir) for f in figs]
+    lines = [f"shipped log hidden_{DEMO_EFFECT}.csv vs the thesis valve refitted: fit {c['logs'][0]['fit_pct']:.2f} %, "
+             f"residual correlates with {c['residual_signature']['strongest_text']}",
+             f"diagnosis: {dg.verdict_text}"]
+    lines += [f"journal: {e['label']}: NRMSE {100 * e['nrmse']:.2f} %, held-out {100 * e['heldout_nrmse']:.2f} %"
+              for e in j.entries]
+    ctx["diagnosed_valve"] = dg.best_fit.valve
+    return {"summary": lines, "figures": rel,
+            "results": {"verdict": dg.verdict, "ranking": [{k: r[k] for k in ("effect", "statistic", "p_value",
+                                                                               "nrmse_before", "nrmse_after")}
+                                                            for r in dg.ranking],
+                        "journal": j.to_dict()}}

@@ -1,0 +1,54 @@
+"""The model journal: each version of a model (its effects, parameters, fit
+%, NRMSE, BIC and held-out error), so that a figure shows the error falling
+step by step (`plots.diagnose.plot_journal`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .effects import effect_params
+from .params import write_json_atomic
+
+
+class Journal:
+    """A list of model versions (dicts), in the order they were made."""
+
+    def __init__(self):
+        self.entries: list[dict] = []
+
+    def record(self, label: str, fit, logs, heldout=None, noise_floor: float | None = None, note: str = ""):
+        """Add a version. `fit`: a `diagnose.Refit` (or identify's FitResult);
+        `logs`: the logs it was fitted on; `heldout`: other logs of the same
+        valve, scored with the offset re-estimated (their mean residual)."""
+        from .diagnose import _as_logs, evaluate_fit
+
+        logs = _as_logs(logs)
+        num = sum(float(np.sum(np.asarray(r) ** 2)) for r in fit.residuals)
+        den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in logs)
+        nr = float(np.sqrt(num / max(den, 1e-300)))
+        e = {"label": label, "effects": {ef.name: effect_params(ef) for ef in fit.valve.effects},
+             "params": {k: float(v) for k, v in fit.values.items()}, "fit_pct": [float(f) for f in fit.fit_pct],
+             "nrmse": nr, "bic": float(fit.bic), "heldout_nrmse": None, "noise_floor": noise_floor, "note": note}
+        if heldout is not None:
+            ho = _as_logs(heldout)
+            ev = evaluate_fit(fit.valve, ho)
+            num = sum(float(np.sum(r ** 2)) for r in ev["residuals"])
+            den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in ho)
+            e["heldout_nrmse"] = float(np.sqrt(num / max(den, 1e-300)))
+        self.entries.append(e)
+        return e
+
+    def to_dict(self) -> dict:
+        return {"versions": list(self.entries)}
+
+    def save(self, path) -> None:
+        write_json_atomic(path, self.to_dict())
+
+    def table(self) -> str:
+        """One line per version, for humans."""
+        lines = [f"{'version':28s} {'NRMSE %':>8s} {'held-out %':>10s} {'BIC':>10s}  effects"]
+        for e in self.entries:
+            ho = "" if e["heldout_nrmse"] is None else f"{100 * e['heldout_nrmse']:.2f}"
+            lines.append(f"{e['label']:28s} {100 * e['nrmse']:8.2f} {ho:>10s} {e['bic']:10.1f}  "
+                         f"{', '.join(e['effects']) or '-'}")
+        return "\n".join(lines)

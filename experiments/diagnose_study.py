@@ -17,7 +17,7 @@ from valvejax import diagnose as D
 from valvejax.effects import LIBRARY
 
 
-def one(effect, seed, n_confirm=2):
+def one(effect, seed, n_confirm=4):
     t0 = time.perf_counter()
     lg = D.hidden_effect_log(effect, seed=seed)
     base = D.refit(vj.thesis(), lg, max_iter=60)

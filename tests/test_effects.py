@@ -36,39 +36,66 @@ def test_library_has_the_contract_names():
         assert set(cls.bounds) == set(cls.typical), n
 
 
-@pytest.mark.parametrize("name", LIBRARY)
-def test_null_is_off_typical_is_on_and_score_is_finite(name, drive, base_q):
-    vl0 = vj.thesis().with_effect(EFFECTS[name].null())
-    q0 = np.asarray(vj.simulate(vl0, drive, ts=TS, method=M).q)
+@pytest.fixture(scope="module")
+def all_null():
+    """The thesis valve with every library effect at its null value (one
+    structure, so one compilation serves every effect below)."""
+    vl = vj.thesis()
+    for n in LIBRARY:
+        vl = vl.with_effect(EFFECTS[n].null())
+    return vl
+
+
+def _full(name):
+    return f"{name}.{next(iter(EFFECTS[name].typical))}"
+
+
+def test_null_is_exactly_off(all_null, drive, base_q):
+    q0 = np.asarray(vj.simulate(all_null, drive, ts=TS, method=M).q)
     assert np.max(np.abs(q0 - base_q)) < 1e-9 * np.ptp(base_q)
-    q1 = np.asarray(vj.simulate(vj.thesis().with_effect(typical_effect(name)), drive, ts=TS, method=M).q)
-    assert np.all(np.isfinite(q1))
-    if name != "coil_drift":  # 0.5 %/s over 1.5 s is small but nonzero
+
+
+def test_typical_strength_changes_the_output(all_null, drive, base_q):
+    for name in LIBRARY:
+        val = EFFECTS[name].typical[_full(name).split(".")[1]]
+        q1 = np.asarray(vj.simulate(vj.set_params(all_null, {_full(name): val}), drive, ts=TS, method=M).q)
+        assert np.all(np.isfinite(q1)), name
+        # coil_drift: 0.5 %/s over 1.5 s is small but not zero
         assert np.sqrt(np.mean((q1 - base_q) ** 2)) > 1e-3 * np.ptp(base_q), name
-    par = next(iter(EFFECTS[name].typical))
-    full = f"{name}.{par}"
-    J = jax.jacfwd(lambda p: vj.simulate(vj.set_params(vl0, {full: p}), drive, ts=TS, method=M).q)(jnp.asarray(0.0))
-    J = np.asarray(J)
-    assert np.all(np.isfinite(J)), name
-    if EFFECTS[name].score == "derivative":
-        assert np.max(np.abs(J)) * EFFECTS[name].typical[par] > 1e-3 * np.ptp(base_q), name
+
+
+def test_derivatives_at_null_are_finite_and_informative(all_null, drive, base_q):
+    full = [_full(n) for n in LIBRARY]
+    typ = np.array([EFFECTS[n].typical[f.split(".")[1]] for n, f in zip(LIBRARY, full)])
+
+    def f(a):
+        return vj.simulate(vj.set_params(all_null, {n: a[k] * typ[k] for k, n in enumerate(full)}), drive,
+                           ts=TS, method=M).q
+
+    J = np.asarray(jax.jacfwd(f)(jnp.zeros(len(full))))
+    assert np.all(np.isfinite(J))
+    for k, n in enumerate(LIBRARY):
+        if EFFECTS[n].score == "derivative":  # secant ones are degenerate at null by design
+            assert np.max(np.abs(J[:, k])) > 1e-3 * np.ptp(base_q), n
 
 
 def test_sensor_lag_is_a_first_order_lag(drive):
-    """On a clean ramp the lagged output equals the true one delayed by tau (to O(tau tau0))."""
-    tau = 0.02
+    """On a clean ramp the lagged output is the true one through tau dy_m/dt = y - y_m (to O(tau0/tau))."""
+    from scipy.signal import lfilter
+
     from valvejax.valve import thesis_valve
 
+    tau = 0.02
     vl = thesis_valve(friction=vj.NoFriction())
     q = np.asarray(vj.simulate(vl, drive, ts=TS, method=M).q)
     ql = np.asarray(vj.simulate(vl.with_effect(vj.make_effect("sensor_lag", tau=tau)), drive, ts=TS, method=M).q)
-    from scipy.signal import lfilter
-
-    c = np.exp(-(TS[1] - TS[0]) / tau)
-    ref = lfilter([1 - c], [1, -c], q, zi=[c * q[0]])[0]
+    tf = np.arange(0, 1.5 + 1e-9, 1e-4)
+    qf = np.asarray(vj.simulate(vl, drive, ts=tf, method=M).q)
+    c = np.exp(-1e-4 / tau)
+    ref = lfilter([1 - c], [1, -c], qf)[::40]
     lag = np.max(np.abs(ql - q))
     assert lag > 0.03 * np.ptp(q)  # tau * slope = 0.02 s * 28.8 (L/min)/s = 4 % of span
-    assert np.max(np.abs(ql - ref)) < 0.1 * lag
+    assert np.max(np.abs(ql - ref)) < 0.1 * lag  # measured 0.052 vs 0.64
 
 
 def test_magnetic_hysteresis_widens_the_loop(drive):
@@ -80,8 +107,7 @@ def test_magnetic_hysteresis_widens_the_loop(drive):
     s1 = vj.simulate(vl.with_effect(vj.make_effect("magnetic_hysteresis", w=2e-3)), drive, ts=ts, method=M)
     h0 = float(vj.metrics.hysteresis_pct(ts, s0.u_cmd, s0.q))
     h1 = float(vj.metrics.hysteresis_pct(ts, s1.u_cmd, s1.q))
-    assert h0 < 1.0
-    assert h1 > 2.0  # 2 w / (full current 0.12 A) = 3.3 % of span
+    assert h1 > h0 + 2.0  # 2 w / (full current 0.12 A) = 3.3 % of span; h0: the dynamic lag only
 
 
 def test_valve_file_round_trip_with_effects(tmp_path):

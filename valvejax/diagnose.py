@@ -21,7 +21,8 @@ The steps (issue 4):
    test of every candidate at its null value, with no refit: with the
    residual r, J_theta (fitted parameters and offsets) and J_eta (the
    effect's parameters at null), all prewhitened by an AR(p) model of the
-   baseline residual (order by BIC, per log),
+   residual left after regressing on [J_theta, J_eta] (order by BIC, per
+   log; the effect's own signature is not whitened away),
 
        LM = r' M J_eta (J_eta' M J_eta)^-1 J_eta' M r / s^2,  M = I - P_theta,
 
@@ -30,9 +31,12 @@ The steps (issue 4):
    Effects whose derivative at null carries no information (`score =
    "secant"`, e.g. pwm_ripple) use the secant direction to their typical
    strength instead: a directional LM test, still chi^2 under H0.
-3. `diagnose(valve, logs)`: ranks the candidates by LM statistic, refits
-   the leaders with the effect on (likelihood ratio on the prewhitened
-   residuals, Delta BIC, NRMSE after) and gives the verdict: the leader
+3. `diagnose(valve, logs)`: shortlists the candidates by LM statistic,
+   refits the `n_confirm` leaders with the effect on (first the effect
+   alone, then with the fitted parameters; likelihood ratio on the
+   prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
+   evidence: refitted candidates first, by their error after, then the
+   others by LM statistic. The verdict: the best refitted candidate
    when its score test and its likelihood ratio are significant at `alpha`
    after a Bonferroni correction over the candidates, BIC falls by more than
    10 and the NRMSE falls by at least `min_gain` (relative); otherwise None,
@@ -604,7 +608,7 @@ def effect_names_of(name: str):
     return [f"{name}.{p}" for p in effect_params(EFFECTS[name].null())]
 
 
-def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 3, alpha: float = 0.01,
+def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40) -> Diagnosis:
     """Rank every candidate effect for `valve` (a fitted model) on `logs`.
 
@@ -654,6 +658,9 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 3, a
                         "testable": t.testable, "nrmse_before": nr0, "nrmse_after": c.get("nrmse_after"),
                         "lr": c.get("lr"), "lr_p_value": c.get("lr_p_value"), "delta_bic": c.get("delta_bic"),
                         "params_after": c.get("params"), "note": t.note})
+    # best first by the evidence: the refitted candidates by their error after, then the rest by score
+    ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
+                                else -r["statistic"]))
     verdict, text, notes = None, "", []
     supported = [r for r in ranking if _supported(r, m, alpha, min_gain)]
     if supported:

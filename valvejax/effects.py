@@ -210,7 +210,7 @@ class MagneticHysteresis(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(w=jnp.asarray(0.0))
+        return cls(w=jnp.zeros(()))
 
     def state_scale(self):
         return jnp.array([0.1, 0.1])
@@ -245,7 +245,7 @@ class ForceSaturation(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(s=jnp.asarray(0.0))
+        return cls(s=jnp.zeros(()))
 
     def solenoid_force(self, F, ctx):
         F_ref = ctx.valve.alpha * ctx.valve.Vmax / ctx.valve.R
@@ -269,7 +269,7 @@ class StrokeForce(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(kx=jnp.asarray(0.0))
+        return cls(kx=jnp.zeros(()))
 
     def solenoid_force(self, F, ctx):
         return F * (1.0 + self.kx * ctx.x)
@@ -294,7 +294,7 @@ class FlowForce(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(Kf=jnp.asarray(0.0))
+        return cls(Kf=jnp.zeros(()))
 
     def spool_force(self, ctx):
         dp = ctx.valve.output(ctx.x) if getattr(ctx.valve.output, "name", "q") == "p" else self.dp_bar
@@ -325,7 +325,7 @@ class Overlap(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(xd=jnp.asarray(0.0))
+        return cls(xd=jnp.zeros(()))
 
     def position(self, x, ctx):
         return dead_zone(x, self.xd, self.eps_x)
@@ -356,7 +356,7 @@ class SensorLag(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(tau=jnp.asarray(0.0))
+        return cls(tau=jnp.zeros(()))
 
     def init_state(self, valve):
         y0 = jnp.asarray(valve.output(jnp.asarray(0.0)), dtype=float)
@@ -392,7 +392,7 @@ class CoilDrift(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(rate=jnp.asarray(0.0))
+        return cls(rate=jnp.zeros(()))
 
     def coil_resistance(self, R, ctx):
         return R * (1.0 + self.rate * ctx.t)
@@ -415,7 +415,7 @@ class PositionFriction(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(kx=jnp.asarray(0.0))
+        return cls(kx=jnp.zeros(()))
 
     def friction_gain(self, ctx):
         return jnp.exp(self.kx * ctx.x)
@@ -442,7 +442,7 @@ class PressureFriction(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(kp=jnp.asarray(0.0))
+        return cls(kp=jnp.zeros(()))
 
     def friction_gain(self, ctx):
         return jnp.exp(self.kp * _output_pressure_bar(ctx, self.p_full_bar, self.x_full))
@@ -473,7 +473,7 @@ class PWMRipple(AbstractEffect):
 
     @classmethod
     def null(cls):
-        return cls(A=jnp.asarray(0.0))
+        return cls(A=jnp.zeros(()))
 
     def current(self, i, ctx):
         return i + self.A * jnp.sin(2.0 * jnp.pi * self.frequency_hz * ctx.t)

@@ -20,6 +20,13 @@ crossing falls at the same place in its step whatever f is, and the loss is
 smooth in f down to the finest scale (AD = central differences, tested).
 The reported numbers are re-simulated with the core `simulate`.
 
+Limitation (measured, not fixed): with sine dither AND low-frequency PWM
+both on, the two ripples beat (2 %-100 Hz dither with 150 Hz PWM: the pattern
+repeats every 20 ms and drifts as either frequency moves), and no single
+lock makes the loss smooth: AD gives dH/df_pwm = -0.53 %/Hz against -0.52
+by differences over 0.01 Hz but +0.040 over 1 Hz. The `--pwm` optimisation
+therefore rests on its coarse map; its gradient steps are not validated.
+
 The output is averaged over exactly one dither period (a trapezoid over
 `samples_per_period` samples: exact for the ripple's harmonics), the rising
 and falling branches are read at the times the ramp passes 5-95 % of the

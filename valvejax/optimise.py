@@ -369,6 +369,8 @@ def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vi
                       "seconds_refine": res.seconds_refine, "seconds_total": t_opt,
                       "robust": robust if valves is not None else None,
                       "n_valves": len(fleet)},
+        "notes": (["with --pwm the loss is not smooth in the PWM and dither frequencies (the two ripples "
+                   "beat); the gradient steps are not validated, the coarse map is"] if pwm else []),
         "metrics_after": after,
         "metrics_baseline": base,
     }

@@ -17,7 +17,7 @@ from valvejax.logs import write_log
 from valvejax.signals import thesis_sim
 
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "valvejax", "data")
-SHIPPED = ("sensor_lag", "overlap", None)
+SHIPPED = ("flow_force", "sensor_lag", "overlap", None)
 
 
 def main():

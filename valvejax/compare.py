@@ -53,11 +53,13 @@ def spectrum(r, fs):
 
 
 def _bins(x, k):
+    """k equal-width bins over the range of x: (bin index per sample, edges)."""
     x = np.asarray(x, float)
-    edges = np.unique(np.quantile(x, np.linspace(0, 1, k + 1)))
-    if len(edges) < 3:
-        return np.zeros(len(x), int), edges
-    return np.clip(np.searchsorted(edges, x, side="right") - 1, 0, len(edges) - 2), edges
+    lo, hi = float(np.min(x)), float(np.max(x))
+    if hi <= lo:
+        return np.zeros(len(x), int), np.array([lo, hi])
+    edges = np.linspace(lo, hi, k + 1)
+    return np.clip(np.searchsorted(edges, x, side="right") - 1, 0, k - 1), edges
 
 
 def _r2_groups(r, g):

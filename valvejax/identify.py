@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
-from .logs import Log, log_drive, log_method, lowpass
+from .logs import Log, fit_method, log_drive, lowpass
 from .params import BOUNDS, get_param, param_names, set_params
 from .solve import _simulate
 
@@ -491,7 +491,7 @@ def _check_names(valve, names):
         raise ValueError(f"parameter names repeat: {list(names)}")
 
 
-def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto") -> _Problem:
+def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", method=None) -> _Problem:
     """The least-squares problem of `fit` (for `residual_fn` and batching)."""
     logs = _as_logs(logs)
     names = tuple(names)
@@ -510,7 +510,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto") 
         ys.append(jnp.asarray(y))
         spans.append(float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0)
         y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
-        methods.append(log_method(lg))
+        methods.append(fit_method(lg) if method is None else method)
         hs.append(float(lg.t[1] - lg.t[0]))
     return _Problem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
                     y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,

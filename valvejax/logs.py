@@ -485,7 +485,7 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: flo
     """The drive of a log: `CurrentDrive` from the (filtered) measured current
     when the log has one, else `VoltageDrive(Sampled(t, u))` through the coil
     equation. dither_frequency_hz defaults to the detected one."""
-    from .signals import CurrentDrive, Sampled, VoltageDrive
+    from .signals import CurrentDrive, VoltageDrive
 
     fd = log.dither_hz if dither_frequency_hz is None else dither_frequency_hz
     t = np.asarray(log.t)
@@ -497,8 +497,28 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: flo
         step = 1 if fc is None else max(1, int(log.fs / (10.0 * fc)))
         cur = Spline.through(t[::step] if (log.n - 1) % step == 0 else np.append(t[::step], t[-1]),
                              i_f[::step] if (log.n - 1) % step == 0 else np.append(i_f[::step], i_f[-1]))
-        return CurrentDrive(cur, Sampled(t, np.asarray(log.u)), dither_frequency_hz=fd)
-    return VoltageDrive(Sampled(t, np.asarray(log.u)))
+        return CurrentDrive(cur, LogSignal.of(t, np.asarray(log.u)), dither_frequency_hz=fd)
+    return VoltageDrive(LogSignal.of(t, np.asarray(log.u)))
+
+
+class LogSignal(AbstractSignal):
+    """Samples of a log, linearly interpolated; like `Sampled` but with a
+    static end time, so that it can be traced (vmap/jit over drives)."""
+
+    ts: jnp.ndarray
+    ys: jnp.ndarray
+    t_end: float = eqx.field(static=True, default=0.0)
+
+    @classmethod
+    def of(cls, ts, ys):
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(ys, dtype=float), float(np.asarray(ts)[-1]))
+
+    def __call__(self, t):
+        return jnp.interp(t, self.ts, self.ys)
+
+    @property
+    def t1(self):
+        return self.t_end
 
 
 class Spline(AbstractSignal):
@@ -508,13 +528,14 @@ class Spline(AbstractSignal):
 
     ts: jnp.ndarray
     coef: jnp.ndarray
+    t_end: float = eqx.field(static=True, default=0.0)
 
     @classmethod
     def through(cls, ts, ys):
         from scipy.interpolate import CubicSpline
 
         cs = CubicSpline(np.asarray(ts, float), np.asarray(ys, float))
-        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(cs.c, dtype=float))
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(cs.c, dtype=float), float(np.asarray(ts)[-1]))
 
     def __call__(self, t):
         k = jnp.clip(jnp.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.shape[0] - 2)
@@ -524,7 +545,7 @@ class Spline(AbstractSignal):
 
     @property
     def t1(self):
-        return float(np.asarray(self.ts)[-1])
+        return self.t_end
 
 
 def log_method(log: Log):
@@ -537,6 +558,20 @@ def log_method(log: Log):
     h = 1.0 / log.fs
     n_sub = max(1, int(np.ceil(h / min(1e-4, 1.0 / (40.0 * log.dither_hz)))))
     return FixedStep(dt=h / n_sub)
+
+
+def fit_method(log: Log, dt_max_s: float = 2.5e-4):
+    """Fixed-step RK4 for fitting: dt = the sample step divided evenly, <= dt_max_s
+    (and <= 1/(40 f_d) with dither). Measured (identify.py docstring): forward-mode
+    Jacobians through the adaptive solver are wrong where the spool sticks at
+    rest (up to 1e7 times the finite difference on the final hold), while
+    RK4's are exact for its discrete scheme; at 2.5e-4 s the flow is within
+    1e-3 L/min of adaptive Tsit5 (rtol 1e-8) on a 15 s ramp at 1 kHz."""
+    from .solve import FixedStep
+
+    h = 1.0 / log.fs
+    dt = dt_max_s if log.dither_hz is None else min(dt_max_s, 1.0 / (40.0 * log.dither_hz))
+    return FixedStep(dt=h / max(1, int(np.ceil(h / dt - 1e-9))))
 
 
 def simulate_log(valve, log: Log, *, drive=None, current_cutoff_hz="auto", **simulate_kw):

@@ -170,9 +170,10 @@ def choose_method(drive: AbstractDrive) -> AbstractMethod:
       does not oscillate, or is current-driven, or its command jumps (a step
       makes the slip fast and an explicit fixed step unstable). 1e-6 moved one
       stick-slip event of thesis-sim and changed the flow by 9 % of its span.
-    - FixedStep RK4 at 2.5e-4 s with sinusoidal dither (<= 1/10 of a 350 Hz
-      period; flow within 4e-4 of the span of a DOP853 reference at 300 Hz),
-      and at 1/(6 f_pwm n_harmonics) with FourierPWM, whose harmonics reach
+    - FixedStep RK4 with sinusoidal dither at dt = min(2.5e-4 s, period/40):
+      flow within 3e-4 of the span of a DOP853 reference from 2 %-100 Hz to
+      10 %-350 Hz (period/20 gave 5.4e-3 at 10 %-350 Hz: a slip moved), and
+      at 1/(6 f_pwm n_harmonics) with FourierPWM, whose harmonics reach
       n_harmonics f_pwm.
     """
     from .signals import FourierPWM, PiecewiseLinear, SwitchedPWM, VoltageDrive
@@ -183,10 +184,21 @@ def choose_method(drive: AbstractDrive) -> AbstractMethod:
     if isinstance(cmd, PiecewiseLinear) and len(set(cmd.times)) < len(cmd.times):
         return Adaptive()
     dt = 2.5e-4
-    if isinstance(drive.pwm, FourierPWM):
-        dt = min(dt, 1.0 / (6.0 * float(drive.pwm.frequency_hz) * drive.pwm.n_harmonics))
-    if isinstance(drive.pwm, SwitchedPWM):
-        dt = min(dt, 1.0 / (200.0 * float(drive.pwm.frequency_hz)))
+    if drive.dither is not None:
+        try:
+            f_hz = float(drive.dither.frequency_hz)
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            f_hz = 350.0  # traced frequency: size the step for the top of the amplifier range
+        dt = min(dt, 1.0 / (40.0 * f_hz))
+    if isinstance(drive.pwm, (FourierPWM, SwitchedPWM)):
+        try:
+            f_pwm = float(drive.pwm.frequency_hz)
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            f_pwm = 400.0  # traced: the top of the low-frequency PWM range
+        if isinstance(drive.pwm, FourierPWM):
+            dt = min(dt, 1.0 / (6.0 * f_pwm * drive.pwm.n_harmonics))
+        else:
+            dt = min(dt, 1.0 / (200.0 * f_pwm))
     return FixedStep(dt)
 
 

@@ -71,7 +71,7 @@ def run(args):
     return 1 if errors else 0
 
 
-DEMO_EFFECT = "sensor_lag"
+DEMO_EFFECT = "flow_force"
 
 
 def demo_step(out_dir, ctx):

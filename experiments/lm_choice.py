@@ -1,0 +1,100 @@
+"""Which least-squares solver `identify.fit` uses: its own Levenberg-Marquardt
+(`identify._lm_solve`, one while_loop, forward-mode Jacobian) vs
+`optimistix.LevenbergMarquardt` and `optimistix.GaussNewton` (jac="fwd"), on
+the same scaled residual (internal coordinates), log, parameters and start.
+
+    python experiments/lm_choice.py [--quick]
+
+Each solver is called twice; the table shows the first call (compile + solve)
+and the second (solve only), the final cost (sum of squared scaled residuals),
+the number of steps and Fc, Fs. Writes experiments/results/lm_choice.md.
+"""
+
+import argparse
+import os
+import platform
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+import valvejax as vj
+from valvejax import identify
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def problem(quick):
+    truth = vj.set_params(vj.thesis(), {"Fc": 0.12, "Fs": 0.25})
+    lg = vj.synthetic_log(truth, vj.thesis_exp(scale=0.3 if quick else 0.5), fs=500.0 if quick else 1000.0,
+                          noise_i_A=2e-5, noise_y=0.03, seed=7, path="<lm_choice>")
+    names = ("Fc", "Fs")
+    prob = identify.make_problem(vj.thesis(), lg, names, offsets=True)
+    g = identify.initial_guess(vj.thesis(), [lg], names)
+    th0 = jnp.asarray(np.concatenate([prob.transform.to_theta([g[n] for n in names]), [0.0]]))
+    return prob, th0, names
+
+
+def own(prob, th0, max_steps):
+    s = identify._lm_solve(prob, th0, max_steps, 1e-6, 1e-8, 1e-10)
+    return s.theta, float(s.cost), int(s.it), identify.LM_CODES.get(int(s.code), "?")
+
+
+def make_optx(solver):
+    @eqx.filter_jit
+    def run(prob, th0, max_steps):
+        sol = optx.least_squares(lambda th, pr: identify._residual(pr, th), solver, th0, args=prob,
+                                 options={"jac": "fwd"}, max_steps=max_steps, throw=False)
+        r = identify._residual(prob, sol.value)
+        return sol.value, jnp.sum(r * r), sol.stats["num_steps"], sol.result
+
+    def call(prob, th0, max_steps):
+        th, c, n, res = run(prob, th0, max_steps)
+        return th, float(c), int(n), "successful" if res == optx.RESULTS.successful else str(res)
+
+    return call
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args()
+    prob, th0, names = problem(a.quick)
+    solvers = {
+        "own LM (identify._lm_solve)": own,
+        "optimistix.LevenbergMarquardt(rtol=atol=1e-6)": make_optx(optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)),
+        "optimistix.GaussNewton(rtol=atol=1e-6)": make_optx(optx.GaussNewton(rtol=1e-6, atol=1e-6)),
+    }
+    rows = []
+    for label, f in solvers.items():
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            th, cost, n, msg = f(prob, th0, 60)
+            times.append(time.perf_counter() - t0)
+        p = np.asarray(prob.transform.to_phys(jnp.asarray(th[:2])))
+        rows.append((label, times[0], times[1], cost, n, msg, p[0], p[1]))
+        print(rows[-1], flush=True)
+    c0 = float(jnp.sum(identify._residual(prob, th0) ** 2))
+    lines = ["# Least-squares solver for identify.fit", "",
+             f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores (shared), jax "
+             f"{jax.__version__}, optimistix {optx.__version__ if hasattr(optx, '__version__') else '?'}. "
+             f"Problem: Fc, Fs and one offset of the thesis valve from a synthetic log "
+             f"({'thesis-exp scale 0.3 at 500 Hz' if a.quick else 'thesis-exp scale 0.5 at 1 kHz'}, truth Fc 0.12, "
+             f"Fs 0.25, current noise 2e-5 A, flow noise 0.03 L/min), start from the loop geometry, cost at the start "
+             f"{c0:.4g}; max 60 steps; FixedStep RK4 model (`logs.fit_method`).", "",
+             "| solver | 1st call (s) | 2nd call (s) | final cost | steps | result | Fc | Fs |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.6g} | {r[4]} | {r[5]} | {r[6]:.5f} | {r[7]:.5f} |")
+    out = os.path.join(HERE, "results", "lm_choice_quick.md" if a.quick else "lm_choice.md")
+    with open(out, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""Batched identification: one Levenberg-Marquardt fit per log, many logs at once.
+
+`fit_many(valve, logs, params)` gives the same result per log as
+`identify.fit(valve, log, params)` called log by log, but the logs whose
+least-squares problems have the same structure (equal length and sampling,
+same drive kind and solver, same fitted names) are solved together: their
+problems are stacked along a batch axis and the whole LM solve
+(`identify._lm_solve`: residual, forward-mode Jacobian, damping loop) is
+`jax.vmap`ped inside one `eqx.filter_jit`. On a CPU this amortises the
+per-step overhead of the ODE solver's while loop over the batch (measured
+in experiments/bench_identify.py). Simulations run with `throw=False`; each
+element keeps its own LM status code, so one failing log does not stop the
+others: it comes back as not converged (or, if its problem cannot even be
+built, as the exception, in its slot of the returned list).
+
+Multi-start follows `fit`: `multistart=k` batches the k extra starts with
+the first; `multistart=None` retries, round by round, only the logs that
+did not converge or fit worse than `min_fit_pct`, with `fit`'s seeded
+points, and keeps the best start, exactly as `fit` does.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import identify
+from .identify import LUGRE, FitResult
+from .logs import Log
+from .params import get_param
+
+N_FALLBACK_STARTS = 4  # identify.fit's retries when the first start is not good
+
+
+def _structure_key(prob):
+    """Problems with equal keys can be stacked: same tree (static fields
+    included) and the same shapes of the array leaves."""
+    leaves, treedef = jax.tree.flatten(prob)
+    shapes = tuple((np.shape(x), str(np.asarray(x).dtype)) if eqx.is_array(x) else type(x).__name__
+                   for x in leaves)
+    return treedef, shapes
+
+
+def _same(a, b) -> bool:
+    if a is b:
+        return True
+    if eqx.is_array(a) and eqx.is_array(b):
+        return np.shape(a) == np.shape(b) and bool(np.array_equal(np.asarray(a), np.asarray(b)))
+    return type(a) is type(b) and a == b
+
+
+def stack_problems(probs):
+    """Stack problems of one structure: leaves that differ between them get a
+    leading batch axis (Python scalars become arrays), identical ones stay
+    shared (unbatched). Returns (batched, shared): `eqx.combine` of one
+    batch element of `batched` with `shared` is that element's problem."""
+    cols = list(zip(*[jax.tree.leaves(p) for p in probs]))
+    treedef = jax.tree.structure(probs[0])
+    b_leaves, s_leaves = [], []
+    for col in cols:
+        if all(_same(col[0], c) for c in col[1:]):
+            b_leaves.append(None)
+            s_leaves.append(col[0])
+        else:
+            b_leaves.append(jnp.stack([jnp.asarray(c) for c in col]))
+            s_leaves.append(None)
+    return treedef.unflatten(b_leaves), treedef.unflatten(s_leaves)
+
+
+@eqx.filter_jit
+def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float, gtol: float):
+    """`identify._lm_solve` vmapped over the leading axis of `batched` and `theta0s`."""
+
+    def one(b, th):
+        return identify._lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol)
+
+    return jax.vmap(one)(batched, theta0s)
+
+
+@eqx.filter_jit
+def _start_ok_batch(batched, shared, theta0s):
+    """Whether each element's residual at its start is finite (primal only)."""
+
+    def one(b, th):
+        return jnp.all(jnp.isfinite(identify._residual(eqx.combine(b, shared), th)))
+
+    return jax.vmap(one)(batched, theta0s)
+
+
+def _index(tree, k):
+    return jax.tree.map(lambda x: x[k], tree)
+
+
+class _Job(NamedTuple):
+    """One LM run to do: log index, its problem, a start (physical values)."""
+
+    k: int
+    prob: object
+    start: dict
+
+
+def _solve_jobs(jobs, n_off, max_iter, ftol, xtol, gtol, smoothing_s, batch, max_batch):
+    """Run the LM solve of every job; jobs with stackable problems in batches.
+    Returns (states, seconds of wall time per job)."""
+    states = [None] * len(jobs)
+    wall = [0.0] * len(jobs)
+    groups = {}
+    for j, job in enumerate(jobs):
+        groups.setdefault(_structure_key(job.prob) if batch else j, []).append(j)
+    for idx in groups.values():
+        n_chunks = -(-len(idx) // max_batch) if max_batch else 1
+        size = -(-len(idx) // n_chunks)  # equal chunks: one compilation per group
+        for c0 in range(0, len(idx), size):
+            real = idx[c0:c0 + size]
+            chunk = real + real[:1] * (size - len(real)) if n_chunks > 1 else real  # pad: same shape
+            t0 = _time.perf_counter()
+            th0 = [np.concatenate([jobs[j].prob.transform.to_theta([jobs[j].start[n] for n in jobs[j].prob.names]),
+                                   np.zeros(n_off)]) for j in chunk]
+            sts = _run_chunk([jobs[j].prob for j in chunk], th0, max_iter, ftol, xtol, gtol, smoothing_s)
+            dt = (_time.perf_counter() - t0) / len(real)
+            for j, st in zip(real, sts):
+                states[j], wall[j] = st, dt
+    return states, wall
+
+
+def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s):
+    """As `fit`'s inner `run` (continuation stages, then the raw outputs), for
+    a list of problems of one structure; a single problem is solved unbatched."""
+    th = [jnp.asarray(t) for t in th0]
+    n_it = np.zeros(len(probs), int)
+    sts = [None] * len(probs)
+    for w in tuple(smoothing_s) + (0.0,):
+        pw = [eqx.tree_at(lambda pr: pr.smooth_s, p, jnp.asarray(float(w))) for p in probs]
+        if len(pw) == 1:
+            out = [identify._lm_solve(pw[0], th[0], int(max_iter), float(ftol), float(xtol), float(gtol))]
+        else:
+            batched, shared = stack_problems(pw)
+            ok = np.asarray(_start_ok_batch(batched, shared, jnp.stack(th)))
+            out = [None] * len(pw)
+            # an element whose model fails at its start would make every LM iteration of the batch
+            # run the ODE solver to max_steps: it is solved alone (it stops at once, code 6) and its
+            # slot in the batch is filled with a copy of a good element (same batch size, no recompile)
+            for k in np.flatnonzero(~ok):
+                out[k] = identify._lm_solve(pw[k], th[k], int(max_iter), float(ftol), float(xtol), float(gtol))
+            if ok.any():
+                if not ok.all():
+                    use = [k if ok[k] else int(np.flatnonzero(ok)[0]) for k in range(len(pw))]
+                    batched, shared = stack_problems([pw[k] for k in use])
+                else:
+                    use = list(range(len(pw)))
+                st = _lm_batch(batched, shared, jnp.stack([th[k] for k in use]), int(max_iter), float(ftol),
+                               float(xtol), float(gtol))
+                for k in np.flatnonzero(ok):
+                    out[k] = _index(st, int(k))
+        for k, st in enumerate(out):
+            sts[k] = st
+            n_it[k] += int(st.it)
+            if np.isfinite(float(st.cost)):
+                th[k] = st.theta
+    return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)]
+
+
+def _cost(s):
+    c = float(s.cost)
+    return c if np.isfinite(c) else np.inf
+
+
+def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60,
+             guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
+             current_cutoff_hz="auto", min_fit_pct: float = 90.0, smoothing_s=(), batch: bool = True,
+             max_batch: int | None = 64):
+    """Fit `params` of `valve` to each log separately (not jointly), batching
+    the logs of equal structure (see the module docstring).
+
+    Same arguments as `identify.fit`; `batch=False` solves log by log (for
+    comparison), `max_batch` caps the batch size (memory). Returns a list,
+    one item per log in order: a `FitResult` (check `.converged`), or the
+    exception (ValueError, LogError, ...) that made that log unusable.
+    `FitResult.time_s` is the log's share of its batch's wall time plus its
+    own post-processing.
+    """
+    if isinstance(logs, Log):
+        logs = [logs]
+    logs = list(logs)
+    names = tuple(params)
+    out = [None] * len(logs)
+    probs, bases = {}, {}
+    for k, lg in enumerate(logs):
+        try:
+            if not isinstance(lg, Log):
+                raise TypeError(f"item {k} is not a Log but {type(lg).__name__}")
+            prob = identify.make_problem(valve, [lg], names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
+            _, starts_null = identify.make_transform(valve, names)
+            g0 = identify.initial_guess(valve, [lg], names) if guess else {}
+            bases[k] = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
+            probs[k] = prob
+        except Exception as exc:  # a bad log is reported in its slot; the others go on
+            out[k] = exc
+    n_off = 1 if offsets else 0
+    jobs = []
+    for k, prob in probs.items():
+        jobs.append(_Job(k, prob, bases[k]))
+        if isinstance(multistart, int) and multistart > 0:
+            jobs += [_Job(k, prob, d) for d in identify._multistart_points(names, bases[k], multistart)]
+    kw = dict(n_off=n_off, max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=smoothing_s,
+              batch=batch, max_batch=max_batch)
+    states, wall = _solve_jobs(jobs, **kw)
+    tried = {k: [] for k in probs}
+    spent = {k: 0.0 for k in probs}
+    for job, st, w in zip(jobs, states, wall):
+        tried[job.k].append(st)
+        spent[job.k] += w
+    best = {k: min(v, key=_cost) for k, v in tried.items()}
+    if multistart is None:  # fit's retries, round r for the logs still not good after round r - 1
+        pts = {k: identify._multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in probs}
+        for r in range(N_FALLBACK_STARTS):
+            todo = [k for k in probs if not identify._good(best[k], probs[k], min_fit_pct)]
+            if not todo:
+                break
+            sts, ws = _solve_jobs([_Job(k, probs[k], pts[k][r]) for k in todo], **kw)
+            for k, st, w in zip(todo, sts, ws):
+                tried[k].append(st)
+                spent[k] += w
+                best[k] = min(tried[k], key=_cost)
+    for k in probs:
+        t0 = _time.perf_counter()
+        try:
+            res = identify._finish(probs[k], [logs[k]], names, best[k], len(tried[k]), bases[k], t0, max_iter)
+            out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
+        except Exception as exc:
+            out[k] = exc
+    return out
+
+
+def failed(results) -> list[int]:
+    """Indices of `fit_many` results that are exceptions or did not converge."""
+    return [k for k, r in enumerate(results) if not isinstance(r, FitResult) or not r.converged]

@@ -57,18 +57,23 @@ def test_batched_fit_equals_one_by_one(logs):
 
 
 def test_bad_element_is_reported_and_the_others_finish(logs):
-    """A log whose model fails at its start (NaN start) comes back with its own
-    status, the others as if solved alone; an unusable log is its exception."""
+    """An element whose model blows up at its start (sigma0 = 1e9 makes the
+    fixed-step RK4 of a dither log unstable) comes back with its own status
+    (6, model failed at the start), the others as if solved alone; an
+    unusable log comes back as its exception."""
     v = vj.thesis()
-    probs = [identify.make_problem(v, [lg], NAMES) for lg in logs]
-    th0 = [np.asarray(p.transform.to_theta([0.12, 0.25])) for p in probs]
-    th0 = [np.concatenate([t, [0.0]]) for t in th0]
-    th0[1] = th0[1] * np.nan
-    sts = batch._run_chunk(probs, th0, 3, 1e-6, 1e-8, 1e-10, ())
+    dl = [vj.synthetic_log(vj.set_params(v, {"Fc": 0.12, "Fs": 0.25}), vj.thesis_exp(scale=0.1), fs=500.0,
+                           noise_i_A=2e-5, noise_y=0.03, seed=s, dither=vj.SineDither(3.0, 50.0)) for s in range(3)]
+    names = ("Fc", "Fs", "sigma0")
+    probs = [identify.make_problem(v, [lg], names) for lg in dl]
+    assert isinstance(vj.logs.log_method(dl[0]), vj.FixedStep)
+    th0 = [np.concatenate([p.transform.to_theta([0.12, 0.25, s0]), [0.0]])
+           for p, s0 in zip(probs, (1e5, 1e9, 1.2e5))]
+    sts = batch._run_chunk(probs, th0, 2, 1e-6, 1e-8, 1e-10, ())
     assert int(sts[1].code) == 6 and not np.isfinite(float(sts[1].cost))
     for k in (0, 2):
-        alone = identify._lm_solve(probs[k], jnp.asarray(th0[k]), 3, 1e-6, 1e-8, 1e-10)
-        assert int(sts[k].code) == int(alone.code)
+        alone = identify._lm_solve(probs[k], jnp.asarray(th0[k]), 2, 1e-6, 1e-8, 1e-10)
+        assert int(sts[k].code) == int(alone.code) and np.isfinite(float(alone.cost))
         np.testing.assert_allclose(np.asarray(sts[k].theta), np.asarray(alone.theta), rtol=1e-8)
 
     p_log = vj.log_from_arrays(logs[0].t, logs[0].u, logs[0].y, i=logs[0].i, output="p", path="pressure.csv")

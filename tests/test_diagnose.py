@@ -47,7 +47,7 @@ def test_prewhitened_score_test_is_calibrated_and_naive_one_is_not():
     assert rej_naive / trials > 4 * alpha
 
 
-def _case(effect, seed, names=FAST, n_confirm=2, noise_pct=0.5, **kw):
+def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, **kw):
     lg = D.hidden_effect_log(effect, seed=seed, noise_pct=noise_pct)
     base = D.refit(vj.thesis(), lg, names, max_iter=30)
     dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, max_iter=30, **kw)

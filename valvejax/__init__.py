@@ -51,3 +51,11 @@ from .logs import log_drive as log_drive, simulate_log as simulate_log, shipped_
 from .logs import synthetic_log as synthetic_log, detect_segments as detect_segments  # noqa: E402
 from .identify import LUGRE as LUGRE, FitResult as FitResult, fit as fit  # noqa: E402
 from .identify import residual_fn as residual_fn, model_output as model_output  # noqa: E402
+
+# comparison and diagnosis (issue 4)
+from .effects import LIBRARY as LIBRARY, typical_effect as typical_effect  # noqa: E402
+# (modules valvejax.compare and valvejax.diagnose keep their names: the functions are exported as below)
+from .compare import compare as compare_model  # noqa: E402
+from .diagnose import Diagnosis as Diagnosis, Refit as Refit, diagnose as diagnose_effects  # noqa: E402
+from .diagnose import hidden_effect_log as hidden_effect_log, refit as refit, score_tests as score_tests  # noqa: E402
+from .journal import Journal as Journal  # noqa: E402

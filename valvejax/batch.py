@@ -130,7 +130,8 @@ def _solve_jobs(jobs, n_off, max_iter, ftol, xtol, gtol, smoothing_s, batch, max
 
 def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s):
     """As `fit`'s inner `run` (continuation stages, then the raw outputs), for
-    a list of problems of one structure; a single problem is solved unbatched."""
+    a list of problems of one structure and finite starts `th0` (internal
+    coordinates); a single problem is solved unbatched, as by `fit`."""
     th = [jnp.asarray(t) for t in th0]
     n_it = np.zeros(len(probs), int)
     sts = [None] * len(probs)
@@ -198,6 +199,10 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
             _, starts_null = identify.make_transform(valve, names)
             g0 = identify.initial_guess(valve, [lg], names) if guess else {}
             bases[k] = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
+            bad = [n for n, v in bases[k].items() if not np.isfinite(v)]
+            if bad:
+                raise ValueError(f"{lg.path}: non-finite starting value for {bad} (from the loop geometry); "
+                                 "give a start with --valve and guess=False")
             probs[k] = prob
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc

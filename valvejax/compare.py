@@ -88,17 +88,25 @@ def _r2_poly(r, t, deg=3):
 
 
 def _peak_share(r, fs):
-    """The frequency (Hz) of the largest spectral peak above 0.5 Hz and its
-    share of the residual power (the peak +-2 bins)."""
+    """The frequency (Hz) of the largest spectral peak above 0.5 Hz and the
+    share of var(r) a sinusoid at that frequency explains (an R^2, like the
+    other signatures)."""
+    r = np.asarray(r, float) - np.mean(r)
     f, p = spectrum(r, fs)
-    if len(f) < 8:
-        return None, 0.0
     ok = f > 0.5
-    if not ok.any():
+    if len(f) < 8 or not ok.any() or float(r @ r) <= 0:
         return None, 0.0
-    k = int(np.flatnonzero(ok)[np.argmax(p[ok])])
-    share = float(p[max(k - 2, 0):k + 3].sum() / max(p.sum(), 1e-300))
-    return float(f[k]), share
+    fk = float(f[int(np.flatnonzero(ok)[np.argmax(p[ok])])])
+    t = np.arange(len(r)) / fs
+    best = 0.0
+    for ff in fk * np.linspace(0.9, 1.1, 21):  # the Welch bin is coarse: refine the frequency
+        A = np.column_stack([np.sin(2 * np.pi * ff * t), np.cos(2 * np.pi * ff * t)])
+        c = np.linalg.lstsq(A, r, rcond=None)[0]
+        g = A @ c
+        share = float(g @ g) / float(r @ r)
+        if share > best:
+            best, fk_best = share, ff
+    return float(fk_best), best
 
 
 def _regime_masks(log, sol):

@@ -201,11 +201,6 @@ class _Problem(eqx.Module):
 
 
 @eqx.filter_jit
-def _res(prob, theta):
-    return prob.residual(theta)
-
-
-@eqx.filter_jit
 def _res_jac(prob, theta):
     r = prob.residual(theta)
     return r, jax.jacfwd(prob.residual)(theta)
@@ -246,7 +241,7 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
             pk = list(p0)
             pk[k] = f * starts[n]
             th = np.concatenate([np.asarray(prob.transform.to_theta(pk)), off0])
-            rr = np.asarray(_res(prob, jnp.asarray(th)))
+            rr = np.asarray(_res_jac(prob, jnp.asarray(th))[0])
             c = float(rr @ rr) if np.all(np.isfinite(rr)) else np.inf
             if c < best[0]:
                 best = (c, th)
@@ -268,15 +263,14 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
         except np.linalg.LinAlgError:
             delta = -np.linalg.lstsq(H + lam * np.diag(D), g, rcond=None)[0]
         th_t = theta + delta
-        r_t = np.asarray(_res(prob, jnp.asarray(th_t)))
+        r_t, J_t = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(th_t)))
         c_t = float(r_t @ r_t) if np.all(np.isfinite(r_t)) else np.inf
         pred = -(2.0 * g @ delta + delta @ H @ delta)
         rho = (cost - c_t) / max(pred, 1e-300)
         if np.isfinite(c_t) and rho > 1e-4:
             small_f = (cost - c_t) <= ftol * cost
             small_x = np.linalg.norm(delta) <= xtol * (np.linalg.norm(theta) + xtol)
-            theta, cost = th_t, c_t
-            r, J = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(theta)))
+            theta, cost, r, J = th_t, c_t, r_t, J_t
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
             if small_f or small_x:
@@ -344,27 +338,27 @@ def evaluate_fit(valve, logs, offsets=None) -> dict:
 
 
 def ar_fit(r, p_max: int = 30):
-    """AR(p) model of a residual series by least squares, p in 0..p_max by
+    """AR(p) model of a residual series (Yule-Walker, Levinson-Durbin on
+    the biased autocovariance, so the filter is stable), p in 0..p_max by
     BIC. Returns (coefficients a_1..a_p, innovation variance)."""
     r = np.asarray(r, float) - np.mean(r)
     n = r.shape[0]
     p_max = int(min(p_max, max(n // 20, 0)))
-    best = (np.inf, np.zeros(0), float(r @ r / max(n, 1)))
-    X = np.column_stack([r[p_max - k:n - k] for k in range(1, p_max + 1)]) if p_max else np.zeros((n, 0))
-    yy = r[p_max:]
-    m = yy.shape[0]
-    for p in range(0, p_max + 1):
-        if p == 0:
-            a = np.zeros(0)
-            e = yy
-        else:
-            a = np.linalg.lstsq(X[:, :p], yy, rcond=None)[0]
-            e = yy - X[:, :p] @ a
-        s2 = float(e @ e / m)
-        bic = m * math.log(max(s2, 1e-300)) + p * math.log(m)
-        if bic < best[0]:
-            best = (bic, a, s2)
-    return best[1], best[2]
+    f = np.fft.rfft(r, 2 * n)
+    acov = np.fft.irfft(f * np.conj(f))[: p_max + 1] / n
+    best_bic, best_a, best_s2 = n * math.log(max(acov[0], 1e-300)), np.zeros(0), float(acov[0])
+    a = np.zeros(0)
+    e = float(acov[0])
+    for p in range(1, p_max + 1):
+        if e <= 0:
+            break
+        k = (acov[p] - (a @ acov[1:p][::-1] if p > 1 else 0.0)) / e
+        a = np.concatenate([a - k * a[::-1], [k]])
+        e = e * (1.0 - k * k)
+        bic = n * math.log(max(e, 1e-300)) + p * math.log(n)
+        if bic < best_bic:
+            best_bic, best_a, best_s2 = bic, a.copy(), e
+    return best_a, best_s2
 
 
 def ar_whiten(a, x):

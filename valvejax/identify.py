@@ -101,6 +101,7 @@ class FitResult(eqx.Module):
     n_starts: int
     time_s: float
     log_paths: list
+    stderr_conditional: dict | None = None  # as if the non-identifiable parameters were known
 
     def summary(self) -> str:
         """A few lines for humans."""
@@ -128,6 +129,7 @@ class FitResult(eqx.Module):
             "hysteresis_model_pct": list(self.hysteresis_model), "offsets": list(self.offsets),
             "offsets_stderr": list(self.offsets_stderr), "initial": dict(self.initial),
             "logs": list(self.log_paths), "time_s": self.time_s,
+            "stderr_conditional": dict(self.stderr_conditional or {}),
         }
 
 
@@ -302,16 +304,18 @@ class _LMState(eqx.Module):
     lam: jnp.ndarray
     nu: jnp.ndarray
     it: jnp.ndarray
-    code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start
+    code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start, 7 step < se_tol SE
 
 
 LM_CODES = {1: "relative cost reduction below ftol", 2: "relative step below xtol",
             3: "gradient below gtol", 4: "maximum number of iterations reached",
-            5: "no acceptable step (damping exhausted)", 6: "the model failed at the starting point"}
+            5: "no acceptable step (damping exhausted)", 6: "the model failed at the starting point",
+            7: "step below se_tol standard errors"}
+CONVERGED_CODES = (1, 2, 3, 7)
 
 
 @eqx.filter_jit
-def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, gtol: float):
+def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, gtol: float, se_tol: float = 0.0):
     """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)."""
     r0, J0 = _res_and_jac(prob, theta0)
     c0 = jnp.sum(r0 * r0)
@@ -349,7 +353,9 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         small_x = acc & (jnp.linalg.norm(delta) <= xtol * (jnp.linalg.norm(s.theta) + xtol))
         g_new = J.T @ r
         small_g = jnp.max(jnp.abs(g_new)) <= gtol * jnp.maximum(cost, 1e-300)
-        code = jnp.where(small_f, 1, jnp.where(small_x, 2, jnp.where(small_g, 3, 0)))
+        # a step shorter than se_tol standard errors (in the Gauss-Newton metric, noise from the cost)
+        small_se = acc & (delta @ H @ delta <= se_tol ** 2 * s.cost / max(r0.shape[0] - theta0.shape[0], 1))
+        code = jnp.where(small_f, 1, jnp.where(small_x, 2, jnp.where(small_g, 3, jnp.where(small_se, 7, 0))))
         # six rejections in a row: converged (1) if the model predicts < ftol relative gain, else stuck (5)
         flat = pred <= 1e-3 * s.cost  # the quadratic model promises < 0.1 %: rough at this scale, done
         code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, 5), code)
@@ -565,57 +571,105 @@ def _multistart_points(names, base: dict, n: int, seed: int = 0):
     return pts
 
 
+def fit_stages(names) -> list[tuple]:
+    """The staged order of a fit (each stage starts from the last): the
+    friction levels Fc, Fs with every non-LuGre parameter first (the loop
+    width and jumps determine them from any start), then vs and sigma0, then
+    all. Stages that add nothing are dropped."""
+    names = tuple(names)
+    first = {n for n in names if n in ("Fc", "Fs") or n not in LUGRE}
+    second = first | {n for n in names if n in ("vs", "sigma0")}
+    out = []
+    for st in (first, second, set(names)):
+        t = tuple(n for n in names if n in st)
+        if t and (not out or len(t) > len(out[-1])):
+            out.append(t)
+    return out
+
+
 def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60, joint=None,
         guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
         current_cutoff_hz="auto", min_fit_pct: float = 90.0,
-        smoothing_s=()) -> FitResult:
+        smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None) -> FitResult:
     """Fit `params` (flat names, effect parameters as "effect.param") of
     `valve` to one log or jointly to several logs of one valve (shared
     physics, a per-log output offset when `offsets`).
 
     The start comes from the loop geometry (`initial_guess`) when `guess`,
-    else from `valve`. multistart: None = extra starts only when the first
-    does not converge or fits worse than `min_fit_pct`; an int = that many
-    extra seeded starts always; 0 = never. The best start wins. `joint` is
-    accepted for symmetry with the CLI (a list of logs is always joint).
+    else from `valve`. staged: fit in the stages of `fit_stages` (Fc, Fs
+    and non-LuGre parameters; + vs, sigma0; all), each from the last.
+    multistart: None = extra starts only when the first does not converge or
+    fits worse than `min_fit_pct`; an int = that many extra seeded starts
+    always; 0 = never. The best start wins. `joint` is accepted for symmetry
+    with the CLI (a list of logs is always joint). A stage stops when the
+    relative cost reduction is below ftol, the step below xtol (internal
+    coordinates) or below `se_tol` standard errors (Gauss-Newton metric).
+    method: the solver of the model (default `logs.fit_method`, fixed-step RK4).
 
-    Continuation (off by default; measured not to help the 6-parameter fit): stick-slip makes the full-bandwidth cost rugged (a jump
-    misplaced by a few ms costs as much as a wrong Fc), so the fit first
-    matches model and data both averaged over `smoothing_s` windows (s,
-    widest first), each stage starting from the last, then the raw outputs.
+    smoothing_s (continuation, off by default; measured not to help the
+    6-parameter fit): first match model and data both averaged over these
+    windows (s, widest first), then the raw outputs.
     """
     t_start = _time.perf_counter()
     logs = _as_logs(logs)
     names = tuple(params)
-    prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
+    prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method)
     _, starts_null = make_transform(valve, names)
     g0 = initial_guess(valve, logs, names) if guess else {}
     base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
-    off0 = np.zeros(prob.n_off)
     starts = [base]
     if isinstance(multistart, int) and multistart > 0:
         starts += _multistart_points(names, base, multistart)
+    stages = fit_stages(names) if staged else [names]
+    sub = {}  # stage names -> problem (built once; its valve is replaced per start)
+    for st in stages[:-1]:
+        sub[st] = make_problem(valve, logs, st, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
+                               method=method)
+    sub[names] = prob
 
-    def run(d):
-        th = jnp.asarray(np.concatenate([prob.transform.to_theta([d[n] for n in names]), off0]))
+    def solve(pr, th):
         n_it = 0
+        st = None
         for w in tuple(smoothing_s) + (0.0,):
-            pw = eqx.tree_at(lambda pr: pr.smooth_s, prob, jnp.asarray(float(w)))
-            st = _lm_solve(pw, th, int(max_iter), float(ftol), float(xtol), float(gtol))
+            pw = eqx.tree_at(lambda q: q.smooth_s, pr, jnp.asarray(float(w)))
+            st = _lm_solve(pw, th, int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
             n_it += int(st.it)
             if np.isfinite(float(st.cost)):
                 th = st.theta
+        return st, n_it
+
+    def run(d):
+        d = dict(d)
+        offs = np.zeros(prob.n_off)
+        n_it, st = 0, None
+        for names_k in stages:
+            pr = sub[names_k]
+            fixed = {n: v for n, v in d.items() if n not in names_k}
+            if fixed:
+                pr = eqx.tree_at(lambda q: q.valve, pr, set_params(prob.valve, fixed))
+            th = jnp.asarray(np.concatenate([pr.transform.to_theta([d[n] for n in names_k]), offs]))
+            st, it = solve(pr, th)
+            n_it += it
+            if not np.isfinite(float(st.cost)):
+                break
+            ph = np.asarray(pr.transform.to_phys(st.theta[:len(names_k)]))
+            d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
+            offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
 
+    def cost_of(s):
+        return float(s.cost) if np.isfinite(float(s.cost)) else np.inf
+
     results = [run(d) for d in starts]
-    best = min(results, key=lambda s: float(s.cost) if np.isfinite(float(s.cost)) else np.inf)
+    best = min(results, key=cost_of)
     if multistart is None and not _good(best, prob, min_fit_pct):
         for d in _multistart_points(names, base, 4):
             results.append(run(d))
-            best = min(results, key=lambda s: float(s.cost) if np.isfinite(float(s.cost)) else np.inf)
+            best = min(results, key=cost_of)
             if _good(best, prob, min_fit_pct):
                 break
     return _finish(prob, logs, names, best, len(results), base, t_start, max_iter)
+
 
 
 def _fit_pct_from_state(s, prob):
@@ -632,23 +686,88 @@ def _fit_pct_from_state(s, prob):
 
 def _good(s, prob, min_fit_pct):
     c = int(s.code)
-    return c in (1, 2, 3) and np.isfinite(float(s.cost)) and min(_fit_pct_from_state(s, prob)) >= min_fit_pct
+    return c in CONVERGED_CODES and np.isfinite(float(s.cost)) and min(_fit_pct_from_state(s, prob)) >= min_fit_pct
 
 
-def hac_covariance(J, r, lags: int):
-    """Newey-West sandwich covariance of least-squares estimates (Bartlett
-    kernel, `lags` lags): H^-1 S H^-1 with H = J^T J and S the long-run
-    covariance of the scores J_t r_t."""
+def andrews_bandwidth(G) -> float:
+    """Andrews (1991) data-driven Bartlett bandwidth (lags) from the scores G
+    (n x m): an AR(1) fitted to each score column, bw = 1.1447 (alpha n)^(1/3)."""
+    G = np.asarray(G)
+    n = G.shape[0]
+    num = den = 0.0
+    for a in range(G.shape[1]):
+        g = G[:, a] - G[:, a].mean()
+        d = float(g[:-1] @ g[:-1])
+        if d <= 0:
+            continue
+        rho = float(np.clip((g[1:] @ g[:-1]) / d, -0.99, 0.99))
+        s2 = float(np.mean((g[1:] - rho * g[:-1]) ** 2))
+        num += 4 * rho ** 2 * s2 ** 2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
+        den += s2 ** 2 / (1 - rho) ** 4
+    alpha = num / den if den > 0 else 0.0
+    return float(min(1.1447 * (alpha * n) ** (1.0 / 3.0), n / 4.0))
+
+
+def long_run_scores(G, bw: float):
+    """Bartlett-kernel long-run covariance sum_l w_l (G_t G_{t-l}^T + ...), w_l = 1 - l/(bw+1)."""
+    G = np.asarray(G)
+    S = G.T @ G
+    for lag in range(1, min(int(bw), G.shape[0] - 1) + 1):
+        C = G[lag:].T @ G[:-lag]
+        S = S + (1.0 - lag / (bw + 1.0)) * (C + C.T)
+    return S
+
+
+def _inv_psd(H, rcond=1e-13):
+    """Inverse of a symmetric PSD matrix on column-equilibrated scale; directions
+    with eigenvalues below rcond * max get a huge (not a zero) variance."""
+    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    Hn = H / np.outer(d, d)
+    w, V = np.linalg.eigh(Hn)
+    w = np.maximum(w, rcond * max(float(w.max()), 1e-300))
+    return (V / w) @ V.T / np.outer(d, d)
+
+
+def hac_covariance(J, r, lags=None, segments=None):
+    """Newey-West sandwich covariance of least-squares estimates: H^-1 S H^-1
+    with H = J^T J and S the long-run covariance of the scores J_t r_t
+    (Bartlett kernel). lags: an int, or None for Andrews' data-driven
+    bandwidth; segments: (start, stop) rows of independent logs, whose long-run
+    covariances add (default: one)."""
     J = np.asarray(J)
     r = np.asarray(r)
     G = J * r[:, None]
-    S = G.T @ G
-    for lag in range(1, lags + 1):
-        w = 1.0 - lag / (lags + 1.0)
-        C = G[lag:].T @ G[:-lag]
-        S += w * (C + C.T)
-    Hi = np.linalg.pinv(J.T @ J)
+    segments = segments or [(0, G.shape[0])]
+    S = 0.0
+    for a, b in segments:
+        bw = andrews_bandwidth(G[a:b]) if lags is None else float(lags)
+        S = S + long_run_scores(G[a:b], bw)
+    Hi = _inv_psd(J.T @ J)
     return Hi @ S @ Hi
+
+
+@eqx.filter_jit
+def _res_and_jac_phys(prob: _Problem, p, offs):
+    """Scaled residuals and their Jacobian in physical coordinates: d r / d p
+    (parameter units) and d r / d offset (output units), also at a bound."""
+
+    def f(pp):
+        vl = set_params(prob.valve, {n: pp[k] for k, n in enumerate(prob.names)})
+        outs = []
+        for d, t, y0, mth, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
+            sol = _simulate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), mth,
+                            "forward", h)
+            outs.append(sol.q)
+        q = jnp.concatenate([o / s for o, s in zip(outs, prob.spans)])
+        return q, q
+
+    Jp, q = jax.jacfwd(f, has_aux=True)(p)
+    r = q - jnp.concatenate([y / s for y, s in zip(prob.ys, prob.spans)])
+    if prob.n_off:
+        E = _offset_matrix(prob)
+        r = r + E @ offs
+        Jp = jnp.concatenate([Jp, E], axis=1)
+    return r, Jp
 
 
 def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitResult:
@@ -659,48 +778,72 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitRe
     n = r.shape[0]
     m = theta.shape[0]
     code = int(s.code)
-    converged = code in (1, 2, 3)
+    converged = code in CONVERGED_CODES
     tr = prob.transform
     phys = np.asarray(tr.to_phys(jnp.asarray(theta[:p])))
-    # d phys / d theta (diagonal)
-    dpd = np.asarray(jax.vmap(jax.grad(lambda t, k: tr.to_phys(t)[k], argnums=0), in_axes=(None, 0))(
-        jnp.asarray(theta[:p]), jnp.arange(p)))
-    dpd = np.diag(dpd) if dpd.ndim == 2 else dpd
+    sig = np.asarray(jax.nn.sigmoid(jnp.asarray(theta[:p])))
+    at_bound = (sig < 1e-6) | (sig > 1 - 1e-6)
+    # Jacobian in physical units (parameters, then offsets in output units): a parameter at
+    # its bound keeps its column, so its correlation with the others inflates their errors
+    offs_span = theta[p:]
+    if np.any(at_bound) and np.all(np.isfinite(r)):
+        _, Jph = _res_and_jac_phys(prob, jnp.asarray(phys), jnp.asarray(offs_span))
+        Jph = np.asarray(Jph)
+        if prob.n_off:
+            Jph[:, p:] = Jph[:, p:] / np.asarray(prob.spans)
+    else:
+        dpd = np.asarray(jax.jacfwd(tr.to_phys)(jnp.asarray(theta[:p])))
+        dpd = np.diag(dpd) if dpd.ndim == 2 else dpd
+        D = np.concatenate([dpd, np.asarray(prob.spans)]) if prob.n_off else dpd
+        Jph = J / np.where(D == 0, 1e-300, D)
     cost_scaled = float(np.sum(r * r)) if np.all(np.isfinite(r)) else float("nan")
     s2 = cost_scaled / max(n - m, 1)
-    H = J.T @ J
-    cov_iid = s2 * np.linalg.pinv(H) if np.all(np.isfinite(H)) else np.full((m, m), np.nan)
-    # residual correlation time -> Newey-West lags (per log, use the longest)
-    lags = 0
-    k0 = 0
+    ok = np.all(np.isfinite(Jph)) and np.isfinite(s2)
+    H = Jph.T @ Jph if ok else None
+    cov_iid_p = s2 * _inv_psd(H) if ok else np.full((m, m), np.nan)
+    segs, k0 = [], 0
     for y in prob.ys:
-        nk = y.shape[0]
-        lags = max(lags, _corr_lags(r[k0:k0 + nk]))
-        k0 += nk
-    cov_hac = hac_covariance(J, r, lags) if np.all(np.isfinite(J)) else np.full((m, m), np.nan)
-    D = np.concatenate([dpd, np.asarray(prob.spans)]) if prob.n_off else dpd
-    cov_iid_p = cov_iid * np.outer(D, D)
-    cov_hac_p = cov_hac * np.outer(D, D)
+        segs.append((k0, k0 + y.shape[0]))
+        k0 += y.shape[0]
+    cov_hac_p = hac_covariance(Jph, r, None, segs) if ok else np.full((m, m), np.nan)
     se_iid = np.sqrt(np.maximum(np.diag(cov_iid_p), 0))
     se_hac = np.sqrt(np.maximum(np.diag(cov_hac_p), 0))
     se = np.maximum(se_iid, se_hac)
-    cov = cov_hac_p if np.all(se_hac >= se_iid) else cov_iid_p
+    # the larger of the two, as a covariance: HAC correlations with the larger variances
+    c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
+    cov = c_hac * np.outer(se, se)
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = (cov / np.outer(sd, sd))[:p, :p]
     values = {nm: float(phys[k]) for k, nm in enumerate(names)}
     stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
     rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}
-    s_th = np.sqrt(np.maximum(np.diag(np.maximum(cov_iid, 0) if False else cov_iid), 0))[:p]
     ident, advice = {}, []
     for k, nm in enumerate(names):
-        sk = float(jax.nn.sigmoid(theta[k]))
-        at_bound = sk < 1e-6 or sk > 1 - 1e-6
-        ok = np.isfinite(rel[nm]) and rel[nm] <= REL_SE_LIMIT and not at_bound and np.isfinite(s_th[k])
-        ident[nm] = bool(ok)
-        if not ok:
-            why = "it sits at its bound" if at_bound else f"relative standard error {rel[nm]:.2g}"
+        okk = np.isfinite(rel[nm]) and rel[nm] <= REL_SE_LIMIT and not at_bound[k]
+        ident[nm] = bool(okk)
+        if not okk:
+            why = "it sits at its bound" if at_bound[k] else f"relative standard error {rel[nm]:.2g}"
             advice.append(f"{nm} is not identifiable from these logs ({why}); to determine it, record "
                           f"{ADVICE.get(nm, 'a test that excites it')}")
+    # errors of the identifiable ones if the others were known (conditional), for comparison
+    se_cond = dict(stderr)
+    bad = [k for k in range(p) if not ident[names[k]]]
+    if bad and ok:
+        keep = [k for k in range(m) if k not in bad]
+        Jk = Jph[:, keep]
+        ck = np.sqrt(np.maximum(np.diag(np.maximum(s2 * _inv_psd(Jk.T @ Jk),
+                                                   hac_covariance(Jk, r, None, segs))), 0))
+        for j, k in enumerate(keep):
+            if k < p:
+                se_cond[names[k]] = float(ck[j])
+        good = [names[k] for k in range(p) if ident[names[k]]]
+        if good:
+            advice.append(f"the standard errors of {', '.join(good)} include the uncertainty of "
+                          f"{', '.join(names[k] for k in bad)} (marginal); `stderr_conditional` gives them as if "
+                          "those were known")
+    fixed = [nm for nm in LUGRE if nm not in names and nm in param_names(prob.valve)]
+    if fixed:
+        advice.append(f"all standard errors are conditional on the fixed {', '.join(fixed)}")
     for a in range(p):
         for b in range(a + 1, p):
             if abs(corr[a, b]) > 0.98 and ident[names[a]] and ident[names[b]]:
@@ -740,7 +883,7 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitRe
                      stderr_iid={nm: float(se_iid[k]) for k, nm in enumerate(names)},
                      stderr_hac={nm: float(se_hac[k]) for k, nm in enumerate(names)}, rel_stderr=rel,
                      initial=dict(initial), n_starts=int(n_starts), time_s=_time.perf_counter() - t_start,
-                     log_paths=[lg.path for lg in logs])
+                     log_paths=[lg.path for lg in logs], stderr_conditional=se_cond)
 
 
 def _corr_lags(r, max_lags: int = 200):

@@ -58,6 +58,7 @@ import numpy as np
 
 from . import metrics
 from .signals import FourierPWM, PiecewiseLinear, SineDither, VoltageDrive, thesis_sim
+from .solve import rk4_step
 from .valve import evaluate
 
 DEFAULT_WEIGHT = 10.0
@@ -157,17 +158,9 @@ def locked_simulate(valve, drive, t1, lock_hz, n_out_max, samples_per_period=16,
     n_out = jnp.minimum(jnp.ceil(t1 / dts).astype(int), n_out_max)
     y0 = valve.init_state() / scale
 
-    def f(t, y):
-        dy, _ = evaluate(valve, drive, t, y * scale)
-        return dy / scale
-
     def substep(c, _):
         t, y = c
-        k1 = f(t, y)
-        k2 = f(t + h / 2, y + h / 2 * k1)
-        k3 = f(t + h / 2, y + h / 2 * k2)
-        k4 = f(t + h, y + h * k3)
-        return (t + h, y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)), None
+        return (t + h, rk4_step(valve, drive, scale, t, y, h)), None
 
     buf = jnp.zeros((n_out_max + 1, y0.shape[0]), dtype=y0.dtype).at[0].set(y0)
 

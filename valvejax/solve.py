@@ -115,22 +115,25 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint):
     return ys, status, sol.stats["num_steps"]
 
 
+def rk4_step(valve, drive, scale, t, y, h):
+    """One classical RK4 step of length h (s) of the vector field on the
+    scaled state y (physical state / scale)."""
+    args = (valve, drive, scale)
+    k1 = _scaled_rhs(t, y, args)
+    k2 = _scaled_rhs(t + h / 2, y + h / 2 * k1, args)
+    k3 = _scaled_rhs(t + h / 2, y + h / 2 * k2, args)
+    k4 = _scaled_rhs(t + h, y + h * k3, args)
+    return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def _rk4(valve, drive, ts, y0, method: FixedStep, h_out: float):
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub
-    args = (valve, drive, scale)
-
-    def f(t, y):
-        return _scaled_rhs(t, y, args)
 
     def substep(carry, _):
         t, y = carry
-        k1 = f(t, y)
-        k2 = f(t + h / 2, y + h / 2 * k1)
-        k3 = f(t + h / 2, y + h / 2 * k2)
-        k4 = f(t + h, y + h * k3)
-        return (t + h, y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)), None
+        return (t + h, rk4_step(valve, drive, scale, t, y, h)), None
 
     @jax.checkpoint
     def block(y, t0):

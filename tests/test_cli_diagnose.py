@@ -1,0 +1,68 @@
+"""`valvejax compare` and `valvejax diagnose` end to end on shipped data,
+and the demo step."""
+
+import json
+import os
+
+import pytest
+
+import valvejax as vj
+from valvejax.cli import main
+
+DATA = os.path.join(os.path.dirname(vj.__file__), "data")
+LOG = os.path.join(DATA, "hidden_flow_force.csv")
+
+
+@pytest.fixture(scope="module")
+def valve_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("v") / "thesis.valve.json"
+    vj.save_valve(vj.thesis(), p)
+    return str(p)
+
+
+def test_compare_cli_writes_json_and_figures(tmp_path, valve_file, capsys):
+    assert main(["compare", LOG, "--valve", valve_file, "--out", str(tmp_path)]) == 0
+    c = json.load(open(tmp_path / "comparison.json"))
+    r = c["logs"][0]
+    for k in ("fit_pct", "measured", "model", "autocorrelation", "cross_correlation_u", "regimes", "spectrum_peak"):
+        assert k in r
+    assert r["autocorrelation"]["white"] is False
+    assert (tmp_path / "hidden_flow_force_compare.png").stat().st_size > 10_000
+    assert "fit" in capsys.readouterr().out
+
+
+def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,u,q\n0,0,0\n0.1,1,nan\n")
+    rc = main(["diagnose", LOG, str(bad), "--valve", valve_file, "--fit", "Fc,Fs", "--confirm", "1",
+               "--candidates", "flow_force,overlap,sensor_lag", "--max-iter", "25", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 1 and "skipped" in out and "bad.csv" in out
+    d = json.load(open(tmp_path / "diagnosis.json"))
+    assert d["verdict"] == "flow_force"
+    assert [r["effect"] for r in d["ranking"]][0] == "flow_force"
+    for r in d["ranking"]:
+        assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)
+    assert sum(r["nrmse_after"] is not None for r in d["ranking"]) == 1
+    vl = vj.load_valve(tmp_path / "diagnosed.valve.json")
+    assert [e.name for e in vl.effects] == ["flow_force"]
+
+
+def test_diagnose_cli_usage_errors(tmp_path, valve_file):
+    assert main(["diagnose", LOG, "--valve", valve_file, "--alpha", "2", "--out", str(tmp_path)]) == 1
+    with pytest.raises(SystemExit) as e:
+        main(["diagnose", "--valve", valve_file])
+    assert e.value.code == 2
+
+
+def test_demo_step_quick(tmp_path):
+    from valvejax._cli.diagnose import demo_step
+
+    ctx = {"quick": True}
+    r = demo_step(str(tmp_path), ctx)
+    assert r["results"]["verdict"] == "flow_force"
+    j = r["results"]["journal"]["versions"]
+    assert j[-1]["nrmse"] < 0.5 * j[0]["nrmse"] and j[-1]["heldout_nrmse"] < 0.5 * j[0]["heldout_nrmse"]
+    for f in r["figures"]:
+        assert os.path.exists(os.path.join(tmp_path, f))
+    assert "diagnosed_valve" in ctx

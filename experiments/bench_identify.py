@@ -1,15 +1,17 @@
 """Benchmark: valvejax identification (LM in one jit, forward-mode Jacobians) vs SciPy
-(`least_squares` + `solve_ivp` + finite-difference Jacobian) on the same log, parameters and start.
+(`least_squares` + `solve_ivp` + 2-point finite-difference Jacobian) on the same logs,
+parameters and start, and batched fitting (`valvejax.batch.fit_many`, vmap over logs)
+vs fitting the same logs one by one.
 
-    python experiments/bench_identify.py [--quick]
+    taskset -c 0 python experiments/bench_identify.py [--quick] [--n-batch 20] [--no-long-scipy]
 
-Prints a markdown table and saves it to experiments/results/bench_identify.md. Timings are
-wall-clock on this machine (one process; JAX may use every core it is given: run under
-`taskset -c 0` for one core).
+Prints markdown tables and saves them to experiments/results/bench_identify.md. Wall-clock
+times on this machine; run under `taskset -c 0` for one core.
 """
 
 import argparse
 import os
+import platform
 import time
 
 import numpy as np
@@ -17,19 +19,20 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import least_squares
 
 import valvejax as vj
-from valvejax import identify
+from valvejax import batch, identify
 from valvejax.logs import current_for_drive
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NAMES = ("Fc", "Fs")
+TRUTH = {"Fc": 0.12, "Fs": 0.25}
 
 
-def scipy_fit(lg, start, names=NAMES, max_nfev=60):
-    """The same model in NumPy (current-driven spool + LuGre, thesis eq. 5-7), solve_ivp RK45."""
+def scipy_model(lg):
+    """The same model in NumPy (current-driven spool + LuGre, thesis eq. 5-7), solve_ivp RK45,
+    driven by the same low-passed measured current (linear interpolation)."""
     p = dict(vj.params.THESIS)
     t = np.asarray(lg.t)
     i_f = current_for_drive(lg)
-    span = np.percentile(lg.y, 99.5) - np.percentile(lg.y, 0.5)
 
     def simulate(vals):
         q = dict(p, **vals)
@@ -40,61 +43,167 @@ def scipy_fit(lg, start, names=NAMES, max_nfev=60):
             x, v, z = y
             i = np.interp(tt, t, i_f)
             g = Fc + (Fs - Fc) * np.exp(-(v / vs) ** 2)
-            av = np.sqrt(v * v + 1e-18) - 1e-9
-            zd = v - s0 * av * z / g
+            zd = v - s0 * abs(v) * z / g
             F = s0 * z + s1 * zd + s2 * v
             return [v, (a * i - k * x - C * v - F) / m, zd]
 
-        sol = solve_ivp(rhs, (t[0], t[-1]), [0.0, 0.0, 0.0], t_eval=t, rtol=1e-6, atol=[1e-10, 1e-9, 1e-12],
+        x0 = a * i_f[0] / k  # at rest on the spring, as valvejax's init_state(i0)
+        sol = solve_ivp(rhs, (t[0], t[-1]), [x0, 0.0, 0.0], t_eval=t, rtol=1e-6, atol=[1e-10, 1e-9, 1e-12],
                         method="RK45")
         if not sol.success:
             return np.full_like(t, np.nan)
         return q["Kq"] * sol.y[0]
 
+    return simulate
+
+
+def scipy_fit(lg, start, names=NAMES, max_nfev=100):
+    span = np.percentile(lg.y, 99.5) - np.percentile(lg.y, 0.5)
+    simulate = scipy_model(lg)
+    n_sim = [0]
+
     def res(logp):
+        n_sim[0] += 1
         ym = simulate({n: float(np.exp(v)) for n, v in zip(names, logp)})
         return (ym - lg.y) / span
 
     t0 = time.perf_counter()
+    # diff_step 1e-3 (relative): the default (~1.5e-8) differentiates the adaptive solver's error
+    # control noise and stops at the start (measured: 9 nfev, no progress)
     out = least_squares(res, np.log([start[n] for n in names]), method="trf", jac="2-point", max_nfev=max_nfev,
-                        x_scale=1.0)
+                        diff_step=1e-3)
     dt = time.perf_counter() - t0
     vals = {n: float(np.exp(v)) for n, v in zip(names, out.x)}
-    return dt, vals, float(np.sum((out.fun * span) ** 2)), out.nfev
+    return dict(time=dt, values=vals, sse=float(np.sum((out.fun * span) ** 2)), nfev=out.nfev, n_sim=n_sim[0],
+                status=out.status, message=out.message)
+
+
+def sse_valvejax(lg, vals):
+    """Sum of squared output errors of valvejax's model (the fit's solver) at `vals`."""
+    from valvejax.logs import fit_method
+
+    v = vj.set_params(vj.thesis(), vals)
+    q = np.asarray(vj.simulate_log(v, lg, method=fit_method(lg)).q)
+    return float(np.sum((q - np.asarray(lg.y)) ** 2))
+
+
+def fit_pct(lg, sse):
+    y = np.asarray(lg.y)
+    return 100.0 * (1.0 - np.sqrt(sse) / np.linalg.norm(y - y.mean()))
+
+
+def single(scale, n_warm, run_scipy):
+    lg = vj.synthetic_log(vj.set_params(vj.thesis(), TRUTH), vj.thesis_exp(scale=scale), fs=1000.0,
+                          noise_i_A=2e-5, noise_y=0.03, seed=1, path=f"thesis-exp-{scale}")
+    start = identify.initial_guess(vj.thesis(), [lg], NAMES)
+    times = []
+    for _ in range(1 + n_warm):
+        t0 = time.perf_counter()
+        res = vj.fit(vj.thesis(), lg, NAMES, multistart=0, offsets=False)
+        times.append(time.perf_counter() - t0)
+    out = {"log": lg, "start": start, "vj": res, "vj_cold": times[0], "vj_warm": float(np.median(times[1:])),
+           "vj_warm_all": times[1:], "vj_sse_own": sse_valvejax(lg, res.values)}
+    if run_scipy:
+        sp = scipy_fit(lg, start)
+        sp["sse_vj_model"] = sse_valvejax(lg, sp["values"])
+        sim = scipy_model(lg)
+        sp["vj_params_sse_scipy_model"] = float(np.sum((sim(res.values) - np.asarray(lg.y)) ** 2))
+        out["scipy"] = sp
+    return out
+
+
+def batched(n, scale, fs, n_fit):
+    logs = []
+    for s in range(n):
+        tr = {"Fc": 0.10 + 0.04 * (s % 5) / 4, "Fs": 0.22 + 0.06 * (s % 4) / 3}
+        logs.append(vj.synthetic_log(vj.set_params(vj.thesis(), tr), vj.thesis_exp(scale=scale), fs=fs,
+                                     noise_i_A=2e-5, noise_y=0.03, seed=100 + s, path=f"log{s:03d}"))
+    t0 = time.perf_counter()
+    rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
+    tb_cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
+    tb = time.perf_counter() - t0
+    batch.fit_many(vj.thesis(), logs[:1], NAMES, multistart=0, batch=False)  # compile the unbatched solve
+    t0 = time.perf_counter()
+    ru = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
+    tu = time.perf_counter() - t0
+    vj.fit(vj.thesis(), logs[0], NAMES, multistart=0)  # compile vj.fit's solve for the first log
+    t0 = time.perf_counter()
+    rs = [vj.fit(vj.thesis(), lg, NAMES, multistart=0) for lg in logs[:n_fit]]
+    ts = (time.perf_counter() - t0) * n / n_fit
+    dfc = [abs(a.values["Fc"] - b.values["Fc"]) / b.values["Fc"] for a, b in zip(rb, ru)]
+    dfs = [abs(a.values["Fs"] - b.values["Fs"]) / b.values["Fs"] for a, b in zip(rb, ru)]
+    return dict(n=n, n_fit=n_fit, duration=logs[0].duration, fs=fs, tb_cold=tb_cold, tb=tb, ts=ts, tu=tu,
+                fit_b=float(np.mean([r.fit_pct[0] for r in rb])), fit_u=float(np.mean([r.fit_pct[0] for r in ru])),
+                conv_b=sum(r.converged for r in rb), conv_u=sum(r.converged for r in ru),
+                it_b=int(sum(r.n_iter for r in rb)), it_u=int(sum(r.n_iter for r in ru)),
+                dfc=float(np.max(dfc)), dfs=float(np.max(dfs)))
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="shorter log, no SciPy run longer than 10 min")
+    ap.add_argument("--quick", action="store_true", help="6 s log only, batch of 4")
+    ap.add_argument("--n-batch", type=int, default=20)
+    ap.add_argument("--no-long-scipy", action="store_true", help="skip SciPy on the 30 s log (minutes)")
     args = ap.parse_args()
-    truth = vj.set_params(vj.thesis(), {"Fc": 0.12, "Fs": 0.25})
-    scale = 0.2 if args.quick else 1.0
-    lg = vj.synthetic_log(truth, vj.thesis_exp(scale=scale), fs=1000.0, noise_i_A=2e-5, noise_y=0.03, seed=1)
-    start = identify.initial_guess(vj.thesis(), [lg], NAMES)
-    rows = []
-    # valvejax: first call compiles; report the warm median of 3 and the compile-inclusive first call
-    times = []
-    for _ in range(4):
-        t0 = time.perf_counter()
-        res = vj.fit(vj.thesis(), lg, NAMES, multistart=0, offsets=False)
-        times.append(time.perf_counter() - t0)
-    rows.append(("valvejax LM (jacfwd, one jit)", float(np.median(times[1:])), times[0], res.values, res.cost,
-                 res.n_iter))
-    dt, vals, cost, nfev = scipy_fit(lg, start)
-    rows.append(("SciPy least_squares + solve_ivp + 2-point FD", dt, dt, vals, cost, nfev))
-    lines = [f"log: thesis-exp scale {scale} ({lg.duration:g} s) at 1 kHz, synthetic (Fc 0.12, Fs 0.25), "
-             f"fit {', '.join(NAMES)} from the loop-geometry start {start}; machine: this CPU",
-             "", "| method | time warm (s) | time incl. compile (s) | Fc | Fs | final SSE | iterations / nfev |",
-             "|---|---|---|---|---|---|---|"]
-    for name, tw, tc, v, c, it in rows:
-        lines.append(f"| {name} | {tw:.2f} | {tc:.2f} | {v['Fc']:.5g} | {v['Fs']:.5g} | {c:.5g} | {it} |")
-    lines.append("")
-    lines.append(f"speed-up (warm): {rows[1][1] / rows[0][1]:.1f}x")
+    lines = [f"# bench_identify ({time.strftime('%Y-%m-%d %H:%M')})", "",
+             f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores, shared with other agents; "
+             f"affinity {sorted(os.sched_getaffinity(0))} (one core = `taskset -c 0`); jax {vj._jax.__version__}, "
+             f"{vj._jax.devices()}. Synthetic thesis-exp logs (valve A: Fc {TRUTH['Fc']}, Fs {TRUTH['Fs']} N; "
+             "2e-5 A current noise, 0.03 L/min flow noise), fit Fc, Fs from the loop-geometry start "
+             "(`identify.initial_guess`), no offsets. valvejax: `vj.fit` (own LM, fixed-step RK4 model, "
+             "forward-mode Jacobian); SciPy: `least_squares(trf, jac='2-point')` on `solve_ivp` RK45 "
+             "(rtol 1e-6) of the same equations driven by the same filtered current. valvejax times: median of "
+             "the warm runs (compile excluded) and the first (cold) call.", ""]
+    scales = [0.2] if args.quick else [0.2, 1.0]
+    lines += ["## One log, valvejax vs SciPy", "",
+              "| log | method | time (s) | cold (s) | Fc | Fs | iterations / nfev (simulations) | SSE own model "
+              "| SSE valvejax model | fit % (valvejax model) | speed-up |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for sc in scales:
+        run_sp = not (sc == 1.0 and args.no_long_scipy)
+        r = single(sc, 1 if sc == 1.0 else 3, run_sp)
+        lg, res = r["log"], r["vj"]
+        name = f"{lg.duration:g} s @ 1 kHz ({lg.n} samples)"
+        sp = r.get("scipy")
+        ratio = f"{sp['time'] / r['vj_warm']:.1f}x" if sp else ""
+        lines.append(f"| {name} | valvejax | {r['vj_warm']:.2f} | {r['vj_cold']:.2f} | {res.values['Fc']:.5f} "
+                     f"| {res.values['Fs']:.5f} | {res.n_iter} | {r['vj_sse_own']:.4g} | {r['vj_sse_own']:.4g} "
+                     f"| {fit_pct(lg, r['vj_sse_own']):.2f} | {ratio} |")
+        if sp:
+            lines.append(f"| {name} | SciPy | {sp['time']:.2f} | {sp['time']:.2f} | {sp['values']['Fc']:.5f} "
+                         f"| {sp['values']['Fs']:.5f} | {sp['nfev']} ({sp['n_sim']}) | {sp['sse']:.4g} "
+                         f"| {sp['sse_vj_model']:.4g} | {fit_pct(lg, sp['sse_vj_model']):.2f} | 1 |")
+            lines.append(f"| {name} | (valvejax's parameters in SciPy's model) | | | | | | "
+                         f"{sp['vj_params_sse_scipy_model']:.4g} | | | |")
+        lines.append(f"| {name} | start | | | {r['start']['Fc']:.5f} | {r['start']['Fs']:.5f} | | | | | |")
+        print("\n".join(lines[-4:]), flush=True)
+    nb = 4 if args.quick else args.n_batch
+    b = batched(nb, 0.2, 1000.0, min(nb, 3))
+    lines += ["", f"## Batch of {b['n']} logs ({b['duration']:g} s @ {b['fs']:g} Hz each, different truths and "
+              "noise), `batch.fit_many` (vmap over logs in one jit) vs `vj.fit` one by one", "",
+              "| method | time (s) | logs per minute | mean fit % | converged | total LM iterations |",
+              "|---|---|---|---|---|---|",
+              f"| fit_many, batched (warm) | {b['tb']:.2f} | {60 * b['n'] / b['tb']:.1f} | {b['fit_b']:.3f} "
+              f"| {b['conv_b']}/{b['n']} | {b['it_b']} |",
+              f"| fit_many, batched (cold, incl. compile) | {b['tb_cold']:.2f} | {60 * b['n'] / b['tb_cold']:.1f} | | | |",
+              f"| fit_many(batch=False), one by one, no recompilation (warm) | {b['tu']:.2f} "
+              f"| {60 * b['n'] / b['tu']:.1f} | {b['fit_u']:.3f} | {b['conv_u']}/{b['n']} | {b['it_u']} |",
+              f"| vj.fit one by one as today (recompiles per log, see below; {b['n_fit']} logs timed, scaled "
+              f"to {b['n']}) | {b['ts']:.2f} | {60 * b['n'] / b['ts']:.1f} | | | |", "",
+              f"Batched vs one by one without recompilation: {b['tu'] / b['tb']:.2f}x; vs `vj.fit` per log: "
+              f"{b['ts'] / b['tb']:.2f}x. Largest relative difference of the estimates (batched vs unbatched) "
+              f"Fc {b['dfc']:.2g}, Fs {b['dfs']:.2g}. `vj.fit` recompiles its LM solve for every new log "
+              "because `identify.make_problem` stores each log's output span as a Python float, a static "
+              "argument of `eqx.filter_jit`; `batch.fit_many` passes it as an array (`batch.dynamic`)."]
     text = "\n".join(lines)
     print(text)
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "bench_identify.md"), "w") as fh:
+    tmp = os.path.join(HERE, "results", ".bench_identify.md.tmp")
+    with open(tmp, "w") as fh:
         fh.write(text + "\n")
+    os.replace(tmp, os.path.join(HERE, "results", "bench_identify.md"))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Batched fitting (valvejax.batch): same answers as fitting log by log, and
 one bad element does not stop the others."""
 
+import os
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -26,25 +28,31 @@ def logs():
     return _logs()
 
 
+KW = dict(multistart=0, max_iter=4)  # one set of LM settings: the tests share their compilations
+LM = (4, 1e-6, 1e-8, 1e-10, 0.05)  # max_iter, ftol, xtol, gtol, se_tol as fit uses them with KW
+
+
 def test_structure_key_groups_equal_length_logs(logs):
     v = vj.thesis()
     p = [identify.make_problem(v, [lg], NAMES) for lg in logs]
-    other = identify.make_problem(v, [_logs(1, scale=0.12)[0]], NAMES)
+    lg = logs[0]
+    short = vj.log_from_arrays(lg.t[:-20], lg.u[:-20], lg.y[:-20], i=lg.i[:-20], path="short.csv")
+    other = identify.make_problem(v, [short], NAMES)
     assert batch._structure_key(p[0]) == batch._structure_key(p[1]) == batch._structure_key(p[2])
     assert batch._structure_key(p[0]) != batch._structure_key(other)
-    b, s = batch.stack_problems(p)
-    assert b.ys[0].shape == (3,) + p[0].ys[0].shape  # the data differ: batched
-    assert b.valve is None or all(x is None for x in __import__("jax").tree.leaves(b.valve))  # the valve is shared
+    b, _ = batch.stack_problems(p)
+    assert b.ys[0].shape == (3,) + p[0].ys[0].shape
+    np.testing.assert_array_equal(np.asarray(b.ys[0][1]), np.asarray(p[1].ys[0]))
 
 
 def test_batched_fit_equals_one_by_one(logs):
     """A few LM iterations from the same start: the vmapped solve follows the
-    same path as `fit` on each log (float rounding only)."""
-    kw = dict(multistart=0, max_iter=4)
-    many = batch.fit_many(vj.thesis(), logs, NAMES, **kw)
-    assert all(isinstance(r, vj.FitResult) for r in many)
-    for lg, rb in zip(logs, many):
-        rs = vj.fit(vj.thesis(), lg, NAMES, **kw)
+    same path as the unbatched one on each log, and as `fit` (float rounding only)."""
+    many = batch.fit_many(vj.thesis(), logs, NAMES, **KW)
+    ones = batch.fit_many(vj.thesis(), logs, NAMES, batch=False, **KW)
+    assert all(isinstance(r, vj.FitResult) for r in many + ones)
+    ref = vj.fit(vj.thesis(), logs[0], NAMES, **KW)  # fit itself compiles once per log: one is enough
+    for rb, rs in [(many[0], ref)] + list(zip(many, ones)):
         assert rb.n_iter == rs.n_iter
         for n in NAMES:
             assert rb.values[n] == pytest.approx(rs.values[n], rel=1e-7)
@@ -52,33 +60,57 @@ def test_batched_fit_equals_one_by_one(logs):
         assert rb.cost == pytest.approx(rs.cost, rel=1e-7)
         assert rb.fit_pct[0] == pytest.approx(rs.fit_pct[0], abs=1e-6)
         assert rb.initial == rs.initial
-    # the logs differ, so must the fits
-    assert len({round(r.values["Fc"], 6) for r in many}) == 3
+    assert len({round(r.values["Fc"], 6) for r in many}) == 3  # the logs differ, so must the fits
 
 
 def test_bad_element_is_reported_and_the_others_finish(logs):
-    """An element whose model blows up at its start (sigma0 = 1e9 makes the
-    fixed-step RK4 of a dither log unstable) comes back with its own status
-    (6, model failed at the start), the others as if solved alone; an
-    unusable log comes back as its exception."""
+    """An element whose model blows up at its start (its valve has sigma0 =
+    1e9, where the fixed-step RK4 of the fit is unstable) comes back with its
+    own status (6, model failed at the start), the others as if solved
+    alone; an unusable log comes back as its exception."""
     v = vj.thesis()
-    dl = [vj.synthetic_log(vj.set_params(v, {"Fc": 0.12, "Fs": 0.25}), vj.thesis_exp(scale=0.1), fs=500.0,
-                           noise_i_A=2e-5, noise_y=0.03, seed=s, dither=vj.SineDither(3.0, 50.0)) for s in range(3)]
-    names = ("Fc", "Fs", "sigma0")
-    probs = [identify.make_problem(v, [lg], names) for lg in dl]
-    assert isinstance(vj.logs.log_method(dl[0]), vj.FixedStep)
-    th0 = [np.concatenate([p.transform.to_theta([0.12, 0.25, s0]), [0.0]])
-           for p, s0 in zip(probs, (1e5, 1e9, 1.2e5))]
-    sts = batch._run_chunk(probs, th0, 2, 1e-6, 1e-8, 1e-10, ())
+    probs = [identify.make_problem(vj.set_params(v, {"sigma0": 1e9}) if k == 1 else v, [lg], NAMES)
+             for k, lg in enumerate(logs)]
+    assert isinstance(probs[0].methods[0], vj.FixedStep)
+    th0 = [np.concatenate([p.transform.to_theta([0.12, 0.25]), [0.0]]) for p in probs]
+    sts = batch._run_chunk(probs, th0, *LM[:4], (), LM[4])
     assert int(sts[1].code) == 6 and not np.isfinite(float(sts[1].cost))
     for k in (0, 2):
-        alone = identify._lm_solve(probs[k], jnp.asarray(th0[k]), 2, 1e-6, 1e-8, 1e-10)
+        alone = identify._lm_solve(batch.dynamic(probs[k]), jnp.asarray(th0[k]), *LM)
         assert int(sts[k].code) == int(alone.code) and np.isfinite(float(alone.cost))
         np.testing.assert_allclose(np.asarray(sts[k].theta), np.asarray(alone.theta), rtol=1e-8)
 
     p_log = vj.log_from_arrays(logs[0].t, logs[0].u, logs[0].y, i=logs[0].i, output="p", path="pressure.csv")
-    res = batch.fit_many(v, [logs[0], p_log, "not a log"], NAMES, multistart=0, max_iter=3)
+    res = batch.fit_many(v, [logs[0], p_log, "not a log"], NAMES, **KW)
     assert isinstance(res[0], vj.FitResult) and np.isfinite(res[0].cost)
     assert isinstance(res[1], ValueError) and "pressure.csv" in str(res[1])
     assert isinstance(res[2], TypeError)
     assert {1, 2} <= set(batch.failed(res))
+
+
+def test_cli_identify_fits_equal_length_logs_as_a_batch(logs, tmp_path, capsys):
+    """`valvejax identify` runs the good logs through fit_many (one batch of
+    three), reports the bad one and writes every result."""
+    import csv
+
+    from valvejax.cli import main
+
+    paths = []
+    for k, lg in enumerate(logs):
+        paths.append(str(tmp_path / f"log{k}.csv"))
+        vj.write_log(paths[-1], lg)
+    (tmp_path / "bad.csv").write_text("t,u,i,q\n0,0,0,0\n0.01,x,0,0\n")
+    paths.insert(1, str(tmp_path / "bad.csv"))
+    out = tmp_path / "out"
+    rc = main(["identify", *paths, "--fit", "Fc,Fs", "--max-iter", "4", "--multistart", "0", "--out", str(out),
+               "--quiet"])
+    assert rc == 1
+    assert "bad.csv: skipped" in capsys.readouterr().err
+    with open(out / "summary.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [os.path.basename(r["log"]) for r in rows] == ["log0.csv", "bad.csv", "log1.csv", "log2.csv"]
+    assert rows[1]["error"] and not rows[1]["Fc"]
+    direct = batch.fit_many(vj.thesis(), [vj.read_log(p) for p in paths[:1]], NAMES, **KW)[0]
+    assert float(rows[0]["Fc"]) == pytest.approx(direct.values["Fc"], rel=1e-5)
+    for p in (paths[0], paths[2], paths[3]):
+        assert vj.load_valve(out / (os.path.basename(p) + ".valve.json")) is not None

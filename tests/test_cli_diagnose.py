@@ -55,6 +55,7 @@ def test_diagnose_cli_usage_errors(tmp_path, valve_file):
     assert e.value.code == 2
 
 
+@pytest.mark.slow  # `valvejax demo --quick` (the lead's demo test) runs it in the default suite
 def test_demo_step_quick(tmp_path):
     from valvejax._cli.diagnose import demo_step
 

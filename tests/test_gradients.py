@@ -81,3 +81,21 @@ def test_model_parameter_gradient_reverse_mode_matches_fd():
     fd_method = vj.Adaptive(rtol=1e-11, atol=1e-11)
     g_fd = _fd(lambda th: _loss_model(jnp.asarray(th), method=fd_method), THETA_M)
     np.testing.assert_allclose(g_r, g_fd, rtol=2e-3)
+
+
+def test_forward_mode_jacobian_through_stick_slip_stays_finite():
+    """Regression: while the spool sticks, Tsit5's steps used to grow past its
+    stability limit; the state did not notice but the forward-mode tangents
+    blew up (1e25+). `stable_dtmax` bounds the step: jacfwd of the flow on
+    thesis-exp (with stick-slip events) now matches central differences."""
+    drive = vj.VoltageDrive(vj.thesis_exp(scale=0.2))
+
+    def q(Fc, method=vj.Adaptive()):
+        vl = vj.set_params(vj.thesis(), {"Fc": Fc})
+        return vj.simulate(vl, drive, fs=500.0, method=method, throw=False).q
+
+    J = np.asarray(jax.jacfwd(q)(0.1))
+    tight = vj.Adaptive(rtol=1e-10, atol=1e-10)
+    fd = (np.asarray(q(0.1 + 1e-7, tight)) - np.asarray(q(0.1 - 1e-7, tight))) / 2e-7
+    assert np.all(np.isfinite(J))
+    assert np.max(np.abs(J - fd)) < 0.02 * np.max(np.abs(fd))

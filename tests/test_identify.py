@@ -68,41 +68,106 @@ def test_transform_roundtrip_respects_bounds():
     assert np.all(big <= np.array([vj.params.BOUNDS[n][1] for n in identify.LUGRE]) * (1 + 1e-12))
 
 
+def _covered(res, truth, k=3.0):
+    return {n: abs(res.values[n] - v) <= k * res.stderr[n] for n, v in truth.items()}
+
+
 @pytest.mark.slow
 def test_seeded_coverage_slow():
-    """The truth lies within 3 standard errors in >= 90 % of 10 seeded cases."""
-    hits, n = 0, 0
-    for seed in range(10):
+    """The truth lies within 3 standard errors in >= 90 % of 20 seeded cases (40 estimates),
+    and Fc, Fs within 5 %: 15 s thesis-exp logs at 1 kHz with current and flow noise."""
+    hits, n, errs = 0, 0, []
+    for seed in range(20):
         res = vj.fit(vj.thesis(), _log(seed=100 + seed), ("Fc", "Fs"), multistart=0, max_iter=30)
         for k, v in TRUTH.items():
-            hits += abs(res.values[k] - v) <= 3 * res.stderr[k]
-            n += 1
-    assert hits / n >= 0.9
+            errs.append(abs(res.values[k] / v - 1))
+        c = _covered(res, TRUTH)
+        hits += sum(c.values())
+        n += len(c)
+    assert max(errs) < 0.05, max(errs)
+    assert hits / n >= 0.9, (hits, n)
 
 
-@pytest.mark.slow
 def test_seeded_coverage_fast():
-    """The fast version: 2 seeds, both parameters within 3 standard errors."""
+    """The fast version (default run): 2 seeds of a short 500 Hz log, Fc and Fs within 5 %
+    and within 3 standard errors, standard errors not absurdly large (< 5 % of the value)."""
     for seed in (11, 12):
-        res = vj.fit(vj.thesis(), _log(seed=seed), ("Fc", "Fs"), multistart=0, max_iter=30)
+        res = vj.fit(vj.thesis(), _log(seed=seed, scale=0.5, fs=500.0), ("Fc", "Fs"), multistart=0, max_iter=30)
         for k, v in TRUTH.items():
+            assert abs(res.values[k] / v - 1) < 0.05, (seed, k, res.values[k], res.message)
             assert abs(res.values[k] - v) <= 3 * res.stderr[k], (seed, k, res.values[k], res.stderr[k])
+            assert res.stderr[k] < 0.05 * v, (seed, k, res.stderr[k])
+        assert res.fit_pct[0] > 95.0
 
 
 @pytest.mark.slow
 def test_four_parameters_and_identifiability_slow():
-    res = vj.fit(vj.thesis(), _log(seed=3, scale=0.5, fs=1000.0), ("Fc", "Fs", "vs", "sigma0", "sigma1"),
-                 multistart=0, max_iter=40)
+    """Fc, Fs, vs, sigma0 from one slow ramp: Fc, Fs within 5 %, vs within a factor 1.5 where
+    the data determine it; whatever is flagged not identifiable gets advice naming a test; the
+    truth lies within 3 standard errors of every identifiable parameter."""
+    truth = {**TRUTH, "vs": 1e-4, "sigma0": 1e5}
+    res = vj.fit(vj.thesis(), _log(seed=3), ("Fc", "Fs", "vs", "sigma0"), multistart=0, max_iter=40)
     assert abs(res.values["Fc"] / 0.12 - 1) < 0.05 and abs(res.values["Fs"] / 0.25 - 1) < 0.05
-    assert 1 / 1.5 < res.values["vs"] / 1e-4 < 1.5
-    if not res.identifiable["sigma1"]:
-        assert any("sigma1" in a and "dither" in a for a in res.advice)
+    if res.identifiable["vs"]:
+        assert 1 / 1.5 < res.values["vs"] / 1e-4 < 1.5
+    for n, ok in res.identifiable.items():
+        if ok:
+            assert abs(res.values[n] - truth[n]) <= 3 * res.stderr[n], (n, res.values[n], res.stderr[n])
+        else:
+            assert any(a.startswith(n + " is not identifiable") and "record" in a for a in res.advice), res.advice
+    if not res.identifiable["sigma0"]:
+        assert any("sigma0" in a and ("reversals" in a or "dither" in a) for a in res.advice)
+
+
+@pytest.mark.slow
+def test_six_parameter_default_is_honest_slow():
+    """The default six-parameter fit of one slow ramp: sigma1 (and others the ramp cannot
+    determine) flagged with advice; Fc and Fs either within 5 % or, where not, their standard
+    errors cover the truth (the correlation with the undetermined ones inflates them)."""
+    res = vj.fit(vj.thesis(), _log(seed=3), identify.LUGRE, multistart=0, max_iter=40)
+    assert not all(res.identifiable.values())
+    assert any("dither" in a or "reversals" in a or "faster ramps" in a for a in res.advice)
+    for n, v in TRUTH.items():
+        assert abs(res.values[n] - v) <= 3 * res.stderr[n], (n, res.values[n], res.stderr[n])
+        if res.identifiable[n]:
+            assert abs(res.values[n] / v - 1) < 0.05, (n, res.values[n])
 
 
 @pytest.mark.slow
 def test_joint_fit_with_offsets_slow():
+    """One current-driven and one voltage-only log of one valve, with different sensor offsets."""
     a = _log(seed=4, offset=0.1)
     b = _log(seed=5, offset=-0.05, current=False)
     res = vj.fit(vj.thesis(), [a, b], ("Fc", "Fs"), multistart=0, max_iter=30)
-    assert abs(res.values["Fc"] / 0.12 - 1) < 0.05
+    assert abs(res.values["Fc"] / 0.12 - 1) < 0.05 and abs(res.values["Fs"] / 0.25 - 1) < 0.05
     assert abs(res.offsets[0] - 0.1) < 0.03 and abs(res.offsets[1] + 0.05) < 0.03
+    assert len(res.fit_pct) == 2 and min(res.fit_pct) > 95.0
+
+
+def test_staged_order():
+    assert identify.fit_stages(identify.LUGRE) == [("Fc", "Fs"), ("Fc", "Fs", "vs", "sigma0"), identify.LUGRE]
+    assert identify.fit_stages(("Fc", "Fs", "sensor_lag.tau")) == [("Fc", "Fs"), ("Fc", "Fs", "sensor_lag.tau")]
+    assert identify.fit_stages(("sigma0",)) == [("sigma0",)]
+
+
+def test_hac_covariance_of_correlated_noise():
+    """AR(1) noise (rho 0.9) on a straight line: the data-driven Newey-West error of the slope is
+    within 30 % of the Monte-Carlo truth, while the i.i.d. formula is 2-4x too small."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    t = np.linspace(0, 1, n)
+    J = np.stack([np.ones(n), t], 1)
+    est, hac, iid = [], [], []
+    for _ in range(60):
+        e = np.zeros(n)
+        w = rng.normal(size=n)
+        for k in range(1, n):
+            e[k] = 0.9 * e[k - 1] + w[k]
+        b = np.linalg.lstsq(J, e, rcond=None)[0]
+        r = e - J @ b
+        est.append(b[1])
+        hac.append(np.sqrt(identify.hac_covariance(J, r)[1, 1]))
+        iid.append(np.sqrt(r @ r / (n - 2) * np.linalg.inv(J.T @ J)[1, 1]))
+    true_sd = np.std(est)
+    assert 0.7 < np.mean(hac) / true_sd < 1.3, (np.mean(hac), true_sd)
+    assert np.mean(iid) < 0.5 * true_sd

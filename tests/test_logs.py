@@ -154,3 +154,16 @@ def test_shipped_logs_read():
         lg = vj.shipped_log(name)
         assert lg.i is not None and lg.output == "q"
     assert vj.shipped_log("ramp_valve_A_dither.csv").dither_hz == pytest.approx(100.0, abs=1.0)
+
+
+def test_current_noise_std_and_fit_method():
+    """The white-noise level of the logged current is found from its part above fs/4, also
+    with a 100 Hz dither; the fit's RK4 step divides the sample step evenly."""
+    lg = logs.shipped_log("ramp_valve_A.csv")  # 2e-5 A noise (its README)
+    assert 0.8 < logs.current_noise_std(lg) / 2e-5 < 1.2
+    lgd = logs.shipped_log("ramp_valve_A_dither.csv")
+    assert 0.8 < logs.current_noise_std(lgd) / 2e-5 < 1.2
+    m = logs.fit_method(lg)
+    assert isinstance(m, vj.FixedStep) and m.dt <= 2.5e-4 and abs((1e-3 / m.dt) - round(1e-3 / m.dt)) < 1e-9
+    sp = logs.current_spline(lg, np.zeros(lg.n))
+    assert np.allclose(np.asarray(sp.coef), 0.0)  # linear in the current

@@ -46,18 +46,19 @@ def test_full_thesis_sim_with_dither_matches_reference(dither):
 
 
 def test_outputs_converge_as_tolerances_tighten():
-    """Stick-slip event times are tolerance-sensitive: a loose tolerance moves a
-    slip (1e-5..1e-7 shift one by a sample and change the flow by ~9 % of its
-    span). From the default 1e-8 on, the error against a 1e-12 reference stays
-    below 1e-3 of the span and falls to the reference's own level."""
+    """Stick-slip event times are tolerance-sensitive. Before the step was
+    bounded by `stable_dtmax`, 1e-5..1e-7 moved one slip of thesis-sim and
+    changed the flow by ~9 % of its span. Now every tolerance from 1e-5 to
+    1e-11 stays within 1e-3 of a 1e-12 reference, and the error falls as the
+    tolerance tightens."""
     ts = vj.solve.output_times(15.0, 1000.0)
     _, _, _, q_ref = R.reference(R.thesis_sim_knots(1.0), ts, rtol=1e-12,
                                  atol=(1e-15, 1e-17, 1e-15, 1e-19))
     drive = vj.VoltageDrive(vj.thesis_sim())
     errs = {}
-    for tol in (1e-5, 1e-8, 1e-9, 1e-10, 1e-11):
+    for tol in (1e-5, 1e-7, 1e-9, 1e-11):
         sol = vj.simulate(vj.thesis(), drive, ts=ts, method=vj.Adaptive(rtol=tol, atol=tol))
         errs[tol] = float(np.max(np.abs(np.asarray(sol.q) - q_ref)) / np.ptp(q_ref))
-    assert all(errs[t] < 1e-3 for t in (1e-8, 1e-9, 1e-10, 1e-11)), errs
+    assert all(e < 1e-3 for e in errs.values()), errs
     assert errs[1e-11] < 1e-4, errs
-    assert errs[1e-5] > 100 * errs[1e-11], errs
+    assert errs[1e-5] > 3 * errs[1e-11], errs

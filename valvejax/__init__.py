@@ -59,3 +59,6 @@ from .compare import compare as compare_model  # noqa: E402
 from .diagnose import Diagnosis as Diagnosis, Refit as Refit, diagnose as diagnose_effects  # noqa: E402
 from .diagnose import hidden_effect_log as hidden_effect_log, refit as refit, score_tests as score_tests  # noqa: E402
 from .journal import Journal as Journal  # noqa: E402
+
+# batched identification (issue 3: vmap over logs)
+from .batch import fit_many as fit_many  # noqa: E402

@@ -32,7 +32,7 @@ import numpy as np
 from . import identify
 from .identify import LUGRE, FitResult
 from .logs import Log
-from .params import get_param
+from .params import get_param, set_params
 
 N_FALLBACK_STARTS = 4  # identify.fit's retries when the first start is not good
 
@@ -54,30 +54,46 @@ def _same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
+def _numeric(x) -> bool:
+    return eqx.is_array(x) or (isinstance(x, (int, float)) and not isinstance(x, bool))
+
+
+def dynamic(prob):
+    """The problem with its numeric Python-scalar leaves (e.g. each log's
+    output span) as arrays: `eqx.filter_jit` treats Python scalars as static,
+    so `identify._lm_solve` would recompile for every new log (measured:
+    16 s per log on this CPU); with arrays one compilation serves every log
+    of the same structure."""
+    return jax.tree.map(lambda x: jnp.asarray(x) if _numeric(x) and not eqx.is_array(x) else x, prob)
+
+
 def stack_problems(probs):
-    """Stack problems of one structure: leaves that differ between them get a
-    leading batch axis (Python scalars become arrays), identical ones stay
-    shared (unbatched). Returns (batched, shared): `eqx.combine` of one
-    batch element of `batched` with `shared` is that element's problem."""
+    """Stack problems of one structure along a leading batch axis: every
+    numeric leaf is stacked (also those equal in all problems, so that one
+    compilation serves every batch of that structure and size), other
+    leaves must be identical and stay shared. Returns (batched, shared):
+    `eqx.combine` of one element of `batched` with `shared` is its problem."""
     cols = list(zip(*[jax.tree.leaves(p) for p in probs]))
     treedef = jax.tree.structure(probs[0])
     b_leaves, s_leaves = [], []
     for col in cols:
-        if all(_same(col[0], c) for c in col[1:]):
+        if all(_numeric(c) for c in col):
+            b_leaves.append(jnp.stack([jnp.asarray(c) for c in col]))
+            s_leaves.append(None)
+        elif all(_same(col[0], c) for c in col[1:]):
             b_leaves.append(None)
             s_leaves.append(col[0])
         else:
-            b_leaves.append(jnp.stack([jnp.asarray(c) for c in col]))
-            s_leaves.append(None)
+            raise ValueError(f"cannot batch problems that differ in a non-numeric leaf ({type(col[0]).__name__})")
     return treedef.unflatten(b_leaves), treedef.unflatten(s_leaves)
 
 
 @eqx.filter_jit
-def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float, gtol: float):
+def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float, gtol: float, se_tol: float):
     """`identify._lm_solve` vmapped over the leading axis of `batched` and `theta0s`."""
 
     def one(b, th):
-        return identify._lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol)
+        return identify._lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol, se_tol)
 
     return jax.vmap(one)(batched, theta0s)
 
@@ -96,66 +112,32 @@ def _index(tree, k):
     return jax.tree.map(lambda x: x[k], tree)
 
 
-class _Job(NamedTuple):
-    """One LM run to do: log index, its problem, a start (physical values)."""
-
-    k: int
-    prob: object
-    start: dict
-
-
-def _solve_jobs(jobs, n_off, max_iter, ftol, xtol, gtol, smoothing_s, batch, max_batch):
-    """Run the LM solve of every job; jobs with stackable problems in batches.
-    Returns (states, seconds of wall time per job)."""
-    states = [None] * len(jobs)
-    wall = [0.0] * len(jobs)
-    groups = {}
-    for j, job in enumerate(jobs):
-        groups.setdefault(_structure_key(job.prob) if batch else j, []).append(j)
-    for idx in groups.values():
-        n_chunks = -(-len(idx) // max_batch) if max_batch else 1
-        size = -(-len(idx) // n_chunks)  # equal chunks: one compilation per group
-        for c0 in range(0, len(idx), size):
-            real = idx[c0:c0 + size]
-            chunk = real + real[:1] * (size - len(real)) if n_chunks > 1 else real  # pad: same shape
-            t0 = _time.perf_counter()
-            th0 = [np.concatenate([jobs[j].prob.transform.to_theta([jobs[j].start[n] for n in jobs[j].prob.names]),
-                                   np.zeros(n_off)]) for j in chunk]
-            sts = _run_chunk([jobs[j].prob for j in chunk], th0, max_iter, ftol, xtol, gtol, smoothing_s)
-            dt = (_time.perf_counter() - t0) / len(real)
-            for j, st in zip(real, sts):
-                states[j], wall[j] = st, dt
-    return states, wall
-
-
-def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s):
-    """As `fit`'s inner `run` (continuation stages, then the raw outputs), for
-    a list of problems of one structure and finite starts `th0` (internal
-    coordinates); a single problem is solved unbatched, as by `fit`."""
+def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
+    """`fit`'s `solve` (continuation stages, then the raw outputs) for a list
+    of problems of one structure and finite starts `th0` (internal
+    coordinates); a single problem is solved unbatched, as by `fit` (but see `dynamic`)."""
+    lm = (int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
     th = [jnp.asarray(t) for t in th0]
     n_it = np.zeros(len(probs), int)
     sts = [None] * len(probs)
     for w in tuple(smoothing_s) + (0.0,):
         pw = [eqx.tree_at(lambda pr: pr.smooth_s, p, jnp.asarray(float(w))) for p in probs]
         if len(pw) == 1:
-            out = [identify._lm_solve(pw[0], th[0], int(max_iter), float(ftol), float(xtol), float(gtol))]
+            out = [identify._lm_solve(dynamic(pw[0]), th[0], *lm)]
         else:
             batched, shared = stack_problems(pw)
             ok = np.asarray(_start_ok_batch(batched, shared, jnp.stack(th)))
             out = [None] * len(pw)
             # an element whose model fails at its start would make every LM iteration of the batch
-            # run the ODE solver to max_steps: it is solved alone (it stops at once, code 6) and its
+            # run its failing simulation: it is solved alone (it stops at once, code 6) and its
             # slot in the batch is filled with a copy of a good element (same batch size, no recompile)
             for k in np.flatnonzero(~ok):
-                out[k] = identify._lm_solve(pw[k], th[k], int(max_iter), float(ftol), float(xtol), float(gtol))
+                out[k] = identify._lm_solve(dynamic(pw[k]), th[k], *lm)
             if ok.any():
+                use = [k if ok[k] else int(np.flatnonzero(ok)[0]) for k in range(len(pw))]
                 if not ok.all():
-                    use = [k if ok[k] else int(np.flatnonzero(ok)[0]) for k in range(len(pw))]
                     batched, shared = stack_problems([pw[k] for k in use])
-                else:
-                    use = list(range(len(pw)))
-                st = _lm_batch(batched, shared, jnp.stack([th[k] for k in use]), int(max_iter), float(ftol),
-                               float(xtol), float(gtol))
+                st = _lm_batch(batched, shared, jnp.stack([th[k] for k in use]), *lm)
                 for k in np.flatnonzero(ok):
                     out[k] = _index(st, int(k))
         for k, st in enumerate(out):
@@ -166,6 +148,69 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s):
     return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)]
 
 
+def _solve_grouped(probs, th0, lm_kw, batch, max_batch):
+    """`_run_chunk` over problems grouped by structure, in equal chunks of at
+    most `max_batch` (the last padded: one compilation per group). Returns
+    (states, wall seconds per problem)."""
+    states, wall = [None] * len(probs), [0.0] * len(probs)
+    groups = {}
+    for j, p in enumerate(probs):
+        groups.setdefault(_structure_key(p) if batch else j, []).append(j)
+    for idx in groups.values():
+        n_chunks = -(-len(idx) // max_batch) if max_batch else 1
+        size = -(-len(idx) // n_chunks)
+        for c0 in range(0, len(idx), size):
+            real = idx[c0:c0 + size]
+            chunk = real + real[:1] * (size - len(real)) if n_chunks > 1 else real
+            t0 = _time.perf_counter()
+            sts = _run_chunk([probs[j] for j in chunk], [th0[j] for j in chunk], **lm_kw)
+            dt = (_time.perf_counter() - t0) / len(real)
+            for j, st in zip(real, sts):
+                states[j], wall[j] = st, dt
+    return states, wall
+
+
+class _Start(NamedTuple):
+    """One LM run to do: the log's index and a start (physical values)."""
+
+    k: int
+    start: dict
+
+
+def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch):
+    """`fit`'s `run` (the stages of `fit_stages`, each from the last) for many
+    (log, start) items at once: each stage is one grouped, batched solve.
+    Returns (final states with the total iteration count, wall s per item)."""
+    ds = [dict(it.start) for it in items]
+    offs = [np.zeros(n_off) for _ in items]
+    n_it = np.zeros(len(items), int)
+    sts = [None] * len(items)
+    wall = np.zeros(len(items))
+    alive = np.ones(len(items), bool)
+    for names_k in stages:
+        idx = [j for j in range(len(items)) if alive[j]]
+        probs, th0 = [], []
+        for j in idx:
+            full, pr = subs[items[j].k][names], subs[items[j].k][names_k]
+            fixed = {n: v for n, v in ds[j].items() if n not in names_k}
+            if fixed:
+                pr = eqx.tree_at(lambda q: q.valve, pr, set_params(full.valve, fixed))
+            probs.append(pr)
+            th0.append(np.concatenate([pr.transform.to_theta([ds[j][n] for n in names_k]), offs[j]]))
+        states, ws = _solve_grouped(probs, th0, lm_kw, batch, max_batch)
+        for j, st, w, pr in zip(idx, states, ws, probs):
+            sts[j] = st
+            n_it[j] += int(st.it)
+            wall[j] += w
+            if not np.isfinite(float(st.cost)):
+                alive[j] = False
+                continue
+            ph = np.asarray(pr.transform.to_phys(st.theta[:len(names_k)]))
+            ds[j].update({n: float(ph[m]) for m, n in enumerate(names_k)})
+            offs[j] = np.asarray(st.theta[len(names_k):])
+    return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)], list(wall)
+
+
 def _cost(s):
     c = float(s.cost)
     return c if np.isfinite(c) else np.inf
@@ -173,69 +218,75 @@ def _cost(s):
 
 def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60,
              guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
-             current_cutoff_hz="auto", min_fit_pct: float = 90.0, smoothing_s=(), batch: bool = True,
-             max_batch: int | None = 64):
+             current_cutoff_hz="auto", min_fit_pct: float = 90.0, smoothing_s=(), staged: bool = True,
+             se_tol: float = 0.05, method=None, batch: bool = True, max_batch: int | None = 64):
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
-    Same arguments as `identify.fit`; `batch=False` solves log by log (for
-    comparison), `max_batch` caps the batch size (memory). Returns a list,
-    one item per log in order: a `FitResult` (check `.converged`), or the
-    exception (ValueError, LogError, ...) that made that log unusable.
-    `FitResult.time_s` is the log's share of its batch's wall time plus its
-    own post-processing.
+    Same arguments and defaults as `identify.fit`; `batch=False` solves log
+    by log (for comparison), `max_batch` caps the batch size (memory).
+    Returns a list, one item per log in order: a `FitResult` (check
+    `.converged`), or the exception (ValueError, LogError, ...) that made
+    that log unusable. `FitResult.time_s` is the log's share of its
+    batches' wall time plus its own post-processing.
     """
     if isinstance(logs, Log):
         logs = [logs]
     logs = list(logs)
     names = tuple(params)
+    stages = identify.fit_stages(names) if staged else [names]
     out = [None] * len(logs)
-    probs, bases = {}, {}
+    subs, bases = {}, {}
     for k, lg in enumerate(logs):
         try:
             if not isinstance(lg, Log):
                 raise TypeError(f"item {k} is not a Log but {type(lg).__name__}")
-            prob = identify.make_problem(valve, [lg], names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
+            pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method)
+            sub = {names: identify.make_problem(valve, [lg], names, **pk)}
+            for st in stages[:-1]:
+                sub[st] = identify.make_problem(valve, [lg], st, **pk)
             _, starts_null = identify.make_transform(valve, names)
             g0 = identify.initial_guess(valve, [lg], names) if guess else {}
-            bases[k] = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
-            bad = [n for n, v in bases[k].items() if not np.isfinite(v)]
+            base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
+            bad = [n for n, v in base.items() if not np.isfinite(v)]
             if bad:
                 raise ValueError(f"{lg.path}: non-finite starting value for {bad} (from the loop geometry); "
-                                 "give a start with --valve and guess=False")
-            probs[k] = prob
+                                 "start from a valve file (--valve) without the guess")
+            subs[k], bases[k] = sub, base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
-    n_off = 1 if offsets else 0
-    jobs = []
-    for k, prob in probs.items():
-        jobs.append(_Job(k, prob, bases[k]))
+    lm_kw = dict(max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=tuple(smoothing_s),
+                 se_tol=se_tol)
+    run = dict(subs=subs, names=names, stages=stages, n_off=1 if offsets else 0, lm_kw=lm_kw, batch=batch,
+               max_batch=max_batch)
+    items = []
+    for k in subs:
+        items.append(_Start(k, bases[k]))
         if isinstance(multistart, int) and multistart > 0:
-            jobs += [_Job(k, prob, d) for d in identify._multistart_points(names, bases[k], multistart)]
-    kw = dict(n_off=n_off, max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=smoothing_s,
-              batch=batch, max_batch=max_batch)
-    states, wall = _solve_jobs(jobs, **kw)
-    tried = {k: [] for k in probs}
-    spent = {k: 0.0 for k in probs}
-    for job, st, w in zip(jobs, states, wall):
-        tried[job.k].append(st)
-        spent[job.k] += w
+            items += [_Start(k, d) for d in identify._multistart_points(names, bases[k], multistart)]
+    states, wall = _run_starts(items, **run)
+    tried = {k: [] for k in subs}
+    spent = {k: 0.0 for k in subs}
+    for it, st, w in zip(items, states, wall):
+        tried[it.k].append(st)
+        spent[it.k] += w
     best = {k: min(v, key=_cost) for k, v in tried.items()}
-    if multistart is None:  # fit's retries, round r for the logs still not good after round r - 1
-        pts = {k: identify._multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in probs}
+    if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
+        pts = {k: identify._multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
         for r in range(N_FALLBACK_STARTS):
-            todo = [k for k in probs if not identify._good(best[k], probs[k], min_fit_pct)]
+            todo = [k for k in subs if not identify._good(best[k], subs[k][names], min_fit_pct)]
             if not todo:
                 break
-            sts, ws = _solve_jobs([_Job(k, probs[k], pts[k][r]) for k in todo], **kw)
+            sts, ws = _run_starts([_Start(k, pts[k][r]) for k in todo], **run)
             for k, st, w in zip(todo, sts, ws):
                 tried[k].append(st)
                 spent[k] += w
                 best[k] = min(tried[k], key=_cost)
-    for k in probs:
+    for k in subs:
         t0 = _time.perf_counter()
         try:
-            res = identify._finish(probs[k], [logs[k]], names, best[k], len(tried[k]), bases[k], t0, max_iter)
+            res = identify._finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), bases[k], t0,
+                                   max_iter)
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:
             out[k] = exc

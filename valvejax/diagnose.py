@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from .effects import EFFECTS, LIBRARY, effect_params, make_effect
+from .effects import EFFECTS, LIBRARY, effect_params
 from .params import get_param, set_params
 from .signals import AbstractSignal
 from .solve import FixedStep
@@ -391,13 +391,6 @@ class Whitener:
             parts.append(ar_whiten(a, x[k0:k0 + n]))
             k0 += n
         return np.concatenate(parts)
-
-    def effective_n(self, n):
-        """Effective sample size of a stacked series (sum over logs)."""
-        out = 0.0
-        for (a, _), nk in zip(self.models, self.sizes):
-            out += nk * max(1.0 - float(np.sum(a)), 1e-3) ** 2
-        return out
 
 
 # ------------------------------------------------------------ score tests

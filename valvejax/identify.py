@@ -13,14 +13,23 @@ sigmoid for positive bounds, `hi sigmoid(theta)` when the lower bound is 0,
 linear sigmoid otherwise. The solver is Levenberg-Marquardt (Nielsen's
 damping update, Marquardt scaling) written as one `lax.while_loop` under one
 `eqx.filter_jit`; each iteration takes the residual and its forward-mode
-Jacobian (`jax.jacfwd`, ForwardMode through diffrax) in one pass. It was
-measured against `optimistix.LevenbergMarquardt` (experiments/bench_identify.py).
+Jacobian (`jax.jacfwd`) in one pass; it was measured against
+`optimistix.LevenbergMarquardt` and `GaussNewton` (experiments/lm_choice.py,
+results/lm_choice.md). The model runs on fixed-step RK4 (`logs.fit_method`):
+forward-mode Jacobians through diffrax's adaptive Tsit5 were measured wrong
+where the spool sticks at rest (entries 1e7 times the finite difference on
+the final hold of a ramp log), RK4's match finite differences. With more
+than Fc, Fs the fit is staged (`fit_stages`).
 
-Uncertainty: cov = s^2 (J^T J)^-1 with s^2 = cost / (n - p) (the Gauss-Newton
-covariance) and, because stick-slip timing errors make residuals correlated
-in time, a Newey-West (Bartlett kernel) sandwich covariance that accounts for
-it; `stderr` is the larger of the two for each parameter (`stderr_iid` and
-`stderr_hac` are both kept).
+Uncertainty, in physical coordinates (a parameter at its bound keeps its
+Jacobian column): the Gauss-Newton covariance s^2 (J^T J)^-1, s^2 = cost/(n-p),
+and a Newey-West sandwich with Andrews' data-driven bandwidth (residuals of
+stick-slip fits are correlated in time); `stderr` is the larger of the two,
+plus the covariance caused by noise in the measured current that drives the
+model (`drive_noise_covariance`, errors in variables): measured on 12 seeded
+15 s logs, the sandwich alone covered the truth at 3 SE in 88 % of the
+estimates (errors 2x the SE in RMS), with the drive-noise term in 100 %
+(RMS error/SE 0.83).
 """
 
 from __future__ import annotations
@@ -112,7 +121,8 @@ class FitResult(eqx.Module):
             lines.append(f"  {n:>14s} = {self.values[n]:.5g} +- {self.stderr[n]:.2g}{flag}")
         for k, p in enumerate(self.log_paths):
             lines.append(f"  {p}: fit {self.fit_pct[k]:.2f} %, hysteresis measured "
-                         f"{self.hysteresis_measured[k]:.2f} % vs model {self.hysteresis_model[k]:.2f} %")
+                         f"{self.hysteresis_measured[k]:.2f} % vs model {self.hysteresis_model[k]:.2f} %, "
+                         f"offset {self.offsets[k]:+.3g} +- {self.offsets_stderr[k]:.2g}")
         lines += [f"  advice: {a}" for a in self.advice]
         return "\n".join(lines)
 
@@ -310,8 +320,9 @@ class _LMState(eqx.Module):
 LM_CODES = {1: "relative cost reduction below ftol", 2: "relative step below xtol",
             3: "gradient below gtol", 4: "maximum number of iterations reached",
             5: "no acceptable step (damping exhausted)", 6: "the model failed at the starting point",
-            7: "step below se_tol standard errors"}
-CONVERGED_CODES = (1, 2, 3, 7)
+            7: "step below se_tol standard errors",
+            8: "no acceptable step, but the Gauss-Newton step is below 0.5 standard errors (rough cost surface)"}
+CONVERGED_CODES = (1, 2, 3, 7, 8)
 
 
 @eqx.filter_jit
@@ -354,11 +365,16 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         g_new = J.T @ r
         small_g = jnp.max(jnp.abs(g_new)) <= gtol * jnp.maximum(cost, 1e-300)
         # a step shorter than se_tol standard errors (in the Gauss-Newton metric, noise from the cost)
-        small_se = acc & (delta @ H @ delta <= se_tol ** 2 * s.cost / max(r0.shape[0] - theta0.shape[0], 1))
+        # (and a relative cost reduction below 1e-4: early on the cost overstates the noise)
+        small_se = acc & (delta @ H @ delta <= se_tol ** 2 * s.cost / max(r0.shape[0] - theta0.shape[0], 1)) \
+            & ((s.cost - c_t) <= 1e-4 * s.cost)
         code = jnp.where(small_f, 1, jnp.where(small_x, 2, jnp.where(small_g, 3, jnp.where(small_se, 7, 0))))
         # six rejections in a row: converged (1) if the model predicts < ftol relative gain, else stuck (5)
         flat = pred <= 1e-3 * s.cost  # the quadratic model promises < 0.1 %: rough at this scale, done
-        code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, 5), code)
+        # ... or converged (8) if the undamped Gauss-Newton step is below 0.5 standard errors
+        dof = max(r0.shape[0] - theta0.shape[0], 1)
+        gn_small = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g) <= 0.25 * s.cost / dof
+        code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, jnp.where(gn_small, 8, 5)), code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
         return _LMState(theta, r, J, cost, lam, nu, it, code)
 
@@ -526,7 +542,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", 
 def residual_fn(valve, logs, names, *, offsets=False, current_cutoff_hz="auto"):
     """theta -> stacked scaled residuals (model + offsets - measured)/span, theta
     in the fit's internal coordinates (see `Transform`; offsets appended in
-    units of each log's span). Returns (fn, theta_at_valve)."""
+    the output's unit). Returns (fn, theta_at_valve)."""
     prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
     th0 = np.concatenate([prob.transform.to_theta([float(get_param(valve, n)) for n in names]),
                           np.zeros(prob.n_off)])
@@ -573,14 +589,18 @@ def _multistart_points(names, base: dict, n: int, seed: int = 0):
 
 def fit_stages(names) -> list[tuple]:
     """The staged order of a fit (each stage starts from the last): the
-    friction levels Fc, Fs with every non-LuGre parameter first (the loop
-    width and jumps determine them from any start), then vs and sigma0, then
-    all. Stages that add nothing are dropped."""
+    friction levels Fc, Fs with the other model parameters (Kq, ...) first
+    (the loop width and jumps determine them from any start), then effect
+    parameters ("effect.param", from their start value), then vs and sigma0,
+    then all. Stages that add nothing are dropped. (Fitting a 3 ms sensor lag
+    together with Fc, Fs from the start was measured to end in a local minimum:
+    Fc 0.076 for 0.12, tau 61 ms, fit 96 %.)"""
     names = tuple(names)
-    first = {n for n in names if n in ("Fc", "Fs") or n not in LUGRE}
-    second = first | {n for n in names if n in ("vs", "sigma0")}
+    first = {n for n in names if n in ("Fc", "Fs") or (n not in LUGRE and "." not in n)}
+    effects = first | {n for n in names if "." in n}
+    second = effects | {n for n in names if n in ("vs", "sigma0")}
     out = []
-    for st in (first, second, set(names)):
+    for st in (first, effects, second, set(names)):
         t = tuple(n for n in names if n in st)
         if t and (not out or len(t) > len(out[-1])):
             out.append(t)
@@ -590,7 +610,8 @@ def fit_stages(names) -> list[tuple]:
 def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60, joint=None,
         guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
         current_cutoff_hz="auto", min_fit_pct: float = 90.0,
-        smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None) -> FitResult:
+        smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None,
+        drive_noise: bool = True) -> FitResult:
     """Fit `params` (flat names, effect parameters as "effect.param") of
     `valve` to one log or jointly to several logs of one valve (shared
     physics, a per-log output offset when `offsets`).
@@ -605,6 +626,8 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
     relative cost reduction is below ftol, the step below xtol (internal
     coordinates) or below `se_tol` standard errors (Gauss-Newton metric).
     method: the solver of the model (default `logs.fit_method`, fixed-step RK4).
+    drive_noise: add the covariance caused by noise in the measured current
+    (`drive_noise_covariance`) to the standard errors.
 
     smoothing_s (continuation, off by default; measured not to help the
     6-parameter fit): first match model and data both averaged over these
@@ -668,7 +691,7 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
             best = min(results, key=cost_of)
             if _good(best, prob, min_fit_pct):
                 break
-    return _finish(prob, logs, names, best, len(results), base, t_start, max_iter)
+    return _finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise)
 
 
 
@@ -770,7 +793,56 @@ def _res_and_jac_phys(prob: _Problem, p, offs):
     return r, Jp
 
 
-def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitResult:
+@eqx.filter_jit
+def _drive_jvps(prob: _Problem, k: int, p, coef_tangents):
+    """d q_k / d (current spline coefficients) applied to each tangent (rows:
+    draws), log k's model output divided by its span: shape (draws, n_k)."""
+    vl = set_params(prob.valve, {n: p[j] for j, n in enumerate(prob.names)})
+    d0, t, mth, h = prob.drives[k], prob.ts[k], prob.methods[k], prob.hs[k]
+
+    def q_of(coef):
+        d = eqx.tree_at(lambda dd: dd.cur.coef, d0, coef)
+        sol = _simulate(vl, d, t, vl.init_state(i0=d.current(t[0])), mth, "forward", h)
+        return sol.q / prob.spans[k]
+
+    def one(tc):
+        return jax.jvp(q_of, (d0.cur.coef,), (tc,))[1]
+
+    return jax.vmap(one)(coef_tangents)
+
+
+def drive_noise_covariance(prob: _Problem, logs, p, Jph, *, n_draws: int = 16, seed: int = 0,
+                           current_cutoff_hz="auto"):
+    """Covariance of the estimates caused by noise in the measured current
+    that drives the model (errors in variables), by linearised Monte Carlo:
+    white noise of the std found in the logged current (`current_noise_std`)
+    goes through the drive's processing (`current_spline`), its effect on the
+    model output dq through a forward-mode JVP, and dtheta = -(J^T J)^-1 J^T dq;
+    cov = mean(dtheta dtheta^T). The residuals hide most of this (a late slip
+    looks like a larger Fs), so the sandwich covariances miss it. Zero for
+    voltage-driven logs."""
+    from .logs import current_noise_std, current_spline
+
+    m = Jph.shape[1]
+    cov = np.zeros((m, m))
+    Hi = _inv_psd(Jph.T @ Jph)
+    k0 = 0
+    for k, lg in enumerate(logs):
+        nk = int(prob.ys[k].shape[0])
+        sd = current_noise_std(lg) if prob.drives[k].current_driven else 0.0
+        if sd > 0:
+            rng = np.random.default_rng(seed + k)
+            tc = np.stack([np.asarray(current_spline(lg, rng.normal(0.0, sd, lg.n), current_cutoff_hz).coef)
+                           for _ in range(n_draws)])
+            dq = np.asarray(_drive_jvps(prob, k, jnp.asarray(p), jnp.asarray(tc)))
+            if np.all(np.isfinite(dq)):
+                dth = -(Hi @ (Jph[k0:k0 + nk].T @ dq.T)).T
+                cov += dth.T @ dth / n_draws
+        k0 += nk
+    return cov
+
+
+def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True) -> FitResult:
     p = len(names)
     theta = np.asarray(s.theta)
     J = np.asarray(s.J)
@@ -789,12 +861,10 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitRe
     if np.any(at_bound) and np.all(np.isfinite(r)):
         _, Jph = _res_and_jac_phys(prob, jnp.asarray(phys), jnp.asarray(offs_span))
         Jph = np.asarray(Jph)
-        if prob.n_off:
-            Jph[:, p:] = Jph[:, p:] / np.asarray(prob.spans)
     else:
         dpd = np.asarray(jax.jacfwd(tr.to_phys)(jnp.asarray(theta[:p])))
         dpd = np.diag(dpd) if dpd.ndim == 2 else dpd
-        D = np.concatenate([dpd, np.asarray(prob.spans)]) if prob.n_off else dpd
+        D = np.concatenate([dpd, np.ones(prob.n_off)])  # offsets are in output units already
         Jph = J / np.where(D == 0, 1e-300, D)
     cost_scaled = float(np.sum(r * r)) if np.all(np.isfinite(r)) else float("nan")
     s2 = cost_scaled / max(n - m, 1)
@@ -806,6 +876,10 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitRe
         segs.append((k0, k0 + y.shape[0]))
         k0 += y.shape[0]
     cov_hac_p = hac_covariance(Jph, r, None, segs) if ok else np.full((m, m), np.nan)
+    cov_drive = drive_noise_covariance(prob, logs, phys, Jph, current_cutoff_hz=cutoff_hz) if ok and drive_noise \
+        else np.zeros((m, m))
+    cov_hac_p = cov_hac_p + cov_drive
+    cov_iid_p = cov_iid_p + cov_drive
     se_iid = np.sqrt(np.maximum(np.diag(cov_iid_p), 0))
     se_hac = np.sqrt(np.maximum(np.diag(cov_hac_p), 0))
     se = np.maximum(se_iid, se_hac)
@@ -860,7 +934,7 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter) -> FitRe
         yk = np.asarray(y)
         e = -rk
         resid.append(e)
-        off = float(theta[p + j] * sp) if prob.n_off else 0.0
+        off = float(theta[p + j]) if prob.n_off else 0.0  # output units (r = (model + off - y)/span)
         offs.append(off)
         offs_se.append(float(se[p + j]) if prob.n_off else 0.0)
         ym = yk + rk - off  # the model without the offset

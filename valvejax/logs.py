@@ -490,15 +490,38 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: flo
     fd = log.dither_hz if dither_frequency_hz is None else dither_frequency_hz
     t = np.asarray(log.t)
     if log.i is not None:
-        fc = current_cutoff_hz(log, cutoff_hz)
-        i_f = current_for_drive(log, cutoff_hz)
-        # a cubic spline on knots 10x the cutoff apart keeps the filtered current to ~1e-4 of
-        # its band and is C2, so the adaptive solver does not stop at every sample's kink
-        step = 1 if fc is None else max(1, int(log.fs / (10.0 * fc)))
-        cur = Spline.through(t[::step] if (log.n - 1) % step == 0 else np.append(t[::step], t[-1]),
-                             i_f[::step] if (log.n - 1) % step == 0 else np.append(i_f[::step], i_f[-1]))
+        cur = current_spline(log, np.asarray(log.i), cutoff_hz)
         return CurrentDrive(cur, LogSignal.of(t, np.asarray(log.u)), dither_frequency_hz=fd)
     return VoltageDrive(LogSignal.of(t, np.asarray(log.u)))
+
+
+def current_spline(log: Log, i, cutoff_hz="auto"):
+    """A current series i (A) at log.t as the model's drive: zero-phase low-pass
+    (see `current_for_drive`), then a cubic spline on knots 10x the cutoff
+    apart (it keeps the filtered current to ~1e-4 of its band and is C2, so the
+    adaptive solver does not stop at every sample's kink). Linear in i."""
+    t = np.asarray(log.t)
+    fc = current_cutoff_hz(log, cutoff_hz)
+    i_f = np.asarray(i, float) if fc is None else lowpass(i, log.fs, fc)
+    step = 1 if fc is None else max(1, int(log.fs / (10.0 * fc)))
+    if (log.n - 1) % step == 0:
+        return Spline.through(t[::step], i_f[::step])
+    return Spline.through(np.append(t[::step], t[-1]), np.append(i_f[::step], i_f[-1]))
+
+
+def current_noise_std(log: Log) -> float:
+    """The white-noise std (A) of the logged current, from its part above a
+    quarter of the sampling rate (above any dither below fs/4): std of the
+    high-passed current / sqrt(1 - 2 f_hp / fs). 0 without a current column."""
+    if log.i is None:
+        return 0.0
+    f_hp = 0.25 * log.fs
+    if log.dither_hz is not None:
+        f_hp = max(f_hp, 2.0 * log.dither_hz)
+    if f_hp >= 0.45 * log.fs:
+        return 0.0
+    hp = np.asarray(log.i) - lowpass(log.i, log.fs, f_hp)
+    return float(np.std(hp[10:-10]) / np.sqrt(1.0 - 2.0 * f_hp / log.fs))
 
 
 class LogSignal(AbstractSignal):

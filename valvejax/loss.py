@@ -1,5 +1,6 @@
 """The dither loss: hysteresis + w * vibration (+ resonance and limit penalties),
-smooth and differentiable in dither amplitude, dither frequency and PWM frequency.
+smooth and differentiable in dither amplitude and frequency (`loss_terms`), or
+in the PWM frequency alone (`pwm_loss_terms`, thesis 6.2 second branch).
 
 Why a dedicated, dither-locked integration. With the core's fixed step
 (RK4, dt = 1e-4 s) the loss is smooth in frequency on the scale of 0.01-10
@@ -20,12 +21,21 @@ crossing falls at the same place in its step whatever f is, and the loss is
 smooth in f down to the finest scale (AD = central differences, tested).
 The reported numbers are re-simulated with the core `simulate`.
 
+PWM branch (`pwm_loss_terms`): no sine dither; the low-frequency PWM
+carrier (`FourierPWM`) is the only ripple and the grid is locked to it
+(`lock="pwm"`), so the loss is smooth in the PWM frequency the same way
+(AD = central differences over 0.01, 1 and 4 Hz, tested and tabulated in
+optimise_gradients.md). Its `vibration` is measured over the ramps (5-95 %
+of the command range) instead of the holds: on `thesis_sim` the holds are
+at 0 V and Vmax, i.e. duty 0 and 1, where PWM has no ripple at all.
+
 Limitation (measured, not fixed): with sine dither AND low-frequency PWM
-both on, the two ripples beat (2 %-100 Hz dither with 150 Hz PWM: the pattern
-repeats every 20 ms and drifts as either frequency moves), and no single
-lock makes the loss smooth: AD gives dH/df_pwm = -0.53 %/Hz against -0.52
-by differences over 0.01 Hz but +0.040 over 1 Hz. The `--pwm` optimisation
-therefore rests on its coarse map; its gradient steps are not validated.
+both on (`loss_terms(..., pwm_frequency_hz=...)`), the two ripples beat
+(2 %-100 Hz dither with 150 Hz PWM: the pattern repeats every 20 ms and
+drifts as either frequency moves), and no single lock makes the loss
+smooth: AD gives dH/df_pwm = -0.53 %/Hz against -0.52 by differences over
+0.01 Hz but +0.040 over 1 Hz. That joint mode is therefore not offered by
+the optimiser; only maps (`dither_map(..., pwm_frequency_hz=...)`) use it.
 
 The output is averaged over exactly one dither period (a trapezoid over
 `samples_per_period` samples: exact for the ripple's harmonics), the rising
@@ -57,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
-from .signals import FourierPWM, PiecewiseLinear, SineDither, VoltageDrive, thesis_sim
+from .signals import AbstractPWM, FourierPWM, PiecewiseLinear, SineDither, VoltageDrive, thesis_sim
 from .solve import rk4_step
 from .valve import evaluate
 
@@ -146,6 +156,25 @@ def dither_drive(cmd, amplitude_pct, frequency_hz, *, phase=0.0, pwm_frequency_h
     return VoltageDrive(cmd, d, FourierPWM(Vsupply=Vmax, frequency_hz=pwm_frequency_hz))
 
 
+class PhasedPWM(AbstractPWM):
+    """A `FourierPWM` whose carrier starts at `phase` (rad): u(t) =
+    pwm(t + phase / (2 pi f), u_mean). Used to average the PWM loss over
+    carrier phases; phase 0 is the core `FourierPWM` itself."""
+
+    pwm: FourierPWM = FourierPWM()
+    phase: float = 0.0
+
+    def __call__(self, t, u_mean):
+        return self.pwm(t + self.phase / (2 * jnp.pi * self.pwm.frequency_hz), u_mean)
+
+
+def pwm_drive(cmd, pwm_frequency_hz, *, phase=0.0, Vmax=12.0, n_harmonics=12):
+    """VoltageDrive with no sine dither and low-frequency PWM (`FourierPWM`,
+    carrier phase `phase` rad): the PWM current ripple is the dither."""
+    pwm = FourierPWM(Vsupply=Vmax, frequency_hz=pwm_frequency_hz, n_harmonics=n_harmonics)
+    return VoltageDrive(cmd, None, PhasedPWM(Vsupply=Vmax, pwm=pwm, phase=phase))
+
+
 def locked_simulate(valve, drive, t1, lock_hz, n_out_max, samples_per_period=16, substeps=4):
     """RK4 on a grid locked to `lock_hz`: samples every 1/(lock_hz
     samples_per_period) s, `substeps` RK4 steps between samples, from 0 to at
@@ -190,14 +219,10 @@ def n_out_max(proto: Protocol, cfg: LossConfig) -> int:
     return int(math.ceil(proto.t1 * cfg.f_max_hz * cfg.samples_per_period)) + 2
 
 
-def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
-    drive = dither_drive(proto.cmd, a, f, phase=phase, pwm_frequency_hz=fp, Vmax=valve.Vmax)
-    lock = f if (cfg.lock == "dither" or fp is None) else fp
-    ts, q, _, n = locked_simulate(valve, drive, proto.t1, lock, n_out_max(proto, cfg),
-                                  cfg.samples_per_period, cfg.substeps)
-    qa = metrics.period_average(ts, q, 1.0 / f)
-    if fp is not None:
-        qa = metrics.period_average(ts, qa, 1.0 / fp)
+def _phase_terms(ts, q, qa, n, proto: Protocol, cfg: LossConfig, period, windows):
+    """(hysteresis, vibration, oscillation) of one locked run: q the output,
+    qa its period average, n the last valid sample, `windows` the (start,
+    end) intervals (s) over which vibration is measured."""
     valid = jnp.arange(ts.shape[0]) <= n
     span = jnp.max(jnp.where(valid, qa, -jnp.inf)) - jnp.min(jnp.where(valid, qa, jnp.inf))
     up = jnp.interp(jnp.asarray(proto.t_up), ts, qa)
@@ -205,12 +230,11 @@ def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
     d = 100.0 * (up - down) / span
     g = jnp.sqrt(d * d + 1e-6)
     hyst = jnp.sum(jax.nn.softmax(g / cfg.tau) * g)
-    period = 1.0 / f if fp is None else jnp.maximum(1.0 / f, 1.0 / fp)
     # smooth windows (edges EDGE_S wide) that end 8 edges before the last
     # half period of each hold, so the discrete end of the run never shows
     end = period / 2 + 8 * EDGE_S
     w = jnp.zeros_like(ts)
-    for (a0, b0) in proto.holds:
+    for (a0, b0) in windows:
         w = w + _window(ts, a0 + metrics.HOLD_SETTLE_S, b0 - end)
     w = jnp.where(valid, w, 0.0)
     r2 = (q - qa) ** 2
@@ -219,6 +243,35 @@ def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
     osc = 100.0 * jnp.sqrt(jnp.sum(wv * r2) / jnp.sum(wv) + 1e-30) / span
     ok = jnp.all(jnp.isfinite(q))
     return jnp.stack([hyst, vib, osc]), ok
+
+
+def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
+    drive = dither_drive(proto.cmd, a, f, phase=phase, pwm_frequency_hz=fp, Vmax=valve.Vmax)
+    lock = f if (cfg.lock == "dither" or fp is None) else fp
+    ts, q, _, n = locked_simulate(valve, drive, proto.t1, lock, n_out_max(proto, cfg),
+                                  cfg.samples_per_period, cfg.substeps)
+    qa = metrics.period_average(ts, q, 1.0 / f)
+    if fp is not None:
+        qa = metrics.period_average(ts, qa, 1.0 / fp)
+    period = 1.0 / f if fp is None else jnp.maximum(1.0 / f, 1.0 / fp)
+    return _phase_terms(ts, q, qa, n, proto, cfg, period, proto.holds)
+
+
+def ramp_windows(proto: Protocol) -> tuple:
+    """The (start, end) times (s) of the rising and the falling ramp between
+    5 % and 95 % of the command range, less the hold settling time at the
+    start (so that `_phase_terms` windows them exactly)."""
+    s = metrics.HOLD_SETTLE_S
+    return ((float(proto.t_up[0]) - s, float(proto.t_up[-1])),
+            (float(min(proto.t_down[0], proto.t_down[-1])) - s, float(max(proto.t_down[0], proto.t_down[-1]))))
+
+
+def _one_pwm_phase(valve, proto: Protocol, cfg: LossConfig, fp, phase):
+    drive = pwm_drive(proto.cmd, fp, phase=phase, Vmax=valve.Vmax)
+    ts, q, _, n = locked_simulate(valve, drive, proto.t1, fp, n_out_max(proto, cfg),
+                                  cfg.samples_per_period, cfg.substeps)
+    qa = metrics.period_average(ts, q, 1.0 / fp)
+    return _phase_terms(ts, q, qa, n, proto, cfg, 1.0 / fp, ramp_windows(proto))
 
 
 def resonance_penalty(frequency_hz, natural_hz, width=0.1):
@@ -236,13 +289,29 @@ def loss_terms(valve, proto: Protocol, cfg: LossConfig, amplitude_pct, frequency
     phases = 2 * jnp.pi * jnp.arange(cfg.n_phases) / cfg.n_phases
     vals, ok = jax.vmap(lambda p: _one_phase(valve, proto, cfg, amplitude_pct, frequency_hz,
                                              pwm_frequency_hz, p))(phases)
+    return _combine(cfg, vals, ok, frequency_hz)
+
+
+def _combine(cfg, vals, ok, ripple_hz):
     h, vib, osc = jnp.mean(vals, axis=0)
-    res = resonance_penalty(frequency_hz, cfg.natural_hz, cfg.res_width)
+    res = resonance_penalty(ripple_hz, cfg.natural_hz, cfg.res_width)
     lim = cfg.vibration_limit_pct
     limit = cfg.w_limit * jax.nn.relu(vib - cfg.barrier_fraction * lim) ** 2 / lim**2
     loss = h + cfg.weight * vib + cfg.w_osc * osc + cfg.w_res * res + limit
     return dict(loss=loss, hysteresis=h, vibration=vib, oscillation=osc, resonance=res, limit=limit,
                 ok=jnp.all(ok))
+
+
+def pwm_loss_terms(valve, proto: Protocol, cfg: LossConfig, pwm_frequency_hz):
+    """The PWM-branch loss (no sine dither; low-frequency `FourierPWM` at
+    `pwm_frequency_hz` Hz, grid locked to the carrier whatever `cfg.lock`),
+    averaged over `cfg.n_phases` carrier phases: the same dict as
+    `loss_terms`. `vibration` is the RMS ripple over the ramps (5-95 % of
+    the command range, % of span) and `resonance` is evaluated at the PWM
+    frequency (the ripple frequency)."""
+    phases = 2 * jnp.pi * jnp.arange(cfg.n_phases) / cfg.n_phases
+    vals, ok = jax.vmap(lambda p: _one_pwm_phase(valve, proto, cfg, pwm_frequency_hz, p))(phases)
+    return _combine(cfg, vals, ok, pwm_frequency_hz)
 
 
 def loss_value(valve, proto, cfg, amplitude_pct, frequency_hz, pwm_frequency_hz=None):

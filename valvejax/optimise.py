@@ -1,12 +1,22 @@
 """Gradient-based dither optimisation and recommended settings (replaces the
-manual flowchart of thesis section 6.2).
+manual flowchart of thesis section 6.2, both of its branches).
 
-1. A coarse map of the loss (`loss.py`) over amplitude x frequency (by
-   default the thesis Table 3 grid 2-10 % x 50-350 Hz).
+Dither branch (default): keep a high PWM frequency (averaged PWM) and tune
+an external sine dither, amplitude (% of Vmax) and frequency (Hz).
+PWM branch (`pwm=True`): no external dither; lower the PWM frequency and let
+its current ripple be the dither; the PWM frequency (Hz) is the only setting
+(loss `loss.pwm_loss_terms`, grid locked to the carrier, averaged over 4
+carrier phases by default). Joint sine dither + low-frequency PWM is not
+offered: its loss is rough (see `loss.py`).
+
+1. A coarse map of the loss (`loss.py`): over amplitude x frequency (by
+   default the thesis Table 3 grid 2-10 % x 50-350 Hz), or over the PWM
+   frequency (a 1-D map, default 8 cells over 50-400 Hz).
 2. Adam (optax) from the best `n_starts` cells, in unconstrained coordinates
    theta: setting = lo + (hi - lo) sigmoid(theta), so the amplifier bounds
    (default amplitude 0-10 %, frequency 50-350 Hz, PWM 50-400 Hz) can never be
-   left. Gradients by forward mode (`jax.jacfwd` over 2-3 parameters).
+   left. Gradients by forward mode (`jax.jacfwd` over the 2 dither settings,
+   `jax.jvp` in the PWM frequency).
 3. Stop criterion (documented, tested): a start stops when the best loss has
    not improved by more than `rtol` (relative) for `patience` iterations, or
    after `max_iter` iterations; the best point seen is kept (Adam is not
@@ -27,19 +37,43 @@ import optax
 
 from . import metrics
 from .characteristics import characteristics
-from .loss import LossConfig, Protocol, dither_drive, loss_terms, make_protocol
-from .signals import VoltageDrive, thesis_sim
+from .loss import LossConfig, Protocol, dither_drive, loss_terms, make_protocol, pwm_loss_terms
+from .signals import FourierPWM, VoltageDrive, pwm_ripple_amplitude, thesis_sim
 from .solve import FixedStep, simulate
 
 AMPLITUDE_RANGE = (0.0, 10.0)
 FREQUENCY_RANGE = (50.0, 350.0)
 PWM_RANGE = (50.0, 400.0)
 TERMS = ("loss", "hysteresis", "vibration", "oscillation", "resonance", "limit")
+PWM_N_PHASES = 4  # carrier phases of the PWM loss (1 or 2 leave it rough below ~150 Hz: measured)
+PWM_DT_MAX_S = 2e-4  # largest locked RK4 step of the PWM loss (it diverges above ~2.7e-4 s: measured)
+
+
+def pwm_config(pwm_range=PWM_RANGE, **kw) -> LossConfig:
+    """The default `LossConfig` of the PWM branch for PWM frequencies in
+    `pwm_range` (Hz): lock="pwm", PWM_N_PHASES carrier phases, substeps so
+    that the locked step stays <= PWM_DT_MAX_S at the lowest frequency,
+    f_max_hz 5 % above the highest. Keywords override."""
+    lo, hi = (float(x) for x in pwm_range)
+    spp = int(kw.get("samples_per_period", 16))
+    d = dict(lock="pwm", n_phases=PWM_N_PHASES, f_max_hz=hi * 1.05,
+             substeps=max(4, int(np.ceil(1.0 / (lo * spp * PWM_DT_MAX_S)))))
+    d.update(kw)
+    return LossConfig(**d)
+
+
+def _check_pwm_cfg(cfg: LossConfig, lo, hi):
+    if cfg.f_max_hz < hi:
+        raise ValueError(f"cfg.f_max_hz ({cfg.f_max_hz:g} Hz) is below the top PWM frequency ({hi:g} Hz)")
+    dt = 1.0 / (lo * cfg.samples_per_period * cfg.substeps)
+    if dt > PWM_DT_MAX_S:
+        raise ValueError(f"locked RK4 step {dt:.3g} s at {lo:g} Hz exceeds {PWM_DT_MAX_S:g} s: use "
+                         "pwm_config(...) or more cfg.substeps")
 
 
 class Bounds(eqx.Module):
-    """Amplifier bounds: amplitude (% of Vmax), frequency (Hz), PWM frequency
-    (Hz, used with `pwm=True`)."""
+    """Amplifier bounds: amplitude (% of Vmax) and frequency (Hz) of the sine
+    dither, PWM frequency (Hz, the only setting with `pwm=True`)."""
 
     amplitude: tuple = eqx.field(static=True, default=AMPLITUDE_RANGE)
     frequency: tuple = eqx.field(static=True, default=FREQUENCY_RANGE)
@@ -55,11 +89,13 @@ class Bounds(eqx.Module):
             raise ValueError("frequency ranges must be > 0 Hz")
 
     def ranges(self, pwm=False):
-        return (self.amplitude, self.frequency) + ((self.pwm,) if pwm else ())
+        """The ranges of the settings: (amplitude, frequency), or (pwm,) with pwm=True."""
+        return (self.pwm,) if pwm else (self.amplitude, self.frequency)
 
 
 def to_setting(theta, bounds: Bounds, pwm=False):
-    """Unconstrained theta -> (amplitude %, frequency Hz[, PWM Hz]) inside the bounds."""
+    """Unconstrained theta -> (amplitude %, frequency Hz) inside the bounds,
+    or (PWM frequency Hz,) with pwm=True."""
     r = bounds.ranges(pwm)
     return tuple(lo + (hi - lo) * jax.nn.sigmoid(theta[k]) for k, (lo, hi) in enumerate(r))
 
@@ -123,12 +159,10 @@ def _fleet_loss(valves, proto, cfg, setting, robust):
 
 
 @eqx.filter_jit
-def _value_and_grad(theta, valves, proto, cfg, bounds, pwm, robust):
-    """One loss + gradient (forward mode, jacfwd over the 2-3 settings)."""
+def _value_and_grad(theta, valves, proto, cfg, bounds, robust):
+    """One dither loss + gradient (forward mode, jacfwd over the 2 settings)."""
     def f(th):
-        setting = to_setting(th, bounds, pwm)
-        if not pwm:
-            setting = setting + (None,)
+        setting = to_setting(th, bounds) + (None,)
         obj, aux = _fleet_loss(valves, proto, cfg, setting, robust)
         return obj, (obj, aux)
 
@@ -136,10 +170,110 @@ def _value_and_grad(theta, valves, proto, cfg, bounds, pwm, robust):
     return val, g, aux
 
 
+def _pwm_fleet(valves, proto, cfg, fp, robust):
+    vals = [pwm_loss_terms(v, proto, cfg, fp) for v in valves]
+    L = jnp.stack([v["loss"] for v in vals])
+    obj = jnp.max(L) if robust == "worst" else jnp.mean(L)
+    terms = jnp.stack([obj] + [jnp.mean(jnp.stack([v[k] for v in vals])) for k in TERMS[1:]] + [jnp.max(L)])
+    return terms, jnp.all(jnp.stack([v["ok"] for v in vals]))
+
+
+@eqx.filter_jit
+def _pwm_jvp(valves, proto, cfg, fp, robust):
+    """PWM-branch objective and fleet-mean terms at PWM frequency fp (Hz) and
+    their derivatives d/dfp (forward mode, one `jax.jvp`): (values, slopes,
+    ok), values/slopes ordered as TERMS with "loss" = the objective, then
+    the worst valve's loss."""
+    fp = jnp.asarray(fp, dtype=float)
+    vals, slopes, ok = jax.jvp(lambda x: _pwm_fleet(valves, proto, cfg, x, robust), (fp,), (jnp.ones_like(fp),),
+                               has_aux=True)
+    return vals, slopes, ok
+
+
+def pwm_value_and_grad(valves, pwm_frequency_hz, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
+                       robust="mean") -> tuple:
+    """The PWM-branch loss at `pwm_frequency_hz` (Hz) for a valve or a list of
+    valves and its derivatives in the PWM frequency (per Hz), by forward-mode
+    AD: (terms dict, d terms / d f_pwm dict, ok). Keys as TERMS plus
+    "worst"; "loss" is the fleet objective (mean or worst over valves)."""
+    fp = float(pwm_frequency_hz)
+    cfg = cfg or pwm_config((min(fp, PWM_RANGE[0]), max(fp, PWM_RANGE[1])))
+    valves = list(valves) if isinstance(valves, (list, tuple)) else [valves]
+    proto = proto or make_protocol(valves[0].Vmax, cfg.protocol_scale)
+    if fp <= 0:
+        raise ValueError(f"PWM frequency must be > 0 Hz, got {fp:g}")
+    _check_pwm_cfg(cfg, fp, fp)
+    v, g, ok = _pwm_jvp(valves, proto, cfg, jnp.asarray(fp, dtype=jnp.float64), robust)
+    keys = TERMS + ("worst",)
+    v, g = np.asarray(v), np.asarray(g)
+    return {k: float(v[i]) for i, k in enumerate(keys)}, {k: float(g[i]) for i, k in enumerate(keys)}, bool(ok)
+
+
+def pwm_map(valves, pwm_frequencies, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
+            robust="mean") -> dict:
+    """The PWM-branch loss terms on a 1-D grid of PWM frequencies (Hz): dict
+    of arrays [n] (TERMS, "objective", "worst", "gradient" = d objective /
+    d f_pwm in 1/Hz, ok), pwm_frequency_hz and the wall time (s). Each cell
+    is one forward-mode evaluation (value and slope)."""
+    fps = np.asarray(pwm_frequencies, dtype=float)
+    cfg = cfg or pwm_config((min(fps.min(), PWM_RANGE[0]), max(fps.max(), PWM_RANGE[1])))
+    valves = list(valves) if isinstance(valves, (list, tuple)) else [valves]
+    proto = proto or make_protocol(valves[0].Vmax, cfg.protocol_scale)
+    t0 = time.perf_counter()
+    rows, grads, oks = [], [], []
+    for fp in fps:
+        v, g, ok = pwm_value_and_grad(valves, fp, cfg=cfg, proto=proto, robust=robust)
+        rows.append(v)
+        grads.append(g["loss"])
+        oks.append(ok)
+    out = {k: np.array([r[k] for r in rows]) for k in TERMS + ("worst",)}
+    out["ok"] = np.array(oks, dtype=bool)
+    out["objective"] = np.where(out["ok"], out["loss"], np.inf)
+    out["gradient"] = np.array(grads)
+    out["pwm_frequency_hz"] = fps
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _adam(theta, vg, to_s, lr, max_iter, rtol, patience):
+    """Adam from theta with the documented stop criterion; vg(theta) ->
+    (value, grad, aux). Returns (path, losses, reason, best value, theta, aux,
+    number of gradient evaluations)."""
+    opt = optax.adam(lr)
+    state = opt.init(theta)
+    path, pl = [], []
+    best_here, best_theta, best_aux, stall, reason = np.inf, theta, None, 0, f"max_iter={max_iter}"
+    n = 0
+    for it in range(max_iter):
+        val, g, aux = vg(theta)
+        n += 1
+        val = float(val)
+        path.append([float(x) for x in to_s(theta)])
+        pl.append(val)
+        if not (np.isfinite(val) and bool(aux["ok"])):
+            reason = "non-finite loss"
+            break
+        if val < best_here * (1 - rtol):
+            stall = 0
+        else:
+            stall += 1
+        if val < best_here:
+            best_here, best_theta, best_aux = val, theta, aux
+        if stall >= patience:
+            reason = f"no relative improvement > {rtol:g} in {patience} iterations"
+            break
+        upd, state = opt.update(g, state, theta)
+        theta = optax.apply_updates(theta, upd)
+    return np.asarray(path), np.asarray(pl), reason, best_here, best_theta, best_aux, n
+
+
 class OptimiseResult(eqx.Module):
     """The optimum and the evidence: setting, loss terms there, every start's
-    path (list of [n_iter, n_dims] arrays of settings) and losses, the map,
-    counts of loss evaluations (forward solves x phases x valves) and times."""
+    path (list of [n_iter, n_dims] arrays of settings: (amplitude, frequency),
+    or (PWM frequency,) in mode "pwm") and losses, the map, counts of loss
+    evaluations (valves x evaluations) and times. In mode "pwm" amplitude_pct
+    is 0 (no sine dither) and frequency_hz = pwm_frequency_hz (the ripple
+    frequency)."""
 
     amplitude_pct: float
     frequency_hz: float
@@ -154,30 +288,35 @@ class OptimiseResult(eqx.Module):
     n_grad_evals: int
     seconds_map: float
     seconds_refine: float
+    mode: str = "dither"
 
 
 def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = None, pwm=False,
-             map_amplitudes=None, map_frequencies=None, n_starts=3, lr=0.25, max_iter=25, rtol=2e-3,
-             patience=4, robust="mean", proto=None, pwm_frequency_hz=None) -> OptimiseResult:
-    """Minimise the loss over dither amplitude and frequency (and PWM
-    frequency with `pwm=True`) for one valve or a list of valves (a fleet, or
+             map_amplitudes=None, map_frequencies=None, map_pwm_frequencies=None, n_starts=3, lr=0.25,
+             max_iter=25, rtol=2e-3, patience=4, robust="mean", proto=None) -> OptimiseResult:
+    """Minimise the loss for one valve or a list of valves (a fleet, or
     samples of one valve's parameter uncertainty: `robust` = "mean" for the
-    expected loss, "worst" for the worst case)."""
+    expected loss, "worst" for the worst case).
+
+    pwm=False (dither branch): over sine-dither amplitude and frequency, map
+    on map_amplitudes x map_frequencies. pwm=True (PWM branch): over the PWM
+    frequency alone, no sine dither, map on map_pwm_frequencies (default the
+    centres of 8 equal cells of bounds.pwm); cfg default `pwm_config(bounds.pwm)`."""
     bounds = bounds or Bounds()
-    cfg = cfg or LossConfig()
     valves = list(valves) if isinstance(valves, (list, tuple)) else [valves]
-    proto = proto or make_protocol(valves[0].Vmax, cfg.protocol_scale)
     if robust not in ("mean", "worst"):
         raise ValueError(f"robust must be 'mean' or 'worst', not {robust!r}")
+    if pwm:
+        return _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_iter, rtol, patience,
+                             robust, proto)
+    cfg = cfg or LossConfig()
+    proto = proto or make_protocol(valves[0].Vmax, cfg.protocol_scale)
     (alo, ahi), (flo, fhi) = bounds.amplitude, bounds.frequency
     amps = np.linspace(alo, ahi, 6)[1:] if map_amplitudes is None else np.asarray(map_amplitudes, float)
     freqs = np.linspace(flo, fhi, 7) if map_frequencies is None else np.asarray(map_frequencies, float)
-    fp0 = None
-    if pwm:
-        fp0 = float(np.sqrt(bounds.pwm[0] * bounds.pwm[1])) if pwm_frequency_hz is None else float(pwm_frequency_hz)
     # 1. coarse map (per valve; the fleet objective from the per-valve maps)
     t0 = time.perf_counter()
-    maps = [dither_map(v, amps, freqs, cfg=cfg, proto=proto, pwm_frequency_hz=fp0) for v in valves]
+    maps = [dither_map(v, amps, freqs, cfg=cfg, proto=proto) for v in valves]
     stack = np.stack([m["loss"] for m in maps])
     obj_map = stack.max(0) if robust == "worst" else stack.mean(0)
     obj_map = np.where(np.all(np.stack([m["ok"] for m in maps]), 0), obj_map, np.inf)
@@ -191,36 +330,18 @@ def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = N
     paths, losses, reasons = [], [], []
     best = (np.inf, None, None)
     n_grad = 0
+
+    def vg(th):
+        return _value_and_grad(th, valves, proto, cfg, bounds, robust)
+
     for flat in order:
         fi, ai = np.unravel_index(flat, obj_map.shape)
-        start = (amps[ai], freqs[fi]) + ((fp0,) if pwm else ())
-        theta = to_theta(start, bounds, pwm)
-        opt = optax.adam(lr)
-        state = opt.init(theta)
-        path, pl = [], []
-        best_here, best_theta, best_aux, stall, reason = np.inf, theta, None, 0, f"max_iter={max_iter}"
-        for it in range(max_iter):
-            val, g, aux = _value_and_grad(theta, valves, proto, cfg, bounds, pwm, robust)
-            n_grad += 1
-            val = float(val)
-            path.append([float(s) for s in to_setting(theta, bounds, pwm)])
-            pl.append(val)
-            if not (np.isfinite(val) and bool(aux["ok"])):
-                reason = "non-finite loss"
-                break
-            if val < best_here * (1 - rtol):
-                stall = 0
-            else:
-                stall += 1
-            if val < best_here:
-                best_here, best_theta, best_aux = val, theta, aux
-            if stall >= patience:
-                reason = f"no relative improvement > {rtol:g} in {patience} iterations"
-                break
-            upd, state = opt.update(g, state, theta)
-            theta = optax.apply_updates(theta, upd)
-        paths.append(np.asarray(path))
-        losses.append(np.asarray(pl))
+        theta = to_theta((amps[ai], freqs[fi]), bounds)
+        path, pl, reason, best_here, best_theta, best_aux, n = _adam(
+            theta, vg, lambda th: to_setting(th, bounds), lr, max_iter, rtol, patience)
+        n_grad += n
+        paths.append(path)
+        losses.append(pl)
         reasons.append(reason)
         if best_here < best[0]:
             best = (best_here, best_theta, best_aux)
@@ -228,20 +349,79 @@ def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = N
     # the best map cell wins if no refinement beat it (never worse than the map)
     fi, ai = np.unravel_index(int(np.argmin(obj_map)), obj_map.shape)
     if best[1] is None or obj_map[fi, ai] < best[0]:
-        setting = (amps[ai], freqs[fi]) + ((fp0,) if pwm else ())
+        setting = (amps[ai], freqs[fi])
         terms = {k: float(mp[k][fi, ai]) for k in TERMS}
         loss_best = float(obj_map[fi, ai])
     else:
-        setting = tuple(float(s) for s in to_setting(best[1], bounds, pwm))
+        setting = tuple(float(s) for s in to_setting(best[1], bounds))
         terms = {k: float(v) for k, v in best[2].items() if k != "ok"}
         loss_best = float(best[0])
     n_evals_map = int(np.prod(obj_map.shape)) * len(valves)
     return OptimiseResult(
         amplitude_pct=float(setting[0]), frequency_hz=float(setting[1]),
-        pwm_frequency_hz=float(setting[2]) if pwm else None, loss=loss_best, terms=terms,
+        pwm_frequency_hz=None, loss=loss_best, terms=terms,
         paths=paths, path_losses=losses, stop_reasons=reasons, map=mp,
         n_map_evals=n_evals_map, n_grad_evals=n_grad * len(valves),
-        seconds_map=seconds_map, seconds_refine=seconds_refine)
+        seconds_map=seconds_map, seconds_refine=seconds_refine, mode="dither")
+
+
+def _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_iter, rtol, patience, robust,
+                  proto):
+    """The PWM branch of `optimise`: 1-D map over the PWM frequency, then Adam
+    in theta = logit((f_pwm - lo) / (hi - lo)) from the best cells."""
+    cfg = cfg or pwm_config(bounds.pwm)
+    lo, hi = bounds.pwm
+    _check_pwm_cfg(cfg, lo, hi)
+    proto = proto or make_protocol(valves[0].Vmax, cfg.protocol_scale)
+    # cell centres (a start on a bound would sit where the sigmoid is flat)
+    fps = lo + (hi - lo) * (np.arange(8) + 0.5) / 8 if map_pwm_frequencies is None else \
+        np.asarray(map_pwm_frequencies, float)
+    if np.any(fps < lo) or np.any(fps > hi):
+        raise ValueError(f"map PWM frequencies must lie in the PWM range {lo:g}-{hi:g} Hz")
+    mp = pwm_map(valves, fps, cfg=cfg, proto=proto, robust=robust)
+    seconds_map = mp["seconds"]
+    obj_map = mp["objective"]
+    keys = TERMS + ("worst",)
+
+    def vg(th):
+        s = jax.nn.sigmoid(th)
+        fp = lo + (hi - lo) * s
+        v, g, ok = _pwm_jvp(valves, proto, cfg, fp[0], robust)
+        aux = {k: v[i] for i, k in enumerate(keys) if k != "loss"}
+        aux["ok"] = ok
+        return v[0], g[0] * (hi - lo) * s * (1 - s), aux
+
+    order = np.argsort(obj_map)[:n_starts]
+    t1 = time.perf_counter()
+    paths, losses, reasons = [], [], []
+    best = (np.inf, None, None)
+    n_grad = 0
+    for k in order:
+        theta = to_theta((fps[k],), bounds, pwm=True)
+        path, pl, reason, best_here, best_theta, best_aux, n = _adam(
+            theta, vg, lambda th: to_setting(th, bounds, pwm=True), lr, max_iter, rtol, patience)
+        n_grad += n
+        paths.append(path)
+        losses.append(pl)
+        reasons.append(reason)
+        if best_here < best[0]:
+            best = (best_here, best_theta, best_aux)
+    seconds_refine = time.perf_counter() - t1
+    k = int(np.argmin(obj_map))
+    if best[1] is None or obj_map[k] < best[0]:
+        fp = float(fps[k])
+        terms = {t: float(mp[t][k]) for t in TERMS}
+        loss_best = float(obj_map[k])
+    else:
+        fp = float(to_setting(best[1], bounds, pwm=True)[0])
+        terms = {t: float(v) for t, v in best[2].items() if t not in ("ok", "worst")}
+        terms["loss"] = float(best[0])
+        loss_best = float(best[0])
+    return OptimiseResult(
+        amplitude_pct=0.0, frequency_hz=fp, pwm_frequency_hz=fp, loss=loss_best, terms=terms,
+        paths=paths, path_losses=losses, stop_reasons=reasons, map=mp,
+        n_map_evals=len(fps) * len(valves), n_grad_evals=n_grad * len(valves),
+        seconds_map=seconds_map, seconds_refine=seconds_refine, mode="pwm")
 
 
 def resimulate(valve, amplitude_pct, frequency_hz, pwm_frequency_hz=None, *, cmd=None, fs=4000.0, dt=None):
@@ -263,6 +443,40 @@ def resimulate(valve, amplitude_pct, frequency_hz, pwm_frequency_hz=None, *, cmd
         dt = min(1e-4, 1.0 / (f_top * 40))
     sol = simulate(valve, drive, fs=fs, method=FixedStep(dt))
     return sol, metrics.summarize(sol, period)
+
+
+def ramp_vibration_pct(ts, u_cmd, y, period, lo=0.05, hi=0.95):
+    """RMS of y minus its moving average over one `period` (s) while the
+    command ramps between lo and hi of its range, % of the output span: the
+    vibration of the PWM branch (the PWM has no ripple at duty 0 or 1, i.e.
+    in the holds of `thesis_sim`)."""
+    ts, u, y = np.asarray(ts), np.asarray(u_cmd, dtype=float), np.asarray(y)
+    ya = np.asarray(metrics.period_average(ts, y, period))
+    rising, falling, _ = metrics.segments(u)
+    umin, span_u = u.min(), np.ptp(u)
+    m = (rising | falling) & (u >= umin + lo * span_u) & (u <= umin + hi * span_u)
+    if not m.any():
+        raise ValueError("the command has no ramp: cannot measure the ramp vibration")
+    return float(100.0 * np.sqrt(np.mean((y - ya)[m] ** 2) + 1e-30) / np.ptp(ya))
+
+
+def resimulate_pwm(valve, pwm_frequency_hz, *, cmd=None, fs=4000.0, dt=None, n_harmonics=12):
+    """The PWM-branch setting simulated with the core `simulate`: no sine
+    dither, `FourierPWM` at pwm_frequency_hz (Hz), FixedStep RK4 (default dt
+    = min(1e-4, 1/(6 f n_harmonics)) s, the core's own choice), on `cmd`
+    (default the full `thesis_sim`). Returns (Solution, metrics dict as
+    `resimulate` with vibration_pct = `ramp_vibration_pct` and
+    hold_vibration_pct = `metrics.vibration_pct`)."""
+    cmd = cmd if cmd is not None else thesis_sim(float(valve.Vmax))
+    fp = float(pwm_frequency_hz)
+    drive = VoltageDrive(cmd, None, FourierPWM(Vsupply=float(valve.Vmax), frequency_hz=fp, n_harmonics=n_harmonics))
+    if dt is None:
+        dt = min(1e-4, 1.0 / (6.0 * fp * n_harmonics))
+    sol = simulate(valve, drive, fs=fs, method=FixedStep(dt))
+    m = metrics.summarize(sol, 1.0 / fp)
+    m["hold_vibration_pct"] = m["vibration_pct"]
+    m["vibration_pct"] = ramp_vibration_pct(sol.ts, sol.u_cmd, sol.q, 1.0 / fp)
+    return sol, m
 
 
 def valves_from_fit(fit, n=8, seed=0, scale=1.0):
@@ -311,7 +525,17 @@ def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vi
               quick=False, cfg: LossConfig | None = None, valves=None, robust="mean", **opt_kw) -> tuple:
     """The recommendation for `valve` (or a robust one over `valves`):
     returns (recommendation dict per contract.md, OptimiseResult, extras with
-    the before/after Solutions)."""
+    the before/after Solutions).
+
+    pwm=False: the dither branch (high-frequency PWM + sine dither), "mode":
+    "dither". pwm=True: the PWM branch (thesis 6.2: lower the PWM frequency,
+    no external dither), "mode": "pwm": the dict carries amplitude_pct = 0
+    (no sine dither), frequency_hz = pwm_frequency_hz = the optimised PWM
+    frequency (the ripple's frequency, what the rule check uses), and
+    vibration_pct is the ripple over the ramps (`ramp_vibration_pct`; the
+    holds of thesis-sim are at duty 0 and 1, where PWM has no ripple), with
+    the holds' value in hold_vibration_pct. The baseline is always the
+    high-frequency (averaged) PWM without dither."""
     bounds = bounds or Bounds()
     chars = characteristics(valve)
     kw = {}
@@ -324,24 +548,44 @@ def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vi
         kw.setdefault("n_phases", 1)
         opt_kw.setdefault("max_iter", 6)
         opt_kw.setdefault("n_starts", 1)
-        opt_kw.setdefault("map_amplitudes", np.linspace(*bounds.amplitude, 4)[1:])
-        opt_kw.setdefault("map_frequencies", np.linspace(*bounds.frequency, 4))
+        if pwm:
+            lo, hi = bounds.pwm
+            opt_kw.setdefault("map_pwm_frequencies", lo + (hi - lo) * (np.arange(4) + 0.5) / 4)
+        else:
+            opt_kw.setdefault("map_amplitudes", np.linspace(*bounds.amplitude, 4)[1:])
+            opt_kw.setdefault("map_frequencies", np.linspace(*bounds.frequency, 4))
     kw["natural_hz"] = resonance_modes(chars)
-    kw["f_max_hz"] = max(bounds.frequency[1], bounds.pwm[1] if pwm else 0.0) * 1.05
     if pwm:
-        kw["lock"] = "pwm"
+        make_cfg = lambda **k: pwm_config(bounds.pwm, **k)  # noqa: E731
+    else:
+        kw["f_max_hz"] = bounds.frequency[1] * 1.05
+        make_cfg = LossConfig
     if cfg is None:
-        cfg = LossConfig(**kw)
+        cfg = make_cfg(**kw)
     elif weight is not None and cfg.weight != float(weight):
         raise ValueError("give the weight either in cfg or as weight=, not both")
     fleet = valves if valves is not None else [valve]
     t0 = time.perf_counter()
     res = optimise(fleet, bounds=bounds, cfg=cfg, pwm=pwm, robust=robust, **opt_kw)
     t_opt = time.perf_counter() - t0
-    eval_cmd = thesis_sim(float(valve.Vmax), 0.2 if quick else 1.0)
+    scale = 0.2 if quick else 1.0
+    eval_cmd = thesis_sim(float(valve.Vmax), scale)
     sol0, base = resimulate(valve, 0.0, 1.0, cmd=eval_cmd)
-    sol1, after = resimulate(valve, res.amplitude_pct, res.frequency_hz, res.pwm_frequency_hz, cmd=eval_cmd)
+    if pwm:
+        sol1, after = resimulate_pwm(valve, res.pwm_frequency_hz, cmd=eval_cmd)
+        base = dict(base, hold_vibration_pct=base["vibration_pct"],
+                    vibration_pct=ramp_vibration_pct(sol0.ts, sol0.u_cmd, sol0.q, 1.0 / res.pwm_frequency_hz))
+        evaluation = (f"thesis-sim (scale {scale:g}), core simulate, FixedStep RK4, FourierPWM "
+                      f"{res.pwm_frequency_hz:.1f} Hz ({12} harmonics), no sine dither; vibration over the ramps")
+        loss_protocol = (f"thesis-sim scale {cfg.protocol_scale:g}, PWM-locked RK4 "
+                         f"({cfg.samples_per_period * cfg.substeps} steps per PWM period), vibration over the ramps")
+    else:
+        sol1, after = resimulate(valve, res.amplitude_pct, res.frequency_hz, cmd=eval_cmd)
+        evaluation = f"thesis-sim (scale {scale:g}), core simulate, FixedStep RK4"
+        loss_protocol = (f"thesis-sim scale {cfg.protocol_scale:g}, dither-locked RK4 "
+                         f"({cfg.samples_per_period * cfg.substeps} steps per period)")
     rec = {
+        "mode": "pwm" if pwm else "dither",
         "amplitude_pct": res.amplitude_pct,
         "frequency_hz": res.frequency_hz,
         "pwm_frequency_hz": res.pwm_frequency_hz,
@@ -355,23 +599,27 @@ def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vi
         "cutoff_frequency_hz": chars["cutoff_frequency_hz"],
         "characteristics": chars,
         "rule_check": rule_check(res.frequency_hz, chars),
-        "evaluation_protocol": f"thesis-sim (scale {0.2 if quick else 1.0:g}), core simulate, FixedStep RK4",
+        "evaluation_protocol": evaluation,
         "loss": {"value": res.loss, "terms": res.terms, "weight": cfg.weight, "w_osc": cfg.w_osc,
                  "w_res": cfg.w_res, "w_limit": cfg.w_limit, "n_phases": cfg.n_phases,
-                 "protocol": f"thesis-sim scale {cfg.protocol_scale:g}, dither-locked RK4 "
-                             f"({cfg.samples_per_period * cfg.substeps} steps per period)",
-                 "natural_hz_penalised": list(cfg.natural_hz)},
-        "bounds": {"amplitude_pct": list(bounds.amplitude), "frequency_hz": list(bounds.frequency),
-                   "pwm_frequency_hz": list(bounds.pwm) if pwm else None},
+                 "protocol": loss_protocol, "natural_hz_penalised": list(cfg.natural_hz)},
+        "bounds": ({"pwm_frequency_hz": list(bounds.pwm)} if pwm else
+                   {"amplitude_pct": list(bounds.amplitude), "frequency_hz": list(bounds.frequency)}),
         "optimiser": {"method": "coarse map + optax.adam from the best cells", "n_starts": len(res.paths),
                       "stop_reasons": res.stop_reasons, "n_map_evals": res.n_map_evals,
                       "n_grad_evals": res.n_grad_evals, "seconds_map": res.seconds_map,
                       "seconds_refine": res.seconds_refine, "seconds_total": t_opt,
                       "robust": robust if valves is not None else None,
                       "n_valves": len(fleet)},
-        "notes": (["with --pwm the loss is not smooth in the PWM and dither frequencies (the two ripples "
-                   "beat); the gradient steps are not validated, the coarse map is"] if pwm else []),
+        "notes": [],
         "metrics_after": after,
         "metrics_baseline": base,
     }
+    if pwm:
+        rec["hold_vibration_pct"] = after["hold_vibration_pct"]
+        rec["pwm_ripple_current_ma"] = 1e3 * float(pwm_ripple_amplitude(0.5, res.pwm_frequency_hz, float(valve.R),
+                                                                       float(valve.L), float(valve.Vmax)))
+        rec["notes"] = ["PWM branch (thesis 6.2): no external dither (amplitude_pct = 0); frequency_hz is the "
+                        "PWM frequency; vibration_pct is the RMS ripple over the ramps (5-95 % of the command); "
+                        "pwm_ripple_current_ma is the peak-to-peak coil-current ripple at duty 0.5 (RL formula)"]
     return rec, res, {"before": sol0, "after": sol1, "cfg": cfg}

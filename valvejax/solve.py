@@ -6,8 +6,10 @@ Two methods, chosen from measurements on this problem (experiments/bench_simulat
 - `Adaptive`: Tsit5 with a PI controller (pcoeff = icoeff = 0.3) on a state
   scaled by per-state magnitudes (0.1 A, 1e-4 m, 1e-3 m/s, 1e-6 m: one atol
   is then a per-state absolute tolerance), every corner of the drive declared
-  in `jump_ts`. Fast without dither, when the solver can take long steps
-  between stick-slip events (thesis-sim: ~6300 steps).
+  in `jump_ts`, and the step bounded by `stable_dtmax` (the explicit
+  stability limit of the sticking valve's stiff modes, without which
+  forward-mode tangents blow up). Fast without dither, when the solver can
+  take long steps between stick-slip events (thesis-sim: ~7600 steps).
 - `FixedStep`: classical RK4 at constant dt in `lax.scan` (checkpointed per
   output sample for reverse mode). With dither the solution oscillates all the
   time and an adaptive solver pays for error control and rejected steps
@@ -94,12 +96,45 @@ def _scaled_rhs(t, ys, args):
     return dy / scale
 
 
+def spectral_radius_estimate(A, n_squarings=5):
+    """||A^(2^n)||_F^(1/2^n) (>= the spectral radius, -> it as n grows),
+    by repeated normalised squaring: jnp-only, so it runs on any device."""
+    log_rho = 0.0
+    w = 1.0
+    for _ in range(n_squarings):
+        c = jnp.linalg.norm(A) + 1e-300
+        log_rho = log_rho + w * jnp.log(c)
+        A = (A / c) @ (A / c)
+        w = w / 2
+    return jnp.exp(log_rho + w * jnp.log(jnp.linalg.norm(A) + 1e-300))
+
+
+def stable_dtmax(valve, drive, y_rest):
+    """Largest step (s) that keeps Tsit5 stable on the stiff modes of the
+    resting (sticking) valve: 2.5 / spectral radius of the vector field's
+    Jacobian at rest (coil R/L, bristle stiffness and damping; ~920 1/s for
+    the thesis valve, so ~2.7e-3 s).
+
+    The step controller watches the state only. While the spool sticks the
+    state is nearly constant and Tsit5's steps grow past its stability limit;
+    the state does not notice (its perturbations are round-off) but the
+    forward-mode tangents do and blow up (jacfwd reached 1e25-1e52 on
+    thesis-exp without this bound; with it, it agrees with finite differences).
+    """
+    scale = valve.state_scale()
+    J = jax.jacfwd(lambda y: _scaled_rhs(0.0, y, (valve, drive, scale)))(y_rest / scale)
+    return 2.5 / jax.lax.stop_gradient(spectral_radius_estimate(J))
+
+
 def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint):
     scale = valve.state_scale()
     solver = {"tsit5": dfx.Tsit5(), "dopri5": dfx.Dopri5(), "dopri8": dfx.Dopri8(),
               "kvaerno5": dfx.Kvaerno5()}[method.solver]
+    dtmax = stable_dtmax(valve, drive, y0) if method.solver != "kvaerno5" else None
+    if method.dtmax is not None:
+        dtmax = method.dtmax if dtmax is None else jnp.minimum(dtmax, method.dtmax)
     pid = dfx.PIDController(rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
-                            icoeff=method.icoeff, dtmax=method.dtmax)
+                            icoeff=method.icoeff, dtmax=dtmax)
     corners = drive.corners
     ctrl = dfx.ClipStepSizeController(pid, jump_ts=jnp.asarray(corners, dtype=float)) if corners else pid
     adj = dfx.ForwardMode() if adjoint == "forward" else dfx.RecursiveCheckpointAdjoint()
@@ -171,8 +206,10 @@ def choose_method(drive: AbstractDrive) -> AbstractMethod:
 
     - Adaptive Tsit5, rtol = atol = 1e-8 on the scaled state, when the drive
       does not oscillate, or is current-driven, or its command jumps (a step
-      makes the slip fast and an explicit fixed step unstable). 1e-6 moved one
-      stick-slip event of thesis-sim and changed the flow by 9 % of its span.
+      makes the slip fast and an explicit fixed step unstable). With the
+      `stable_dtmax` bound, 1e-5..1e-9 all keep thesis-sim within 2e-4 of the
+      span of a DOP853 reference (without it, 1e-5..1e-7 moved one stick-slip
+      event and changed the flow by 9 % of its span).
     - FixedStep RK4 with sinusoidal dither at dt = min(2.5e-4 s, period/40):
       flow within 3e-4 of the span of a DOP853 reference from 2 %-100 Hz to
       10 %-350 Hz (period/20 gave 5.4e-3 at 10 %-350 Hz: a slip moved), and

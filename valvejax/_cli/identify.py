@@ -46,6 +46,7 @@ def add_parser(sub):
 
 
 SUMMARY_PARAMS_MAX = 12
+BATCH_CHUNK = 64  # logs per batch.fit_many call (results are saved after each)
 
 
 def _valve_for(args):
@@ -118,8 +119,8 @@ def run(args):
     from tqdm import tqdm
 
     old = _read_summary(summary_path)
-    rows, n_bad, n_done = [], 0, 0
-    bar = tqdm(args.logs, desc="identify", unit="log", file=sys.stderr, disable=args.quiet)
+    rows, n_bad, n_done, todo = [], 0, 0, []
+    bar = tqdm(args.logs, desc="identify: read", unit="log", file=sys.stderr, disable=args.quiet)
     for path in bar:
         rp = result_path(args.out, path)
         if os.path.exists(rp) and not args.redo:
@@ -128,21 +129,38 @@ def run(args):
             rows.append(prev if prev is not None and len(prev) == len(_header(names)) else _row_from_file(path, rp, names))
             continue
         try:
-            lg = _read(args, path)
-            res = fit(valve, lg, names, offsets=not args.no_offsets, multistart=args.multistart,
-                      max_iter=args.max_iter)
-            save_result(rp, res)
-            rows.append(_row(path, names, res))
-            bar.write(f"{path}: fit {res.fit_pct[0]:.2f} %, " + ", ".join(
-                f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.converged else f" [{res.message}]"),
-                file=sys.stderr)
-            if not res.converged:
-                n_bad += 1
+            todo.append((len(rows), path, _read(args, path)))
+            rows.append(_row(path, names, err="not fitted yet"))
         except (LogError, ValueError, FileNotFoundError, RuntimeError) as exc:
             n_bad += 1
             rows.append(_row(path, names, err=str(exc)))
             bar.write(f"{path}: skipped: {exc}", file=sys.stderr)
-        write_csv_atomic(summary_path, _header(names), rows)  # progress is saved after every log
+    # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured
+    # faster than one by one, experiments/bench_identify.py); a bad log comes back as its exception
+    from ..batch import fit_many
+
+    for c0 in range(0, len(todo), BATCH_CHUNK):
+        chunk = todo[c0:c0 + BATCH_CHUNK]
+        if not args.quiet:
+            print(f"identify: fitting logs {c0 + 1}-{c0 + len(chunk)} of {len(todo)}", file=sys.stderr)
+        results = fit_many(valve, [lg for _, _, lg in chunk], names, offsets=not args.no_offsets,
+                           multistart=args.multistart, max_iter=args.max_iter)
+        for (k, path, _), res in zip(chunk, results):
+            try:
+                if isinstance(res, Exception):
+                    raise res
+                save_result(result_path(args.out, path), res)
+                rows[k] = _row(path, names, res)
+                print(f"{path}: fit {res.fit_pct[0]:.2f} %, " + ", ".join(
+                    f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.converged else f" [{res.message}]"),
+                    file=sys.stderr)
+                if not res.converged:
+                    n_bad += 1
+            except (LogError, ValueError, FileNotFoundError, RuntimeError, TypeError) as exc:
+                n_bad += 1
+                rows[k] = _row(path, names, err=str(exc))
+                print(f"{path}: skipped: {exc}", file=sys.stderr)
+        write_csv_atomic(summary_path, _header(names), rows)  # progress is saved after every batch
     write_csv_atomic(summary_path, _header(names), rows)
     ok = len(args.logs) - n_bad
     print(f"identified {ok} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit) "

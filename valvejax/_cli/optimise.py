@@ -1,6 +1,14 @@
 """`valvejax optimise`: gradient-based dither optimisation; writes
 recommendation.json, map.csv, summary.txt and figures (map with the
-optimiser's path, hysteresis loops before and after)."""
+optimiser's path, hysteresis loops before and after).
+
+Two modes (the two branches of thesis section 6.2): by default a high PWM
+frequency plus an external sine dither (amplitude, frequency); with --pwm no
+external dither, the PWM frequency alone is optimised and its current ripple
+is the dither. recommendation.json then has "mode": "pwm",
+amplitude_pct = 0, frequency_hz = pwm_frequency_hz = the PWM frequency, and
+vibration_pct = the ripple over the ramps (duty 0 and 1 in the holds leave
+no PWM ripple there); map.csv has one row per PWM frequency."""
 
 import os
 
@@ -12,14 +20,19 @@ from .common import add_out, add_valve, parse_range, write_csv_atomic
 
 
 def add_parser(sub):
-    p = sub.add_parser("optimise", help="optimise dither amplitude and frequency (and PWM frequency)",
+    p = sub.add_parser("optimise", help="optimise dither amplitude and frequency (or, with --pwm, the PWM frequency)",
                        description="Minimise hysteresis + w * vibration over dither amplitude and "
                        "frequency (coarse map, then optax from the best cells); write "
-                       "recommendation.json, map.csv, summary.txt and figures.")
+                       "recommendation.json, map.csv, summary.txt and figures. With --pwm: the other "
+                       "branch of thesis 6.2, no external dither, optimise the PWM frequency alone.")
     add_valve(p)
     p.add_argument("--amplitude-range", default="0,10", help="dither amplitude bounds, %% of Vmax (default 0,10)")
     p.add_argument("--frequency-range", default="50,350", help="dither frequency bounds, Hz (default 50,350)")
-    p.add_argument("--pwm", action="store_true", help="also optimise a low-frequency PWM carrier (Fourier PWM)")
+    p.add_argument("--pwm", action="store_true",
+                   help="PWM branch: no external dither; optimise the PWM frequency alone (Fourier PWM), its "
+                   "current ripple is the dither. recommendation.json: mode 'pwm', amplitude_pct 0, "
+                   "frequency_hz = pwm_frequency_hz = the PWM frequency, vibration_pct = ripple over the ramps; "
+                   "--amplitude-range and --frequency-range are ignored")
     p.add_argument("--pwm-range", default="50,400", help="PWM frequency bounds with --pwm, Hz (default 50,400)")
     p.add_argument("--weight", type=float, default=DEFAULT_WEIGHT,
                    help=f"w: %% hysteresis per %% vibration in the loss (default {DEFAULT_WEIGHT:g})")
@@ -45,6 +58,8 @@ def write_outputs(out, rec, res, extras):
     (summary lines, figure paths relative to out)."""
     from ..plots.optimise import plot_loops, plot_map
 
+    if rec.get("mode") == "pwm":
+        return _write_pwm_outputs(out, rec, res, extras)
     os.makedirs(out, exist_ok=True)
     mp = res.map
     lim = rec["vibration_limit_pct"]
@@ -69,6 +84,48 @@ def write_outputs(out, rec, res, extras):
         + (f", PWM {rec['pwm_frequency_hz']:.1f} Hz" if rec.get("pwm_frequency_hz") else ""),
         f"hysteresis {rec['hysteresis_pct']:.2f} % (no dither {rec['baseline_hysteresis_pct']:.2f} %), "
         f"vibration {rec['vibration_pct']:.3f} % ({'acceptable' if rec['acceptable'] else 'NOT acceptable'}, "
+        f"limit {lim:g} %) on {rec['evaluation_protocol']}",
+        f"natural frequency {rec['natural_frequency_hz']:.1f} Hz sliding, "
+        f"{rec['characteristics'].get('natural_frequency_sticking_hz') or float('nan'):.1f} Hz sticking; "
+        f"cut-off (-3 dB) {rec['cutoff_frequency_hz']:.1f} Hz",
+        f"rule 'away from the natural frequency': {rc['away_from_natural_frequency_hz']} (sliding), "
+        f"{rc['away_from_natural_frequency_sticking_hz']} (sticking); 'below the cut-off': "
+        f"{rc['below_cutoff_frequency_hz']}",
+        f"optimiser: {rec['optimiser']['n_map_evals']} map cells + {rec['optimiser']['n_grad_evals']} "
+        f"gradient steps in {rec['optimiser']['seconds_total']:.1f} s",
+    ]
+    with open(os.path.join(out, "summary.txt"), "w", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return lines, figs
+
+
+def _write_pwm_outputs(out, rec, res, extras):
+    """The --pwm outputs: map.csv (one row per PWM frequency), map.png (1-D),
+    loops.png, recommendation.json, summary.txt."""
+    from ..plots.optimise import plot_loops, plot_pwm_map
+
+    os.makedirs(out, exist_ok=True)
+    mp = res.map
+    lim = rec["vibration_limit_pct"]
+    rows = [[f"{f:g}", f"{mp['hysteresis'][k]:.4f}", f"{mp['vibration'][k]:.5f}", f"{mp['loss'][k]:.6g}",
+             f"{mp['gradient'][k]:.6g}", "+" if mp["vibration"][k] <= lim else "-"]
+            for k, f in enumerate(mp["pwm_frequency_hz"])]
+    write_csv_atomic(os.path.join(out, "map.csv"),
+                     ["pwm_frequency_hz", "hysteresis_pct", "vibration_pct", "loss", "dloss_dfpwm_per_hz",
+                      "acceptable"], rows)
+    figs = ["map.png", "loops.png"]
+    fp = rec["pwm_frequency_hz"]
+    plot_pwm_map(mp, os.path.join(out, figs[0]), paths=res.paths, best=fp, vibration_limit_pct=lim)
+    plot_loops((extras["before"], None), (extras["after"], 1.0 / fp), os.path.join(out, figs[1]),
+               labels=("no dither (high-frequency PWM)", f"PWM {fp:.1f} Hz, no dither"))
+    rec = dict(rec, map_csv="map.csv", figures=figs)
+    write_json_atomic(os.path.join(out, "recommendation.json"), rec)
+    rc = rec["rule_check"]
+    lines = [
+        f"recommended PWM frequency: {fp:.1f} Hz, no external dither (ripple {rec['pwm_ripple_current_ma']:.1f} "
+        "mA peak-to-peak at duty 0.5)",
+        f"hysteresis {rec['hysteresis_pct']:.2f} % (no dither {rec['baseline_hysteresis_pct']:.2f} %), "
+        f"vibration over the ramps {rec['vibration_pct']:.3f} % ({'acceptable' if rec['acceptable'] else 'NOT acceptable'}, "
         f"limit {lim:g} %) on {rec['evaluation_protocol']}",
         f"natural frequency {rec['natural_frequency_hz']:.1f} Hz sliding, "
         f"{rec['characteristics'].get('natural_frequency_sticking_hz') or float('nan'):.1f} Hz sticking; "

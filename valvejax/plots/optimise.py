@@ -78,3 +78,33 @@ def plot_landscape(freqs, values, path, ylabel="loss", labels=None):
     if labels:
         ax.legend()
     return _save(fig, path)
+
+
+def plot_pwm_map(mp: dict, path, paths=(), best=None, vibration_limit_pct=None):
+    """The PWM branch's 1-D map (a `pwm_map` / `OptimiseResult.map` dict):
+    hysteresis and vibration (ramp ripple) against the PWM frequency, cells
+    above the vibration limit marked, the optimiser's paths and the optimum."""
+    f = np.asarray(mp["pwm_frequency_hz"])
+    h = np.asarray(mp["hysteresis"])
+    vib = np.asarray(mp["vibration"])
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    ax1.plot(f, h, "o-", lw=1, label="hysteresis (loss protocol)")
+    ax2.semilogy(f, vib, "o-", lw=1, color="C1", label="vibration over the ramps")
+    if vibration_limit_pct is not None:
+        ax2.axhline(vibration_limit_pct, color="red", lw=1, ls="--", label=f"limit {vibration_limit_pct:g} %")
+        bad = vib > vibration_limit_pct
+        ax1.plot(f[bad], h[bad], "x", color="red", ms=9, label="vibration above the limit")
+    for k, p in enumerate(paths):
+        p = np.asarray(p)[:, 0]
+        ax1.plot(p, np.interp(p, f, h), "-o", ms=3, lw=1.2, color="orange",
+                 label="optimiser path (interpolated)" if k == 0 else None)
+    if best is not None:
+        for ax in (ax1, ax2):
+            ax.axvline(best, color="red", lw=1.5, alpha=0.6, label="recommendation" if ax is ax1 else None)
+    ax1.set_ylabel("hysteresis (%)")
+    ax2.set_ylabel("vibration (% RMS)")
+    ax2.set_xlabel("PWM frequency (Hz), no external dither")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)

@@ -72,10 +72,22 @@ def scipy_fit(lg, start, names=NAMES, max_nfev=100):
     # control noise and stops at the start (measured: 9 nfev, no progress)
     out = least_squares(res, np.log([start[n] for n in names]), method="trf", jac="2-point", max_nfev=max_nfev,
                         diff_step=1e-3)
-    dt = time.perf_counter() - t0
+    tm.__exit__()
     vals = {n: float(np.exp(v)) for n, v in zip(names, out.x)}
-    return dict(time=dt, values=vals, sse=float(np.sum((out.fun * span) ** 2)), nfev=out.nfev, n_sim=n_sim[0],
+    return dict(time=tm.wall, cpu=tm.cpu, values=vals, sse=float(np.sum((out.fun * span) ** 2)), nfev=out.nfev, n_sim=n_sim[0],
                 status=out.status, message=out.message)
+
+
+class Timer:
+    """Wall-clock and CPU time (this process, all threads) of a block. On this shared machine the
+    CPU time of a run pinned to one core is the better measure of the work done."""
+
+    def __enter__(self):
+        self.w0, self.c0 = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall, self.cpu = time.perf_counter() - self.w0, time.process_time() - self.c0
 
 
 def sse_valvejax(lg, vals):
@@ -96,13 +108,14 @@ def single(scale, n_warm, run_scipy):
     lg = vj.synthetic_log(vj.set_params(vj.thesis(), TRUTH), vj.thesis_exp(scale=scale), fs=1000.0,
                           noise_i_A=2e-5, noise_y=0.03, seed=1, path=f"thesis-exp-{scale}")
     start = identify.initial_guess(vj.thesis(), [lg], NAMES)
-    times = []
+    walls, cpus = [], []
     for _ in range(1 + n_warm):
-        t0 = time.perf_counter()
-        res = vj.fit(vj.thesis(), lg, NAMES, multistart=0, offsets=False)
-        times.append(time.perf_counter() - t0)
-    out = {"log": lg, "start": start, "vj": res, "vj_cold": times[0], "vj_warm": float(np.median(times[1:])),
-           "vj_warm_all": times[1:], "vj_sse_own": sse_valvejax(lg, res.values)}
+        with Timer() as tm:
+            res = vj.fit(vj.thesis(), lg, NAMES, multistart=0, offsets=False)
+        walls.append(tm.wall)
+        cpus.append(tm.cpu)
+    out = {"log": lg, "start": start, "vj": res, "vj_cold": walls[0], "vj_warm": float(np.median(walls[1:])),
+           "vj_cold_cpu": cpus[0], "vj_warm_cpu": float(np.median(cpus[1:])), "vj_sse_own": sse_valvejax(lg, res.values)}
     if run_scipy:
         sp = scipy_fit(lg, start)
         sp["sse_vj_model"] = sse_valvejax(lg, sp["values"])
@@ -118,23 +131,22 @@ def batched(n, scale, fs, n_fit):
         tr = {"Fc": 0.10 + 0.04 * (s % 5) / 4, "Fs": 0.22 + 0.06 * (s % 4) / 3}
         logs.append(vj.synthetic_log(vj.set_params(vj.thesis(), tr), vj.thesis_exp(scale=scale), fs=fs,
                                      noise_i_A=2e-5, noise_y=0.03, seed=100 + s, path=f"log{s:03d}"))
-    t0 = time.perf_counter()
-    rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
-    tb_cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
-    tb = time.perf_counter() - t0
+    with Timer() as c:
+        rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
+    with Timer() as w:
+        rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
     batch.fit_many(vj.thesis(), logs[:1], NAMES, multistart=0, batch=False)  # compile the unbatched solve
-    t0 = time.perf_counter()
-    ru = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
-    tu = time.perf_counter() - t0
+    with Timer() as u:
+        ru = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
     vj.fit(vj.thesis(), logs[0], NAMES, multistart=0)  # compile vj.fit's solve for the first log
-    t0 = time.perf_counter()
-    rs = [vj.fit(vj.thesis(), lg, NAMES, multistart=0) for lg in logs[:n_fit]]
-    ts = (time.perf_counter() - t0) * n / n_fit
+    with Timer() as s:
+        [vj.fit(vj.thesis(), lg, NAMES, multistart=0) for lg in logs[1:n_fit + 1]]
+    tb_cold, tb, tu, ts = c.cpu, w.cpu, u.cpu, s.cpu * n / n_fit
+    wb_cold, wb, wu, ws = c.wall, w.wall, u.wall, s.wall * n / n_fit
     dfc = [abs(a.values["Fc"] - b.values["Fc"]) / b.values["Fc"] for a, b in zip(rb, ru)]
     dfs = [abs(a.values["Fs"] - b.values["Fs"]) / b.values["Fs"] for a, b in zip(rb, ru)]
     return dict(n=n, n_fit=n_fit, duration=logs[0].duration, fs=fs, tb_cold=tb_cold, tb=tb, ts=ts, tu=tu,
+                wb_cold=wb_cold, wb=wb, wu=wu, ws=ws,
                 fit_b=float(np.mean([r.fit_pct[0] for r in rb])), fit_u=float(np.mean([r.fit_pct[0] for r in ru])),
                 conv_b=sum(r.converged for r in rb), conv_u=sum(r.converged for r in ru),
                 it_b=int(sum(r.n_iter for r in rb)), it_u=int(sum(r.n_iter for r in ru)),
@@ -157,46 +169,66 @@ def main():
              "(rtol 1e-6) of the same equations driven by the same filtered current. valvejax times: median of "
              "the warm runs (compile excluded) and the first (cold) call.", ""]
     scales = [0.2] if args.quick else [0.2, 1.0]
-    lines += ["## One log, valvejax vs SciPy", "",
-              "| log | method | time (s) | cold (s) | Fc | Fs | iterations / nfev (simulations) | SSE own model "
-              "| SSE valvejax model | fit % (valvejax model) | speed-up |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["## One log, valvejax vs SciPy (same log, parameters, start)", "",
+              "| log | method | CPU s | wall s | cold CPU s / wall s | Fc | Fs | iterations / nfev (simulations) "
+              "| SSE own model | SSE valvejax model | fit % (valvejax model) | speed-up CPU / wall |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    singles = {}
     for sc in scales:
         run_sp = not (sc == 1.0 and args.no_long_scipy)
-        r = single(sc, 1 if sc == 1.0 else 3, run_sp)
+        r = singles[sc] = single(sc, 1 if sc == 1.0 else 3, run_sp)
         lg, res = r["log"], r["vj"]
         name = f"{lg.duration:g} s @ 1 kHz ({lg.n} samples)"
         sp = r.get("scipy")
-        ratio = f"{sp['time'] / r['vj_warm']:.1f}x" if sp else ""
-        lines.append(f"| {name} | valvejax | {r['vj_warm']:.2f} | {r['vj_cold']:.2f} | {res.values['Fc']:.5f} "
-                     f"| {res.values['Fs']:.5f} | {res.n_iter} | {r['vj_sse_own']:.4g} | {r['vj_sse_own']:.4g} "
-                     f"| {fit_pct(lg, r['vj_sse_own']):.2f} | {ratio} |")
+        ratio = f"{sp['cpu'] / r['vj_warm_cpu']:.1f}x / {sp['time'] / r['vj_warm']:.1f}x" if sp else ""
+        lines.append(f"| {name} | valvejax | {r['vj_warm_cpu']:.2f} | {r['vj_warm']:.2f} | {r['vj_cold_cpu']:.1f} / "
+                     f"{r['vj_cold']:.1f} | {res.values['Fc']:.5f} | {res.values['Fs']:.5f} | {res.n_iter} "
+                     f"| {r['vj_sse_own']:.4g} | {r['vj_sse_own']:.4g} | {fit_pct(lg, r['vj_sse_own']):.2f} | {ratio} |")
         if sp:
-            lines.append(f"| {name} | SciPy | {sp['time']:.2f} | {sp['time']:.2f} | {sp['values']['Fc']:.5f} "
-                         f"| {sp['values']['Fs']:.5f} | {sp['nfev']} ({sp['n_sim']}) | {sp['sse']:.4g} "
-                         f"| {sp['sse_vj_model']:.4g} | {fit_pct(lg, sp['sse_vj_model']):.2f} | 1 |")
-            lines.append(f"| {name} | (valvejax's parameters in SciPy's model) | | | | | | "
+            lines.append(f"| {name} | SciPy | {sp['cpu']:.2f} | {sp['time']:.2f} | (no compile) "
+                         f"| {sp['values']['Fc']:.5f} | {sp['values']['Fs']:.5f} | {sp['nfev']} ({sp['n_sim']}) "
+                         f"| {sp['sse']:.4g} | {sp['sse_vj_model']:.4g} | {fit_pct(lg, sp['sse_vj_model']):.2f} | 1 |")
+            lines.append(f"| {name} | valvejax's estimate in SciPy's model | | | | | | | "
                          f"{sp['vj_params_sse_scipy_model']:.4g} | | | |")
-        lines.append(f"| {name} | start | | | {r['start']['Fc']:.5f} | {r['start']['Fs']:.5f} | | | | | |")
+        lines.append(f"| {name} | start | | | | {r['start']['Fc']:.5f} | {r['start']['Fs']:.5f} | | | | | |")
         print("\n".join(lines[-4:]), flush=True)
     nb = 4 if args.quick else args.n_batch
     b = batched(nb, 0.2, 1000.0, min(nb, 3))
     lines += ["", f"## Batch of {b['n']} logs ({b['duration']:g} s @ {b['fs']:g} Hz each, different truths and "
-              "noise), `batch.fit_many` (vmap over logs in one jit) vs `vj.fit` one by one", "",
-              "| method | time (s) | logs per minute | mean fit % | converged | total LM iterations |",
-              "|---|---|---|---|---|---|",
-              f"| fit_many, batched (warm) | {b['tb']:.2f} | {60 * b['n'] / b['tb']:.1f} | {b['fit_b']:.3f} "
-              f"| {b['conv_b']}/{b['n']} | {b['it_b']} |",
-              f"| fit_many, batched (cold, incl. compile) | {b['tb_cold']:.2f} | {60 * b['n'] / b['tb_cold']:.1f} | | | |",
-              f"| fit_many(batch=False), one by one, no recompilation (warm) | {b['tu']:.2f} "
-              f"| {60 * b['n'] / b['tu']:.1f} | {b['fit_u']:.3f} | {b['conv_u']}/{b['n']} | {b['it_u']} |",
-              f"| vj.fit one by one as today (recompiles per log, see below; {b['n_fit']} logs timed, scaled "
-              f"to {b['n']}) | {b['ts']:.2f} | {60 * b['n'] / b['ts']:.1f} | | | |", "",
-              f"Batched vs one by one without recompilation: {b['tu'] / b['tb']:.2f}x; vs `vj.fit` per log: "
-              f"{b['ts'] / b['tb']:.2f}x. Largest relative difference of the estimates (batched vs unbatched) "
-              f"Fc {b['dfc']:.2g}, Fs {b['dfs']:.2g}. `vj.fit` recompiles its LM solve for every new log "
-              "because `identify.make_problem` stores each log's output span as a Python float, a static "
-              "argument of `eqx.filter_jit`; `batch.fit_many` passes it as an array (`batch.dynamic`)."]
+              "noise), `batch.fit_many` (vmap over logs in one jit) vs one by one", "",
+              "| method | CPU s | wall s | logs per minute (CPU / wall) | mean fit % | converged | total LM iterations |",
+              "|---|---|---|---|---|---|---|",
+              f"| fit_many, batched (warm) | {b['tb']:.1f} | {b['wb']:.1f} | {60 * b['n'] / b['tb']:.1f} / "
+              f"{60 * b['n'] / b['wb']:.1f} | {b['fit_b']:.3f} | {b['conv_b']}/{b['n']} | {b['it_b']} |",
+              f"| fit_many, batched (cold, incl. compile) | {b['tb_cold']:.1f} | {b['wb_cold']:.1f} "
+              f"| {60 * b['n'] / b['tb_cold']:.1f} / {60 * b['n'] / b['wb_cold']:.1f} | | | |",
+              f"| fit_many(batch=False): one by one, no recompilation (warm) | {b['tu']:.1f} | {b['wu']:.1f} "
+              f"| {60 * b['n'] / b['tu']:.1f} / {60 * b['n'] / b['wu']:.1f} | {b['fit_u']:.3f} "
+              f"| {b['conv_u']}/{b['n']} | {b['it_u']} |",
+              f"| vj.fit one by one as it is ({b['n_fit']} logs timed, scaled to {b['n']}) | {b['ts']:.1f} "
+              f"| {b['ws']:.1f} | {60 * b['n'] / b['ts']:.1f} / {60 * b['n'] / b['ws']:.1f} | | | |", "",
+              f"Batched vs one by one without recompilation: {b['tu'] / b['tb']:.2f}x CPU ({b['wu'] / b['wb']:.2f}x "
+              f"wall); vs `vj.fit` per log: {b['ts'] / b['tb']:.2f}x CPU ({b['ws'] / b['wb']:.2f}x wall). Largest "
+              f"relative difference of the estimates, batched vs unbatched: Fc {b['dfc']:.2g}, Fs {b['dfs']:.2g}. "
+              "`vj.fit` recompiles its LM solve for every new log because `identify.make_problem` keeps each "
+              "log's output span as a Python float, a static argument of `eqx.filter_jit`; `batch.fit_many` "
+              "passes it as an array (`batch.dynamic`)."]
+    lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
+    for sc, r in singles.items():
+        if "scipy" in r:
+            q = r["scipy"]["cpu"] / r["vj_warm_cpu"]
+            eq = r["vj_sse_own"] <= r["scipy"]["sse_vj_model"] * 1.001
+            lines.append(f"| >= 40x faster than SciPy at equal or better error ({r['log'].duration:g} s log) "
+                         f"| {q:.1f}x CPU, SSE {r['vj_sse_own']:.4g} vs {r['scipy']['sse_vj_model']:.4g} "
+                         f"| {'yes' if q >= 40 and eq else 'no'} |")
+    if 1.0 in singles:
+        r = singles[1.0]
+        lines.append(f"| 30 s log at 1 kHz identified in <= 5 s on one core | {r['vj_warm_cpu']:.1f} s CPU warm "
+                     f"({r['vj_warm']:.1f} s wall), {r['vj_cold_cpu']:.1f} s CPU with compilation "
+                     f"| {'yes' if r['vj_warm_cpu'] <= 5 else 'no'} |")
+    lines.append(f"| logs per minute, batch (timed: {b['n']} logs of {b['duration']:g} s) | "
+                 f"{60 * b['n'] / b['tb']:.1f} per CPU-minute warm, {60 * b['n'] / b['tb_cold']:.1f} with "
+                 "compilation | (no number set) |")
     text = "\n".join(lines)
     print(text)
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)

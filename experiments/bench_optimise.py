@@ -70,10 +70,78 @@ def gradient_table(valve, scale, points):
     return head + rows
 
 
+PWM_SECTION = "## PWM branch: d/df_pwm of the PWM-locked loss, AD against central differences"
+
+
+def pwm_gradient_table(valve, scale, points, phases=(1, 4)):
+    """AD (one jax.jvp) vs central differences over 0.01, 1 and 4 Hz of the
+    PWM-branch loss terms (no sine dither), default `pwm_config` (substeps
+    from the 50 Hz bound), for 1 and 4 carrier phases."""
+    rows = []
+    for nph in phases:
+        cfg = O.pwm_config(protocol_scale=scale, n_phases=nph)
+        proto = make_protocol(12.0, scale)
+        for fp in points:
+            t0 = time.perf_counter()
+            v, g, ok = O.pwm_value_and_grad(valve, fp, cfg=cfg, proto=proto)
+            t_jvp = time.perf_counter() - t0
+            fds = {}
+            for h in (0.01, 1.0, 4.0):
+                vp = O.pwm_value_and_grad(valve, fp + h, cfg=cfg, proto=proto)[0]
+                vm = O.pwm_value_and_grad(valve, fp - h, cfg=cfg, proto=proto)[0]
+                fds[h] = {k: (vp[k] - vm[k]) / (2 * h) for k in ("hysteresis", "vibration")}
+            rows.append(f"| {nph} | {fp:g} | {v['hysteresis']:.3f} | {v['vibration']:.4f} | "
+                        f"{g['hysteresis']:+.4f} | " + " | ".join(f"{fds[h]['hysteresis']:+.4f}" for h in fds)
+                        + f" | {g['vibration']:+.5f} | " + " | ".join(f"{fds[h]['vibration']:+.5f}" for h in fds)
+                        + f" | {t_jvp:.1f} |")
+            print(rows[-1], flush=True)
+    head = [PWM_SECTION, "",
+            f"thesis valve, thesis-sim scale {scale:g}, no sine dither, FourierPWM (12 harmonics), grid locked to "
+            "the carrier (16 samples x 7 RK4 substeps per PWM period), vibration over the ramps. "
+            f"{platform.node()}, {os.cpu_count()} CPUs. H in %, vib in % RMS, slopes per Hz; last column: "
+            "wall time of one value+slope (s, compiled).", "",
+            "| phases | f_pwm (Hz) | H | vib | AD dH/df | FD 0.01 | FD 1 | FD 4 | AD dvib/df | FD 0.01 | FD 1 | FD 4 "
+            "| s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    return head + rows
+
+
+def pwm_main(scale, points):
+    vl = vj.thesis()
+    g = pwm_gradient_table(vl, scale, points)
+    path = os.path.join(RES, "optimise_gradients.md")
+    text = open(path, encoding="utf-8").read() if os.path.exists(path) else ""
+    if PWM_SECTION in text:
+        text = text[:text.index(PWM_SECTION)].rstrip() + "\n"
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text + "\n" + "\n".join(g) + "\n")
+    print("\n".join(g))
+    # optimiser vs a dense 1-D grid, default PWM config (4 phases), side by side
+    cfg = O.pwm_config(protocol_scale=scale)
+    proto = make_protocol(12.0, scale)
+    t0 = time.perf_counter()
+    res = O.optimise(vl, pwm=True, cfg=cfg, proto=proto)
+    t_opt = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    grid = O.pwm_map(vl, np.arange(50.0, 400.01, 5.0), cfg=cfg, proto=proto)
+    t_grid = time.perf_counter() - t0
+    k = int(np.argmin(grid["objective"]))
+    lines = ["", f"PWM optimiser (map {len(res.map['pwm_frequency_hz'])} cells + {res.n_grad_evals} Adam steps, "
+             f"{t_opt:.1f} s): {res.pwm_frequency_hz:.2f} Hz, loss {res.loss:.4f}; dense grid 50-400 Hz step 5 Hz "
+             f"({len(grid['objective'])} cells, {t_grid:.1f} s): {grid['pwm_frequency_hz'][k]:g} Hz, loss "
+             f"{grid['objective'][k]:.4f}. Stop: " + "; ".join(res.stop_reasons)]
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--pwm-only", action="store_true", help="only the PWM-branch gradient table and grid check")
     args = ap.parse_args()
+    if args.pwm_only:
+        pwm_main(0.4, [80.0, 120.0, 230.0, 300.0, 360.0])
+        return
     vl = vj.thesis()
     os.makedirs(RES, exist_ok=True)
     lines = [f"# bench_optimise ({platform.node()}, {os.cpu_count()} CPUs, jax {jax.__version__})", ""]
@@ -149,6 +217,7 @@ def main():
     with open(os.path.join(RES, "optimise_gradients.md"), "w", encoding="utf-8") as fh:
         fh.write("\n".join(g) + "\n")
     print("\n".join(g))
+    pwm_main(0.4, [80.0, 120.0, 230.0, 300.0, 360.0])
 
 
 if __name__ == "__main__":

@@ -63,3 +63,43 @@ def test_demo_step_uses_identified_valve(tmp_path):
     for f in r["figures"]:
         assert os.path.exists(tmp_path / f)
     assert ctx["recommendation"]["hysteresis_pct"] < r["results"]["baseline_hysteresis_pct"]
+
+
+@pytest.mark.slow
+def test_cli_optimise_pwm_branch_resimulated_independently(tmp_path):
+    """--pwm: the PWM frequency alone, no sine dither; the recommendation
+    re-simulated with the core `simulate` (FourierPWM, dither amplitude 0, a
+    finer step than the CLI's) gives the reported hysteresis and ramp ripple."""
+    import numpy as np
+
+    import valvejax as vj
+    from valvejax import metrics
+    from valvejax.optimise import ramp_vibration_pct
+
+    out = tmp_path / "pwm"
+    rc = cli.main(["optimise", "--quick", "--pwm", "--pwm-range", "50,400", "--out", str(out)])
+    assert rc == 0
+    rec = json.loads((out / "recommendation.json").read_text())
+    for k in KEYS:
+        assert isinstance(rec[k], float), k
+    fp = rec["pwm_frequency_hz"]
+    assert rec["mode"] == "pwm" and rec["amplitude_pct"] == 0.0 and rec["frequency_hz"] == fp
+    assert 50.0 <= fp <= 400.0 and rec["bounds"] == {"pwm_frequency_hz": [50.0, 400.0]}
+    for p in rec["optimiser"]["stop_reasons"]:
+        assert ("no relative improvement" in p) or ("max_iter" in p) or ("non-finite" in p)
+    header = (out / "map.csv").read_text().splitlines()
+    assert header[0] == "pwm_frequency_hz,hysteresis_pct,vibration_pct,loss,dloss_dfpwm_per_hz,acceptable"
+    assert len(header) == 1 + 4
+    for f in ("map.png", "loops.png", "summary.txt"):
+        assert (out / f).stat().st_size > 0
+    valve = vj.thesis()
+    cmd = vj.thesis_sim(scale=0.2)
+    drive = vj.VoltageDrive(cmd, vj.SineDither(0.0, fp), vj.FourierPWM(frequency_hz=fp))
+    sol = vj.simulate(valve, drive, fs=4000.0, method=vj.FixedStep(2.5e-5))
+    h = float(metrics.hysteresis_pct(sol.ts, sol.u_cmd, sol.q, 1 / fp))
+    vib = ramp_vibration_pct(sol.ts, sol.u_cmd, sol.q, 1 / fp)
+    assert rec["hysteresis_pct"] == pytest.approx(h, abs=0.05)
+    assert rec["vibration_pct"] == pytest.approx(vib, rel=0.05)
+    assert rec["hysteresis_pct"] < rec["baseline_hysteresis_pct"]
+    assert rec["acceptable"] == (rec["vibration_pct"] <= rec["vibration_limit_pct"])
+    assert np.isfinite(rec["pwm_ripple_current_ma"])

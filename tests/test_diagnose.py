@@ -101,7 +101,6 @@ def test_effect_outside_the_library_gives_none_or_weak_and_its_signature():
     assert top["nrmse_before"] > 3 * D.noise_floor(lg, 0.5)
 
 
-@pytest.mark.slow
 def _short(reason):
     return pytest.mark.xfail(reason=reason, strict=False)
 
@@ -109,6 +108,7 @@ def _short(reason):
 # Measured on the shared 2-core CPU (experiments/diagnose_study.py, seed 3, LuGre refitted, n_confirm 4):
 # flow_force 7.27 -> 1.18 % (floor 1.19), coil_drift 1.64 -> 1.17 % (floor 1.19): pass. The others rank
 # first but the refit stops short of the floor (stick-slip makes the output-error cost rough):
+@pytest.mark.slow
 @pytest.mark.parametrize("effect", [
     "flow_force", "coil_drift",
     pytest.param("force_saturation", marks=_short("ranks first, refit 10.19 -> 2.51 % vs floor 1.17 %")),

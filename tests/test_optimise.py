@@ -154,3 +154,68 @@ def test_recommendation_resimulated_independently():
     for key in ("amplitude_pct", "frequency_hz", "hysteresis_pct", "vibration_pct", "baseline_hysteresis_pct",
                 "natural_frequency_hz", "cutoff_frequency_hz"):
         assert np.isfinite(rec[key])
+
+
+# --- PWM branch (thesis 6.2: lower the PWM frequency, no external dither) ---
+
+PCFG = O.pwm_config(protocol_scale=0.2)  # 4 carrier phases, 7 substeps (stable down to 50 Hz)
+
+
+def _pwm_fd(valve, proto, fp, h):
+    vp = O.pwm_value_and_grad(valve, fp + h, cfg=PCFG, proto=proto)[0]
+    vm = O.pwm_value_and_grad(valve, fp - h, cfg=PCFG, proto=proto)[0]
+    return np.array([(vp[k] - vm[k]) / (2 * h) for k in ("hysteresis", "vibration", "loss")])
+
+
+@pytest.mark.parametrize("fp", [230.0])
+def test_pwm_frequency_gradient_is_smooth_at_three_scales(proto, fp):
+    """AD (one forward-mode jvp) of the 4-phase, PWM-locked loss in the PWM
+    frequency against central differences over 0.01, 1 and 4 Hz, for
+    hysteresis, vibration (ramp ripple) and the loss."""
+    vl = vj.thesis()
+    _, g, ok = O.pwm_value_and_grad(vl, fp, cfg=PCFG, proto=proto)
+    assert ok
+    ad = np.array([g[k] for k in ("hysteresis", "vibration", "loss")])
+    for h in (0.01, 1.0, 4.0):
+        fd = _pwm_fd(vl, proto, fp, h)
+        assert np.allclose(ad, fd, rtol=0.15, atol=2e-3), (fp, h, ad, fd)
+
+
+def test_pwm_bounds_and_config_checks():
+    b = O.Bounds(pwm=(60.0, 300.0))
+    for th in (-50.0, 50.0, 0.0):
+        (fp,) = O.to_setting(jnp.asarray([th]), b, pwm=True)
+        assert 60.0 <= float(fp) <= 300.0
+    (fp,) = O.to_setting(O.to_theta((123.0,), b, pwm=True), b, pwm=True)
+    assert float(fp) == pytest.approx(123.0)
+    # a locked step too coarse for the lowest frequency is refused, not a silent NaN
+    with pytest.raises(ValueError, match="exceeds"):
+        O.optimise(vj.thesis(), pwm=True, cfg=LossConfig(lock="pwm", substeps=4), bounds=O.Bounds(pwm=(50.0, 400.0)))
+    assert O.pwm_config((50.0, 400.0)).substeps * 16 * 50.0 * O.PWM_DT_MAX_S >= 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fp", [80.0, 120.0, 360.0])
+def test_pwm_frequency_gradient_more_frequencies(proto, fp):
+    vl = vj.thesis()
+    _, g, _ = O.pwm_value_and_grad(vl, fp, cfg=PCFG, proto=proto)
+    ad = np.array([g[k] for k in ("hysteresis", "vibration", "loss")])
+    for h in (0.01, 1.0, 4.0):
+        assert np.allclose(ad, _pwm_fd(vl, proto, fp, h), rtol=0.15, atol=2e-3), (fp, h)
+
+
+@pytest.mark.slow
+def test_pwm_optimiser_matches_or_beats_dense_grid(proto):
+    """Map (8 cell centres) + Adam against a dense 1-D grid (5 Hz steps) of
+    the same loss; paths stay in the bounds; the documented stop reasons."""
+    vl = vj.thesis()
+    b = O.Bounds()
+    res = O.optimise(vl, pwm=True, cfg=PCFG, proto=proto, n_starts=2, max_iter=12)
+    grid = O.pwm_map(vl, np.arange(50.0, 400.01, 5.0), cfg=PCFG, proto=proto)
+    assert res.mode == "pwm" and res.amplitude_pct == 0.0 and res.frequency_hz == res.pwm_frequency_hz
+    assert res.loss <= 1.02 * float(np.min(grid["objective"]))
+    assert res.n_map_evals + res.n_grad_evals < grid["objective"].size
+    for p in res.paths:
+        assert np.all(p[:, 0] >= b.pwm[0]) and np.all(p[:, 0] <= b.pwm[1])
+    assert all(("no relative improvement" in r) or ("max_iter" in r) for r in res.stop_reasons)
+    assert res.loss <= min(float(l[0]) for l in res.path_losses) + 1e-12

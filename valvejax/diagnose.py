@@ -595,8 +595,51 @@ def effect_names_of(name: str):
     return [f"{name}.{p}" for p in effect_params(EFFECTS[name].null())]
 
 
+CONFIRM_STARTS = (0.3, 1.0, 3.0)  # times the effect's typical strength (multi-start of a confirmation)
+STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
+
+
+def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40) -> Refit:
+    """The refit of `base` with `effect` added, the best (least cost) of
+    several Levenberg-Marquardt runs, because stick-slip makes the
+    output-error cost rough and one run stops short of the optimum:
+
+    - from null: stage 1 the effect (and offsets) alone, the rest at the
+      baseline (its start picked by cost among START_FACTORS x guess);
+      stage 2 everything;
+    - for each f in `starts` (default CONFIRM_STARTS) times the effect's
+      typical strength (effects with one typical parameter): stage 1 the
+      effect with Fc, Fs (the friction that absorbed the effect in the
+      baseline); stage 2 everything.
+    """
+    from .effects import typical_effect
+
+    logs = _as_logs(logs)
+    names = tuple(names)
+    cls = EFFECTS[effect]
+    en = tuple(effect_names_of(effect))
+    vl = base.valve.with_effect(cls.null())
+    rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
+    best = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+    starts = CONFIRM_STARTS if starts is None else tuple(starts)
+    if not cls.typical:
+        return best
+    s1 = tuple(n for n in STAGE1 if n in names) + en
+    for f in starts:
+        try:
+            v0 = base.valve.with_effect(typical_effect(effect, f))
+            rf = refit(v0, logs, s1, offsets0=base.offsets, max_iter=max_iter)
+            rf = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+        except ValueError:
+            continue
+        if rf.cost < best.cost:
+            best = rf
+    return best
+
+
 def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, alpha: float = 0.01,
-             min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40) -> Diagnosis:
+             min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
+             starts=None) -> Diagnosis:
     """Rank every candidate effect for `valve` (a fitted model) on `logs`.
 
     The baseline is refitted (from `valve`, so at an exact least-squares
@@ -620,13 +663,8 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
     for t in order[:n_confirm]:
         if not t.testable:
             continue
-        vl = base.valve.with_effect(EFFECTS[t.effect].null())
-        en = tuple(effect_names_of(t.effect))
         try:
-            # stage 1: the effect (and offsets) alone, the rest at the baseline: a smooth problem;
-            # stage 2: everything (stick-slip makes the joint cost rough far from the optimum)
-            rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
-            rf = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+            rf = confirm_refit(base, logs, names, t.effect, max_iter=max_iter, starts=starts)
         except ValueError as exc:
             conf[t.effect] = {"error": str(exc)}
             continue

@@ -67,15 +67,14 @@ def scipy_fit(lg, start, names=NAMES, max_nfev=100):
         ym = simulate({n: float(np.exp(v)) for n, v in zip(names, logp)})
         return (ym - lg.y) / span
 
-    t0 = time.perf_counter()
     # diff_step 1e-3 (relative): the default (~1.5e-8) differentiates the adaptive solver's error
     # control noise and stops at the start (measured: 9 nfev, no progress)
-    out = least_squares(res, np.log([start[n] for n in names]), method="trf", jac="2-point", max_nfev=max_nfev,
-                        diff_step=1e-3)
-    tm.__exit__()
+    with Timer() as tm:
+        out = least_squares(res, np.log([start[n] for n in names]), method="trf", jac="2-point",
+                            max_nfev=max_nfev, diff_step=1e-3)
     vals = {n: float(np.exp(v)) for n, v in zip(names, out.x)}
-    return dict(time=tm.wall, cpu=tm.cpu, values=vals, sse=float(np.sum((out.fun * span) ** 2)), nfev=out.nfev, n_sim=n_sim[0],
-                status=out.status, message=out.message)
+    return dict(time=tm.wall, cpu=tm.cpu, values=vals, sse=float(np.sum((out.fun * span) ** 2)), nfev=out.nfev,
+                n_sim=n_sim[0], status=out.status, message=out.message)
 
 
 class Timer:

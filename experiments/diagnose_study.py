@@ -6,6 +6,7 @@ the thesis values, diagnose, and print the rank of the hidden effect, the
 verdict and the NRMSE before / after against the noise floor.
 
     python experiments/diagnose_study.py [--effects a,b,...] [--seeds 0,1] [--null-seeds N] [--out F.json]
+        [--names Fc,Fs] [--n-confirm 4] [--n-multistart 2] [--null-seed0 1000]
 """
 
 import argparse
@@ -17,11 +18,11 @@ from valvejax import diagnose as D
 from valvejax.effects import LIBRARY
 
 
-def one(effect, seed, n_confirm=4):
+def one(effect, seed, n_confirm=4, names=D.LUGRE, n_multistart=2):
     t0 = time.perf_counter()
     lg = D.hidden_effect_log(effect, seed=seed)
-    base = D.refit(vj.thesis(), lg, max_iter=60)
-    dg = D.diagnose(base.valve, lg, baseline=base, n_confirm=n_confirm)
+    base = D.refit(vj.thesis(), lg, names, max_iter=60)
+    dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, n_multistart=n_multistart)
     names = [r["effect"] for r in dg.ranking]
     rank = names.index(effect) + 1 if effect in names else None
     top = dg.ranking[0]
@@ -39,21 +40,28 @@ def main():
     ap.add_argument("--seeds", default="3")
     ap.add_argument("--null-seeds", type=int, default=0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--names", default=",".join(D.LUGRE), help="fitted parameters (default all of LuGre)")
+    ap.add_argument("--n-confirm", type=int, default=4)
+    ap.add_argument("--n-multistart", type=int, default=2)
+    ap.add_argument("--null-seed0", type=int, default=1000)
     a = ap.parse_args()
     rows = []
+    names = tuple(n for n in a.names.split(",") if n)
     for seed in [int(s) for s in a.seeds.split(",")]:
         for eff in [e for e in a.effects.split(",") if e]:
-            r = one(eff, seed)
+            r = one(eff, seed, a.n_confirm, names, a.n_multistart)
             rows.append(r)
             print(f"{eff:20s} seed {seed}: rank {r['rank']}, verdict {r['verdict']}, NRMSE "
                   f"{100 * r['nrmse_before']:.2f} % -> {100 * r['nrmse_after']:.2f} % (floor "
                   f"{100 * r['noise_floor']:.2f} %), {r['time_s']:.0f} s; top {r['ranking']}", flush=True)
     fp = 0
     for s in range(a.null_seeds):
-        r = one(None, 1000 + s)
+        r = one(None, a.null_seed0 + s, a.n_confirm, names, a.n_multistart)
         rows.append(r)
         fp += r["verdict"] is not None
-        print(f"null seed {1000 + s}: verdict {r['verdict']}, leader {r['leader']} ({r['statistic']:.1f})", flush=True)
+        print(f"null seed {a.null_seed0 + s}: verdict {r['verdict']}, leader {r['leader']} ({r['statistic']:.1f}), "
+              f"NRMSE {100 * r['nrmse_before']:.2f} % -> {100 * r['nrmse_after']:.2f} % (floor "
+              f"{100 * r['noise_floor']:.2f} %), {r['time_s']:.0f} s", flush=True)
     if a.null_seeds:
         print(f"false positives: {fp}/{a.null_seeds}")
     if a.out:

@@ -69,10 +69,11 @@ def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
 
 
 def test_no_hidden_effect_gives_no_verdict():
-    for seed in (21, 22):
-        lg, dg = _case(None, seed=seed)
-        assert dg.verdict is None, dg.verdict_text
-        assert dg.ranking[0]["nrmse_before"] < 1.1 * D.noise_floor(lg, 0.5)
+    """One seed here; the false-positive rate over 20 seeds is the slow test below."""
+    lg, dg = _case(None, seed=21)
+    assert dg.verdict is None, dg.verdict_text
+    assert dg.ranking[0]["nrmse_before"] < 1.1 * D.noise_floor(lg, 0.5)
+    assert "no candidate" in dg.verdict_text
 
 
 class FlowMeterCyclicError(AbstractEffect):

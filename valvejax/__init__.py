@@ -41,6 +41,7 @@ from .optimise import (  # noqa: E402
     Bounds as Bounds, OptimiseResult as OptimiseResult, dither_map as dither_map, optimise as optimise_dither,
     recommend as recommend, resimulate as resimulate, valves_from_fit as valves_from_fit,
 )
+from .optimise import pwm_config as pwm_config, pwm_map as pwm_map, resimulate_pwm as resimulate_pwm  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -599,7 +599,8 @@ CONFIRM_STARTS = (0.3, 1.0, 3.0)  # times the effect's typical strength (multi-s
 STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
 
 
-def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40) -> Refit:
+def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40,
+                  first: Refit | None = None) -> Refit:
     """The refit of `base` with `effect` added, the best (least cost) of
     several Levenberg-Marquardt runs, because stick-slip makes the
     output-error cost rough and one run stops short of the optimum:
@@ -608,9 +609,11 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
       baseline (its start picked by cost among START_FACTORS x guess);
       stage 2 everything;
     - for each f in `starts` (default CONFIRM_STARTS) times the effect's
-      typical strength (effects with one typical parameter): stage 1 the
+      typical strength (effects with `typical` values): stage 1 the
       effect with Fc, Fs (the friction that absorbed the effect in the
       baseline); stage 2 everything.
+
+    `first`: the from-null run if already done (it is then not repeated).
     """
     from .effects import typical_effect
 
@@ -618,9 +621,11 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
     names = tuple(names)
     cls = EFFECTS[effect]
     en = tuple(effect_names_of(effect))
-    vl = base.valve.with_effect(cls.null())
-    rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
-    best = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+    if first is None:
+        vl = base.valve.with_effect(cls.null())
+        rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
+        first = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+    best = first
     starts = CONFIRM_STARTS if starts is None else tuple(starts)
     if not cls.typical:
         return best
@@ -639,14 +644,16 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
 
 def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
-             starts=None) -> Diagnosis:
+             starts=None, n_multistart: int = 2) -> Diagnosis:
     """Rank every candidate effect for `valve` (a fitted model) on `logs`.
 
     The baseline is refitted (from `valve`, so at an exact least-squares
     optimum) unless `baseline` is given; every candidate gets a score test;
     the `n_confirm` leaders are refitted with the effect on. Verdict: see the
     module docstring. `names`: the fitted parameters (plus those of effects
-    already on the valve)."""
+    already on the valve). The `n_multistart` confirmations of least cost
+    are redone by `confirm_refit` from `starts` (x typical strength; default
+    CONFIRM_STARTS) and the best run is kept."""
     from .compare import residual_signature
 
     logs = _as_logs(logs)
@@ -664,17 +671,29 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
         if not t.testable:
             continue
         try:
-            rf = confirm_refit(base, logs, names, t.effect, max_iter=max_iter, starts=starts)
+            rf = confirm_refit(base, logs, names, t.effect, max_iter=max_iter, starts=())
         except ValueError as exc:
             conf[t.effect] = {"error": str(exc)}
             continue
         r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
         d = t.dof
         lr, dbic, _ = _lr_statistic(r0, r1, sizes, d)
-        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic,
+        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
                           "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
                                                                             effect_names_of(t.effect)}}
         refits[t.effect] = rf
+    # multi-start (confirm_refit) for the `n_multistart` best single-start confirmations
+    lead = sorted(refits, key=lambda e: refits[e].cost)[:max(int(n_multistart), 0)]
+    for e in lead:
+        rf = confirm_refit(base, logs, names, e, max_iter=max_iter, starts=starts, first=refits[e])
+        if rf is not refits[e]:
+            r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
+            d = conf[e]["dof"]
+            lr, dbic, _ = _lr_statistic(r0, r1, sizes, d)
+            conf[e] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
+                       "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
+                                                                         effect_names_of(e)}}
+            refits[e] = rf
     ranking = []
     for t in order:
         c = conf.get(t.effect, {})

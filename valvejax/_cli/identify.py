@@ -208,16 +208,22 @@ def _run_joint(args, valve, names, summary_path):
 
 
 def demo_step(out_dir, ctx):
-    """Identify valve A's friction from the shipped log ramp_valve_A.csv."""
+    """Identify valve A's friction from the shipped log ramp_valve_A.csv (15 s, 1 kHz).
+
+    quick (tests): Fc and Fs only; otherwise Fc, Fs, vs, sigma0 (what a slow
+    ramp determines). Measured on the shared 2-core CPU: quick 28 LM
+    iterations, ~17 s CPU (mostly compilation); full ~28 s CPU. Puts
+    ctx["identified_valve"], ctx["fit"] (FitResult), ctx["log"] for the
+    diagnose and optimise steps."""
     from ..logs import shipped_log
     from ..plots.identify import plot_fit
 
     from .. import thesis
 
     lg = shipped_log("ramp_valve_A.csv")
-    # quick (tests): only Fc and Fs; otherwise the four that a slow ramp determines
-    names = ("Fc", "Fs") if ctx.get("quick") else ("Fc", "Fs", "vs", "sigma0")
-    res = fit(thesis(), lg, names, max_iter=15 if ctx.get("quick") else 30, multistart=0)
+    quick = bool(ctx.get("quick"))
+    names = ("Fc", "Fs") if quick else ("Fc", "Fs", "vs", "sigma0")
+    res = fit(thesis(), lg, names, max_iter=30, multistart=0)
     d = os.path.join(out_dir, "identify")
     os.makedirs(d, exist_ok=True)
     save_result(os.path.join(d, "ramp_valve_A.csv.valve.json"), res)
@@ -226,10 +232,12 @@ def demo_step(out_dir, ctx):
     ctx["fit"] = res
     ctx["log"] = lg
     lines = [f"identified {', '.join(names)} of valve A from {os.path.basename(lg.path)} "
-             f"({lg.duration:.1f} s, synthetic, truth Fc 0.12 N, Fs 0.25 N): fit {res.fit_pct[0]:.2f} %"]
-    lines += [f"{n} = {res.values[n]:.4g} +- {res.stderr[n]:.2g}" for n in names]
+             f"({lg.duration:.1f} s, synthetic, truth Fc 0.12 N, Fs 0.25 N): fit {res.fit_pct[0]:.2f} %, "
+             f"{'converged' if res.converged else 'NOT converged: ' + res.message} ({res.n_iter} iterations)"]
+    lines += [f"{n} = {res.values[n]:.4g} +- {res.stderr[n]:.2g}"
+              + ("" if res.identifiable[n] else " (not identifiable)") for n in names]
     lines += [f"hysteresis measured {res.hysteresis_measured[0]:.2f} % vs model {res.hysteresis_model[0]:.2f} %"]
     lines += res.advice[:3]
     return {"summary": lines, "figures": [os.path.relpath(fig, out_dir)],
             "results": {"values": res.values, "stderr": res.stderr, "fit_pct": res.fit_pct,
-                        "converged": res.converged}}
+                        "converged": res.converged, "n_iter": res.n_iter, "identifiable": res.identifiable}}

@@ -47,15 +47,16 @@ def test_prewhitened_score_test_is_calibrated_and_naive_one_is_not():
     assert rej_naive / trials > 4 * alpha
 
 
-def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, **kw):
+def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, max_iter=30, **kw):
+    """The settings of experiments/diagnose_study.py are base_iter=60, max_iter=40."""
     lg = D.hidden_effect_log(effect, seed=seed, noise_pct=noise_pct)
-    base = D.refit(vj.thesis(), lg, names, max_iter=30)
-    dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, max_iter=30, **kw)
+    base = D.refit(vj.thesis(), lg, names, max_iter=base_iter)
+    dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, max_iter=max_iter, **kw)
     return lg, dg
 
 
 def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
-    lg, dg = _case("flow_force", seed=5)
+    lg, dg = _case("flow_force", seed=5, starts=(1.0,))  # one extra start here (default: 3) to keep it short
     floor = D.noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"
@@ -70,7 +71,7 @@ def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
 
 def test_no_hidden_effect_gives_no_verdict():
     """One seed here; the false-positive rate over 20 seeds is the slow test below."""
-    lg, dg = _case(None, seed=21)
+    lg, dg = _case(None, seed=21, n_multistart=0)  # the multi-start's effect on the rate: the slow test
     assert dg.verdict is None, dg.verdict_text
     assert dg.ranking[0]["nrmse_before"] < 1.1 * D.noise_floor(lg, 0.5)
     assert "no candidate" in dg.verdict_text
@@ -106,20 +107,25 @@ def _short(reason):
     return pytest.mark.xfail(reason=reason, strict=False)
 
 
-# Measured on the shared 2-core CPU (experiments/diagnose_study.py, seed 3, LuGre refitted, n_confirm 4):
-# flow_force 7.27 -> 1.18 % (floor 1.19), coil_drift 1.64 -> 1.17 % (floor 1.19): pass. The others rank
-# first but the refit stops short of the floor (stick-slip makes the output-error cost rough):
+# Measured on the shared 2-core CPU (experiments/diagnose_study.py, seed 3, LuGre refitted; see
+# experiments/results/diagnose_study.md). flow_force 7.27 -> 1.18 % and coil_drift 1.64 -> 1.17 % (floor 1.19 %)
+# met the bar before the multi-start (which only keeps a refit of lower cost); the multi-start
+# (confirm_refit) takes force_saturation's refit from 2.51 % to 1.15 % (floor 1.17 %). Criterion: ranks
+# first, is the verdict, NRMSE after < 1.3 x the noise floor.
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", [
-    "flow_force", "coil_drift",
-    pytest.param("force_saturation", marks=_short("ranks first, refit 10.19 -> 2.51 % vs floor 1.17 %")),
-    pytest.param("stroke_force", marks=_short("ranks first, refit 12.04 -> 2.93 % vs floor 1.17 %")),
-    pytest.param("overlap", marks=_short("ranks first, refit 9.71 -> 6.34 % vs floor 1.15 % (older refit)")),
-    pytest.param("magnetic_hysteresis", marks=_short("ranks first, refit 1.70 -> 1.52 %, not supported")),
-    pytest.param("sensor_lag", marks=_short("ranked 1st or 3rd depending on the whitening; 2.20 -> 1.24 %")),
+    "flow_force", "coil_drift", "force_saturation",
+    pytest.param("stroke_force", marks=_short("single-start refit 12.04 -> 2.93 % vs floor 1.17 %; "
+                                              "multi-start not yet measured on this case")),
+    pytest.param("overlap", marks=_short("ranks first, refit 9.71 -> 6.34 % vs floor 1.15 % (before the "
+                                         "multi-start)")),
+    pytest.param("magnetic_hysteresis", marks=_short("ranks first, refit 1.70 -> 1.52 %, not supported (before "
+                                                     "the multi-start)")),
+    pytest.param("sensor_lag", marks=_short("with n_confirm 3 it ranked 4th by score (52.4) and was not refitted; "
+                                            "pwm_ripple won wrongly, 2.13 -> 1.40 % (floor 1.19 %)")),
 ])
 def test_hidden_effect_ranks_first_full_lugre(effect):
-    lg, dg = _case(effect, seed=3, names=D.LUGRE, n_confirm=4)
+    lg, dg = _case(effect, seed=3, names=D.LUGRE, n_confirm=4, base_iter=60, max_iter=40)  # as the study
     assert dg.ranking[0]["effect"] == effect, dg.verdict_text
     assert dg.verdict == effect
     assert dg.ranking[0]["nrmse_after"] < 1.3 * D.noise_floor(lg, 0.5)
@@ -128,7 +134,7 @@ def test_hidden_effect_ranks_first_full_lugre(effect):
 @pytest.mark.slow
 def test_false_positive_rate_over_seeds():
     """alpha = 0.01 family-wise (Bonferroni): expect at most a few in 20."""
-    fp = sum(_case(None, seed=100 + s)[1].verdict is not None for s in range(20))
+    fp = sum(_case(None, seed=100 + s, base_iter=60, max_iter=40)[1].verdict is not None for s in range(20))
     assert fp <= 2
 
 

@@ -7,11 +7,18 @@ same drive kind and solver, same fitted names) are solved together: their
 problems are stacked along a batch axis and the whole LM solve
 (`identify._lm_solve`: residual, forward-mode Jacobian, damping loop) is
 `jax.vmap`ped inside one `eqx.filter_jit`. On a CPU this amortises the
-per-step overhead of the ODE solver's while loop over the batch (measured
-in experiments/bench_identify.py). Simulations run with `throw=False`; each
-element keeps its own LM status code, so one failing log does not stop the
-others: it comes back as not converged (or, if its problem cannot even be
-built, as the exception, in its slot of the returned list).
+per-step overhead of the fixed-step solver's loop over the batch: measured
+(experiments/bench_identify.py, 20 logs of 6 s at 1 kHz, Fc and Fs, one
+core of the shared 2-core CPU) 27 CPU s batched vs 54 one by one, 150 with
+`identify.fit` per log, which recompiles for every log (see `dynamic`);
+compilation of the batched solve costs ~30 CPU s once per structure and
+batch size. The batch runs until its slowest element stops (finished
+elements idle along), so batches are best of similar logs. Simulations run
+with `throw=False`; each element keeps its own LM status code, so one
+failing log does not stop the others: it comes back as not converged (or,
+if its problem cannot even be built, as the exception, in its slot of the
+returned list). There is one CPU device here: the batch is not sharded
+across devices.
 
 Multi-start follows `fit`: `multistart=k` batches the k extra starts with
 the first; `multistart=None` retries, round by round, only the logs that

@@ -110,19 +110,20 @@ def _short(reason):
 # Measured on the shared 2-core CPU (experiments/diagnose_study.py, seed 3, LuGre refitted; see
 # experiments/results/diagnose_study.md). flow_force 7.27 -> 1.18 % and coil_drift 1.64 -> 1.17 % (floor 1.19 %)
 # met the bar before the multi-start (which only keeps a refit of lower cost); the multi-start
-# (confirm_refit) takes force_saturation's refit from 2.51 % to 1.15 % (floor 1.17 %). Criterion: ranks
+# (confirm_refit) takes force_saturation from 10.19 -> 2.51 % to 10.19 -> 1.15 % (floor 1.17 %), rank 1,
+# verdict force_saturation (diagnose, n_confirm 4, 153 s). Criterion: ranks
 # first, is the verdict, NRMSE after < 1.3 x the noise floor.
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", [
     "flow_force", "coil_drift", "force_saturation",
-    pytest.param("stroke_force", marks=_short("single-start refit 12.04 -> 2.93 % vs floor 1.17 %; "
-                                              "multi-start not yet measured on this case")),
+    pytest.param("stroke_force", marks=_short("ranks first and is the verdict, but the refit stops at 12.04 -> "
+                                              "2.19 % (multi-start; single start 2.93 %) vs floor 1.17 %")),
     pytest.param("overlap", marks=_short("ranks first, refit 9.71 -> 6.34 % vs floor 1.15 % (before the "
                                          "multi-start)")),
     pytest.param("magnetic_hysteresis", marks=_short("ranks first, refit 1.70 -> 1.52 %, not supported (before "
                                                      "the multi-start)")),
-    pytest.param("sensor_lag", marks=_short("with n_confirm 3 it ranked 4th by score (52.4) and was not refitted; "
-                                            "pwm_ripple won wrongly, 2.13 -> 1.40 % (floor 1.19 %)")),
+    pytest.param("sensor_lag", marks=_short("ranks 2nd: pwm_ripple wins wrongly, 1.55 -> 1.30 % vs sensor_lag's "
+                                            "1.42 % (floor 1.19 %; multi-start, n_confirm 4)")),
 ])
 def test_hidden_effect_ranks_first_full_lugre(effect):
     lg, dg = _case(effect, seed=3, names=D.LUGRE, n_confirm=4, base_iter=60, max_iter=40)  # as the study

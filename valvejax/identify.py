@@ -530,7 +530,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", 
         ts.append(t)
         y = np.asarray(lg.y)
         ys.append(jnp.asarray(y))
-        spans.append(float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0)
+        spans.append(jnp.asarray(float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0))  # a leaf: no recompilation per log
         y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
         methods.append(fit_method(lg) if method is None else method)
         hs.append(float(lg.t[1] - lg.t[0]))

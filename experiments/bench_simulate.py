@@ -87,9 +87,13 @@ def main(quick=False):
         rows.append(dict(case=f"forward, {label}", vj_ms=t_vj * 1e3, vj_err=err_vj, compile_s=t_compile,
                          sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0]))
         if label == "2 % 100 Hz":
+            # the forward run's step size (choose_method sizes it for 350 Hz when
+            # the frequency is traced, so pass the concrete choice)
+            m = vj.solve.choose_method(drive)
+
             def loss(theta):
                 dr = vj.VoltageDrive(vj.thesis_sim(), vj.SineDither(theta[0], theta[1]))
-                s = vj.simulate(vj.thesis(), dr, fs=FS, throw=False)
+                s = vj.simulate(vj.thesis(), dr, fs=FS, method=m, throw=False)
                 return metrics.hysteresis_smooth(s.ts, CMD_NP, s.q, None)
             g = jax.jit(jax.jacfwd(loss))
             th = jnp.asarray([2.0, 100.0])

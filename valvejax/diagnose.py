@@ -64,14 +64,9 @@ LUGRE = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
 
 
 def _as_logs(logs):
-    from .logs import Log
+    from .identify import _as_logs as as_logs
 
-    if isinstance(logs, Log):
-        return [logs]
-    logs = list(logs)
-    if not logs or not all(isinstance(lg, Log) for lg in logs):
-        raise TypeError("logs must be a Log or a non-empty list of Logs")
-    return logs
+    return as_logs(logs)
 
 
 def _span(y):

@@ -19,6 +19,27 @@ from ..params import load_valve, write_json_atomic
 from .common import add_out, add_valve, parse_range, write_csv_atomic
 
 
+def _characteristics_lines(rec):
+    """The summary lines shared by both branches: characteristics, the
+    tuning rule and the optimiser's effort."""
+    rc = rec["rule_check"]
+    return [
+        f"natural frequency {rec['natural_frequency_hz']:.1f} Hz sliding, "
+        f"{rec['characteristics'].get('natural_frequency_sticking_hz') or float('nan'):.1f} Hz sticking; "
+        f"cut-off (-3 dB) {rec['cutoff_frequency_hz']:.1f} Hz",
+        f"rule 'away from the natural frequency': {rc['away_from_natural_frequency_hz']} (sliding), "
+        f"{rc['away_from_natural_frequency_sticking_hz']} (sticking); 'below the cut-off': "
+        f"{rc['below_cutoff_frequency_hz']}",
+        f"optimiser: {rec['optimiser']['n_map_evals']} map cells + {rec['optimiser']['n_grad_evals']} "
+        f"gradient steps in {rec['optimiser']['seconds_total']:.1f} s",
+    ]
+
+
+def _write_summary(out, lines):
+    with open(os.path.join(out, "summary.txt"), "w", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
 def add_parser(sub):
     p = sub.add_parser("optimise", help="optimise dither amplitude and frequency (or, with --pwm, the PWM frequency)",
                        description="Minimise hysteresis + w * vibration over dither amplitude and "
@@ -78,24 +99,14 @@ def write_outputs(out, rec, res, extras):
                labels=("no dither", f"{rec['amplitude_pct']:.2f} % {rec['frequency_hz']:.1f} Hz"))
     rec = dict(rec, map_csv="map.csv", figures=figs)
     write_json_atomic(os.path.join(out, "recommendation.json"), rec)
-    rc = rec["rule_check"]
     lines = [
         f"recommended dither: {rec['amplitude_pct']:.2f} % of Vmax at {rec['frequency_hz']:.1f} Hz"
         + (f", PWM {rec['pwm_frequency_hz']:.1f} Hz" if rec.get("pwm_frequency_hz") else ""),
         f"hysteresis {rec['hysteresis_pct']:.2f} % (no dither {rec['baseline_hysteresis_pct']:.2f} %), "
         f"vibration {rec['vibration_pct']:.3f} % ({'acceptable' if rec['acceptable'] else 'NOT acceptable'}, "
         f"limit {lim:g} %) on {rec['evaluation_protocol']}",
-        f"natural frequency {rec['natural_frequency_hz']:.1f} Hz sliding, "
-        f"{rec['characteristics'].get('natural_frequency_sticking_hz') or float('nan'):.1f} Hz sticking; "
-        f"cut-off (-3 dB) {rec['cutoff_frequency_hz']:.1f} Hz",
-        f"rule 'away from the natural frequency': {rc['away_from_natural_frequency_hz']} (sliding), "
-        f"{rc['away_from_natural_frequency_sticking_hz']} (sticking); 'below the cut-off': "
-        f"{rc['below_cutoff_frequency_hz']}",
-        f"optimiser: {rec['optimiser']['n_map_evals']} map cells + {rec['optimiser']['n_grad_evals']} "
-        f"gradient steps in {rec['optimiser']['seconds_total']:.1f} s",
-    ]
-    with open(os.path.join(out, "summary.txt"), "w", encoding="utf-8") as fh:
-        fh.write("\n".join(lines) + "\n")
+    ] + _characteristics_lines(rec)
+    _write_summary(out, lines)
     return lines, figs
 
 
@@ -120,24 +131,14 @@ def _write_pwm_outputs(out, rec, res, extras):
                labels=("no dither (high-frequency PWM)", f"PWM {fp:.1f} Hz, no dither"))
     rec = dict(rec, map_csv="map.csv", figures=figs)
     write_json_atomic(os.path.join(out, "recommendation.json"), rec)
-    rc = rec["rule_check"]
     lines = [
         f"recommended PWM frequency: {fp:.1f} Hz, no external dither (ripple {rec['pwm_ripple_current_ma']:.1f} "
         "mA peak-to-peak at duty 0.5)",
         f"hysteresis {rec['hysteresis_pct']:.2f} % (no dither {rec['baseline_hysteresis_pct']:.2f} %), "
         f"vibration over the ramps {rec['vibration_pct']:.3f} % ({'acceptable' if rec['acceptable'] else 'NOT acceptable'}, "
         f"limit {lim:g} %) on {rec['evaluation_protocol']}",
-        f"natural frequency {rec['natural_frequency_hz']:.1f} Hz sliding, "
-        f"{rec['characteristics'].get('natural_frequency_sticking_hz') or float('nan'):.1f} Hz sticking; "
-        f"cut-off (-3 dB) {rec['cutoff_frequency_hz']:.1f} Hz",
-        f"rule 'away from the natural frequency': {rc['away_from_natural_frequency_hz']} (sliding), "
-        f"{rc['away_from_natural_frequency_sticking_hz']} (sticking); 'below the cut-off': "
-        f"{rc['below_cutoff_frequency_hz']}",
-        f"optimiser: {rec['optimiser']['n_map_evals']} map cells + {rec['optimiser']['n_grad_evals']} "
-        f"gradient steps in {rec['optimiser']['seconds_total']:.1f} s",
-    ]
-    with open(os.path.join(out, "summary.txt"), "w", encoding="utf-8") as fh:
-        fh.write("\n".join(lines) + "\n")
+    ] + _characteristics_lines(rec)
+    _write_summary(out, lines)
     return lines, figs
 
 

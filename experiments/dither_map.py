@@ -8,7 +8,6 @@ thesis's measured Table 3 and simulated Table 2.
 
 import os
 
-import numpy as np
 
 import valvejax as vj
 from valvejax import optimise as O

@@ -291,6 +291,24 @@ class OptimiseResult(eqx.Module):
     mode: str = "dither"
 
 
+
+def _refine(starts, vg, to_set, lr, max_iter, rtol, patience):
+    """Run `_adam` from each start; returns (paths, losses, stop reasons,
+    gradient evaluations, (best loss, best theta, its aux))."""
+    paths, losses, reasons = [], [], []
+    best = (np.inf, None, None)
+    n_grad = 0
+    for theta in starts:
+        path, pl, reason, best_here, best_theta, best_aux, n = _adam(
+            theta, vg, to_set, lr, max_iter, rtol, patience)
+        n_grad += n
+        paths.append(path)
+        losses.append(pl)
+        reasons.append(reason)
+        if best_here < best[0]:
+            best = (best_here, best_theta, best_aux)
+    return paths, losses, reasons, n_grad, best
+
 def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = None, pwm=False,
              map_amplitudes=None, map_frequencies=None, map_pwm_frequencies=None, n_starts=3, lr=0.25,
              max_iter=25, rtol=2e-3, patience=4, robust="mean", proto=None) -> OptimiseResult:
@@ -327,24 +345,14 @@ def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = N
     # 2. refine from the best cells
     order = np.argsort(obj_map, axis=None)[:n_starts]
     t1 = time.perf_counter()
-    paths, losses, reasons = [], [], []
-    best = (np.inf, None, None)
-    n_grad = 0
 
     def vg(th):
         return _value_and_grad(th, valves, proto, cfg, bounds, robust)
 
-    for flat in order:
-        fi, ai = np.unravel_index(flat, obj_map.shape)
-        theta = to_theta((amps[ai], freqs[fi]), bounds)
-        path, pl, reason, best_here, best_theta, best_aux, n = _adam(
-            theta, vg, lambda th: to_setting(th, bounds), lr, max_iter, rtol, patience)
-        n_grad += n
-        paths.append(path)
-        losses.append(pl)
-        reasons.append(reason)
-        if best_here < best[0]:
-            best = (best_here, best_theta, best_aux)
+    starts = [to_theta((amps[ai], freqs[fi]), bounds)
+              for fi, ai in (np.unravel_index(flat, obj_map.shape) for flat in order)]
+    paths, losses, reasons, n_grad, best = _refine(
+        starts, vg, lambda th: to_setting(th, bounds), lr, max_iter, rtol, patience)
     seconds_refine = time.perf_counter() - t1
     # the best map cell wins if no refinement beat it (never worse than the map)
     fi, ai = np.unravel_index(int(np.argmin(obj_map)), obj_map.shape)
@@ -393,19 +401,9 @@ def _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_it
 
     order = np.argsort(obj_map)[:n_starts]
     t1 = time.perf_counter()
-    paths, losses, reasons = [], [], []
-    best = (np.inf, None, None)
-    n_grad = 0
-    for k in order:
-        theta = to_theta((fps[k],), bounds, pwm=True)
-        path, pl, reason, best_here, best_theta, best_aux, n = _adam(
-            theta, vg, lambda th: to_setting(th, bounds, pwm=True), lr, max_iter, rtol, patience)
-        n_grad += n
-        paths.append(path)
-        losses.append(pl)
-        reasons.append(reason)
-        if best_here < best[0]:
-            best = (best_here, best_theta, best_aux)
+    starts = [to_theta((fps[k],), bounds, pwm=True) for k in order]
+    paths, losses, reasons, n_grad, best = _refine(
+        starts, vg, lambda th: to_setting(th, bounds, pwm=True), lr, max_iter, rtol, patience)
     seconds_refine = time.perf_counter() - t1
     k = int(np.argmin(obj_map))
     if best[1] is None or obj_map[k] < best[0]:

@@ -20,7 +20,6 @@ Two methods, chosen from measurements on this problem (experiments/bench_simulat
 `Solution.status` under jit/vmap (`throw=False`).
 """
 
-import math
 
 import diffrax as dfx
 import equinox as eqx

@@ -12,7 +12,6 @@ no PWM ripple there); map.csv has one row per PWM frequency."""
 
 import os
 
-import numpy as np
 
 from ..loss import DEFAULT_VIBRATION_LIMIT_PCT, DEFAULT_WEIGHT
 from ..params import load_valve, write_json_atomic

@@ -2,18 +2,15 @@
 nothing new): measured vs model, residual tests, the effect ranking, and
 the model journal's error falling step by step."""
 
-import os
 
 import matplotlib.pyplot as plt
 import numpy as np
 
+from . import save_figure
+
 
 def _save(fig, path):
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_compare(comparison: dict, path, k: int = 0, title: str = ""):

@@ -1,20 +1,17 @@
 """Figures of the dither optimisation: the acceptability map with the
 optimiser's path, hysteresis loops before and after, loss landscape."""
 
-import os
 
 import matplotlib.pyplot as plt
 import numpy as np
+
+from . import save_figure
 
 from ..metrics import period_average
 
 
 def _save(fig, path):
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def plot_map(mp: dict, path, paths=(), best=None, vibration_limit_pct=None, term="hysteresis"):

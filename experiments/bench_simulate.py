@@ -85,7 +85,17 @@ def main(quick=False):
             chosen = (rtol, err)
         t_ls = median_time(lambda: lsoda(knots, ts, d, chosen[0]), 1 if d else 3)
         rows.append(dict(case=f"forward, {label}", vj_ms=t_vj * 1e3, vj_err=err_vj, compile_s=t_compile,
-                         sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0]))
+                         sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0],
+                         note=f"{vj.solve.choose_method(drive)}, {int(sol.n_steps)} steps"))
+        if d is None:
+            # the same adaptive Tsit5 through diffrax's own loop (the engine choice)
+            m_dfx = vj.Adaptive(engine="diffeqsolve")
+            s2 = vj.simulate(vj.thesis(), drive, fs=FS, method=m_dfx)
+            err2 = float(np.max(np.abs(np.asarray(s2.q) - q_ref)) / span)
+            t2 = median_time(lambda: vj.simulate(vj.thesis(), drive, fs=FS, method=m_dfx).q.block_until_ready(), n_rep)
+            rows.append(dict(case="forward, no dither, diffrax diffeqsolve loop", vj_ms=t2 * 1e3, vj_err=err2,
+                             compile_s=float("nan"), sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0],
+                             note=f"{int(s2.n_steps)} steps; lean loop / diffeqsolve = {t_vj / t2:.2f}"))
         if label == "2 % 100 Hz":
             # the forward run's step size (choose_method sizes it for 350 Hz when
             # the frequency is traced, so pass the concrete choice)
@@ -106,13 +116,13 @@ def main(quick=False):
                              note=f"gradient / forward = {t_g / t_vj:.2f}; SciPy: 1 + 4 solves for central FD"))
     L = ["# Simulation benchmark: valvejax vs SciPy LSODA at equal accuracy", "",
          f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores (shared); jax {jax.__version__}; "
-         f"thesis-sim 15 s, outputs at {FS:g} Hz; medians of {n_rep} runs after compilation.", "",
-         "| case | valvejax (ms) | error / span | compile (s) | LSODA (ms) | LSODA rtol | LSODA error / span | speed-up |",
-         "|---|---|---|---|---|---|---|---|"]
+         f"thesis-sim 15 s, outputs at {FS:g} Hz; medians of {n_rep} runs after compilation; "
+         f"load average at the start {os.getloadavg()[0]:.1f}.", "",
+         "| case | valvejax (ms) | error / span | compile (s) | LSODA (ms) | LSODA rtol | LSODA error / span | speed-up | notes |",
+         "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['case']} | {r['vj_ms']:.1f} | {r['vj_err']:.1e} | {r['compile_s']:.2f} | {r['sp_ms']:.0f} | "
-                 f"{r['sp_rtol']:.0e} | {r['sp_err']:.1e} | {r['sp_ms'] / r['vj_ms']:.0f}x |"
-                 + (f" {r['note']}" if "note" in r else ""))
+                 f"{r['sp_rtol']:.0e} | {r['sp_err']:.1e} | {r['sp_ms'] / r['vj_ms']:.0f}x | {r.get('note', '')} |")
     text = "\n".join(L) + "\n"
     print(text)
     if not quick:

@@ -31,7 +31,9 @@ def test_batch_equals_individual_runs():
     sb = vj.simulate_batch(valves, drive, fs=500.0)
     for j, m in enumerate([0.3, 0.5]):
         s = vj.simulate(vj.set_params(vj.thesis(), {"m": m}), drive, fs=500.0)
-        np.testing.assert_allclose(np.asarray(sb.q[j]), np.asarray(s.q), rtol=1e-9, atol=1e-12)
+        # batched XLA kernels use vectorised transcendental functions: agreement
+        # to round-off amplified by the stick-slip, not bit for bit
+        np.testing.assert_allclose(np.asarray(sb.q[j]), np.asarray(s.q), rtol=1e-7, atol=1e-12)
 
 
 def test_status_is_traceable_under_jit():

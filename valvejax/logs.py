@@ -26,7 +26,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .signals import AbstractSignal
+from .signals import AbstractSignal, grid_index, interp_linear, is_gridded
 
 # Plausible physical ranges (edges of the contract's units). Values beyond
 # them are almost always a unit mistake (mA for A, Pa for bar, ms for s).
@@ -531,13 +531,15 @@ class LogSignal(AbstractSignal):
     ts: jnp.ndarray
     ys: jnp.ndarray
     t_end: float = eqx.field(static=True, default=0.0)
+    gridded: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def of(cls, ts, ys):
-        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(ys, dtype=float), float(np.asarray(ts)[-1]))
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(ys, dtype=float), float(np.asarray(ts)[-1]),
+                   is_gridded(ts))
 
     def __call__(self, t):
-        return jnp.interp(t, self.ts, self.ys)
+        return interp_linear(self.ts, self.ys, t, self.gridded)
 
     @property
     def t1(self):
@@ -552,16 +554,18 @@ class Spline(AbstractSignal):
     ts: jnp.ndarray
     coef: jnp.ndarray
     t_end: float = eqx.field(static=True, default=0.0)
+    gridded: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def through(cls, ts, ys):
         from scipy.interpolate import CubicSpline
 
         cs = CubicSpline(np.asarray(ts, float), np.asarray(ys, float))
-        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(cs.c, dtype=float), float(np.asarray(ts)[-1]))
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(cs.c, dtype=float), float(np.asarray(ts)[-1]),
+                   is_gridded(ts))
 
     def __call__(self, t):
-        k = jnp.clip(jnp.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.shape[0] - 2)
+        k = grid_index(self.ts, t, self.gridded)
         d = t - self.ts[k]
         c = self.coef[:, k]
         return ((c[0] * d + c[1]) * d + c[2]) * d + c[3]

@@ -40,7 +40,9 @@ class PiecewiseLinear(AbstractSignal):
     def __call__(self, t):
         ts = jnp.asarray(self.times)
         vs = jnp.asarray(self.values)
-        k = jnp.clip(jnp.searchsorted(ts, t, side="right") - 1, 0, len(self.times) - 2)
+        # few static knots: compare against all of them (a binary-search while
+        # loop inside every vector-field evaluation costs more than the physics)
+        k = jnp.clip(jnp.sum(ts <= t) - 1, 0, len(self.times) - 2)
         t0, t1 = ts[k], ts[k + 1]
         w = jnp.where(t1 > t0, (t - t0) / jnp.where(t1 > t0, t1 - t0, 1.0), 1.0)
         w = jnp.clip(w, 0.0, 1.0)
@@ -135,14 +137,59 @@ class Chirp(AbstractSignal):
         return float(self.duration)
 
 
+def is_gridded(ts) -> bool:
+    """True when the knots ts (s, increasing) lie within half a spacing of the
+    grid ts[0] + k (ts[1] - ts[0]) (a uniform log, or one whose last knot was
+    appended early): then `grid_index` finds the interval in O(1)."""
+    try:
+        ts = np.asarray(ts, dtype=float)
+    except Exception:  # traced knots: no static check possible
+        return False
+    if ts.ndim != 1 or len(ts) < 3:
+        return False
+    h = ts[1] - ts[0]
+    k = np.arange(len(ts))
+    dev = np.abs(ts[:-1] - (ts[0] + k[:-1] * h))
+    return bool(h > 0 and np.all(dev < 0.5 * h) and ts[-2] < ts[-1] <= ts[-2] + 1.5 * h)
+
+
+def grid_index(ts, t, gridded: bool):
+    """The interval k with ts[k] <= t < ts[k+1] (clipped to 0..n-2).
+
+    gridded (see `is_gridded`): one division and two comparisons, no search
+    (a binary-search loop in every vector-field evaluation costs more than the
+    physics); otherwise a searchsorted."""
+    n = ts.shape[0]
+    if not gridded:
+        return jnp.clip(jnp.searchsorted(ts, t, side="right") - 1, 0, n - 2)
+    k = jnp.clip(jnp.floor((t - ts[0]) / (ts[1] - ts[0])).astype(jnp.int32), 0, n - 2)
+    k = jnp.where((k > 0) & (t < ts[k]), k - 1, k)
+    return jnp.where((k < n - 2) & (t >= ts[jnp.minimum(k + 1, n - 1)]), k + 1, k)
+
+
+def interp_linear(ts, ys, t, gridded: bool):
+    """Linear interpolation of samples (ts, ys) at t, held constant outside."""
+    k = grid_index(ts, t, gridded)
+    t0, t1 = ts[k], ts[k + 1]
+    w = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+    return ys[k] + w * (ys[k + 1] - ys[k])
+
+
 class Sampled(AbstractSignal):
-    """A measured signal, linearly interpolated between samples (for logs)."""
+    """A measured signal, linearly interpolated between samples (for logs);
+    held at the end values outside them."""
 
     ts: jnp.ndarray
     ys: jnp.ndarray
+    gridded: bool = eqx.field(static=True)
+
+    def __init__(self, ts, ys):
+        self.gridded = is_gridded(ts)
+        self.ts = jnp.asarray(ts, dtype=float)
+        self.ys = jnp.asarray(ys, dtype=float)
 
     def __call__(self, t):
-        return jnp.interp(t, self.ts, self.ys)
+        return interp_linear(self.ts, self.ys, t, self.gridded)
 
     @property
     def t1(self):

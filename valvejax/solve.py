@@ -9,7 +9,11 @@ Two methods, chosen from measurements on this problem (experiments/bench_simulat
   in `jump_ts`, and the step bounded by `stable_dtmax` (the explicit
   stability limit of the sticking valve's stiff modes, without which
   forward-mode tangents blow up). Fast without dither, when the solver can
-  take long steps between stick-slip events (thesis-sim: ~7600 steps).
+  take long steps between stick-slip events (thesis-sim: ~7700 steps).
+  In forward mode it runs in `_tsit5_loop.solve_tsit5`: diffrax's Tsit5
+  tableau, dense output and PI rule in one lean `lax.while_loop`, about 2x
+  faster here than `diffeqsolve` (whose stages run in a checkpointed inner
+  loop); reverse mode, or `engine="diffeqsolve"`, uses `diffrax.diffeqsolve`.
 - `FixedStep`: classical RK4 at constant dt in `lax.scan` (checkpointed per
   output sample for reverse mode). With dither the solution oscillates all the
   time and an adaptive solver pays for error control and rejected steps
@@ -27,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._tsit5_loop import solve_tsit5
 from .signals import AbstractDrive
 from .valve import Valve, evaluate
 
@@ -42,7 +47,11 @@ class AbstractMethod(eqx.Module):
 
 
 class Adaptive(AbstractMethod):
-    """Tsit5 + PI step control on the scaled state; tolerances in scaled units."""
+    """Tsit5 + PI step control on the scaled state; tolerances in scaled units.
+
+    engine: "lean" (forward mode through `_tsit5_loop.solve_tsit5`; reverse
+    mode falls back to diffeqsolve) or "diffeqsolve" (always diffrax's loop).
+    """
 
     rtol: float = eqx.field(static=True, default=1e-8)
     atol: float = eqx.field(static=True, default=1e-8)
@@ -51,6 +60,7 @@ class Adaptive(AbstractMethod):
     max_steps: int = eqx.field(static=True, default=400_000)
     dtmax: float | None = eqx.field(static=True, default=None)
     solver: str = eqx.field(static=True, default="tsit5")
+    engine: str = eqx.field(static=True, default="lean")
 
 
 class FixedStep(AbstractMethod):
@@ -108,11 +118,19 @@ def spectral_radius_estimate(A, n_squarings=5):
     return jnp.exp(log_rho + w * jnp.log(jnp.linalg.norm(A) + 1e-300))
 
 
+# |R(z)| of Tsit5's stability function on the negative real axis: 0.18 at
+# z = -2.5, 0.39 at -3.0, 0.99 at -3.5 (and within 0.02 of that along the
+# sticking valve's eigenvalue direction, -915 +- 90j 1/s): 3.0 keeps
+# perturbations and tangents damped by ~2.5x per step while taking 17 % fewer
+# steps than 2.5 (the spectral-radius estimate is itself ~10 % high).
+STABILITY_FACTOR = 3.0
+
+
 def stable_dtmax(valve, drive, y_rest):
     """Largest step (s) that keeps Tsit5 stable on the stiff modes of the
-    resting (sticking) valve: 2.5 / spectral radius of the vector field's
-    Jacobian at rest (coil R/L, bristle stiffness and damping; ~920 1/s for
-    the thesis valve, so ~2.7e-3 s).
+    resting (sticking) valve: STABILITY_FACTOR / spectral radius of the vector
+    field's Jacobian at rest (coil R/L, bristle stiffness and damping; the
+    estimate is ~1010 1/s for the thesis valve, so ~3.0e-3 s).
 
     The step controller watches the state only. While the spool sticks the
     state is nearly constant and Tsit5's steps grow past its stability limit;
@@ -122,10 +140,10 @@ def stable_dtmax(valve, drive, y_rest):
     """
     scale = valve.state_scale()
     J = jax.jacfwd(lambda y: _scaled_rhs(0.0, y, (valve, drive, scale)))(y_rest / scale)
-    return 2.5 / jax.lax.stop_gradient(spectral_radius_estimate(J))
+    return STABILITY_FACTOR / jax.lax.stop_gradient(spectral_radius_estimate(J))
 
 
-def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint):
+def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
     scale = valve.state_scale()
     solver = {"tsit5": dfx.Tsit5(), "dopri5": dfx.Dopri5(), "dopri8": dfx.Dopri8(),
               "kvaerno5": dfx.Kvaerno5()}[method.solver]
@@ -135,6 +153,11 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint):
     pid = dfx.PIDController(rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
                             icoeff=method.icoeff, dtmax=dtmax)
     corners = drive.corners
+    if method.engine == "lean" and method.solver == "tsit5" and adjoint == "forward":
+        ys, status, n = solve_tsit5(lambda t, y: _scaled_rhs(t, y, (valve, drive, scale)), ts, y0 / scale,
+                                    h_out_static=h_out, jump_ts=corners, rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
+                                    icoeff=method.icoeff, dtmax=dtmax, max_steps=method.max_steps)
+        return ys * scale, status, n
     ctrl = dfx.ClipStepSizeController(pid, jump_ts=jnp.asarray(corners, dtype=float)) if corners else pid
     adj = dfx.ForwardMode() if adjoint == "forward" else dfx.RecursiveCheckpointAdjoint()
     sol = dfx.diffeqsolve(
@@ -191,7 +214,7 @@ def _simulate(valve: Valve, drive: AbstractDrive, ts, y0, method, adjoint, h_out
     if isinstance(method, FixedStep):
         ys, status, n = _rk4(valve, drive, ts_j, y0, method, h_out)
     else:
-        ys, status, n = _adaptive(valve, drive, ts_j, y0, method, adjoint)
+        ys, status, n = _adaptive(valve, drive, ts_j, y0, method, adjoint, h_out)
     _, obs = jax.vmap(lambda t, y: evaluate(valve, drive, t, y))(ts_j, ys)
     finite = jnp.all(jnp.isfinite(ys))
     status = jnp.where((status == 0) & ~finite, 2, status)

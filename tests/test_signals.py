@@ -74,3 +74,35 @@ def test_fourier_pwm_reproduces_switched_ripple():
         i = np.asarray(sol.i)[np.asarray(sol.ts) > 0.06]
         out.append(i.max() - i.min())
     assert out[1] == pytest.approx(out[0], rel=0.05)
+
+
+@pytest.mark.parametrize("kind", ["uniform", "short_last", "uneven"])
+def test_sampled_interval_lookup_matches_numpy_interp(kind):
+    from valvejax.signals import interp_linear, is_gridded
+
+    rng = np.random.default_rng(1)
+    ts = {"uniform": np.arange(200) / 100.0,
+          "short_last": np.append(np.arange(199) / 100.0, 1.9837),
+          "uneven": np.sort(rng.uniform(0.0, 2.0, 200))}[kind]
+    ys = rng.normal(size=len(ts))
+    assert is_gridded(ts) == (kind != "uneven")
+    tq = np.linspace(-0.5, 2.5, 4001)
+    got = jax.vmap(lambda t: vj.Sampled(ts, ys)(t))(jnp.asarray(tq))
+    np.testing.assert_allclose(np.asarray(got), np.interp(tq, ts, ys), rtol=0, atol=1e-12)
+    both = [jax.vmap(lambda t: interp_linear(jnp.asarray(ts), jnp.asarray(ys), t, g))(jnp.asarray(tq))
+            for g in (False, is_gridded(ts))]
+    np.testing.assert_allclose(np.asarray(both[0]), np.asarray(both[1]), rtol=0, atol=1e-12)
+
+
+def test_log_spline_lookup_matches_scipy():
+    from scipy.interpolate import CubicSpline
+
+    from valvejax.logs import Spline
+
+    ts = np.append(np.arange(0, 2.0, 0.05), 2.013)  # a log's knots with its last sample appended
+    ys = np.sin(3 * ts)
+    sp = Spline.through(ts, ys)
+    assert sp.gridded
+    tq = np.linspace(0.0, 2.013, 3001)
+    got = np.asarray(jax.vmap(sp)(jnp.asarray(tq)))
+    np.testing.assert_allclose(got, CubicSpline(ts, ys)(tq), rtol=0, atol=1e-12)

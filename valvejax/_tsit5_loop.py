@@ -61,14 +61,15 @@ def tsit5_dense(theta, y0, hk):
     return y0[None, :] + sum(bi * hk[i][None, :] for i, bi in enumerate(b))
 
 
-def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), rtol=1e-8, atol=1e-8, pcoeff=0.3, icoeff=0.3,
+def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, rtol=1e-8, atol=1e-8, pcoeff=0.3, icoeff=0.3,
                 dtmax=None, max_steps=400_000, dt0=1e-5, ring_rows=12):
     """Integrate y' = f(t, y) (y a 1-D array) from ts[0] to ts[-1], saving y
     at every ts (uniform, s; h_out_static = their spacing as a Python float)
     by dense interpolation.
 
     jump_ts: static times (s) where the vector field has a kink or jump; steps
-    end exactly on them. Returns (ys (len(ts), n), status, n_steps) with status
+    end exactly on them, and with restart_at_jumps (needed when f jumps there,
+    not when it only kinks) f is re-evaluated just past them. Returns (ys (len(ts), n), status, n_steps) with status
     0 ok, 1 max steps, 2 non-finite state.
 
     Layout: an outer `lax.scan` over chunks of M samples around an inner
@@ -128,8 +129,9 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), rtol=1e-8, atol=1e-8, pc
         factor = jnp.clip(factor, jnp.where(accept, 1.0, FACTOR_MIN), jnp.where(accept, FACTOR_MAX, SAFETY))
         factor = jnp.where(nan, FACTOR_MIN, factor)
         h_next = jax.lax.stop_gradient(h_eff * factor)
-        # after a kink restart from the derivative just past it (cheaper than a cond)
-        f_next = jnp.where(hit, f(jnp.nextafter(t_stop, jnp.inf), y1), f1)
+        # after a jump restart from the derivative just past it (a where is
+        # cheaper than a cond here)
+        f_next = jnp.where(hit, f(jnp.nextafter(t_stop, jnp.inf), y1), f1) if restart_at_jumps else f1
         return (jnp.where(accept, t_end, t), jnp.where(accept, y1, y), jnp.where(accept, f_next, f0),
                 h_next, jnp.where(accept, jnp.maximum(en, 1e-4), e_prev), j + (hit & accept), k, ring,
                 n + (t < t1),  # under vmap finished elements idle through the loop

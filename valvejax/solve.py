@@ -143,6 +143,26 @@ def stable_dtmax(valve, drive, y_rest):
     return STABILITY_FACTOR / jax.lax.stop_gradient(spectral_radius_estimate(J))
 
 
+def _continuous(drive) -> bool:
+    """True when the drive is known to be continuous in t (its corners are
+    kinks, not jumps), so the FSAL derivative stays valid across them."""
+    from .logs import LogSignal, Spline
+    from .signals import (AveragedPWM, Chirp, CurrentDrive, FourierPWM, PiecewiseLinear, Sampled, Sine,
+                          SineDither, VoltageDrive)
+
+    def signal_ok(sig):
+        if isinstance(sig, PiecewiseLinear):
+            return len(set(sig.times)) == len(sig.times)
+        return isinstance(sig, (Sine, Chirp, Sampled, LogSignal, Spline))
+
+    if isinstance(drive, VoltageDrive):
+        return (signal_ok(drive.cmd) and (drive.dither is None or type(drive.dither) is SineDither)
+                and type(drive.pwm) in (AveragedPWM, FourierPWM))
+    if isinstance(drive, CurrentDrive):
+        return signal_ok(drive.cmd) and signal_ok(drive.cur)
+    return False
+
+
 def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
     scale = valve.state_scale()
     solver = {"tsit5": dfx.Tsit5(), "dopri5": dfx.Dopri5(), "dopri8": dfx.Dopri8(),
@@ -155,7 +175,7 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
     corners = drive.corners
     if method.engine == "lean" and method.solver == "tsit5" and adjoint == "forward":
         ys, status, n = solve_tsit5(lambda t, y: _scaled_rhs(t, y, (valve, drive, scale)), ts, y0 / scale,
-                                    h_out_static=h_out, jump_ts=corners, rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
+                                    h_out_static=h_out, jump_ts=corners, restart_at_jumps=not _continuous(drive), rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
                                     icoeff=method.icoeff, dtmax=dtmax, max_steps=method.max_steps)
         return ys * scale, status, n
     ctrl = dfx.ClipStepSizeController(pid, jump_ts=jnp.asarray(corners, dtype=float)) if corners else pid

@@ -56,7 +56,8 @@ def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, ma
 
 
 def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
-    lg, dg = _case("flow_force", seed=5, starts=(1.0,))  # one extra start here (default: 3) to keep it short
+    # one extra start here (default: 3) and no continuation run (the slow tests use both) to keep it short
+    lg, dg = _case("flow_force", seed=5, starts=(1.0,), continuation=())
     floor = D.noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"
@@ -67,6 +68,30 @@ def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
     d = dg.to_dict()
     for r in d["ranking"]:
         assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)
+
+
+def _row(effect, statistic, nrmse_after, lr=500.0, delta_bic=-400.0, nrmse_before=0.0269):
+    return {"effect": effect, "statistic": statistic, "p_value": float(stats.chi2.sf(statistic, 1)),
+            "nrmse_before": nrmse_before, "nrmse_after": nrmse_after, "lr": lr,
+            "lr_p_value": float(stats.chi2.sf(lr, 1)), "delta_bic": delta_bic}
+
+
+def test_verdict_is_the_best_refit_or_none():
+    """A supported candidate that fits worse than an unsupported one is no verdict (the numbers of the
+    position_friction study case: pressure_friction refits best, its score statistic is 4.8)."""
+    rows = [_row("pressure_friction", 4.8, 0.0128), _row("sensor_lag", 32.7, 0.0241)]
+    v, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1)
+    assert v is None
+    assert "pressure_friction fits best" in text and "score test adjusted p" in text and "sensor_lag" in text
+    rows = [_row("sensor_lag", 32.7, 0.0128), _row("pressure_friction", 4.8, 0.0241)]
+    v, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1)
+    assert v == "sensor_lag" and text.startswith("sensor_lag is supported")
+    rows = [_row("sensor_lag", 32.7, 0.0260)]  # significant, but less than 10 % better: weak only
+    v, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1)
+    assert v is None and "WEAK improvement only: sensor_lag" in text and "NRMSE falls by less than 10 %" in text
+    rows = [_row("force_saturation", 4.1, 0.0118, nrmse_before=0.0170)]  # the magnetic_hysteresis study case
+    v, text = D._verdict(rows, 0.0170, 10, 0.01, 0.1)
+    assert v is None and "score test adjusted p" in text and "less than 10 %" not in text
 
 
 def test_no_hidden_effect_gives_no_verdict():
@@ -96,9 +121,11 @@ class FlowMeterCyclicError(AbstractEffect):
 def test_effect_outside_the_library_gives_none_or_weak_and_its_signature():
     lg, dg = _case(FlowMeterCyclicError(a=jnp.asarray(0.4)), seed=7)
     top = dg.ranking[0]
-    if dg.verdict is not None:  # allowed only as a weak improvement
+    if dg.verdict is not None:  # allowed only as a weak improvement: far from the noise floor
         assert dg.ranking[0]["nrmse_after"] > 2 * D.noise_floor(lg, 0.5)
-    assert "no candidate" in dg.verdict_text or dg.verdict is not None
+    else:  # "none", and the text names what the residual correlates with
+        assert "no candidate" in dg.verdict_text
+        assert dg.signature["strongest"] in dg.verdict_text
     assert dg.signature["strongest"] in ("position", "current level"), dg.signature
     assert top["nrmse_before"] > 3 * D.noise_floor(lg, 0.5)
 
@@ -108,22 +135,19 @@ def _short(reason):
 
 
 # Measured on the shared 2-core CPU (experiments/diagnose_study.py, seed 3, LuGre refitted; see
-# experiments/results/diagnose_study.md). flow_force 7.27 -> 1.18 % and coil_drift 1.64 -> 1.17 % (floor 1.19 %)
-# met the bar before the multi-start (which only keeps a refit of lower cost); the multi-start
-# (confirm_refit) takes force_saturation from 10.19 -> 2.51 % to 10.19 -> 1.15 % (floor 1.17 %), rank 1,
-# verdict force_saturation (diagnose, n_confirm 4, 153 s). Criterion: ranks
-# first, is the verdict, NRMSE after < 1.3 x the noise floor.
+# experiments/results/diagnose_study.md for the table of the current code). Criterion (issue 4): the hidden
+# effect ranks first, is the verdict, and the NRMSE after < 1.3 x the noise floor. The multi-start
+# (confirm_refit) brought force_saturation and overlap to the floor, its continuation run (residuals averaged
+# over 0.1 s, then 0.03 s, then raw) stroke_force (12.04 -> 2.19 % without it, -> 1.15 % with it, floor 1.17 %).
 @pytest.mark.slow
 @pytest.mark.parametrize("effect", [
-    "flow_force", "coil_drift", "force_saturation",
-    pytest.param("stroke_force", marks=_short("ranks first and is the verdict, but the refit stops at 12.04 -> "
-                                              "2.19 % (multi-start; single start 2.93 %) vs floor 1.17 %")),
-    pytest.param("overlap", marks=_short("ranks first, refit 9.71 -> 6.34 % vs floor 1.15 % (before the "
-                                         "multi-start)")),
-    pytest.param("magnetic_hysteresis", marks=_short("ranks first, refit 1.70 -> 1.52 %, not supported (before "
-                                                     "the multi-start)")),
-    pytest.param("sensor_lag", marks=_short("ranks 2nd: pwm_ripple wins wrongly, 1.55 -> 1.30 % vs sensor_lag's "
-                                            "1.42 % (floor 1.19 %; multi-start, n_confirm 4)")),
+    "flow_force", "coil_drift", "force_saturation", "stroke_force", "overlap", "pwm_ripple",
+    pytest.param("magnetic_hysteresis", marks=_short("ranks 2nd, verdict none: its refit 1.70 -> 1.52 %, while "
+                                                     "force_saturation's refit reaches 1.18 % (floor 1.19 %): the "
+                                                     "log cannot tell them apart at this strength")),
+    pytest.param("sensor_lag", marks=_short("ranks 2nd: pwm_ripple wins wrongly; sensor_lag's refit stalls at "
+                                            "1.42 % (floor 1.19 %) next to the baseline's compensating friction, "
+                                            "a refit from the truth reaches 1.17 %")),
 ])
 def test_hidden_effect_ranks_first_full_lugre(effect):
     lg, dg = _case(effect, seed=3, names=D.LUGRE, n_confirm=4, base_iter=60, max_iter=40)  # as the study

@@ -41,6 +41,10 @@ The steps (issue 4):
    after a Bonferroni correction over the candidates, BIC falls by more than
    10 and the NRMSE falls by at least `min_gain` (relative); otherwise None,
    with what the residual correlates with (`compare.residual_signature`).
+   A supported candidate that fits worse than an unsupported one is no
+   verdict either (the text names both): e.g. position_friction hidden,
+   pressure_friction refits best but its score statistic is small, and
+   the supported sensor_lag fits far worse.
 """
 
 from __future__ import annotations
@@ -173,6 +177,7 @@ class _Problem(eqx.Module):
     transform: object
     names: tuple = eqx.field(static=True)
     tss: tuple = eqx.field(static=True)
+    smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on the residual (continuation; 0 = raw)
 
     def outputs(self, th):
         p = self.transform.to_phys(th)
@@ -187,11 +192,20 @@ class _Problem(eqx.Module):
         return outs, bad
 
     def residual(self, theta):
-        """(model + offset - y)/span, stacked over the logs."""
+        """(model + offset - y)/span, stacked over the logs; with `smooth_s`
+        > 0 each log's residual is averaged over a centred window of that
+        length (`metrics.period_average`), the continuation of `refit`."""
+        from .metrics import period_average
+
         p = len(self.names)
         outs, bad = self.outputs(theta[:p])
-        r = jnp.concatenate([(o + theta[p + k] * s - y) / s
-                             for k, (o, y, s) in enumerate(zip(outs, self.ys, self.spans))])
+        w = jnp.asarray(self.smooth_s)
+        parts = []
+        for k, (o, y, s, ts) in enumerate(zip(outs, self.ys, self.spans, self.tss)):
+            rk = (o + theta[p + k] * s - y) / s
+            rs = period_average(jnp.asarray(ts), rk, jnp.where(w > 0, w, 1.0))
+            parts.append(jnp.where(w > 0, rs, rk))
+        r = jnp.concatenate(parts)
         return jnp.where(bad | ~jnp.all(jnp.isfinite(r)), jnp.nan, r)
 
 
@@ -217,12 +231,20 @@ START_FACTORS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)
 
 
 def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: float = 1e-6,
-          xtol: float = 1e-9) -> Refit:
+          xtol: float = 1e-9, smooth_s=()) -> Refit:
     """Least-squares fit of `names` (flat names, effects as "effect.param")
     and one output offset per log, starting from `valve` (an effect
     parameter at its null value on a bound starts at the best of
     START_FACTORS times the effect's `guess`, by cost).
-    Levenberg-Marquardt with Nielsen's damping update; returns `Refit`."""
+    Levenberg-Marquardt with Nielsen's damping update; returns `Refit`.
+
+    smooth_s: continuation windows (s, widest first): the fit is first run
+    on residuals averaged over each window, then on the raw residuals (up
+    to `max_iter` iterations each). A stick-slip staircase makes the raw
+    output-error cost jump whenever a slip moves by a sample or a step
+    appears or vanishes; averaged over more than a step period the
+    staircase is a ramp and the cost is much smoother (used by
+    `confirm_refit`, see experiments/results/diagnose_study.md)."""
     logs = _as_logs(logs)
     names = tuple(names)
     prob, starts = _problem(valve, logs, names)
@@ -242,6 +264,21 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
                 best = (c, th)
         theta = best[1]
         p0 = list(np.asarray(prob.transform.to_phys(jnp.asarray(theta[:len(names)]))))
+    r = np.asarray(_res_jac(prob, jnp.asarray(theta))[0])
+    if not np.all(np.isfinite(r)):
+        raise ValueError("refit: the model fails at the starting parameters")
+    n_it = 0
+    for w in tuple(float(w) for w in smooth_s if w > 0):
+        pw = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(w))
+        th, *_, it, _ = _lm(pw, theta, max_iter, ftol, xtol)
+        theta, n_it = th, n_it + it
+    theta, r, J, converged, it, code = _lm(prob, theta, max_iter, ftol, xtol)
+    return _make_refit(prob, logs, names, theta, r, J, converged, n_it + it, code)
+
+
+def _lm(prob, theta, max_iter, ftol, xtol):
+    """Levenberg-Marquardt (Nielsen's damping update) on `prob.residual`
+    from `theta`; returns (theta, r, J, converged, iterations, message)."""
     r, J = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(theta)))
     if not np.all(np.isfinite(r)):
         raise ValueError("refit: the model fails at the starting parameters")
@@ -277,7 +314,7 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
             if lam > 1e16:
                 code, converged = "no acceptable step (at a minimum within precision)", True
                 break
-    return _make_refit(prob, logs, names, theta, r, J, converged, it, code)
+    return theta, r, J, converged, it, code
 
 
 def _make_refit(prob, logs, names, theta, r, J, converged, it, message):
@@ -592,10 +629,11 @@ def effect_names_of(name: str):
 
 CONFIRM_STARTS = (0.3, 1.0, 3.0)  # times the effect's typical strength (multi-start of a confirmation)
 STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
+CONTINUATION_S = (0.1, 0.03)  # residual-averaging windows (s) of the continuation run of a confirmation
 
 
 def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40,
-                  first: Refit | None = None) -> Refit:
+                  first: Refit | None = None, continuation=None) -> Refit:
     """The refit of `base` with `effect` added, the best (least cost) of
     several Levenberg-Marquardt runs, because stick-slip makes the
     output-error cost rough and one run stops short of the optimum:
@@ -606,7 +644,15 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
     - for each f in `starts` (default CONFIRM_STARTS) times the effect's
       typical strength (effects with `typical` values): stage 1 the
       effect with Fc, Fs (the friction that absorbed the effect in the
-      baseline); stage 2 everything.
+      baseline); stage 2 everything;
+    - continuation (effects with `typical` values, unless `continuation`
+      is empty): everything at once from the effect at its typical
+      strength, first on residuals averaged over the windows
+      `continuation` (default CONTINUATION_S, s), then raw (`refit`'s
+      smooth_s). On the stick-slip ramp logs the baseline's friction
+      compensates the missing effect (e.g. sigma0, sigma1 off by 2x) and
+      the raw-cost runs above stall next to it; the averaged cost lets
+      them move back (stroke_force: 2.19 % -> 1.15 %, floor 1.17 %).
 
     `first`: the from-null run if already done (it is then not repeated).
     """
@@ -634,12 +680,21 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
             continue
         if rf.cost < best.cost:
             best = rf
+    windows = CONTINUATION_S if continuation is None else tuple(continuation)
+    if windows:
+        try:
+            v0 = base.valve.with_effect(typical_effect(effect, 1.0))
+            rf = refit(v0, logs, names + en, offsets0=base.offsets, max_iter=max_iter, smooth_s=windows)
+            if rf.cost < best.cost:
+                best = rf
+        except ValueError:
+            pass
     return best
 
 
 def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
-             starts=None, n_multistart: int = 2) -> Diagnosis:
+             starts=None, n_multistart: int = 2, continuation=None) -> Diagnosis:
     """Rank every candidate effect for `valve` (a fitted model) on `logs`.
 
     The baseline is refitted (from `valve`, so at an exact least-squares
@@ -648,7 +703,8 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
     module docstring. `names`: the fitted parameters (plus those of effects
     already on the valve). The `n_multistart` confirmations of least cost
     are redone by `confirm_refit` from `starts` (x typical strength; default
-    CONFIRM_STARTS) and the best run is kept."""
+    CONFIRM_STARTS) and the continuation windows `continuation` (default
+    CONTINUATION_S; () for none), and the best run is kept."""
     from .compare import residual_signature
 
     logs = _as_logs(logs)
@@ -666,7 +722,7 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
         if not t.testable:
             continue
         try:
-            rf = confirm_refit(base, logs, names, t.effect, max_iter=max_iter, starts=())
+            rf = confirm_refit(base, logs, names, t.effect, max_iter=max_iter, starts=(), continuation=())
         except ValueError as exc:
             conf[t.effect] = {"error": str(exc)}
             continue
@@ -680,7 +736,8 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
     # multi-start (confirm_refit) for the `n_multistart` best single-start confirmations
     lead = sorted(refits, key=lambda e: refits[e].cost)[:max(int(n_multistart), 0)]
     for e in lead:
-        rf = confirm_refit(base, logs, names, e, max_iter=max_iter, starts=starts, first=refits[e])
+        rf = confirm_refit(base, logs, names, e, max_iter=max_iter, starts=starts, first=refits[e],
+                           continuation=continuation)
         if rf is not refits[e]:
             r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
             d = conf[e]["dof"]
@@ -700,23 +757,8 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
     # best first by the evidence: the refitted candidates by their error after, then the rest by score
     ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
                                 else -r["statistic"]))
-    verdict, text, notes = None, "", []
-    supported = [r for r in ranking if _supported(r, m, alpha, min_gain)]
-    if supported:
-        best = min(supported, key=lambda r: r["nrmse_after"])
-        verdict = best["effect"]
-        text = (f"{verdict} is supported: score statistic {best['statistic']:.1f} (p = {best['p_value']:.2g}), "
-                f"likelihood ratio {best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}; NRMSE "
-                f"{100 * nr0:.2f} % -> {100 * best['nrmse_after']:.2f} %")
-    else:
-        weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
-                and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]
-        text = "no candidate effect is supported by the data"
-        if weak:
-            w = min(weak, key=lambda r: r["nrmse_after"])
-            text += (f"; WEAK improvement only: {w['effect']} lowers the NRMSE from {100 * nr0:.2f} % to "
-                     f"{100 * w['nrmse_after']:.2f} % (less than {100 * min_gain:.0f} %): it does not explain "
-                     "the misfit")
+    verdict, text = _verdict(ranking, nr0, m, alpha, min_gain)
+    notes = []
     final = refits[verdict] if verdict else base
     sig = residual_signature(final, logs)
     if verdict is None:
@@ -725,6 +767,50 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
         notes.append("coil_drift is not testable on current-driven logs (the coil equation is bypassed)")
     return Diagnosis(ranking=ranking, verdict=verdict, verdict_text=text, baseline=base, refits=refits,
                      whitening_orders=wh.orders, signature=sig, alpha=alpha, notes=notes)
+
+
+def _verdict(ranking, nr0, m, alpha, min_gain):
+    """(verdict, text) from the ranking (best refit first, see `diagnose`):
+    the best refitted candidate if `_supported`, else None, the text saying
+    why (a supported candidate that fits worse; a weak improvement)."""
+    verdict, text = None, ""
+    supported = [r for r in ranking if _supported(r, m, alpha, min_gain)]
+    leader = ranking[0] if ranking and ranking[0]["nrmse_after"] is not None else None  # the best refit
+    if leader is not None and _supported(leader, m, alpha, min_gain):
+        best = leader
+        verdict = best["effect"]
+        text = (f"{verdict} is supported: score statistic {best['statistic']:.1f} (p = {best['p_value']:.2g}), "
+                f"likelihood ratio {best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}; NRMSE "
+                f"{100 * nr0:.2f} % -> {100 * best['nrmse_after']:.2f} %")
+    else:
+        weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
+                and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]
+        text = "no candidate effect is supported by the data"
+        if supported:  # a supported candidate, but one that is not supported fits better: no verdict
+            sup = min(supported, key=lambda r: r["nrmse_after"])
+            text += (f": {leader['effect']} fits best (NRMSE {100 * nr0:.2f} % -> {100 * leader['nrmse_after']:.2f} "
+                     f"%) but is not supported ({_why_not(leader, m, alpha, min_gain)}), and {sup['effect']}, "
+                     f"supported, fits worse ({100 * sup['nrmse_after']:.2f} %)")
+        elif weak:
+            w = min(weak, key=lambda r: r["nrmse_after"])
+            text += (f"; WEAK improvement only: {w['effect']} lowers the NRMSE from {100 * nr0:.2f} % to "
+                     f"{100 * w['nrmse_after']:.2f} % with a significant likelihood ratio, but "
+                     f"{_why_not(w, m, alpha, min_gain)}: not enough to name it")
+    return verdict, text
+
+
+def _why_not(r, m, alpha, min_gain):
+    """Why the refitted candidate `r` is not supported (`_supported`), in words."""
+    why = []
+    if r["p_value"] * m >= alpha:
+        why.append(f"score test adjusted p = {min(1.0, r['p_value'] * m):.2g}")
+    if r["lr_p_value"] is None or r["lr_p_value"] * m >= alpha:
+        why.append("likelihood ratio not significant")
+    if r["delta_bic"] is None or r["delta_bic"] >= -10:
+        why.append("Delta BIC above -10")
+    if r["nrmse_after"] > (1.0 - min_gain) * r["nrmse_before"]:
+        why.append(f"NRMSE falls by less than {100 * min_gain:.0f} %")
+    return ", ".join(why) or "not supported"
 
 
 def _supported(r, m, alpha, min_gain):

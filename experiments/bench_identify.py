@@ -103,7 +103,7 @@ def fit_pct(lg, sse):
     return 100.0 * (1.0 - np.sqrt(sse) / np.linalg.norm(y - y.mean()))
 
 
-def single(scale, n_warm, run_scipy):
+def single(scale, n_warm, run_scipy, scipy_from_scan=False):
     lg = vj.synthetic_log(vj.set_params(vj.thesis(), TRUTH), vj.thesis_exp(scale=scale), fs=1000.0,
                           noise_i_A=2e-5, noise_y=0.03, seed=1, path=f"thesis-exp-{scale}")
     start = identify.initial_guess(vj.thesis(), [lg], NAMES)
@@ -115,16 +115,23 @@ def single(scale, n_warm, run_scipy):
         cpus.append(tm.cpu)
     out = {"log": lg, "start": start, "vj": res, "vj_cold": walls[0], "vj_warm": float(np.median(walls[1:])),
            "vj_cold_cpu": cpus[0], "vj_warm_cpu": float(np.median(cpus[1:])), "vj_sse_own": sse_valvejax(lg, res.values)}
+    with Timer() as tsc:
+        scanned, info = identify.scan_starts(vj.thesis(), [lg], NAMES, start, offsets=False)
+    out["scan"] = dict(cpu=tsc.cpu, wall=tsc.wall, start=scanned[0], n_sim=info.get("n_sim", 0))
     if run_scipy:
         sp = scipy_fit(lg, start)
         sp["sse_vj_model"] = sse_valvejax(lg, sp["values"])
         sim = scipy_model(lg)
         sp["vj_params_sse_scipy_model"] = float(np.sum((sim(res.values) - np.asarray(lg.y)) ** 2))
         out["scipy"] = sp
+        if scipy_from_scan:  # SciPy's LM engine from valvejax's scanned start (the scan's value apart)
+            s2 = scipy_fit(lg, scanned[0])
+            s2["sse_vj_model"] = sse_valvejax(lg, s2["values"])
+            out["scipy_scan"] = s2
     return out
 
 
-def batched(n, scale, fs, n_fit):
+def batched(n, scale, fs, n_fit, unbatched=True):
     logs = []
     for s in range(n):
         tr = {"Fc": 0.10 + 0.04 * (s % 5) / 4, "Fs": 0.22 + 0.06 * (s % 4) / 3}
@@ -134,9 +141,13 @@ def batched(n, scale, fs, n_fit):
         rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
     with Timer() as w:
         rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
-    batch.fit_many(vj.thesis(), logs[:1], NAMES, multistart=0, batch=False)  # compile the unbatched solve
-    with Timer() as u:
-        ru = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
+    if unbatched:
+        batch.fit_many(vj.thesis(), logs[:1], NAMES, multistart=0, batch=False)  # compile the unbatched solve
+        with Timer() as u:
+            ru = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
+    else:
+        u, ru = Timer(), rb
+        u.cpu = u.wall = float("nan")
     vj.fit(vj.thesis(), logs[0], NAMES, multistart=0)  # compile vj.fit's solve for the first log
     with Timer() as s:
         [vj.fit(vj.thesis(), lg, NAMES, multistart=0) for lg in logs[1:n_fit + 1]]
@@ -157,13 +168,15 @@ def main():
     ap.add_argument("--quick", action="store_true", help="6 s log only, batch of 4")
     ap.add_argument("--n-batch", type=int, default=20)
     ap.add_argument("--no-long-scipy", action="store_true", help="skip SciPy on the 30 s log (minutes)")
+    ap.add_argument("--no-unbatched", action="store_true", help="batch: skip the one-by-one comparison")
     args = ap.parse_args()
     lines = [f"# bench_identify ({time.strftime('%Y-%m-%d %H:%M')})", "",
              f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores, shared with other agents; "
              f"affinity {sorted(os.sched_getaffinity(0))} (one core = `taskset -c 0`); jax {vj._jax.__version__}, "
              f"{vj._jax.devices()}. Synthetic thesis-exp logs (valve A: Fc {TRUTH['Fc']}, Fs {TRUTH['Fs']} N; "
              "2e-5 A current noise, 0.03 L/min flow noise), fit Fc, Fs from the loop-geometry start "
-             "(`identify.initial_guess`), no offsets. valvejax: `vj.fit` (own LM, fixed-step RK4 model, "
+             "(`identify.initial_guess`), no offsets, multistart=0. valvejax: `vj.fit` (start scan "
+             "`identify.scan_starts` at RK4 1 ms, included in its time; own LM, fixed-step RK4 model at 2.5e-4 s, "
              "forward-mode Jacobian); SciPy: `least_squares(trf, jac='2-point')` on `solve_ivp` RK45 "
              "(rtol 1e-6) of the same equations driven by the same filtered current. valvejax times: median of "
              "the warm runs (compile excluded) and the first (cold) call.", ""]
@@ -175,7 +188,7 @@ def main():
     singles = {}
     for sc in scales:
         run_sp = not (sc == 1.0 and args.no_long_scipy)
-        r = singles[sc] = single(sc, 1 if sc == 1.0 else 3, run_sp)
+        r = singles[sc] = single(sc, 1 if sc == 1.0 else 3, run_sp, scipy_from_scan=sc != 1.0)
         lg, res = r["log"], r["vj"]
         name = f"{lg.duration:g} s @ 1 kHz ({lg.n} samples)"
         sp = r.get("scipy")
@@ -189,10 +202,19 @@ def main():
                          f"| {sp['sse']:.4g} | {sp['sse_vj_model']:.4g} | {fit_pct(lg, sp['sse_vj_model']):.2f} | 1 |")
             lines.append(f"| {name} | valvejax's estimate in SciPy's model | | | | | | | "
                          f"{sp['vj_params_sse_scipy_model']:.4g} | | | |")
+        s2 = r.get("scipy_scan")
+        if s2:
+            lines.append(f"| {name} | SciPy from valvejax's scanned start | {s2['cpu']:.2f} | {s2['time']:.2f} | "
+                         f"| {s2['values']['Fc']:.5f} | {s2['values']['Fs']:.5f} | {s2['nfev']} ({s2['n_sim']}) "
+                         f"| {s2['sse']:.4g} | {s2['sse_vj_model']:.4g} | {fit_pct(lg, s2['sse_vj_model']):.2f} | |")
+        sc_ = r["scan"]
+        lines.append(f"| {name} | valvejax's start scan alone (part of the valvejax row) | {sc_['cpu']:.2f} "
+                     f"| {sc_['wall']:.2f} | | {sc_['start']['Fc']:.5f} | {sc_['start']['Fs']:.5f} "
+                     f"| ({sc_['n_sim']}) | | | | |")
         lines.append(f"| {name} | start | | | | {r['start']['Fc']:.5f} | {r['start']['Fs']:.5f} | | | | | |")
         print("\n".join(lines[-4:]), flush=True)
     nb = 4 if args.quick else args.n_batch
-    b = batched(nb, 0.2, 1000.0, min(nb, 3))
+    b = batched(nb, 0.2, 1000.0, min(nb, 3), unbatched=not args.no_unbatched)
     lines += ["", f"## Batch of {b['n']} logs ({b['duration']:g} s @ {b['fs']:g} Hz each, different truths and "
               "noise), `batch.fit_many` (vmap over logs in one jit) vs one by one", "",
               "| method | CPU s | wall s | logs per minute (CPU / wall) | mean fit % | converged | total LM iterations |",
@@ -201,17 +223,19 @@ def main():
               f"{60 * b['n'] / b['wb']:.1f} | {b['fit_b']:.3f} | {b['conv_b']}/{b['n']} | {b['it_b']} |",
               f"| fit_many, batched (cold, incl. compile) | {b['tb_cold']:.1f} | {b['wb_cold']:.1f} "
               f"| {60 * b['n'] / b['tb_cold']:.1f} / {60 * b['n'] / b['wb_cold']:.1f} | | | |",
+              ] + ([] if args.no_unbatched else [
               f"| fit_many(batch=False): one by one, no recompilation (warm) | {b['tu']:.1f} | {b['wu']:.1f} "
               f"| {60 * b['n'] / b['tu']:.1f} / {60 * b['n'] / b['wu']:.1f} | {b['fit_u']:.3f} "
-              f"| {b['conv_u']}/{b['n']} | {b['it_u']} |",
+              f"| {b['conv_u']}/{b['n']} | {b['it_u']} |"]) + [
               f"| vj.fit one by one as it is ({b['n_fit']} logs timed, scaled to {b['n']}) | {b['ts']:.1f} "
               f"| {b['ws']:.1f} | {60 * b['n'] / b['ts']:.1f} / {60 * b['n'] / b['ws']:.1f} | | | |", "",
-              f"Batched vs one by one without recompilation: {b['tu'] / b['tb']:.2f}x CPU ({b['wu'] / b['wb']:.2f}x "
-              f"wall); vs `vj.fit` per log: {b['ts'] / b['tb']:.2f}x CPU ({b['ws'] / b['wb']:.2f}x wall). Largest "
-              f"relative difference of the estimates, batched vs unbatched: Fc {b['dfc']:.2g}, Fs {b['dfs']:.2g}. "
-              "`vj.fit` recompiles its LM solve for every new log because `identify.make_problem` keeps each "
-              "log's output span as a Python float, a static argument of `eqx.filter_jit`; `batch.fit_many` "
-              "passes it as an array (`batch.dynamic`)."]
+              ("" if args.no_unbatched else
+               f"Batched vs one by one without recompilation: {b['tu'] / b['tb']:.2f}x CPU ({b['wu'] / b['wb']:.2f}x "
+               f"wall); largest relative difference of the estimates, batched vs unbatched: Fc {b['dfc']:.2g}, "
+               f"Fs {b['dfs']:.2g}. ")
+              + f"Batched vs `vj.fit` per log: {b['ts'] / b['tb']:.2f}x CPU ({b['ws'] / b['wb']:.2f}x wall). "
+              + ("(One-by-one `fit_many(batch=False)` run skipped: --no-unbatched.) " if args.no_unbatched else "")
+              + "All with multistart=0 (no restarts)."]
     lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     for sc, r in singles.items():
         if "scipy" in r:

@@ -44,6 +44,62 @@ def test_sensor_lag_is_fitted_with_effects():
     assert 1e-3 < res.values["sensor_lag.tau"] < 9e-3
 
 
+def test_noise_floor_estimates_white_output_noise():
+    """The noise floor from second differences recovers the output noise (0.03 and 0.1 L/min)
+    of a ramp log with stick-slip jumps within 10 %."""
+    vl = vj.set_params(vj.thesis(), TRUTH)
+    for noise in (0.03, 0.1):
+        lg = vj.synthetic_log(vl, vj.thesis_exp(scale=0.2), fs=500.0, noise_i_A=2e-5, noise_y=noise, seed=3)
+        prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
+        expected = lg.n * (noise / float(prob.spans[0])) ** 2
+        assert abs(identify.noise_floor(prob) / expected - 1) < 0.1, (noise, identify.noise_floor(prob), expected)
+
+
+def test_scan_finds_the_slip_valley():
+    """From a start whose Fs - Fc is 20 % low (a wrong slip count), the line scans land within
+    3 % of the true Fs - Fc and 5 % of Fc, at a cost far below the start's."""
+    lg = _log(seed=7, fs=500.0)
+    start = {"Fc": 0.126, "Fs": 0.126 + 0.8 * 0.13}
+    pts, info = identify.scan_starts(vj.thesis(), [lg], ("Fc", "Fs"), start)
+    best = pts[0]
+    assert abs((best["Fs"] - best["Fc"]) / 0.13 - 1) < 0.03, best
+    assert abs(best["Fc"] / 0.12 - 1) < 0.05, best
+    assert info["cost_best"] < 0.2 * info["cost_start"], (info["cost_best"], info["cost_start"])
+    assert len(pts) > 1 and all(p["Fs"] > p["Fc"] for p in pts)
+
+
+def _state_at(prob, fc, fs):
+    import jax.numpy as jnp
+
+    th = jnp.asarray(np.concatenate([prob.transform.to_theta([fc, fs]), np.zeros(prob.n_off)]))
+    r = identify._residual(prob, th)
+    return identify._LMState(th, r, None, jnp.sum(r * r), 0.0, 2.0, 1, 1)
+
+
+def test_multistart_trigger_uses_the_noise_floor():
+    """A wrong slip count (Fs - Fc 15 % low) still fits > 90 %, so a fit-% threshold alone
+    accepts it; its cost is many times the noise floor, so `_good` rejects it, while the
+    truth passes (the end-to-end restarts: `test_restarts_recover_from_a_wrong_slip_count_slow`)."""
+    lg = _log(seed=7, fs=500.0)
+    prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"))
+    bad, good = _state_at(prob, 0.12, 0.12 + 0.85 * 0.13), _state_at(prob, 0.12, 0.25)
+    assert min(identify._fit_pct_from_state(bad, prob)) > 90.0
+    assert float(bad.cost) > identify.NOISE_RATIO_LIMIT * identify.noise_floor(prob)
+    assert not identify._good(bad, prob, 90.0) and identify._good(good, prob, 90.0)
+
+
+@pytest.mark.slow
+def test_restarts_recover_from_a_wrong_slip_count_slow():
+    """From a start with Fs - Fc 15 % low and the scan off, the first LM run stays in the wrong
+    slip-count minimum; `fit`'s restarts (triggered by the noise floor) recover Fc, Fs within 5 %."""
+    lg = _log(seed=7, fs=500.0)
+    start = vj.set_params(vj.thesis(), {"Fc": 0.12, "Fs": 0.12 + 0.85 * 0.13})
+    res = vj.fit(start, lg, ("Fc", "Fs"), guess=False, scan=False, max_iter=30, drive_noise=False)
+    assert res.n_starts > 1
+    for n, v in TRUTH.items():
+        assert abs(res.values[n] / v - 1) < 0.05, (n, res.values[n], res.n_starts)
+
+
 def test_initial_guess_from_geometry_is_close():
     g = identify.initial_guess(vj.thesis(), [_log(seed=2, scale=0.2, fs=500.0)], identify.LUGRE)
     assert abs(g["Fc"] / TRUTH["Fc"] - 1) < 0.25 and abs(g["Fs"] / TRUTH["Fs"] - 1) < 0.25

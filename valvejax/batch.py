@@ -20,10 +20,13 @@ if its problem cannot even be built, as the exception, in its slot of the
 returned list). There is one CPU device here: the batch is not sharded
 across devices.
 
-Multi-start follows `fit`: `multistart=k` batches the k extra starts with
+Starts and multi-start follow `fit`: each log's start is its loop-geometry
+guess refined by `identify.scan_starts` (per log, one vmapped batch of
+simulations per line scan); `multistart=k` batches the k extra starts with
 the first; `multistart=None` retries, round by round, only the logs that
-did not converge or fit worse than `min_fit_pct`, with `fit`'s seeded
-points, and keeps the best start, exactly as `fit` does.
+are not good (`identify._good`: not converged, fit below `min_fit_pct`, or
+cost above the noise-floor limit), with the scan's other minima and then
+`fit`'s seeded points, and keeps the best start, exactly as `fit` does.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from .identify import LUGRE, FitResult
 from .logs import Log
 from .params import get_param, set_params
 
-N_FALLBACK_STARTS = 4  # identify.fit's retries when the first start is not good
+N_FALLBACK_STARTS = identify.N_RESTARTS  # identify.fit's seeded retries when the first start is not good
 
 
 def _structure_key(prob):
@@ -226,7 +229,8 @@ def _cost(s):
 def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60,
              guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
              current_cutoff_hz="auto", min_fit_pct: float = 90.0, smoothing_s=(), staged: bool = True,
-             se_tol: float = 0.05, method=None, batch: bool = True, max_batch: int | None = 64):
+             se_tol: float = 0.05, method=None, batch: bool = True, max_batch: int | None = 64,
+             scan: bool = True, dt_max_s: float | None = None):
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
@@ -243,12 +247,12 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
     names = tuple(params)
     stages = identify.fit_stages(names) if staged else [names]
     out = [None] * len(logs)
-    subs, bases = {}, {}
+    subs, bases, scanned, geom = {}, {}, {}, {}
     for k, lg in enumerate(logs):
         try:
             if not isinstance(lg, Log):
                 raise TypeError(f"item {k} is not a Log but {type(lg).__name__}")
-            pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method)
+            pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
             sub = {names: identify.make_problem(valve, [lg], names, **pk)}
             for st in stages[:-1]:
                 sub[st] = identify.make_problem(valve, [lg], st, **pk)
@@ -259,7 +263,9 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
             if bad:
                 raise ValueError(f"{lg.path}: non-finite starting value for {bad} (from the loop geometry); "
                                  "start from a valve file (--valve) without the guess")
-            subs[k], bases[k] = sub, base
+            sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+            scanned[k] = identify.scan_starts(valve, [lg], names, base, **sk)[0] if scan else [base]
+            subs[k], bases[k], geom[k] = sub, scanned[k][0], base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
     lm_kw = dict(max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=tuple(smoothing_s),
@@ -279,9 +285,11 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
         spent[it.k] += w
     best = {k: min(v, key=_cost) for k, v in tried.items()}
     if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
-        pts = {k: identify._multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
-        for r in range(N_FALLBACK_STARTS):
-            todo = [k for k in subs if not identify._good(best[k], subs[k][names], min_fit_pct)]
+        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+        pts = {k: (scanned[k][1:] if scan else identify.scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
+               + identify._multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
+        for r in range(max([len(v) for v in pts.values()], default=0)):
+            todo = [k for k in subs if r < len(pts[k]) and not identify._good(best[k], subs[k][names], min_fit_pct)]
             if not todo:
                 break
             sts, ws = _run_starts([_Start(k, pts[k][r]) for k in todo], **run)
@@ -292,7 +300,7 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
     for k in subs:
         t0 = _time.perf_counter()
         try:
-            res = identify._finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), bases[k], t0,
+            res = identify._finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
                                    max_iter)
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:

@@ -21,6 +21,15 @@ where the spool sticks at rest (entries 1e7 times the finite difference on
 the final hold of a ramp log), RK4's match finite differences. With more
 than Fc, Fs the fit is staged (`fit_stages`).
 
+Starts: the loop geometry (`initial_guess`), then line scans of the cost
+over Fs - Fc and Fc (`scan_starts`, vmapped RK4 at 1 ms): with stick-slip
+the cost is rough across Fs - Fc (the slip heights set the slip count), the
+basin of the true minimum is ~ +-3 % wide there and the geometry guesses it
+only within 10-35 %. A fit is "good" when converged, fit % >= min_fit_pct
+and its cost is below NOISE_RATIO_LIMIT times the noise floor estimated
+from the data (`noise_floor`); otherwise `fit` restarts from the scan's
+other minima and seeded points.
+
 Uncertainty, in physical coordinates (a parameter at its bound keeps its
 Jacobian column): the Gauss-Newton covariance s^2 (J^T J)^-1, s^2 = cost/(n-p),
 and a Newey-West sandwich with Andrews' data-driven bandwidth (residuals of
@@ -315,6 +324,7 @@ class _LMState(eqx.Module):
     nu: jnp.ndarray
     it: jnp.ndarray
     code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start, 7 step < se_tol SE
+    n_small: jnp.ndarray = 0  # accepted steps in a row that met the ftol or se_tol test
 
 
 LM_CODES = {1: "relative cost reduction below ftol", 2: "relative step below xtol",
@@ -323,6 +333,7 @@ LM_CODES = {1: "relative cost reduction below ftol", 2: "relative step below xto
             7: "step below se_tol standard errors",
             8: "no acceptable step, but the Gauss-Newton step is below 0.5 standard errors (rough cost surface)"}
 CONVERGED_CODES = (1, 2, 3, 7, 8)
+N_SMALL = 3
 
 
 @eqx.filter_jit
@@ -330,10 +341,12 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
     """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)."""
     r0, J0 = _res_and_jac(prob, theta0)
     c0 = jnp.sum(r0 * r0)
+    floor = _noise_floor_j(prob)
     ok0 = jnp.isfinite(c0) & jnp.all(jnp.isfinite(J0))
-    H0 = J0.T @ J0
-    lam0 = 1e-3 * jnp.max(jnp.diag(H0))
-    s0 = _LMState(theta0, r0, J0, c0, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.where(ok0, 0, 6))
+    # the damping multiplies diag(H) (Marquardt scaling), so lam is dimensionless: 1e-3 (it was
+    # 1e-3 max diag(H), ~800 on a 15 s log: the first ~8 iterations were near-zero steps)
+    lam0 = jnp.full_like(c0, 1e-3)
+    s0 = _LMState(theta0, r0, J0, c0, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.where(ok0, 0, 6), jnp.asarray(0))
 
     def cond(s):
         return s.code == 0
@@ -366,9 +379,19 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         small_g = jnp.max(jnp.abs(g_new)) <= gtol * jnp.maximum(cost, 1e-300)
         # a step shorter than se_tol standard errors (in the Gauss-Newton metric, noise from the cost)
         # (and a relative cost reduction below 1e-4: early on the cost overstates the noise)
-        small_se = acc & (delta @ H @ delta <= se_tol ** 2 * s.cost / max(r0.shape[0] - theta0.shape[0], 1)) \
-            & ((s.cost - c_t) <= 1e-4 * s.cost)
-        code = jnp.where(small_f, 1, jnp.where(small_x, 2, jnp.where(small_g, 3, jnp.where(small_se, 7, 0))))
+        # ... or, whatever the cost does, a step below se_tol standard errors with the noise at most the
+        # data's noise floor (far from the fit the cost overstates it): on a stick-slip log such steps
+        # keep lowering the cost by % (slips flip) without moving the estimate
+        dof = max(r0.shape[0] - theta0.shape[0], 1)
+        step2 = delta @ H @ delta
+        small_se = acc & (((step2 <= se_tol ** 2 * s.cost / dof) & ((s.cost - c_t) <= 1e-4 * s.cost))
+                          | (step2 <= se_tol ** 2 * jnp.minimum(s.cost, floor) / dof))
+        # ftol and se_tol count only after N_SMALL such steps in a row: on a stick-slip cost surface a
+        # single tiny step is often a kink (measured: stopping there left Fc 6 % off, 6 SE)
+        n_small = jnp.where(acc, jnp.where(small_f | small_se, s.n_small + 1, 0), s.n_small)
+        many = n_small >= N_SMALL
+        code = jnp.where(small_f & many, 1, jnp.where(small_x, 2, jnp.where(small_g, 3,
+                                                                            jnp.where(small_se & many, 7, 0))))
         # six rejections in a row: converged (1) if the model predicts < ftol relative gain, else stuck (5)
         flat = pred <= 1e-3 * s.cost  # the quadratic model promises < 0.1 %: rough at this scale, done
         # ... or converged (8) if the undamped Gauss-Newton step is below 0.5 standard errors
@@ -376,7 +399,7 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         gn_small = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g) <= 0.25 * s.cost / dof
         code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, jnp.where(gn_small, 8, 5)), code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
-        return _LMState(theta, r, J, cost, lam, nu, it, code)
+        return _LMState(theta, r, J, cost, lam, nu, it, code, n_small)
 
     return jax.lax.while_loop(cond, body, s0)
 
@@ -513,8 +536,11 @@ def _check_names(valve, names):
         raise ValueError(f"parameter names repeat: {list(names)}")
 
 
-def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", method=None) -> _Problem:
-    """The least-squares problem of `fit` (for `residual_fn` and batching)."""
+def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", method=None,
+                 dt_max_s: float | None = None) -> _Problem:
+    """The least-squares problem of `fit` (for `residual_fn` and batching).
+    method: the model's solver for every log (default `logs.fit_method` per
+    log, with `dt_max_s` as its largest RK4 step when given)."""
     logs = _as_logs(logs)
     names = tuple(names)
     _check_names(valve, names)
@@ -532,7 +558,8 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", 
         ys.append(jnp.asarray(y))
         spans.append(jnp.asarray(float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0))  # a leaf: no recompilation per log
         y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
-        methods.append(fit_method(lg) if method is None else method)
+        methods.append((fit_method(lg) if dt_max_s is None else fit_method(lg, dt_max_s)) if method is None
+                       else method)
         hs.append(float(lg.t[1] - lg.t[0]))
     return _Problem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
                     y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
@@ -587,6 +614,146 @@ def _multistart_points(names, base: dict, n: int, seed: int = 0):
     return pts
 
 
+# ------------------------------------------------------ start scan, noise floor
+
+SCAN_DT_S = 1e-3  # RK4 step of the start scan (s)
+SCAN_D = (0.5, 2.0, 71)  # Fs - Fc scanned over these factors of the start's (log-spaced), number
+SCAN_FC = (0.7, 1.4, 15)  # then Fc over these factors at the best Fs - Fc
+SCAN_BATCH = 16  # simulations per vmapped call of the scan
+# cost / noise floor above which a fit is not "good" (multi-start, `_good`). Measured (Fc 0.12, Fs 0.25,
+# 2e-5 A current and 0.03 L/min flow noise): 2.0-7.5 at the truth or the fit of 15 s logs (500 Hz, 1 kHz;
+# noise in the current that drives the model moves slips, so the truth is above the floor), 10.5 at
+# the best fit of a 6 s log; 62-320 in wrong slip-count minima that still fit > 90 %.
+NOISE_RATIO_LIMIT = 20.0
+N_RESTARTS = 2  # seeded restarts (after the scan's other minima) when the first start is not good
+
+
+@eqx.filter_jit
+def _scan_costs(prob: _Problem, thetas):
+    """Sum of squared scaled residuals at each row of `thetas` (vmapped, primal
+    only), each log's offset profiled out (the residual's mean removed) when
+    the problem has offsets; inf where the model fails."""
+    p = len(prob.names)
+
+    def one(th):
+        outs, bad = _model_outputs(prob, th[:p])
+        c = 0.0
+        for o, y, s in zip(outs, prob.ys, prob.spans):
+            r = (o - y) / s
+            if prob.n_off:
+                r = r - jnp.mean(r)
+            c = c + jnp.sum(r * r)
+        return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
+
+    return jax.vmap(one)(thetas)
+
+
+def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz="auto", n_keep: int = 4,
+                prob=None, method=None, dt_max_s=None):
+    """Better starts for Fc, Fs by two cheap line scans of the cost (one
+    vmapped batch of simulations each, RK4 at SCAN_DT_S, the other
+    parameters at `base`): Fs - Fc over SCAN_D factors of the start's at the
+    start's Fc, then Fc over SCAN_FC factors at the best Fs - Fc, then both
+    again in finer steps (1 % in Fc, 0.5 % in Fs - Fc) around the best.
+
+    Why: with stick-slip the output is a staircase and the cost is rough
+    across Fs - Fc (which sets the slip heights and so the slip count and
+    phase): on a 15 s thesis-exp log the basin of the true minimum is about
+    +-3 % wide in Fs - Fc, while the loop geometry guesses it only within
+    10-35 %; along Fc at the right Fs - Fc the cost is smooth. The start and
+    the SCAN_BATCH - 1 best distinct points are then simulated once more on
+    the fit's model (`method`, `dt_max_s` as in `fit`) and ranked by that
+    cost. Returns (starts, info): `base` with (Fc, Fs) replaced by the best
+    point, then the next ones (best first, up to n_keep in all, for
+    restarts); info has the scan's costs. Unchanged `[base]` when Fc or Fs
+    is not fitted."""
+    if "Fc" not in names or "Fs" not in names:
+        return [dict(base)], {}
+    fixed = {n: v for n, v in base.items() if n not in ("Fc", "Fs")}
+    if prob is None:
+        prob = make_problem(set_params(valve, fixed) if fixed else valve, logs, ("Fc", "Fs"), offsets=offsets,
+                            current_cutoff_hz=current_cutoff_hz, dt_max_s=SCAN_DT_S)
+    elif fixed:
+        prob = eqx.tree_at(lambda q: q.valve, prob, set_params(prob.valve, fixed))
+    fc0, fs0 = float(base["Fc"]), float(base["Fs"])
+    d0 = max(fs0 - fc0, 0.05 * fc0)
+    tr = prob.transform
+
+    def costs(pts):  # in chunks of SCAN_BATCH (the last one padded): one compilation per problem structure
+        th = np.stack([tr.to_theta([a, b]) for a, b in pts])
+        n = th.shape[0]
+        m = -(-n // SCAN_BATCH) * SCAN_BATCH
+        th = np.concatenate([th, np.repeat(th[-1:], m - n, axis=0)])
+        return np.concatenate([np.asarray(_scan_costs(prob, jnp.asarray(th[k:k + SCAN_BATCH])))
+                               for k in range(0, m, SCAN_BATCH)])[:n]
+
+    ds = d0 * np.exp(np.linspace(np.log(SCAN_D[0]), np.log(SCAN_D[1]), SCAN_D[2]))
+    c_d = costs([(fc0, fc0 + d) for d in ds])
+    c_base = float(costs([(fc0, fs0)])[0])
+    k = int(np.argmin(c_d))
+    fcs = fc0 * np.exp(np.linspace(np.log(SCAN_FC[0]), np.log(SCAN_FC[1]), SCAN_FC[2]))
+    c_f = costs([(f, f + ds[k]) for f in fcs])
+    j = int(np.argmin(c_f))
+    # refine: Fc at 1 % steps around the best, then Fs - Fc at 0.5 % steps
+    fcs2 = fcs[j] * np.linspace(0.95, 1.05, 11)
+    c_f2 = costs([(f, f + ds[k]) for f in fcs2])
+    j2 = int(np.argmin(c_f2))
+    ds2 = ds[k] * np.linspace(0.975, 1.025, 11)
+    c_d2 = costs([(fcs2[j2], fcs2[j2] + d) for d in ds2])
+    k2 = int(np.argmin(c_d2))
+    # check: the SCAN_BATCH best points (the start included) again on the fit's own model (its RK4
+    # step): where slips are marginal the 1 ms model can be far off (measured on a 30 s log: the
+    # scan's best point cost 30 at 1 ms and 248 at 2.5e-4 s, the second best 35 and 30)
+    pts = [(fc0, fs0)] + [(fc0, fc0 + d) for d in ds] + [(f, f + ds[k]) for f in fcs] \
+        + [(f, f + ds[k]) for f in fcs2] + [(fcs2[j2], fcs2[j2] + d) for d in ds2]
+    c_all = np.concatenate([[c_base], c_d, c_f, c_f2, c_d2])
+    cand = []
+    for i in np.argsort(c_all):
+        if np.isfinite(c_all[i]) and all(abs(pts[i][0] / a - 1) > 0.005 or abs(pts[i][1] / b - 1) > 0.005
+                                         for a, b in cand):
+            cand.append(pts[i])
+        if len(cand) == SCAN_BATCH - 1:
+            break
+    cand = [(fc0, fs0)] + [c for c in cand if c != (fc0, fs0)][:SCAN_BATCH - 1]
+    fine = make_problem(prob.valve, logs, ("Fc", "Fs"), offsets=offsets, current_cutoff_hz=current_cutoff_hz,
+                        method=method, dt_max_s=dt_max_s)
+    th = np.stack([tr.to_theta(list(c)) for c in cand])
+    th = np.concatenate([th, np.repeat(th[-1:], SCAN_BATCH - th.shape[0], axis=0)])
+    c_fine = np.asarray(_scan_costs(fine, jnp.asarray(th)))[:len(cand)]
+    order = [i for i in np.argsort(c_fine) if np.isfinite(c_fine[i])] or [0]
+    out = [dict(base, Fc=float(cand[i][0]), Fs=float(cand[i][1])) for i in order[:max(n_keep, 1)]]
+    info = {"cost_start": c_base, "d": ds, "cost_d": c_d, "Fc": fcs, "cost_Fc": c_f, "cost_best": float(c_d2[k2]),
+            "candidates": cand, "cost_fine": c_fine,
+            "n_sim": len(ds) + len(fcs) + len(fcs2) + len(ds2) + 1 + len(cand)}
+    return out, info
+
+
+def _noise_floor_j(prob: _Problem):
+    """`noise_floor` in jnp (inside the LM loop)."""
+    tot = 0.0
+    for y, s in zip(prob.ys, prob.spans):
+        d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+        sig = jnp.median(jnp.abs(d2 - jnp.median(d2))) / 0.6745 / math.sqrt(6.0)
+        tot = tot + y.shape[0] * (sig / s) ** 2
+    return tot
+
+
+def noise_floor(prob: _Problem) -> float:
+    """The cost (sum of squared scaled residuals) that white measurement
+    noise alone would give: sum over logs of n_k (sigma_k / span_k)^2, with
+    sigma_k from the median absolute second difference of the measured
+    output (robust to ramps and to the few stick-slip jumps; for white noise
+    var(y[k+1] - 2 y[k] + y[k-1]) = 6 sigma^2). Noise the sensor filtered
+    is underestimated (the floor is then low and the fit judged worse)."""
+    tot = 0.0
+    for y, s in zip(prob.ys, prob.spans):
+        y = np.asarray(y)
+        d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+        sig = float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / math.sqrt(6.0)
+        tot += y.shape[0] * (sig / float(s)) ** 2
+    return tot
+
+
 def fit_stages(names) -> list[tuple]:
     """The staged order of a fit (each stage starts from the last): the
     friction levels Fc, Fs with the other model parameters (Kq, ...) first
@@ -611,21 +778,25 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
         guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
         current_cutoff_hz="auto", min_fit_pct: float = 90.0,
         smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None,
-        drive_noise: bool = True) -> FitResult:
+        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None) -> FitResult:
     """Fit `params` (flat names, effect parameters as "effect.param") of
     `valve` to one log or jointly to several logs of one valve (shared
     physics, a per-log output offset when `offsets`).
 
     The start comes from the loop geometry (`initial_guess`) when `guess`,
-    else from `valve`. staged: fit in the stages of `fit_stages` (Fc, Fs
+    else from `valve`; scan: then Fc, Fs from two line scans of the cost
+    (`scan_starts`). staged: fit in the stages of `fit_stages` (Fc, Fs
     and non-LuGre parameters; + vs, sigma0; all), each from the last.
-    multistart: None = extra starts only when the first does not converge or
-    fits worse than `min_fit_pct`; an int = that many extra seeded starts
-    always; 0 = never. The best start wins. `joint` is accepted for symmetry
-    with the CLI (a list of logs is always joint). A stage stops when the
-    relative cost reduction is below ftol, the step below xtol (internal
-    coordinates) or below `se_tol` standard errors (Gauss-Newton metric).
-    method: the solver of the model (default `logs.fit_method`, fixed-step RK4).
+    multistart: None = extra starts only when the first is not good (`_good`:
+    not converged, fit below `min_fit_pct`, or cost above NOISE_RATIO_LIMIT
+    times the noise floor estimated from the data, `noise_floor`): the scan's
+    other local minima, then seeded points; an int = that many extra seeded
+    starts always; 0 = never. The best start wins. `joint` is accepted for
+    symmetry with the CLI (a list of logs is always joint). A stage stops
+    when the relative cost reduction is below ftol, the step below xtol
+    (internal coordinates) or below `se_tol` standard errors (Gauss-Newton metric).
+    method: the solver of the model (default `logs.fit_method`, fixed-step RK4,
+    with `dt_max_s` as its largest step when given).
     drive_noise: add the covariance caused by noise in the measured current
     (`drive_noise_covariance`) to the standard errors.
 
@@ -636,18 +807,20 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
     t_start = _time.perf_counter()
     logs = _as_logs(logs)
     names = tuple(params)
-    prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method)
+    pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+    prob = make_problem(valve, logs, names, **pk)
     _, starts_null = make_transform(valve, names)
     g0 = initial_guess(valve, logs, names) if guess else {}
     base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
-    starts = [base]
+    sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+    scanned = scan_starts(valve, logs, names, base, **sk)[0] if scan else [base]
+    starts = scanned[:1]
     if isinstance(multistart, int) and multistart > 0:
-        starts += _multistart_points(names, base, multistart)
+        starts += _multistart_points(names, starts[0], multistart)
     stages = fit_stages(names) if staged else [names]
     sub = {}  # stage names -> problem (built once; its valve is replaced per start)
     for st in stages[:-1]:
-        sub[st] = make_problem(valve, logs, st, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
-                               method=method)
+        sub[st] = make_problem(valve, logs, st, **pk)
     sub[names] = prob
 
     def solve(pr, th):
@@ -666,8 +839,8 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
         offs = np.zeros(prob.n_off)
         n_it, st = 0, None
         for names_k in stages:
-            pr = sub[names_k]
             fixed = {n: v for n, v in d.items() if n not in names_k}
+            pr = sub[names_k]
             if fixed:
                 pr = eqx.tree_at(lambda q: q.valve, pr, set_params(prob.valve, fixed))
             th = jnp.asarray(np.concatenate([pr.transform.to_theta([d[n] for n in names_k]), offs]))
@@ -675,7 +848,7 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
             n_it += it
             if not np.isfinite(float(st.cost)):
                 break
-            ph = np.asarray(pr.transform.to_phys(st.theta[:len(names_k)]))
+            ph = np.asarray(sub[names_k].transform.to_phys(st.theta[:len(names_k)]))
             d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
             offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
@@ -686,13 +859,13 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
     results = [run(d) for d in starts]
     best = min(results, key=cost_of)
     if multistart is None and not _good(best, prob, min_fit_pct):
-        for d in _multistart_points(names, base, 4):
+        others = scanned[1:] if scan else scan_starts(valve, logs, names, base, **sk)[0]
+        for d in others + _multistart_points(names, starts[0], N_RESTARTS):
             results.append(run(d))
             best = min(results, key=cost_of)
             if _good(best, prob, min_fit_pct):
                 break
     return _finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise)
-
 
 
 def _fit_pct_from_state(s, prob):
@@ -707,9 +880,13 @@ def _fit_pct_from_state(s, prob):
     return out
 
 
-def _good(s, prob, min_fit_pct):
+def _good(s, prob, min_fit_pct, noise_ratio: float | None = None):
+    """Converged, fit % >= min_fit_pct in every log, and cost <= noise_ratio
+    (default NOISE_RATIO_LIMIT) times the noise floor (`noise_floor`)."""
     c = int(s.code)
-    return c in CONVERGED_CODES and np.isfinite(float(s.cost)) and min(_fit_pct_from_state(s, prob)) >= min_fit_pct
+    lim = NOISE_RATIO_LIMIT if noise_ratio is None else noise_ratio
+    return c in CONVERGED_CODES and np.isfinite(float(s.cost)) and min(_fit_pct_from_state(s, prob)) >= min_fit_pct \
+        and float(s.cost) <= lim * noise_floor(prob)
 
 
 def andrews_bandwidth(G) -> float:
@@ -902,8 +1079,8 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_h
     # errors of the identifiable ones if the others were known (conditional), for comparison
     se_cond = dict(stderr)
     bad = [k for k in range(p) if not ident[names[k]]]
-    if bad and ok:
-        keep = [k for k in range(m) if k not in bad]
+    keep = [k for k in range(m) if k not in bad]
+    if bad and ok and keep:
         Jk = Jph[:, keep]
         ck = np.sqrt(np.maximum(np.diag(np.maximum(s2 * _inv_psd(Jk.T @ Jk),
                                                    hac_covariance(Jk, r, None, segs))), 0))

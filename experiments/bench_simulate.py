@@ -73,7 +73,8 @@ def main(quick=False):
         sol.q.block_until_ready()
         t_compile = time.perf_counter() - t0
         err_vj = float(np.max(np.abs(np.asarray(sol.q) - q_ref)) / span)
-        t_vj = median_time(lambda: vj.simulate(vj.thesis(), drive, fs=FS).q.block_until_ready(), n_rep)
+        valve = vj.thesis()  # built once, as a user simulating repeatedly would
+        t_vj = median_time(lambda: vj.simulate(valve, drive, fs=FS).q.block_until_ready(), n_rep)
         chosen = None
         for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11, 1e-12):
             q = lsoda(knots, ts, d, rtol)
@@ -89,13 +90,15 @@ def main(quick=False):
                          note=f"{vj.solve.choose_method(drive)}, {int(sol.n_steps)} steps"))
         if d is None:
             # the same adaptive Tsit5 through diffrax's own loop (the engine choice)
-            m_dfx = vj.Adaptive(engine="diffeqsolve")
-            s2 = vj.simulate(vj.thesis(), drive, fs=FS, method=m_dfx)
-            err2 = float(np.max(np.abs(np.asarray(s2.q) - q_ref)) / span)
-            t2 = median_time(lambda: vj.simulate(vj.thesis(), drive, fs=FS, method=m_dfx).q.block_until_ready(), n_rep)
-            rows.append(dict(case="forward, no dither, diffrax diffeqsolve loop", vj_ms=t2 * 1e3, vj_err=err2,
-                             compile_s=float("nan"), sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0],
-                             note=f"{int(s2.n_steps)} steps; lean loop / diffeqsolve = {t_vj / t2:.2f}"))
+            # the same adaptive Tsit5 through diffrax's own loop (the engine choice), and at rtol 1e-8
+            for label2, m2 in [("diffrax diffeqsolve loop", vj.Adaptive(engine="diffeqsolve")),
+                               ("rtol = atol = 1e-7", vj.Adaptive(rtol=1e-7, atol=1e-7))]:
+                s2 = vj.simulate(valve, drive, fs=FS, method=m2)
+                err2 = float(np.max(np.abs(np.asarray(s2.q) - q_ref)) / span)
+                t2 = median_time(lambda: vj.simulate(valve, drive, fs=FS, method=m2).q.block_until_ready(), n_rep)
+                rows.append(dict(case=f"forward, no dither, {label2}", vj_ms=t2 * 1e3, vj_err=err2,
+                                 compile_s=float("nan"), sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0],
+                                 note=f"{int(s2.n_steps)} steps; default / this = {t_vj / t2:.2f}"))
         if label == "2 % 100 Hz":
             # the forward run's step size (choose_method sizes it for 350 Hz when
             # the frequency is traced, so pass the concrete choice)

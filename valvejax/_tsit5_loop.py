@@ -90,7 +90,6 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
     n_chunks = -(-(n_out - 1) // M)
     h_out = (t1 - t0) / (n_out - 1)
     corners = np.asarray(sorted(set(float(c) for c in jump_ts)), dtype=float)
-    stops = jnp.asarray(np.concatenate([corners, [np.inf]]))
     dtmax = jnp.inf if dtmax is None else dtmax
     b1 = (icoeff + pcoeff) / _ERROR_ORDER
     b2 = pcoeff / _ERROR_ORDER
@@ -98,8 +97,11 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
     rows = jnp.arange(n_rows)[:, None]
 
     def step(s, base):
-        t, y, f0, h, e_prev, j, k, ring, n, bad = s
-        t_stop = jnp.minimum(stops[j], t1)
+        t, y, f0, h, e_prev, k, ring, n, bad = s
+        t_stop = t1  # the next corner after t (a select per static corner: no gather)
+        for c in corners[::-1].tolist():
+            t_stop = jnp.where(c > t, c, t_stop)
+        t_stop = jnp.minimum(t_stop, t1)
         h_try = jnp.minimum(jnp.minimum(h, dtmax), K * h_out_static)
         hit = t + h_try >= t_stop
         # a step that hits a kink ends one ulp before it (as diffrax's
@@ -107,9 +109,9 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
         t_new = jnp.where(hit, jnp.nextafter(t_stop, -jnp.inf), t + h_try)
         h_eff = t_new - t
         y1, err, hk, f1 = tsit5_step(f, t, y, f0, h_eff)
-        nan = ~jnp.all(jnp.isfinite(y1))
-        sc = jnp.maximum(jnp.abs(y), jnp.abs(jnp.where(nan, y, y1)))
+        sc = jnp.maximum(jnp.abs(y), jnp.abs(y1))
         en = jax.lax.stop_gradient(jnp.sqrt(jnp.mean((err / (atol + rtol * sc)) ** 2)))
+        nan = ~jnp.isfinite(en)  # a non-finite stage or state makes the norm non-finite
         en = jnp.where(nan, jnp.inf, en)
         accept = en <= 1.0
         # dense output at the sample times in (t, t_new], into the ring
@@ -133,7 +135,7 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
         # cheaper than a cond here)
         f_next = jnp.where(hit, f(jnp.nextafter(t_stop, jnp.inf), y1), f1) if restart_at_jumps else f1
         return (jnp.where(accept, t_end, t), jnp.where(accept, y1, y), jnp.where(accept, f_next, f0),
-                h_next, jnp.where(accept, jnp.maximum(en, 1e-4), e_prev), j + (hit & accept), k, ring,
+                h_next, jnp.where(accept, jnp.maximum(en, 1e-4), e_prev), k, ring,
                 n + (t < t1),  # under vmap finished elements idle through the loop
                 bad | (nan & (h_eff < 1e-14)))
 
@@ -141,19 +143,19 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
         base = 1 + c * M  # the chunk's first sample
 
         def cond(s):
-            t, k, n, bad = s[0], s[6], s[8], s[9]
+            t, k, n, bad = s[0], s[5], s[7], s[8]
             return (k < base + M) & (t < t1) & (n < max_steps) & ~bad
 
         s = jax.lax.while_loop(cond, lambda s: step(s, base), s)
-        ring = s[7]
+        ring = s[6]
         nxt = jnp.concatenate([ring[M:], jnp.zeros((M, n_y), ring.dtype)])
-        return s[:7] + (nxt,) + s[8:], ring[:M]
+        return s[:6] + (nxt,) + s[7:], ring[:M]
 
     s0 = (t0, y0, f(t0, y0), jnp.asarray(dt0, float), jnp.asarray(1.0),
-          jnp.searchsorted(stops, t0, side="right"), jnp.asarray(1),
+          jnp.asarray(1),
           jnp.zeros((n_rows, n_y), dtype=jnp.result_type(y0, float)), jnp.asarray(0), jnp.asarray(False))
     s, blocks = jax.lax.scan(run_chunk, s0, jnp.arange(n_chunks))
     ys = jnp.concatenate([y0[None], blocks.reshape(-1, n_y)[: n_out - 1]])
-    t, n, bad = s[0], s[8], s[9]
+    t, n, bad = s[0], s[7], s[8]
     status = jnp.where(bad | ~jnp.all(jnp.isfinite(ys)), 2, jnp.where(t < t1, 1, 0))
     return ys, status, n

@@ -38,15 +38,17 @@ class PiecewiseLinear(AbstractSignal):
     values: jnp.ndarray
 
     def __call__(self, t):
-        ts = jnp.asarray(self.times)
+        # a sum over the (few, static) segments: no search loop and no gather
+        # inside the vector field, which on XLA:CPU cost more than the physics
         vs = jnp.asarray(self.values)
-        # few static knots: compare against all of them (a binary-search while
-        # loop inside every vector-field evaluation costs more than the physics)
-        k = jnp.clip(jnp.sum(ts <= t) - 1, 0, len(self.times) - 2)
-        t0, t1 = ts[k], ts[k + 1]
-        w = jnp.where(t1 > t0, (t - t0) / jnp.where(t1 > t0, t1 - t0, 1.0), 1.0)
-        w = jnp.clip(w, 0.0, 1.0)
-        return vs[k] + w * (vs[k + 1] - vs[k])
+        u = vs[0]
+        for j, (a, b) in enumerate(zip(self.times[:-1], self.times[1:])):
+            dv = vs[j + 1] - vs[j]
+            if b > a:
+                u = u + dv * jnp.clip((t - a) / (b - a), 0.0, 1.0)
+            else:  # equal times: a jump, to the new value at t = a
+                u = u + jnp.where(t >= a, dv, 0.0)
+        return u
 
     @property
     def corners(self):

@@ -122,15 +122,16 @@ def spectral_radius_estimate(A, n_squarings=5):
 # z = -2.5, 0.39 at -3.0, 0.99 at -3.5 (and within 0.02 of that along the
 # sticking valve's eigenvalue direction, -915 +- 90j 1/s): 3.0 keeps
 # perturbations and tangents damped by ~2.5x per step while taking 17 % fewer
-# steps than 2.5 (the spectral-radius estimate is itself ~10 % high).
+# steps than 2.5 (the spectral-radius estimate after 10 squarings is 0.4 %
+# above the true 919 1/s of the thesis valve; after 5 it was 10 % high).
 STABILITY_FACTOR = 3.0
 
 
 def stable_dtmax(valve, drive, y_rest):
     """Largest step (s) that keeps Tsit5 stable on the stiff modes of the
     resting (sticking) valve: STABILITY_FACTOR / spectral radius of the vector
-    field's Jacobian at rest (coil R/L, bristle stiffness and damping; the
-    estimate is ~1010 1/s for the thesis valve, so ~3.0e-3 s).
+    field's Jacobian at rest (coil R/L, bristle stiffness and damping;
+    ~923 1/s for the thesis valve, so ~3.25e-3 s).
 
     The step controller watches the state only. While the spool sticks the
     state is nearly constant and Tsit5's steps grow past its stability limit;
@@ -140,7 +141,7 @@ def stable_dtmax(valve, drive, y_rest):
     """
     scale = valve.state_scale()
     J = jax.jacfwd(lambda y: _scaled_rhs(0.0, y, (valve, drive, scale)))(y_rest / scale)
-    return STABILITY_FACTOR / jax.lax.stop_gradient(spectral_radius_estimate(J))
+    return STABILITY_FACTOR / jax.lax.stop_gradient(spectral_radius_estimate(J, n_squarings=10))
 
 
 def _continuous(drive) -> bool:
@@ -231,6 +232,8 @@ def _rk4(valve, drive, ts, y0, method: FixedStep, h_out: float):
 @eqx.filter_jit
 def _simulate(valve: Valve, drive: AbstractDrive, ts, y0, method, adjoint, h_out: float):
     ts_j = jnp.asarray(ts)
+    if y0 is None:  # built here, not eagerly: ~0.5 ms of dispatch per call
+        y0 = valve.init_state(i0=drive.current(ts_j[0]) if drive.current_driven else 0.0)
     if isinstance(method, FixedStep):
         ys, status, n = _rk4(valve, drive, ts_j, y0, method, h_out)
     else:
@@ -251,7 +254,9 @@ def choose_method(drive: AbstractDrive) -> AbstractMethod:
       makes the slip fast and an explicit fixed step unstable). With the
       `stable_dtmax` bound, 1e-5..1e-9 all keep thesis-sim within 2e-4 of the
       span of a DOP853 reference (without it, 1e-5..1e-7 moved one stick-slip
-      event and changed the flow by 9 % of its span).
+      event and changed the flow by 9 % of its span); 1e-6..1e-9 all give
+      9e-5 (the reference's own floor), but forward-mode Jacobians through
+      stick-slip need 1e-8 (at 1e-7: 6 % off central differences).
     - FixedStep RK4 with sinusoidal dither at dt = min(2.5e-4 s, period/40):
       flow within 3e-4 of the span of a DOP853 reference from 2 %-100 Hz to
       10 %-350 Hz (period/20 gave 5.4e-3 at 10 %-350 Hz: a slip moved), and
@@ -311,8 +316,6 @@ def simulate(valve: Valve, drive: AbstractDrive, *, fs: float = 1000.0, ts=None,
         d = np.diff(ts)
         if not np.allclose(d, d[0], rtol=1e-9, atol=0):
             raise ValueError("FixedStep needs uniformly spaced ts")
-    if y0 is None:
-        y0 = valve.init_state(i0=drive.current(ts[0]) if drive.current_driven else 0.0)
     sol = _simulate(valve, drive, ts, y0, method, adjoint, float(ts[1] - ts[0]))
     if throw:
         check(sol)

@@ -38,6 +38,18 @@ def median_time(f, n):
     return float(np.median(ts))
 
 
+def interleaved_medians(fa, fb, n_a, n_b):
+    """Median times (s) of fa and fb, run alternately (a, b, a, b, ...) so
+    that both see the same machine load (this machine is shared and noisy)."""
+    ta, tb = [], []
+    for i in range(max(n_a, n_b)):
+        if i < n_a:
+            ta.append(median_time(fa, 1))
+        if i < n_b:
+            tb.append(median_time(fb, 1))
+    return float(np.median(ta)), float(np.median(tb))
+
+
 def lsoda(knots, t_eval, dither, rtol):
     u_of_t, corners = R.ramp_command(knots)
     rhs = R.rhs_factory(R.P, u_of_t, dither)
@@ -74,7 +86,6 @@ def main(quick=False):
         t_compile = time.perf_counter() - t0
         err_vj = float(np.max(np.abs(np.asarray(sol.q) - q_ref)) / span)
         valve = vj.thesis()  # built once, as a user simulating repeatedly would
-        t_vj = median_time(lambda: vj.simulate(valve, drive, fs=FS).q.block_until_ready(), n_rep)
         chosen = None
         for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11, 1e-12):
             q = lsoda(knots, ts, d, rtol)
@@ -84,13 +95,13 @@ def main(quick=False):
                 break
         if chosen is None:
             chosen = (rtol, err)
-        t_ls = median_time(lambda: lsoda(knots, ts, d, chosen[0]), 1 if d else 3)
+        t_vj, t_ls = interleaved_medians(lambda: vj.simulate(valve, drive, fs=FS).q.block_until_ready(),
+                                         lambda: lsoda(knots, ts, d, chosen[0]), n_rep, 3)
         rows.append(dict(case=f"forward, {label}", vj_ms=t_vj * 1e3, vj_err=err_vj, compile_s=t_compile,
                          sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0],
                          note=f"{vj.solve.choose_method(drive)}, {int(sol.n_steps)} steps"))
         if d is None:
-            # the same adaptive Tsit5 through diffrax's own loop (the engine choice)
-            # the same adaptive Tsit5 through diffrax's own loop (the engine choice), and at rtol 1e-8
+            # the same adaptive Tsit5 through diffrax's own loop (the engine choice), and at rtol 1e-7
             for label2, m2 in [("diffrax diffeqsolve loop", vj.Adaptive(engine="diffeqsolve")),
                                ("rtol = atol = 1e-7", vj.Adaptive(rtol=1e-7, atol=1e-7))]:
                 s2 = vj.simulate(valve, drive, fs=FS, method=m2)
@@ -119,7 +130,8 @@ def main(quick=False):
                              note=f"gradient / forward = {t_g / t_vj:.2f}; SciPy: 1 + 4 solves for central FD"))
     L = ["# Simulation benchmark: valvejax vs SciPy LSODA at equal accuracy", "",
          f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores (shared); jax {jax.__version__}; "
-         f"thesis-sim 15 s, outputs at {FS:g} Hz; medians of {n_rep} runs after compilation; "
+         f"thesis-sim 15 s, outputs at {FS:g} Hz; medians of {n_rep} runs after compilation (LSODA: 3, "
+         f"interleaved with valvejax's so that both see the same load); "
          f"load average at the start {os.getloadavg()[0]:.1f}.", "",
          "| case | valvejax (ms) | error / span | compile (s) | LSODA (ms) | LSODA rtol | LSODA error / span | speed-up | notes |",
          "|---|---|---|---|---|---|---|---|---|"]

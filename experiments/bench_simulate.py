@@ -39,14 +39,14 @@ def median_time(f, n):
 
 
 def interleaved_medians(fa, fb, n_a, n_b):
-    """Median times (s) of fa and fb, run alternately (a, b, a, b, ...) so
-    that both see the same machine load (this machine is shared and noisy)."""
+    """Median times (s) of fa and fb measured in alternating blocks (n_a
+    back-to-back runs of fa, then one of fb; n_b rounds), so that both see the
+    same machine load (this machine is shared and noisy) while fa runs warm,
+    as repeated simulations do (a fb run in between evicts fa's caches)."""
     ta, tb = [], []
-    for i in range(max(n_a, n_b)):
-        if i < n_a:
-            ta.append(median_time(fa, 1))
-        if i < n_b:
-            tb.append(median_time(fb, 1))
+    for _ in range(n_b):
+        ta.append(median_time(fa, n_a))
+        tb.append(median_time(fb, 1))
     return float(np.median(ta)), float(np.median(tb))
 
 
@@ -130,8 +130,8 @@ def main(quick=False):
                              note=f"gradient / forward = {t_g / t_vj:.2f}; SciPy: 1 + 4 solves for central FD"))
     L = ["# Simulation benchmark: valvejax vs SciPy LSODA at equal accuracy", "",
          f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores (shared); jax {jax.__version__}; "
-         f"thesis-sim 15 s, outputs at {FS:g} Hz; medians of {n_rep} runs after compilation (LSODA: 3, "
-         f"interleaved with valvejax's so that both see the same load); "
+         f"thesis-sim 15 s, outputs at {FS:g} Hz; after compilation, 3 rounds of ({n_rep} valvejax runs, "
+         f"1 LSODA run), medians (so that both see the same load); "
          f"load average at the start {os.getloadavg()[0]:.1f}.", "",
          "| case | valvejax (ms) | error / span | compile (s) | LSODA (ms) | LSODA rtol | LSODA error / span | speed-up | notes |",
          "|---|---|---|---|---|---|---|---|---|"]

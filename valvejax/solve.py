@@ -268,10 +268,14 @@ def choose_method(drive: AbstractDrive) -> AbstractMethod:
       event and changed the flow by 9 % of its span); 1e-6..1e-9 all give
       9e-5 (the reference's own floor), but forward-mode Jacobians through
       stick-slip need 1e-8 (at 1e-7: 6 % off central differences).
-    - FixedStep RK4 with sinusoidal dither at dt = min(2.5e-4 s, period/40):
-      flow within 3e-4 of the span of a DOP853 reference from 2 %-100 Hz to
-      10 %-350 Hz (period/20 gave 5.4e-3 at 10 %-350 Hz: a slip moved), and
-      at 1/(6 f_pwm n_harmonics) with FourierPWM, whose harmonics reach
+    - FixedStep RK4 with sinusoidal dither at dt = min(1/3000 s, period/30):
+      flow within 3e-5 of the span of a DOP853 reference (rtol 1e-10) on the
+      full thesis-sim at 0.5 %-60 Hz (3.7e-6), 1 %-50 Hz (1.7e-6), 2 %-100 Hz
+      (5.0e-6), 10 %-100 Hz (2.4e-5), 5 %-200 Hz (8.8e-6) and 10 %-350 Hz
+      (3.5e-6); min(2.5e-4 s, period/40) gave 5e-7 to 1.1e-5 for up to 33 % more
+      steps, period/20 5.4e-3 at 10 %-350 Hz (a slip moved); without dither
+      RK4 needs adaptive steps (1e-3 s: 7.8e-3). At 1/(6 f_pwm n_harmonics)
+      with FourierPWM, whose harmonics reach
       n_harmonics f_pwm.
     """
     from .signals import FourierPWM, PiecewiseLinear, SwitchedPWM, VoltageDrive
@@ -287,7 +291,7 @@ def choose_method(drive: AbstractDrive) -> AbstractMethod:
             f_hz = float(drive.dither.frequency_hz)
         except (TypeError, jax.errors.ConcretizationTypeError):
             f_hz = 350.0  # traced frequency: size the step for the top of the amplifier range
-        dt = min(dt, 1.0 / (40.0 * f_hz))
+        dt = min(1.0 / 3000.0, 1.0 / (30.0 * f_hz))
     if isinstance(drive.pwm, (FourierPWM, SwitchedPWM)):
         try:
             f_pwm = float(drive.pwm.frequency_hz)

@@ -60,7 +60,6 @@ from scipy import stats
 
 from .effects import EFFECTS, LIBRARY, effect_params
 from .params import get_param, set_params
-from .signals import AbstractSignal
 from .solve import FixedStep
 
 DIAG_METHOD = FixedStep(2.5e-4)
@@ -78,37 +77,16 @@ def _span(y):
     return float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0
 
 
-class UniformSampled(AbstractSignal):
-    """A signal sampled on a uniform grid t0 + k h (s), linearly
-    interpolated with an O(1) index (a log's samples; `Sampled` searches)."""
-
-    t0: float = eqx.field(static=True)
-    h: float = eqx.field(static=True)
-    ys: jnp.ndarray
-
-    def __call__(self, t):
-        n = self.ys.shape[0]
-        s = (t - self.t0) / self.h
-        k = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, n - 2)
-        w = jnp.clip(s - k, 0.0, 1.0)
-        return self.ys[k] + w * (self.ys[k + 1] - self.ys[k])
-
-    @property
-    def t1(self):
-        return self.t0 + self.h * (self.ys.shape[0] - 1)
-
-
 def diag_drive(log):
     """The drive of a log for diagnosis: the measured current (low-passed as
     in `logs.current_for_drive`) when the log has one, else the voltage."""
-    from .logs import current_for_drive
+    from .logs import LogSignal, current_for_drive
     from .signals import CurrentDrive, VoltageDrive
 
     t = np.asarray(log.t, float)
-    h = float((t[-1] - t[0]) / (len(t) - 1))
-    u = UniformSampled(float(t[0]), h, jnp.asarray(np.asarray(log.u, float)))
+    u = LogSignal.of(t, np.asarray(log.u, float))  # O(1) interval lookup on the log's uniform grid
     if log.i is not None:
-        cur = UniformSampled(float(t[0]), h, jnp.asarray(current_for_drive(log)))
+        cur = LogSignal.of(t, current_for_drive(log))
         return CurrentDrive(cur, u, dither_frequency_hz=log.dither_hz)
     return VoltageDrive(u)
 

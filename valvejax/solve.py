@@ -172,8 +172,6 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
     dtmax = stable_dtmax(valve, drive, y0) if method.solver != "kvaerno5" else None
     if method.dtmax is not None:
         dtmax = method.dtmax if dtmax is None else jnp.minimum(dtmax, method.dtmax)
-    pid = dfx.PIDController(rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
-                            icoeff=method.icoeff, dtmax=dtmax)
     corners = drive.corners
     if method.engine == "lean" and method.solver == "tsit5" and adjoint == "forward":
         # the valve's and drive's arrays enter the loop as one vector: XLA
@@ -186,10 +184,13 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
             vl, dr = eqx.combine(unravel(packed), static)
             return _scaled_rhs(t, y, (vl, dr, scale))
 
-        ys, status, n = solve_tsit5(f, ts, y0 / scale,
-                                    h_out_static=h_out, jump_ts=corners, restart_at_jumps=not _continuous(drive), rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
-                                    icoeff=method.icoeff, dtmax=dtmax, max_steps=method.max_steps)
+        ys, status, n = solve_tsit5(f, ts, y0 / scale, h_out_static=h_out, jump_ts=corners,
+                                    restart_at_jumps=not _continuous(drive), rtol=method.rtol, atol=method.atol,
+                                    pcoeff=method.pcoeff, icoeff=method.icoeff, dtmax=dtmax,
+                                    max_steps=method.max_steps)
         return ys * scale, status, n
+    pid = dfx.PIDController(rtol=method.rtol, atol=method.atol, pcoeff=method.pcoeff,
+                            icoeff=method.icoeff, dtmax=dtmax)
     ctrl = dfx.ClipStepSizeController(pid, jump_ts=jnp.asarray(corners, dtype=float)) if corners else pid
     adj = dfx.ForwardMode() if adjoint == "forward" else dfx.RecursiveCheckpointAdjoint()
     sol = dfx.diffeqsolve(
@@ -366,7 +367,6 @@ def simulate_batch(valves: Valve, drive: AbstractDrive, **kw) -> Solution:
     adjoint = kw.pop("adjoint", "forward")
 
     def one(vl):
-        y0 = vl.init_state(i0=drive.current(ts[0]) if drive.current_driven else 0.0)
-        return _simulate(vl, drive, np.asarray(ts), y0, method, adjoint, float(ts[1] - ts[0]))
+        return _simulate(vl, drive, np.asarray(ts), None, method, adjoint, float(ts[1] - ts[0]))
 
     return eqx.filter_vmap(one)(valves)

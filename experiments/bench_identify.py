@@ -20,19 +20,36 @@ from scipy.optimize import least_squares
 
 import valvejax as vj
 from valvejax import batch, identify
-from valvejax.logs import current_for_drive
+from valvejax.logs import current_spline
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NAMES = ("Fc", "Fs")
 TRUTH = {"Fc": 0.12, "Fs": 0.25}
 
 
-def scipy_model(lg):
-    """The same model in NumPy (current-driven spool + LuGre, thesis eq. 5-7), solve_ivp RK45,
-    driven by the same low-passed measured current (linear interpolation)."""
+SCIPY_LADDER = (("RK45", 1e-6, (1e-10, 1e-9, 1e-12)), ("RK45", 1e-8, (1e-12, 1e-11, 1e-14)),
+                ("DOP853", 1e-8, (1e-12, 1e-11, 1e-14)), ("DOP853", 1e-10, (1e-14, 1e-13, 1e-16)))
+
+
+def scipy_model(lg, solver=SCIPY_LADDER[0]):
+    """The same model in NumPy (current-driven spool + LuGre, thesis eq. 5-7, |v| smoothed as in
+    valvejax), `solve_ivp` with `solver` = (method, rtol, atol per state), driven by the same current
+    as valvejax: the C2 spline of `logs.current_spline` (the fit to the command plus the low-passed
+    rest), evaluated from its coefficients. (With np.interp of the same samples instead, the 30 s
+    log's model at the truth was 200x the noise: its slow ramps and long holds make the stick-slip
+    sequence sensitive to the drive's interpolation.)"""
     p = dict(vj.params.THESIS)
     t = np.asarray(lg.t)
-    i_f = current_for_drive(lg)
+    sp = current_spline(lg, np.asarray(lg.i))
+    coef, t0, h, n = np.asarray(sp.coef), float(t[0]), float(t[1] - t[0]), t.shape[0]
+    eps = float(vj.thesis().friction.eps_v)
+    method, rtol, atol = solver
+
+    def current(tt):
+        k = min(max(int((tt - t0) / h), 0), n - 2)
+        d = tt - t[k]
+        c = coef[:, k]
+        return ((c[0] * d + c[1]) * d + c[2]) * d + c[3]
 
     def simulate(vals):
         q = dict(p, **vals)
@@ -41,15 +58,13 @@ def scipy_model(lg):
 
         def rhs(tt, y):
             x, v, z = y
-            i = np.interp(tt, t, i_f)
             g = Fc + (Fs - Fc) * np.exp(-(v / vs) ** 2)
-            zd = v - s0 * abs(v) * z / g
+            zd = v - s0 * (np.sqrt(v * v + eps * eps) - eps) * z / g
             F = s0 * z + s1 * zd + s2 * v
-            return [v, (a * i - k * x - C * v - F) / m, zd]
+            return [v, (a * current(tt) - k * x - C * v - F) / m, zd]
 
-        x0 = a * i_f[0] / k  # at rest on the spring, as valvejax's init_state(i0)
-        sol = solve_ivp(rhs, (t[0], t[-1]), [x0, 0.0, 0.0], t_eval=t, rtol=1e-6, atol=[1e-10, 1e-9, 1e-12],
-                        method="RK45")
+        # valvejax's init_state(i0): spool at x = 0, at rest, bristles relaxed
+        sol = solve_ivp(rhs, (t[0], t[-1]), [0.0, 0.0, 0.0], t_eval=t, rtol=rtol, atol=list(atol), method=method)
         if not sol.success:
             return np.full_like(t, np.nan)
         return q["Kq"] * sol.y[0]
@@ -57,9 +72,22 @@ def scipy_model(lg):
     return simulate
 
 
-def scipy_fit(lg, start, names=NAMES, max_nfev=100):
+def scipy_solver_for(lg):
+    """The loosest solver of SCIPY_LADDER whose model reproduces valvejax's at the truth (SSE
+    within 1 %): "equal accuracy" (set up on the synthetic truth, not timed)."""
+    target = sse_valvejax(lg, TRUTH)
+    tried = []
+    for sv in SCIPY_LADDER:
+        e = float(np.sum((scipy_model(lg, sv)(TRUTH) - np.asarray(lg.y)) ** 2))
+        tried.append((sv, e))
+        if e <= 1.01 * target:
+            return sv, tried
+    return SCIPY_LADDER[-1], tried
+
+
+def scipy_fit(lg, start, names=NAMES, max_nfev=100, solver=SCIPY_LADDER[0]):
     span = np.percentile(lg.y, 99.5) - np.percentile(lg.y, 0.5)
-    simulate = scipy_model(lg)
+    simulate = scipy_model(lg, solver)
     n_sim = [0]
 
     def res(logp):
@@ -114,18 +142,21 @@ def single(scale, n_warm, run_scipy, scipy_from_scan=False):
         walls.append(tm.wall)
         cpus.append(tm.cpu)
     out = {"log": lg, "start": start, "vj": res, "vj_cold": walls[0], "vj_warm": float(np.median(walls[1:])),
-           "vj_cold_cpu": cpus[0], "vj_warm_cpu": float(np.median(cpus[1:])), "vj_sse_own": sse_valvejax(lg, res.values)}
+           "vj_cold_cpu": cpus[0], "vj_warm_cpu": float(np.median(cpus[1:])), "vj_sse_own": sse_valvejax(lg, res.values),
+           "sse_truth": sse_valvejax(lg, TRUTH), "sse_noise": float(lg.n * 0.03 ** 2)}
     with Timer() as tsc:
         scanned, info = identify.scan_starts(vj.thesis(), [lg], NAMES, start, offsets=False)
     out["scan"] = dict(cpu=tsc.cpu, wall=tsc.wall, start=scanned[0], n_sim=info.get("n_sim", 0))
     if run_scipy:
-        sp = scipy_fit(lg, start)
+        solver, tried = scipy_solver_for(lg)
+        out["scipy_solver"], out["scipy_tried"] = solver, tried
+        sp = scipy_fit(lg, start, solver=solver)
         sp["sse_vj_model"] = sse_valvejax(lg, sp["values"])
-        sim = scipy_model(lg)
+        sim = scipy_model(lg, solver)
         sp["vj_params_sse_scipy_model"] = float(np.sum((sim(res.values) - np.asarray(lg.y)) ** 2))
         out["scipy"] = sp
         if scipy_from_scan:  # SciPy's LM engine from valvejax's scanned start (the scan's value apart)
-            s2 = scipy_fit(lg, scanned[0])
+            s2 = scipy_fit(lg, scanned[0], solver=solver)
             s2["sse_vj_model"] = sse_valvejax(lg, s2["values"])
             out["scipy_scan"] = s2
     return out
@@ -176,9 +207,10 @@ def main():
              f"{vj._jax.devices()}. Synthetic thesis-exp logs (valve A: Fc {TRUTH['Fc']}, Fs {TRUTH['Fs']} N; "
              "2e-5 A current noise, 0.03 L/min flow noise), fit Fc, Fs from the loop-geometry start "
              "(`identify.initial_guess`), no offsets, multistart=0. valvejax: `vj.fit` (start scan "
-             "`identify.scan_starts` at RK4 1 ms, included in its time; own LM, fixed-step RK4 model at 2.5e-4 s, "
-             "forward-mode Jacobian); SciPy: `least_squares(trf, jac='2-point')` on `solve_ivp` RK45 "
-             "(rtol 1e-6) of the same equations driven by the same filtered current. valvejax times: median of "
+             "`identify.scan_starts` at RK4 1 ms, included in its time; own LM, fixed-step RK4 model at 5e-4 s (`logs.fit_method`), "
+             "forward-mode Jacobian); SciPy: `least_squares(trf, jac='2-point', diff_step=1e-3)` on `solve_ivp` of the same "
+             "equations driven by the same current spline, with the loosest of RK45 rtol 1e-6, 1e-8, DOP853 rtol 1e-8, "
+             "1e-10 whose model at the truth is within 1 % of valvejax's SSE (equal accuracy; row 'SciPy's solver'). valvejax times: median of "
              "the warm runs (compile excluded) and the first (cold) call.", ""]
     scales = [0.2] if args.quick else [0.2, 1.0]
     lines += ["## One log, valvejax vs SciPy (same log, parameters, start)", "",
@@ -212,6 +244,13 @@ def main():
                      f"| {sc_['wall']:.2f} | | {sc_['start']['Fc']:.5f} | {sc_['start']['Fs']:.5f} "
                      f"| ({sc_['n_sim']}) | | | | |")
         lines.append(f"| {name} | start | | | | {r['start']['Fc']:.5f} | {r['start']['Fs']:.5f} | | | | | |")
+        if "scipy_solver" in r:
+            tried = "; ".join(f"{m} rtol {rt:g}: {e:.4g}" for (m, rt, _), e in r["scipy_tried"])
+            lines.append(f"| {name} | SciPy's solver: {r['scipy_solver'][0]} rtol {r['scipy_solver'][1]:g} (SSE at the "
+                         f"truth, tried: {tried}) | | | | | | | | | | |")
+        lines.append(f"| {name} | truth (SSE of the flow noise alone: n x 0.03^2 = {r['sse_noise']:.4g}) | | | "
+                     f"| {TRUTH['Fc']:.5f} | {TRUTH['Fs']:.5f} | | | {r['sse_truth']:.4g} | "
+                     f"{fit_pct(lg, r['sse_truth']):.2f} | |")
         print("\n".join(lines[-4:]), flush=True)
     nb = 4 if args.quick else args.n_batch
     b = batched(nb, 0.2, 1000.0, min(nb, 3), unbatched=not args.no_unbatched)

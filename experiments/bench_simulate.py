@@ -124,10 +124,17 @@ def main(quick=False):
             t0 = time.perf_counter()
             g(th).block_until_ready()
             t_gc = time.perf_counter() - t0
-            t_g = median_time(lambda: g(th).block_until_ready(), n_rep)
+            # gradient and forward timed in alternating blocks (3 rounds of n_rep each), so that their ratio
+            # does not depend on when the host was fast (a separately timed pair once gave 3.3, then 1.6)
+            t_gs, t_fs = [], []
+            for _ in range(3):
+                t_gs.append(median_time(lambda: g(th).block_until_ready(), n_rep))
+                t_fs.append(median_time(lambda: vj.simulate(valve, drive, fs=FS).q.block_until_ready(), n_rep))
+            t_g, t_f = float(np.median(t_gs)), float(np.median(t_fs))
             rows.append(dict(case="gradient (amplitude, frequency), 2 % 100 Hz", vj_ms=t_g * 1e3, vj_err=float("nan"),
                              compile_s=t_gc, sp_ms=5 * t_ls * 1e3, sp_err=float("nan"), sp_rtol=chosen[0],
-                             note=f"gradient / forward = {t_g / t_vj:.2f}; SciPy: 1 + 4 solves for central FD"))
+                             note=f"gradient / forward = {t_g / t_f:.2f} (forward {t_f * 1e3:.1f} ms, timed "
+                                  f"alternately with the gradient); SciPy: 1 + 4 solves for central FD"))
     L = ["# Simulation benchmark: valvejax vs SciPy LSODA at equal accuracy", "",
          f"Machine: {platform.machine()} CPU, {os.cpu_count()} cores (shared); jax {jax.__version__}; "
          f"thesis-sim 15 s, outputs at {FS:g} Hz; after compilation, 3 rounds of ({n_rep} valvejax runs, "

@@ -35,7 +35,9 @@ def problem(quick):
     prob = identify.make_problem(vj.thesis(), lg, names, offsets=True)
     g = identify.initial_guess(vj.thesis(), [lg], names)
     th0 = jnp.asarray(np.concatenate([prob.transform.to_theta([g[n] for n in names]), [0.0]]))
-    return prob, th0, names
+    sc = identify.scan_starts(vj.thesis(), [lg], names, g)[0][0]  # the start `identify.fit` uses
+    th1 = jnp.asarray(np.concatenate([prob.transform.to_theta([sc[n] for n in names]), [0.0]]))
+    return prob, {"loop geometry": th0, "start scan (as vj.fit)": th1}, names
 
 
 def own(prob, th0, max_steps):
@@ -62,34 +64,54 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
-    prob, th0, names = problem(a.quick)
+    prob, starts, names = problem(a.quick)
     solvers = {
         "own LM (identify._lm_solve)": own,
         "optimistix.LevenbergMarquardt(rtol=atol=1e-6)": make_optx(optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)),
         "optimistix.GaussNewton(rtol=atol=1e-6)": make_optx(optx.GaussNewton(rtol=1e-6, atol=1e-6)),
     }
     rows = []
-    for label, f in solvers.items():
-        times = []
-        for _ in range(2):
-            t0 = time.perf_counter()
-            th, cost, n, msg = f(prob, th0, 60)
-            times.append(time.perf_counter() - t0)
-        p = np.asarray(prob.transform.to_phys(jnp.asarray(th[:2])))
-        rows.append((label, times[0], times[1], cost, n, msg, p[0], p[1]))
-        print(rows[-1], flush=True)
-    c0 = float(jnp.sum(identify._residual(prob, th0) ** 2))
+    for sname, th0 in starts.items():
+        for label, f in solvers.items():
+            times = []
+            for _ in range(2):
+                t0 = time.perf_counter()
+                th, cost, n, msg = f(prob, th0, 60)
+                times.append(time.perf_counter() - t0)
+            p = np.asarray(prob.transform.to_phys(jnp.asarray(th[:2])))
+            rows.append((sname, label, times[0], times[1], cost, n, msg, p[0], p[1]))
+            print(rows[-1], flush=True)
+    c0 = {k: float(jnp.sum(identify._residual(prob, v) ** 2)) for k, v in starts.items()}
+    floor = identify.noise_floor(prob)
     lines = ["# Least-squares solver for identify.fit", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores (shared), jax "
              f"{jax.__version__}, optimistix {optx.__version__ if hasattr(optx, '__version__') else '?'}. "
              f"Problem: Fc, Fs and one offset of the thesis valve from a synthetic log "
              f"({'thesis-exp scale 0.3 at 500 Hz' if a.quick else 'thesis-exp scale 0.5 at 1 kHz'}, truth Fc 0.12, "
-             f"Fs 0.25, current noise 2e-5 A, flow noise 0.03 L/min), start from the loop geometry, cost at the start "
-             f"{c0:.4g}; max 60 steps; FixedStep RK4 model (`logs.fit_method`).", "",
-             "| solver | 1st call (s) | 2nd call (s) | final cost | steps | result | Fc | Fs |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"Fs 0.25, current noise 2e-5 A, flow noise 0.03 L/min), two starts: the loop geometry "
+             f"(`identify.initial_guess`, cost {c0['loop geometry']:.4g}) and the start scan that `vj.fit` uses "
+             f"(`identify.scan_starts`, cost {c0['start scan (as vj.fit)']:.4g}); noise floor of the data {floor:.4g}; "
+             f"max 60 steps; FixedStep RK4 model (`logs.fit_method`); wall-clock seconds in one process, one solver "
+             f"after the other.", "",
+             "| start | solver | 1st call (s) | 2nd call (s) | final cost | steps | result | Fc | Fs |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r[0]} | {r[1]:.1f} | {r[2]:.1f} | {r[3]:.6g} | {r[4]} | {r[5]} | {r[6]:.5f} | {r[7]:.5f} |")
+        lines.append(f"| {r[0]} | {r[1]} | {r[2]:.1f} | {r[3]:.2f} | {r[4]:.6g} | {r[5]} | {r[6]} | {r[7]:.5f} "
+                     f"| {r[8]:.5f} |")
+    by = {(r[0], r[1].split("(")[0].strip()): r for r in rows}
+    sc = "start scan (as vj.fit)"
+    own_, lm_, gn_ = (by[(sc, "own LM")], by[(sc, "optimistix.LevenbergMarquardt")], by[(sc, "optimistix.GaussNewton")])
+    costs = [r[4] for r in rows]
+    lines += ["", f"Final costs: {min(costs):.6g} to {max(costs):.6g} over all rows (noise floor {floor:.4g}). From the "
+              f"scanned start (what `vj.fit` runs) the second calls took {own_[3]:.2f} s (own LM, {own_[5]} steps), "
+              f"{lm_[3]:.2f} s (optimistix LM, {lm_[5]}) and {gn_[3]:.2f} s (optimistix Gauss-Newton, {gn_[5]}).",
+              "",
+              "Kept: the own LM. Where the solvers reach the same cost the choice is about what the fit needs "
+              "beyond the minimum: damping for starts outside the stick-slip basin (undamped Gauss-Newton has no "
+              "safeguard there), stopping rules in standard errors and against the data's noise floor (ftol and "
+              "se_tol over N_SMALL steps, GN_REJECT_SE on rejected steps), and a reason code for the report; "
+              "optimistix's solvers stop on its Cauchy test (rtol, atol on the step and the cost) only. "
+              "Times are single wall-clock runs on a shared machine: differences below ~30 % are noise."]
     out = os.path.join(HERE, "results", "lm_choice_quick.md" if a.quick else "lm_choice.md")
     with open(out, "w") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -1,6 +1,7 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("VALVEJAX_CACHE_DIR", "off")  # tests calling cli.main leave no compilation cache behind
 
 import jax  # noqa: E402
 

@@ -1,6 +1,7 @@
 """`valvejax simulate` and `--help` per contract.md."""
 
 import csv
+import os
 import json
 import subprocess
 import sys
@@ -35,3 +36,12 @@ def test_usage_error_exit_2_and_bad_value_exit_1(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2
     assert main(["simulate", "--protocol", "ramp", "--out", str(tmp_path)]) == 1
+
+
+def test_compile_cache_dir_from_the_environment():
+    from valvejax.cli import compile_cache_dir
+
+    assert compile_cache_dir({"VALVEJAX_CACHE_DIR": "off"}) is None
+    assert compile_cache_dir({"VALVEJAX_CACHE_DIR": ""}) is None
+    assert compile_cache_dir({"VALVEJAX_CACHE_DIR": "/tmp/x"}) == "/tmp/x"
+    assert compile_cache_dir({}).endswith(os.path.join(".cache", "valvejax", "jax"))

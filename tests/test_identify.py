@@ -68,6 +68,42 @@ def test_scan_finds_the_slip_valley():
     assert len(pts) > 1 and all(p["Fs"] > p["Fc"] for p in pts)
 
 
+def test_scan_crosses_the_valley_when_the_guess_fc_is_low():
+    """The loop geometry can put Fc 14 % low with Fs right (measured on a 30 s log); the scan's
+    second line (Fs - Fc at the start's Fs) then crosses the true valley: Fs - Fc within 3 %
+    and Fc within 5 % of the truth."""
+    lg = _log(seed=3, scale=0.2)
+    pts, _ = identify.scan_starts(vj.thesis(), [lg], ("Fc", "Fs"), {"Fc": 0.86 * 0.12, "Fs": 1.004 * 0.25})
+    best = pts[0]
+    assert abs((best["Fs"] - best["Fc"]) / 0.13 - 1) < 0.03, best
+    assert abs(best["Fc"] / 0.12 - 1) < 0.05, best
+
+
+def test_truth_sits_at_the_noise_floor_with_the_command_referenced_drive():
+    """With the drive current referenced to the command (`logs.filter_current`), the model at the
+    true parameters explains the data down to its noise: cost / noise floor within 10 % of 1 (it
+    was 78.7 with the whole current low-passed at 20 Hz on this 6 s log, 852 on a 30 s log)."""
+    import jax.numpy as jnp
+
+    for seed in (1, 2):
+        lg = _log(seed=seed, scale=0.2)
+        prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
+        th = jnp.asarray(prob.transform.to_theta([TRUTH["Fc"], TRUTH["Fs"]]))
+        ratio = float(jnp.sum(identify._residual(prob, th) ** 2)) / identify.noise_floor(prob)
+        assert 0.9 < ratio < 1.1, (seed, ratio)
+
+
+def test_short_log_fit_stops_when_the_gauss_newton_step_is_negligible():
+    """A 6 s log from the scanned start: at the noise floor after ~2 steps; the stop on a rejected
+    step whose Gauss-Newton step is below GN_REJECT_SE standard errors ends it (before that rule:
+    18 iterations, the last 15 moving the estimate by < 0.02 SE). Truth within 3 SE."""
+    lg = _log(seed=1, scale=0.2)
+    res = vj.fit(vj.thesis(), lg, ("Fc", "Fs"), multistart=0, offsets=False)
+    assert res.converged and res.n_iter <= 8, (res.n_iter, res.message)
+    for k, v in TRUTH.items():
+        assert abs(res.values[k] - v) <= 3 * res.stderr[k], (k, res.values[k], res.stderr[k])
+
+
 def _state_at(prob, fc, fs):
     import jax.numpy as jnp
 
@@ -227,3 +263,23 @@ def test_hac_covariance_of_correlated_noise():
     true_sd = np.std(est)
     assert 0.7 < np.mean(hac) / true_sd < 1.3, (np.mean(hac), true_sd)
     assert np.mean(iid) < 0.5 * true_sd
+
+
+def test_drive_noise_reverse_pass_equals_forward_tangents():
+    """`drive_noise_covariance` forms J^T dq from one reverse pass per parameter (W = (dq/dc)^T J);
+    it must equal the forward tangents dq = (dq/dc) c of the same draws."""
+    import jax.numpy as jnp
+
+    from valvejax.logs import current_spline
+
+    lg = _log(seed=2, scale=0.1)
+    prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
+    p = np.array([TRUTH["Fc"], TRUTH["Fs"]])
+    _, J = identify._res_and_jac_phys(prob, jnp.asarray(p), jnp.zeros(0))
+    J = np.asarray(J)
+    C = np.asarray(current_spline(lg, np.random.default_rng(0).normal(0.0, 2e-5, (lg.n, 3))).coef)
+    dq = np.asarray(identify._drive_jvps(prob, 0, jnp.asarray(p), jnp.asarray(np.moveaxis(C, -1, 0))))
+    W = np.asarray(identify._drive_vjps(prob, 0, jnp.asarray(p), jnp.asarray(J.T)))
+    G_fwd, G_rev = J.T @ dq.T, np.tensordot(W, C, axes=((1, 2), (0, 1)))
+    assert np.max(np.abs(G_fwd)) > 0
+    np.testing.assert_allclose(G_rev, G_fwd, rtol=1e-7, atol=1e-9 * np.max(np.abs(G_fwd)))

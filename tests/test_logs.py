@@ -1,5 +1,6 @@
 """Reading, validating and preprocessing ramp logs (contract.md, "Measured log")."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -164,6 +165,30 @@ def test_current_noise_std_and_fit_method():
     lgd = logs.shipped_log("ramp_valve_A_dither.csv")
     assert 0.8 < logs.current_noise_std(lgd) / 2e-5 < 1.2
     m = logs.fit_method(lg)
-    assert isinstance(m, vj.FixedStep) and m.dt <= 2.5e-4 and abs((1e-3 / m.dt) - round(1e-3 / m.dt)) < 1e-9
+    assert isinstance(m, vj.FixedStep) and m.dt <= logs.FIT_DT_MAX_S and abs((1e-3 / m.dt) - round(1e-3 / m.dt)) < 1e-9
     sp = logs.current_spline(lg, np.zeros(lg.n))
     assert np.allclose(np.asarray(sp.coef), 0.0)  # linear in the current
+
+
+def test_command_referenced_current_keeps_ramp_corners_and_is_linear():
+    """The drive current: the fit to the command plus the low-passed rest. On a current-controlled
+    log (true current = command / R, logged with 2e-5 A noise) it is within 2e-6 A of the true
+    current everywhere (ends included), while the whole current low-passed at 20 Hz (the thesis's
+    filter, reference=False) rounds the ramp corners by > 1e-4 A; it is linear in the current; a
+    100 Hz dither in the current passes (rest cut at 300 Hz)."""
+    from valvejax.logs import jax_map
+
+    vl = vj.set_params(vj.thesis(), {"Fc": 0.12, "Fs": 0.25})
+    cmd = vj.thesis_exp(scale=0.2)
+    lg = vj.synthetic_log(vl, cmd, fs=1000.0, noise_i_A=2e-5, noise_y=0.03, seed=3)
+    exact = np.asarray(jax_map(cmd, lg.t)) / float(vl.R)
+    assert np.max(np.abs(logs.current_for_drive(lg) - exact)) < 2e-6
+    assert np.max(np.abs(logs.current_for_drive(lg, reference=False) - exact)) > 1e-4
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=lg.n), rng.normal(size=lg.n)
+    np.testing.assert_allclose(logs.filter_current(lg, 2 * a - 3 * b),
+                               2 * logs.filter_current(lg, a) - 3 * logs.filter_current(lg, b), atol=1e-12)
+    d = vj.SineDither(jnp.asarray(2.0), jnp.asarray(100.0))  # 2 % of 12 V: 2.4e-3 A through 100 Ohm
+    lgd = vj.synthetic_log(vl, cmd, fs=2000.0, noise_i_A=2e-5, noise_y=0.03, seed=3, dither=d)
+    exd = (np.asarray(jax_map(cmd, lgd.t)) + np.asarray(jax_map(d, lgd.t))) / float(vl.R)
+    assert np.max(np.abs(logs.current_for_drive(lgd) - exd)) < 0.05 * 2.4e-3

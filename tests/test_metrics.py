@@ -81,3 +81,24 @@ def test_threshold_of_a_loop_with_dead_band():
 def test_no_falling_branch_is_a_clear_error():
     with pytest.raises(ValueError, match="rising and falling"):
         M.hysteresis_pct(T[:5000], U[:5000], U[:5000])
+
+
+def test_branch_interpolation_equals_jnp_interp():
+    """`metrics._branch` finds indices and weights in NumPy; it must equal jnp.interp of the
+    branch sorted by command (ties and a noisy command included)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from valvejax import metrics
+
+    rng = np.random.default_rng(0)
+    for noisy in (False, True):
+        u = np.concatenate([np.linspace(0, 12, 500), np.full(50, 12.0), np.linspace(12, 0, 500)])
+        u = u + (0.01 * rng.normal(size=u.size) if noisy else 0.0)
+        y = np.cumsum(rng.normal(size=u.size))
+        grid = np.linspace(-0.5, 12.5, 181)  # beyond both ends too
+        for mask in metrics.segments(u)[:2]:
+            idx = np.flatnonzero(mask)
+            order = idx[np.argsort(u[idx], kind="stable")]
+            ref = np.asarray(jnp.interp(jnp.asarray(grid), jnp.asarray(u[order]), jnp.asarray(y)[order]))
+            np.testing.assert_allclose(np.asarray(metrics._branch(u, y, mask, grid)), ref, rtol=0, atol=1e-12)

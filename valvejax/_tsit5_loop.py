@@ -26,6 +26,8 @@ _C = np.concatenate([[0.0], np.asarray(_TAB.c, dtype=float)])
 _B_ERR = np.asarray(_TAB.b_error, dtype=float)
 _ERROR_ORDER = 6.0  # diffrax: order + 1 for an ODE
 SAFETY, FACTOR_MIN, FACTOR_MAX = 0.9, 0.2, 10.0
+MAX_STEP_S = 3e-3  # sample slots per step: K = ceil(MAX_STEP_S / sample spacing), bounding the step
+# (measured, thesis-sim at 1 kHz: 4e-3 s, K = 4, took 6512 steps instead of 6800 but 8.0-8.3 ms instead of 6.5-6.7)
 
 
 def tsit5_step(f, t, y, f0, h):
@@ -84,7 +86,7 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
     t0, t1 = ts[0], ts[-1]
     # sample slots filled per step: bounds the step to K sample intervals
     # (3 ms at 1 kHz; the valve's own stability bound is ~2.5 ms)
-    K = int(np.clip(np.ceil(3e-3 / float(h_out_static) - 1e-9), 1, 8))
+    K = int(np.clip(np.ceil(MAX_STEP_S / float(h_out_static) - 1e-9), 1, 8))
     M = max(1, int(ring_rows) - K - 1)
     n_rows = M + K + 1
     n_chunks = -(-(n_out - 1) // M)

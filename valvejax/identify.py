@@ -3,7 +3,12 @@ ramp logs, with Gauss-Newton uncertainty and identifiability advice.
 
 The model is simulated over the whole log (driven by the measured current,
 or by the voltage when the log has none, see `logs.log_drive`) and compared
-with the measured output. Residuals are scaled by each log's output span:
+with the measured output. The current is referenced to the command
+(`logs.filter_current`: its fit to the command plus the rest low-passed at
+1 Hz): on synthetic thesis-exp logs the model at the true parameters then
+sits at the data's noise floor (cost / floor 0.98-1.01 on 6, 15 and 30 s
+logs), where the thesis's 20 Hz low-pass of the whole current left it at 79x
+(6 s) and 852x (30 s) and moved the best fit away from the truth. Residuals are scaled by each log's output span:
 
     r_k(theta) = (y_model,k(theta) + o_k - y_k) / span_k
 
@@ -15,7 +20,7 @@ damping update, Marquardt scaling) written as one `lax.while_loop` under one
 `eqx.filter_jit`; each iteration takes the residual and its forward-mode
 Jacobian (`jax.jacfwd`) in one pass; it was measured against
 `optimistix.LevenbergMarquardt` and `GaussNewton` (experiments/lm_choice.py,
-results/lm_choice.md). The model runs on fixed-step RK4 (`logs.fit_method`):
+results/lm_choice.md). The model runs on fixed-step RK4 (`logs.fit_method`, 5e-4 s):
 forward-mode Jacobians through diffrax's adaptive Tsit5 were measured wrong
 where the spool sticks at rest (entries 1e7 times the finite difference on
 the final hold of a ramp log), RK4's match finite differences. With more
@@ -25,7 +30,7 @@ Starts: the loop geometry (`initial_guess`), then line scans of the cost
 over Fs - Fc and Fc (`scan_starts`, vmapped RK4 at 1 ms): with stick-slip
 the cost is rough across Fs - Fc (the slip heights set the slip count), the
 basin of the true minimum is ~ +-3 % wide there and the geometry guesses it
-only within 10-35 %. A fit is "good" when converged, fit % >= min_fit_pct
+only within 10-35 % (and Fc up to 14 % low: a second line at the start's Fs). A fit is "good" when converged, fit % >= min_fit_pct
 and its cost is below NOISE_RATIO_LIMIT times the noise floor estimated
 from the data (`noise_floor`); otherwise `fit` restarts from the scan's
 other minima and seeded points.
@@ -331,9 +336,11 @@ LM_CODES = {1: "relative cost reduction below ftol", 2: "relative step below xto
             3: "gradient below gtol", 4: "maximum number of iterations reached",
             5: "no acceptable step (damping exhausted)", 6: "the model failed at the starting point",
             7: "step below se_tol standard errors",
-            8: "no acceptable step, but the Gauss-Newton step is below 0.5 standard errors (rough cost surface)"}
-CONVERGED_CODES = (1, 2, 3, 7, 8)
+            8: "no acceptable step, but the Gauss-Newton step is below 0.5 standard errors (rough cost surface)",
+            9: "step rejected and the Gauss-Newton step below GN_REJECT_SE standard errors (rough cost surface)"}
+CONVERGED_CODES = (1, 2, 3, 7, 8, 9)
 N_SMALL = 3
+GN_REJECT_SE = 0.2  # see code 9
 
 
 @eqx.filter_jit
@@ -398,6 +405,12 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         dof = max(r0.shape[0] - theta0.shape[0], 1)
         gn_small = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g) <= 0.25 * s.cost / dof
         code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, jnp.where(gn_small, 8, 5)), code)
+        # a rejected step where even the undamped Gauss-Newton step is below GN_REJECT_SE standard errors:
+        # the cost is rough at that scale and the estimate cannot move by more, so stop (measured on a 6 s
+        # log: after 2 iterations the fit sat at the noise floor with a Gauss-Newton step of 0.14 SE, and 14
+        # more iterations, 9 of them rejected, moved it by < 0.02 SE)
+        gn_tiny = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g) <= GN_REJECT_SE ** 2 * s.cost / dof
+        code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
         return _LMState(theta, r, J, cost, lam, nu, it, code, n_small)
 
@@ -619,7 +632,10 @@ def _multistart_points(names, base: dict, n: int, seed: int = 0):
 SCAN_DT_S = 1e-3  # RK4 step of the start scan (s)
 SCAN_D = (0.5, 2.0, 71)  # Fs - Fc scanned over these factors of the start's (log-spaced), number
 SCAN_FC = (0.7, 1.4, 15)  # then Fc over these factors at the best Fs - Fc
-SCAN_BATCH = 16  # simulations per vmapped call of the scan
+SCAN_BATCH = 16  # simulations per vmapped call of the scan (per simulation on a 6 s log: 0.53 ms at 16, 0.42 at
+# 32, 0.39 at 64; 16 wastes least on the padding of the three short scans after the first)
+N_RERANK = 16  # the scan's best points simulated again on the fit's model
+SCAN_SECOND_LINE = 3.0  # see scan_starts (the 1 ms model costs 1.0-1.2x the floor at the truth)
 # cost / noise floor above which a fit is not "good" (multi-start, `_good`). Measured (Fc 0.12, Fs 0.25,
 # 2e-5 A current and 0.03 L/min flow noise): 2.0-7.5 at the truth or the fit of 15 s logs (500 Hz, 1 kHz;
 # noise in the current that drives the model moves slips, so the truth is above the floor), 10.5 at
@@ -661,7 +677,7 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     phase): on a 15 s thesis-exp log the basin of the true minimum is about
     +-3 % wide in Fs - Fc, while the loop geometry guesses it only within
     10-35 %; along Fc at the right Fs - Fc the cost is smooth. The start and
-    the SCAN_BATCH - 1 best distinct points are then simulated once more on
+    the N_RERANK - 1 best distinct points are then simulated once more on
     the fit's model (`method`, `dt_max_s` as in `fit`) and ranked by that
     cost. Returns (starts, info): `base` with (Fc, Fs) replaced by the best
     point, then the next ones (best first, up to n_keep in all, for
@@ -688,9 +704,20 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
                                for k in range(0, m, SCAN_BATCH)])[:n]
 
     ds = d0 * np.exp(np.linspace(np.log(SCAN_D[0]), np.log(SCAN_D[1]), SCAN_D[2]))
-    c_d = costs([(fc0, fc0 + d) for d in ds])
-    c_base = float(costs([(fc0, fs0)])[0])
-    k = int(np.argmin(c_d))
+    # Fs - Fc along two lines: at the start's Fc and at the start's Fs (measured on a 30 s log: the
+    # geometry's Fc was 14 % low and its Fs 0.4 % off; at the start's Fc the best Fs - Fc was 19 % off,
+    # a wrong valley at 29x the noise floor, while the line at the start's Fs crosses the true valley)
+    # (the second line only when the first one's best costs more than SCAN_SECOND_LINE x the noise floor)
+    pts_d = [(fc0, fc0 + d) for d in ds]
+    c_all_d = costs([(fc0, fs0)] + pts_d)
+    c_base, c_d = float(c_all_d[0]), c_all_d[1:]
+    if not np.min(c_d) <= SCAN_SECOND_LINE * noise_floor(prob):
+        pts_2 = [(fs0 - d, fs0) for d in ds if fs0 - d > 0.05 * fc0]
+        pts_d = pts_d + pts_2
+        c_d = np.concatenate([c_d, costs(pts_2)])
+    kk = int(np.argmin(c_d))
+    k = kk % len(ds)
+    fc0 = pts_d[kk][0]  # the Fc of the best point (its line's)
     fcs = fc0 * np.exp(np.linspace(np.log(SCAN_FC[0]), np.log(SCAN_FC[1]), SCAN_FC[2]))
     c_f = costs([(f, f + ds[k]) for f in fcs])
     j = int(np.argmin(c_f))
@@ -701,10 +728,10 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     ds2 = ds[k] * np.linspace(0.975, 1.025, 11)
     c_d2 = costs([(fcs2[j2], fcs2[j2] + d) for d in ds2])
     k2 = int(np.argmin(c_d2))
-    # check: the SCAN_BATCH best points (the start included) again on the fit's own model (its RK4
+    # check: the N_RERANK best points (the start included) again on the fit's own model (its RK4
     # step): where slips are marginal the 1 ms model can be far off (measured on a 30 s log: the
     # scan's best point cost 30 at 1 ms and 248 at 2.5e-4 s, the second best 35 and 30)
-    pts = [(fc0, fs0)] + [(fc0, fc0 + d) for d in ds] + [(f, f + ds[k]) for f in fcs] \
+    pts = [(float(base["Fc"]), fs0)] + pts_d + [(f, f + ds[k]) for f in fcs] \
         + [(f, f + ds[k]) for f in fcs2] + [(fcs2[j2], fcs2[j2] + d) for d in ds2]
     c_all = np.concatenate([[c_base], c_d, c_f, c_f2, c_d2])
     cand = []
@@ -712,19 +739,20 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
         if np.isfinite(c_all[i]) and all(abs(pts[i][0] / a - 1) > 0.005 or abs(pts[i][1] / b - 1) > 0.005
                                          for a, b in cand):
             cand.append(pts[i])
-        if len(cand) == SCAN_BATCH - 1:
+        if len(cand) == N_RERANK - 1:
             break
-    cand = [(fc0, fs0)] + [c for c in cand if c != (fc0, fs0)][:SCAN_BATCH - 1]
+    b0 = (float(base["Fc"]), fs0)
+    cand = [b0] + [c for c in cand if c != b0][:N_RERANK - 1]
     fine = make_problem(prob.valve, logs, ("Fc", "Fs"), offsets=offsets, current_cutoff_hz=current_cutoff_hz,
                         method=method, dt_max_s=dt_max_s)
     th = np.stack([tr.to_theta(list(c)) for c in cand])
-    th = np.concatenate([th, np.repeat(th[-1:], SCAN_BATCH - th.shape[0], axis=0)])
+    th = np.concatenate([th, np.repeat(th[-1:], N_RERANK - th.shape[0], axis=0)])
     c_fine = np.asarray(_scan_costs(fine, jnp.asarray(th)))[:len(cand)]
     order = [i for i in np.argsort(c_fine) if np.isfinite(c_fine[i])] or [0]
     out = [dict(base, Fc=float(cand[i][0]), Fs=float(cand[i][1])) for i in order[:max(n_keep, 1)]]
     info = {"cost_start": c_base, "d": ds, "cost_d": c_d, "Fc": fcs, "cost_Fc": c_f, "cost_best": float(c_d2[k2]),
             "candidates": cand, "cost_fine": c_fine,
-            "n_sim": len(ds) + len(fcs) + len(fcs2) + len(ds2) + 1 + len(cand)}
+            "n_sim": len(pts_d) + len(fcs) + len(fcs2) + len(ds2) + 1 + len(cand)}
     return out, info
 
 
@@ -970,10 +998,8 @@ def _res_and_jac_phys(prob: _Problem, p, offs):
     return r, Jp
 
 
-@eqx.filter_jit
-def _drive_jvps(prob: _Problem, k: int, p, coef_tangents):
-    """d q_k / d (current spline coefficients) applied to each tangent (rows:
-    draws), log k's model output divided by its span: shape (draws, n_k)."""
+def _drive_q(prob: _Problem, k: int, p):
+    """coef -> log k's model output / span, the drive's current spline coefficients as input."""
     vl = set_params(prob.valve, {n: p[j] for j, n in enumerate(prob.names)})
     d0, t, mth, h = prob.drives[k], prob.ts[k], prob.methods[k], prob.hs[k]
 
@@ -982,10 +1008,24 @@ def _drive_jvps(prob: _Problem, k: int, p, coef_tangents):
         sol = _simulate(vl, d, t, vl.init_state(i0=d.current(t[0])), mth, "forward", h)
         return sol.q / prob.spans[k]
 
-    def one(tc):
-        return jax.jvp(q_of, (d0.cur.coef,), (tc,))[1]
+    return q_of, d0.cur.coef
 
-    return jax.vmap(one)(coef_tangents)
+
+@eqx.filter_jit
+def _drive_jvps(prob: _Problem, k: int, p, coef_tangents):
+    """d q_k / d (current spline coefficients) applied to each tangent (rows:
+    draws), log k's model output divided by its span: shape (draws, n_k)."""
+    q_of, c0 = _drive_q(prob, k, p)
+    return jax.vmap(lambda tc: jax.jvp(q_of, (c0,), (tc,))[1])(coef_tangents)
+
+
+@eqx.filter_jit
+def _drive_vjps(prob: _Problem, k: int, p, cotangents):
+    """(d q_k / d coefficients)^T applied to each row of `cotangents` (n_k
+    values each: the Jacobian's columns), shape (rows, *coef.shape)."""
+    q_of, c0 = _drive_q(prob, k, p)
+    _, vjp = jax.vjp(q_of, c0)
+    return jax.vmap(lambda ct: vjp(ct)[0])(cotangents)
 
 
 def drive_noise_covariance(prob: _Problem, logs, p, Jph, *, n_draws: int = 16, seed: int = 0,
@@ -993,12 +1033,17 @@ def drive_noise_covariance(prob: _Problem, logs, p, Jph, *, n_draws: int = 16, s
     """Covariance of the estimates caused by noise in the measured current
     that drives the model (errors in variables), by linearised Monte Carlo:
     white noise of the std found in the logged current (`current_noise_std`)
-    goes through the drive's processing (`current_spline`), its effect on the
-    model output dq through a forward-mode JVP, and dtheta = -(J^T J)^-1 J^T dq;
-    cov = mean(dtheta dtheta^T). The residuals hide most of this (a late slip
-    looks like a larger Fs), so the sandwich covariances miss it. Zero for
-    voltage-driven logs."""
+    goes through the drive's processing (`current_spline`) to spline
+    coefficients c, its effect on the model output is dq = (dq/dc) c, and
+    dtheta = -(J^T J)^-1 J^T dq; cov = mean(dtheta dtheta^T). J^T dq =
+    W^T c with W = (dq/dc)^T J from one reverse pass per parameter (the fixed-
+    step model; forward tangents per draw otherwise), so draws cost only their
+    filtering (measured, 16 draws: 6 s log 110 -> 47 ms; 30 s log ~300 ms
+    either way, its reverse pass dominating; the std of the drive term moved
+    < 10 % from 16 to 256 draws). The residuals hide most of this (a late slip looks like a larger Fs),
+    so the sandwich covariances miss it. Zero for voltage-driven logs."""
     from .logs import current_noise_std, current_spline
+    from .solve import FixedStep
 
     m = Jph.shape[1]
     cov = np.zeros((m, m))
@@ -1009,11 +1054,16 @@ def drive_noise_covariance(prob: _Problem, logs, p, Jph, *, n_draws: int = 16, s
         sd = current_noise_std(lg) if prob.drives[k].current_driven else 0.0
         if sd > 0:
             rng = np.random.default_rng(seed + k)
-            tc = np.stack([np.asarray(current_spline(lg, rng.normal(0.0, sd, lg.n), current_cutoff_hz).coef)
-                           for _ in range(n_draws)])
-            dq = np.asarray(_drive_jvps(prob, k, jnp.asarray(p), jnp.asarray(tc)))
-            if np.all(np.isfinite(dq)):
-                dth = -(Hi @ (Jph[k0:k0 + nk].T @ dq.T)).T
+            C = np.asarray(current_spline(lg, rng.normal(0.0, sd, (lg.n, n_draws)), current_cutoff_hz).coef)
+            Jk = Jph[k0:k0 + nk]
+            if isinstance(prob.methods[k], FixedStep):
+                W = np.asarray(_drive_vjps(prob, k, jnp.asarray(p), jnp.asarray(Jk.T)))  # (m, *coef)
+                G = np.tensordot(W, C, axes=(tuple(range(1, W.ndim)), tuple(range(C.ndim - 1))))  # (m, draws)
+            else:
+                dq = np.asarray(_drive_jvps(prob, k, jnp.asarray(p), jnp.asarray(np.moveaxis(C, -1, 0))))
+                G = Jk.T @ dq.T
+            if np.all(np.isfinite(G)):
+                dth = -(Hi @ G).T
                 cov += dth.T @ dth / n_draws
         k0 += nk
     return cov

@@ -12,8 +12,8 @@ low-pass (`lowpass`, 5th order, filtfilt), averaging over one dither period
 command (`detect_segments`) and of the dither frequency (`detect_dither_hz`).
 
 `log_drive` turns a log into the drive of a simulation: the measured current
-(zero-phase low-passed, see `current_for_drive`) when the log has one, the
-voltage otherwise; `simulate_log` simulates a valve over a log at `log.t`.
+(its fit to the command plus the zero-phase low-passed rest, see
+`filter_current`) when the log has one, the voltage otherwise; `simulate_log` simulates a valve over a log at `log.t`.
 """
 
 from __future__ import annotations
@@ -342,10 +342,14 @@ def write_log(path, log: Log, fmt: str = "%.7g") -> None:
 # ---------------------------------------------------------- preprocessing
 
 
-def lowpass(y, fs: float, cutoff_hz: float, order: int = 5):
+def lowpass(y, fs: float, cutoff_hz: float, order: int = 5, long_pad: str | None = None):
     """Zero-phase Butterworth low-pass (filtfilt, second-order sections), as in
     the thesis (`butter(5, fc/(fs/2))`, `filtfilt`). Returns y unchanged when
-    the cutoff is at or above Nyquist."""
+    the cutoff is at or above Nyquist. long_pad "even" or "odd": pad the ends
+    by three periods of the cutoff (at most the series' length) with that
+    reflection instead of scipy's few samples (odd). Odd reflection pins the
+    ends to the first and last raw samples (measured: end errors of 1.7x the
+    noise std at 1 Hz): "even" for noise; "odd" keeps a sinusoid (dither)."""
     from scipy.signal import butter, sosfiltfilt
 
     y = np.asarray(y, dtype=float)
@@ -353,7 +357,9 @@ def lowpass(y, fs: float, cutoff_hz: float, order: int = 5):
     if wn >= 1.0:
         return y.copy()
     sos = butter(order, wn, output="sos")
-    return sosfiltfilt(sos, y)
+    if long_pad:  # along axis 0 (columns of a 2-D y are separate series)
+        return sosfiltfilt(sos, y, axis=0, padtype=long_pad, padlen=int(min(y.shape[0] - 1, 3.0 * fs / cutoff_hz)))
+    return sosfiltfilt(sos, y, axis=0)
 
 
 def dither_average(t, y, period_s: float):
@@ -461,22 +467,64 @@ def detect_dither_hz(t, x, *, f_min_hz: float = 30.0, min_fraction: float = 0.3)
 # ------------------------------------------------------------- simulation
 
 
-def current_for_drive(log: Log, cutoff_hz: float | str | None = "auto"):
-    """The measured current (A) as used to drive the model: zero-phase
-    5th-order Butterworth low-pass. "auto": 20 Hz (the thesis's cutoff)
-    without dither, 3x the dither frequency with dither (capped below
-    Nyquist); None: unfiltered."""
+REF_RESIDUAL_HZ = 1.0  # low-pass (Hz) of the current's deviation from the command-referenced fit, no dither
+
+
+def command_reference(log: Log, i):
+    """The part of a current series i (A; or columns of series) that follows
+    the logged command: its least-squares fit b0 + b1 u(t) (a
+    current-controlled amplifier's static gain and offset; linear in i)."""
+    u = np.asarray(log.u, float)
+    A = np.stack([np.ones_like(u), u], axis=1)
+    b = np.linalg.lstsq(A, np.asarray(i, float), rcond=None)[0]
+    return A @ b
+
+
+def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", reference: bool = True):
+    """A current series i (A) at log.t as the model's drive (linear in i; a
+    2-D i is filtered column by column).
+
+    reference=True (default): the fit to the command (`command_reference`)
+    plus the rest (i minus that fit: measurement noise, dither, amplifier
+    lag) zero-phase low-passed (5th-order Butterworth, filtfilt) at the
+    cutoff; "auto": REF_RESIDUAL_HZ (1 Hz) without dither, 3x the dither
+    frequency with dither (capped below Nyquist). The command's ramp corners
+    stay sharp. reference=False: the whole current low-passed ("auto": 20 Hz,
+    the thesis's Appendix, or 3x the dither frequency). cutoff None: unfiltered.
+
+    Why (measured on synthetic thesis-exp logs, true current = command / R
+    logged with 2e-5 A noise, scaled cost at the true Fc, Fs over the data's
+    noise floor): a 6 s log 78.7 with the 20 Hz low-pass of the whole current
+    (it rounds the ramp corners over ~50 ms), 1.12 with the reference and its
+    rest at 20 Hz, 0.99 with the rest at 5, 2 or 1 Hz; a 30 s log 852 at 20 Hz
+    either way, 1020 with the rest at 5 Hz, 1.02 at 2 Hz and 1.01 without any
+    rest: on its slow ramps and long holds even 5 Hz of filtered noise in the
+    force shifts the stuck spool (the LuGre model creeps under small vibrating
+    forces) and the staircase after it."""
+    i = np.asarray(i, float)
+    if reference and log.u is not None:
+        fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)
+        ref = command_reference(log, i)
+        pad = "even" if log.dither_hz is None else "odd"  # the rest: noise, or the dither
+        return i if fc is None else ref + lowpass(i - ref, log.fs, fc, long_pad=pad)
+    fc = current_cutoff_hz(log, cutoff_hz)
+    return i if fc is None else lowpass(i, log.fs, fc)
+
+
+def current_for_drive(log: Log, cutoff_hz: float | str | None = "auto", reference: bool = True):
+    """The measured current (A) as used to drive the model (`filter_current`)."""
     if log.i is None:
         raise ValueError(f"{log.path}: the log has no current column")
-    fc = current_cutoff_hz(log, cutoff_hz)
-    return np.asarray(log.i) if fc is None else lowpass(log.i, log.fs, fc)
+    return filter_current(log, log.i, cutoff_hz, reference)
 
 
-def current_cutoff_hz(log: Log, cutoff_hz="auto"):
+def current_cutoff_hz(log: Log, cutoff_hz="auto", default_hz: float = THESIS_CUTOFF_HZ):
+    """The low-pass cutoff (Hz) for "auto" (default_hz without dither, 3x the
+    dither frequency with it; None at or above 0.45 fs) or the given one."""
     if cutoff_hz is None:
         return None
     if cutoff_hz == "auto":
-        fc = THESIS_CUTOFF_HZ if log.dither_hz is None else 3.0 * log.dither_hz
+        fc = default_hz if log.dither_hz is None else 3.0 * log.dither_hz
         return fc if fc < 0.45 * log.fs else None
     return float(cutoff_hz)
 
@@ -496,17 +544,13 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: flo
 
 
 def current_spline(log: Log, i, cutoff_hz="auto"):
-    """A current series i (A) at log.t as the model's drive: zero-phase low-pass
-    (see `current_for_drive`), then a cubic spline on knots 10x the cutoff
-    apart (it keeps the filtered current to ~1e-4 of its band and is C2, so the
-    adaptive solver does not stop at every sample's kink). Linear in i."""
+    """A current series i (A) at log.t as the model's drive: `filter_current`,
+    then a C2 cubic spline through every sample (2-D i: one spline per column,
+    coef (4, n - 1, columns)) (so the adaptive solver does
+    not stop at every sample's kink; the sharp ramp corners of the command
+    reference need every knot). Linear in i."""
     t = np.asarray(log.t)
-    fc = current_cutoff_hz(log, cutoff_hz)
-    i_f = np.asarray(i, float) if fc is None else lowpass(i, log.fs, fc)
-    step = 1 if fc is None else max(1, int(log.fs / (10.0 * fc)))
-    if (log.n - 1) % step == 0:
-        return Spline.through(t[::step], i_f[::step])
-    return Spline.through(np.append(t[::step], t[-1]), np.append(i_f[::step], i_f[-1]))
+    return Spline.through(t, filter_current(log, i, cutoff_hz))
 
 
 def current_noise_std(log: Log) -> float:
@@ -587,13 +631,18 @@ def log_method(log: Log):
     return FixedStep(dt=h / n_sub)
 
 
-def fit_method(log: Log, dt_max_s: float = 2.5e-4):
+FIT_DT_MAX_S = 5e-4  # largest RK4 step (s) of the fit's model without dither
+
+
+def fit_method(log: Log, dt_max_s: float = FIT_DT_MAX_S):
     """Fixed-step RK4 for fitting: dt = the sample step divided evenly, <= dt_max_s
-    (and <= 1/(40 f_d) with dither). Measured (identify.py docstring): forward-mode
-    Jacobians through the adaptive solver are wrong where the spool sticks at
-    rest (up to 1e7 times the finite difference on the final hold), while
-    RK4's are exact for its discrete scheme; at 2.5e-4 s the flow is within
-    1e-3 L/min of adaptive Tsit5 (rtol 1e-8) on a 15 s ramp at 1 kHz."""
+    (and <= 1/(40 f_d) with dither). Forward-mode Jacobians through the
+    adaptive solver are wrong where the spool sticks at rest (up to 1e7 times
+    the finite difference on the final hold), while RK4's are exact for its
+    discrete scheme. Step measured on synthetic thesis-exp logs (6, 15, 30 s
+    at 1 kHz, command-referenced drive): the cost at the true parameters over
+    the data's noise floor is the same to three digits at 5e-4 s and 2.5e-4 s
+    (0.984-1.013), 1.01-1.21 at 1e-3 s."""
     from .solve import FixedStep
 
     h = 1.0 / log.fs

@@ -37,9 +37,22 @@ def segments(u_cmd, rel_tol=1e-3):
 
 
 def _branch(u, y, mask, grid):
+    """y of one branch (mask) linearly interpolated onto the command grid, as
+    jnp.interp on the branch sorted by command; the command is concrete, so
+    the indices and weights are found in NumPy and only y is traced (jnp.interp's
+    search inside a jacfwd cost ~1 s of compilation of the dither gradient)."""
     idx = np.flatnonzero(mask)
     order = idx[np.argsort(u[idx], kind="stable")]
-    return jnp.interp(jnp.asarray(grid), jnp.asarray(u[order]), jnp.asarray(y)[order])
+    xp = u[order]
+    x = np.asarray(grid, dtype=float)
+    i = np.clip(np.searchsorted(xp, x, side="right"), 1, len(xp) - 1)
+    dx = xp[i] - xp[i - 1]
+    w = np.where(dx > 0, (x - xp[i - 1]) / np.where(dx > 0, dx, 1.0), 1.0)
+    w = np.where(x <= xp[0], 0.0, np.where(x >= xp[-1], 1.0, w))  # beyond the ends: the end values
+    i = np.where(x <= xp[0], 1, i)
+    yb = jnp.asarray(y)
+    lo, hi = yb[order[i - 1]], yb[order[i]]
+    return lo + jnp.asarray(w) * (hi - lo)
 
 
 def hysteresis_curves(u_cmd, y, *, lo=0.05, hi=0.95, n=181):

@@ -25,6 +25,8 @@ Two methods, chosen from measurements on this problem (experiments/bench_simulat
 """
 
 
+from typing import ClassVar
+
 import diffrax as dfx
 import equinox as eqx
 import jax
@@ -216,7 +218,41 @@ def rk4_step(valve, drive, scale, t, y, h):
     return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+UNROLL_SUBSTEPS = 8  # RK4 substeps per sample written out rather than looped
+
+
+class _FrozenCurrent(AbstractDrive):
+    """A current drive whose current (A) and voltage (V) are values sampled
+    beforehand (inside `_rk4_presampled`)."""
+
+    u: jnp.ndarray
+    i: jnp.ndarray
+    current_driven: ClassVar[bool] = True
+
+    def voltage(self, t):
+        return self.u
+
+    def command(self, t):
+        return self.u
+
+    def current(self, t):
+        return self.i
+
+
 def _rk4(valve, drive, ts, y0, method: FixedStep, h_out: float):
+    """Current drives (a measured current's spline: the fits) are presampled;
+    voltage drives are evaluated in the loop: formulas (ramps, sine dither)
+    are cheaper there than rows read from an array (measured, thesis-sim 2 %
+    100 Hz: 18.3-20.2 ms evaluated, 24.7-25.7 ms presampled)."""
+    if drive.current_driven:
+        return _rk4_presampled(valve, drive, ts, y0, method, h_out)
+    return _rk4_direct(valve, drive, ts, y0, method, h_out)
+
+
+def _rk4_direct(valve, drive, ts, y0, method: FixedStep, h_out: float):
+    """RK4 at h = h_out / n_sub between samples, the drive evaluated in the loop
+    (the substeps in an inner scan: unrolled, the 2 % 100 Hz gradient compiled in
+    3.0-3.8 s instead of 1.9-2.2 s and ran 88-129 ms instead of ~45)."""
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub
@@ -234,9 +270,57 @@ def _rk4(valve, drive, ts, y0, method: FixedStep, h_out: float):
         y1 = block(y, t0)
         return y1, y1
 
-    t0s = ts[:-1]
     ys0 = y0 / scale
-    _, ys = jax.lax.scan(outer, ys0, t0s)
+    _, ys = jax.lax.scan(outer, ys0, ts[:-1])
+    ys = jnp.concatenate([ys0[None], ys]) * scale
+    return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
+
+
+def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
+    """RK4 at h = h_out / n_sub between samples for a current drive. The drive is evaluated
+    beforehand on the grid of stage times (every h/2), vectorised, and enters
+    the loop as scanned rows: inside the loop the vector field then does no
+    signal lookups or sines (measured on a 6 s current-driven log at 2.5e-4 s,
+    one core: a simulation 16.8 -> 7.7 ms, its 2-parameter jacfwd 40.6 ->
+    31.4 ms, outputs equal to 1e-13). Unrolling more samples per scan
+    iteration was measured slower (jacfwd 36 ms at 2, 64 ms at 4)."""
+    scale = valve.state_scale()
+    n_sub = max(1, int(round(h_out / method.dt)))
+    h = h_out / n_sub
+    t0s = ts[:-1]
+    # stage times of substep j after sample k: t0s[k] + (2 j + m) h / 2, m = 0, 1, 2
+    m = 2 * np.arange(n_sub)[:, None] + np.arange(3)[None, :]
+    tt = t0s[:, None, None] + jnp.asarray(m * (h / 2))[None]
+    uu = jax.vmap(jax.vmap(jax.vmap(drive.voltage)))(tt)
+    ii = jax.vmap(jax.vmap(jax.vmap(drive.current)))(tt)
+
+    def substep(y, xs):
+        t, u3, i3 = xs
+
+        def d(m):
+            return _FrozenCurrent(u3[m], i3[m])
+
+        k1 = _scaled_rhs(t, y, (valve, d(0), scale))
+        k2 = _scaled_rhs(t + h / 2, y + h / 2 * k1, (valve, d(1), scale))
+        k3 = _scaled_rhs(t + h / 2, y + h / 2 * k2, (valve, d(1), scale))
+        k4 = _scaled_rhs(t + h, y + h * k3, (valve, d(2), scale))
+        return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+    @jax.checkpoint
+    def block(y, t0, u_rows, i_rows):
+        tj = t0 + jnp.arange(n_sub) * h
+        if n_sub <= UNROLL_SUBSTEPS:  # straight-line code
+            for j in range(n_sub):
+                y, _ = substep(y, (tj[j], u_rows[j], i_rows[j]))
+            return y
+        return jax.lax.scan(substep, y, (tj, u_rows, i_rows))[0]
+
+    def outer(y, xs):
+        y1 = block(y, *xs)
+        return y1, y1
+
+    ys0 = y0 / scale
+    _, ys = jax.lax.scan(outer, ys0, (t0s, uu, ii))
     ys = jnp.concatenate([ys0[None], ys]) * scale
     return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
 

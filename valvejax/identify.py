@@ -8,7 +8,8 @@ with the measured output. The current is referenced to the command
 1 Hz): on synthetic thesis-exp logs the model at the true parameters then
 sits at the data's noise floor (cost / floor 0.98-1.01 on 6, 15 and 30 s
 logs), where the thesis's 20 Hz low-pass of the whole current left it at 79x
-(6 s) and 852x (30 s) and moved the best fit away from the truth. Residuals are scaled by each log's output span:
+(6 s) and 852x (30 s) and moved the best fit away from the truth.
+Residuals are scaled by each log's output span:
 
     r_k(theta) = (y_model,k(theta) + o_k - y_k) / span_k
 
@@ -30,7 +31,8 @@ Starts: the loop geometry (`initial_guess`), then line scans of the cost
 over Fs - Fc and Fc (`scan_starts`, vmapped RK4 at 1 ms): with stick-slip
 the cost is rough across Fs - Fc (the slip heights set the slip count), the
 basin of the true minimum is ~ +-3 % wide there and the geometry guesses it
-only within 10-35 % (and Fc up to 14 % low: a second line at the start's Fs). A fit is "good" when converged, fit % >= min_fit_pct
+only within 10-35 % (and Fc up to 14 % low: a second line at the start's
+Fs). A fit is "good" when converged, fit % >= min_fit_pct
 and its cost is below NOISE_RATIO_LIMIT times the noise floor estimated
 from the data (`noise_floor`); otherwise `fit` restarts from the scan's
 other minima and seeded points.
@@ -1040,8 +1042,9 @@ def drive_noise_covariance(prob: _Problem, logs, p, Jph, *, n_draws: int = 16, s
     step model; forward tangents per draw otherwise), so draws cost only their
     filtering (measured, 16 draws: 6 s log 110 -> 47 ms; 30 s log ~300 ms
     either way, its reverse pass dominating; the std of the drive term moved
-    < 10 % from 16 to 256 draws). The residuals hide most of this (a late slip looks like a larger Fs),
-    so the sandwich covariances miss it. Zero for voltage-driven logs."""
+    < 10 % from 16 to 256 draws). The residuals hide most of this (a late
+    slip looks like a larger Fs), so the sandwich covariances miss it. Zero
+    for voltage-driven logs."""
     from .logs import current_noise_std, current_spline
     from .solve import FixedStep
 

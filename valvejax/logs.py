@@ -13,7 +13,8 @@ command (`detect_segments`) and of the dither frequency (`detect_dither_hz`).
 
 `log_drive` turns a log into the drive of a simulation: the measured current
 (its fit to the command plus the zero-phase low-passed rest, see
-`filter_current`) when the log has one, the voltage otherwise; `simulate_log` simulates a valve over a log at `log.t`.
+`filter_current`) when the log has one, the voltage otherwise;
+`simulate_log` simulates a valve over a log at `log.t`.
 """
 
 from __future__ import annotations
@@ -504,9 +505,11 @@ def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", referenc
     i = np.asarray(i, float)
     if reference and log.u is not None:
         fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)
+        if fc is None:
+            return i
         ref = command_reference(log, i)
         pad = "even" if log.dither_hz is None else "odd"  # the rest: noise, or the dither
-        return i if fc is None else ref + lowpass(i - ref, log.fs, fc, long_pad=pad)
+        return ref + lowpass(i - ref, log.fs, fc, long_pad=pad)
     fc = current_cutoff_hz(log, cutoff_hz)
     return i if fc is None else lowpass(i, log.fs, fc)
 
@@ -545,10 +548,10 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: flo
 
 def current_spline(log: Log, i, cutoff_hz="auto"):
     """A current series i (A) at log.t as the model's drive: `filter_current`,
-    then a C2 cubic spline through every sample (2-D i: one spline per column,
-    coef (4, n - 1, columns)) (so the adaptive solver does
-    not stop at every sample's kink; the sharp ramp corners of the command
-    reference need every knot). Linear in i."""
+    then a C2 cubic spline through every sample, so that the adaptive solver
+    does not stop at every sample's kink (the command reference's sharp ramp
+    corners need every knot). A 2-D i gives one spline per column, coef
+    (4, n - 1, columns). Linear in i."""
     t = np.asarray(log.t)
     return Spline.through(t, filter_current(log, i, cutoff_hz))
 

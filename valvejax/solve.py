@@ -207,14 +207,17 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
     return ys, status, sol.stats["num_steps"]
 
 
-def rk4_step(valve, drive, scale, t, y, h):
+def rk4_step(valve, drive, scale, t, y, h, drive_half=None, drive_end=None):
     """One classical RK4 step of length h (s) of the vector field on the
-    scaled state y (physical state / scale)."""
-    args = (valve, drive, scale)
-    k1 = _scaled_rhs(t, y, args)
-    k2 = _scaled_rhs(t + h / 2, y + h / 2 * k1, args)
-    k3 = _scaled_rhs(t + h / 2, y + h / 2 * k2, args)
-    k4 = _scaled_rhs(t + h, y + h * k3, args)
+    scaled state y (physical state / scale). drive_half, drive_end: the
+    drive to use at t + h/2 and t + h (default `drive`; `_rk4_presampled`
+    passes values sampled there)."""
+    dh = drive if drive_half is None else drive_half
+    de = drive if drive_end is None else drive_end
+    k1 = _scaled_rhs(t, y, (valve, drive, scale))
+    k2 = _scaled_rhs(t + h / 2, y + h / 2 * k1, (valve, dh, scale))
+    k3 = _scaled_rhs(t + h / 2, y + h / 2 * k2, (valve, dh, scale))
+    k4 = _scaled_rhs(t + h, y + h * k3, (valve, de, scale))
     return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
@@ -296,15 +299,8 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
 
     def substep(y, xs):
         t, u3, i3 = xs
-
-        def d(m):
-            return _FrozenCurrent(u3[m], i3[m])
-
-        k1 = _scaled_rhs(t, y, (valve, d(0), scale))
-        k2 = _scaled_rhs(t + h / 2, y + h / 2 * k1, (valve, d(1), scale))
-        k3 = _scaled_rhs(t + h / 2, y + h / 2 * k2, (valve, d(1), scale))
-        k4 = _scaled_rhs(t + h, y + h * k3, (valve, d(2), scale))
-        return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+        d = [_FrozenCurrent(u3[m], i3[m]) for m in range(3)]
+        return rk4_step(valve, d[0], scale, t, y, h, d[1], d[2]), None
 
     @jax.checkpoint
     def block(y, t0, u_rows, i_rows):

@@ -1,5 +1,7 @@
 """Friction identification on synthetic logs from known parameters."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -158,6 +160,16 @@ def test_transform_roundtrip_respects_bounds():
     np.testing.assert_allclose(np.asarray(tr.to_phys(tr.to_theta(p))), p, rtol=1e-9)
     big = np.asarray(tr.to_phys(np.full(6, 50.0)))
     assert np.all(big <= np.array([vj.params.BOUNDS[n][1] for n in identify.LUGRE]) * (1 + 1e-12))
+
+
+def test_transform_numpy_path_matches_jax():
+    """to_phys_np (NumPy, used after the solve) equals to_phys and its derivative equals jacfwd's,
+    for the three kinds of bound (log on [lo, hi], hi * sigmoid, linear on [lo, hi])."""
+    tr = identify.Transform(np.array([0, 1, 2]), np.array([1e-3, 0.0, -2.0]), np.array([10.0, 5.0, 3.0]))
+    th = np.array([-1.3, 0.4, 2.2])
+    p, dp = tr.to_phys_np(th)
+    np.testing.assert_allclose(p, np.asarray(tr.to_phys(jnp.asarray(th))), rtol=1e-13)
+    np.testing.assert_allclose(dp, np.diag(np.asarray(jax.jacfwd(tr.to_phys)(jnp.asarray(th)))), rtol=1e-12)
 
 
 def _covered(res, truth, k=3.0):

@@ -102,3 +102,16 @@ def test_branch_interpolation_equals_jnp_interp():
             order = idx[np.argsort(u[idx], kind="stable")]
             ref = np.asarray(jnp.interp(jnp.asarray(grid), jnp.asarray(u[order]), jnp.asarray(y)[order]))
             np.testing.assert_allclose(np.asarray(metrics._branch(u, y, mask, grid)), ref, rtol=0, atol=1e-12)
+
+
+def test_numpy_inputs_give_numpy_results_equal_to_jax():
+    """NumPy in, NumPy out (no eager jnp dispatch), with the values of the jnp path."""
+    y = _loop(1.2) + 0.5 * np.sin(2 * np.pi * 100 * T)
+    for fn in (M.hysteresis_pct, M.mean_gap_pct):
+        a = fn(T, U, y, 0.01)
+        b = fn(T, U, jnp.asarray(y), 0.01)
+        assert not isinstance(a, jax.Array) and isinstance(b, jax.Array)
+        assert float(a) == pytest.approx(float(b), rel=1e-12)
+    pa = M.period_average(T, y, 0.01)
+    assert isinstance(pa, np.ndarray)
+    np.testing.assert_allclose(pa, np.asarray(M.period_average(T, jnp.asarray(y), 0.01)), rtol=1e-12, atol=1e-10)  # cumsum order

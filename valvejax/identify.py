@@ -205,6 +205,18 @@ class Transform(eqx.Module):
         p_lin = self.lo + (self.hi - self.lo) * s
         return jnp.where(self.kind == 0, p_log, jnp.where(self.kind == 1, p_zero, p_lin))
 
+    def to_phys_np(self, th):
+        """to_phys in NumPy, and the derivative d phys / d theta (elementwise)."""
+        th = np.asarray(th, dtype=float)
+        s = 1.0 / (1.0 + np.exp(-th))
+        lo, hi, kind = np.asarray(self.lo, float), np.asarray(self.hi, float), np.asarray(self.kind)
+        llo, lhi = np.log(np.maximum(lo, 1e-300)), np.log(np.maximum(hi, 1e-300))
+        p_log = np.exp(llo + (lhi - llo) * s)
+        p = np.where(kind == 0, p_log, np.where(kind == 1, hi * s, lo + (hi - lo) * s))
+        ds = s * (1.0 - s)
+        dp = np.where(kind == 0, p_log * (lhi - llo) * ds, np.where(kind == 1, hi * ds, (hi - lo) * ds))
+        return p, dp
+
     def to_theta(self, p):
         p = np.asarray(p, dtype=float)
         lo, hi, kind = np.asarray(self.lo), np.asarray(self.hi), np.asarray(self.kind)
@@ -878,7 +890,7 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
             n_it += it
             if not np.isfinite(float(st.cost)):
                 break
-            ph = np.asarray(sub[names_k].transform.to_phys(st.theta[:len(names_k)]))
+            ph = sub[names_k].transform.to_phys_np(st.theta[:len(names_k)])[0]
             d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
             offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
@@ -1082,8 +1094,8 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_h
     code = int(s.code)
     converged = code in CONVERGED_CODES
     tr = prob.transform
-    phys = np.asarray(tr.to_phys(jnp.asarray(theta[:p])))
-    sig = np.asarray(jax.nn.sigmoid(jnp.asarray(theta[:p])))
+    phys, dpd = tr.to_phys_np(theta[:p])
+    sig = 1.0 / (1.0 + np.exp(-theta[:p]))
     at_bound = (sig < 1e-6) | (sig > 1 - 1e-6)
     # Jacobian in physical units (parameters, then offsets in output units): a parameter at
     # its bound keeps its column, so its correlation with the others inflates their errors
@@ -1092,8 +1104,6 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_h
         _, Jph = _res_and_jac_phys(prob, jnp.asarray(phys), jnp.asarray(offs_span))
         Jph = np.asarray(Jph)
     else:
-        dpd = np.asarray(jax.jacfwd(tr.to_phys)(jnp.asarray(theta[:p])))
-        dpd = np.diag(dpd) if dpd.ndim == 2 else dpd
         D = np.concatenate([dpd, np.ones(prob.n_off)])  # offsets are in output units already
         Jph = J / np.where(D == 0, 1e-300, D)
     cost_scaled = float(np.sum(r * r)) if np.all(np.isfinite(r)) else float("nan")

@@ -19,6 +19,7 @@ command (`detect_segments`) and of the dither frequency (`detect_dither_hz`).
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 from typing import NamedTuple
@@ -343,6 +344,14 @@ def write_log(path, log: Log, fmt: str = "%.7g") -> None:
 # ---------------------------------------------------------- preprocessing
 
 
+@functools.lru_cache(maxsize=64)
+def _butter_sos(order: int, wn: float):
+    """Butterworth low-pass sections (designed once per order and cutoff: ~2 ms each)."""
+    from scipy.signal import butter
+
+    return butter(order, wn, output="sos")
+
+
 def lowpass(y, fs: float, cutoff_hz: float, order: int = 5, long_pad: str | None = None):
     """Zero-phase Butterworth low-pass (filtfilt, second-order sections), as in
     the thesis (`butter(5, fc/(fs/2))`, `filtfilt`). Returns y unchanged when
@@ -351,13 +360,13 @@ def lowpass(y, fs: float, cutoff_hz: float, order: int = 5, long_pad: str | None
     reflection instead of scipy's few samples (odd). Odd reflection pins the
     ends to the first and last raw samples (measured: end errors of 1.7x the
     noise std at 1 Hz): "even" for noise; "odd" keeps a sinusoid (dither)."""
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import sosfiltfilt
 
     y = np.asarray(y, dtype=float)
     wn = cutoff_hz / (fs / 2.0)
     if wn >= 1.0:
         return y.copy()
-    sos = butter(order, wn, output="sos")
+    sos = _butter_sos(int(order), float(wn)).copy()  # (SciPy's filter wants a writeable array)
     if long_pad:  # along axis 0 (columns of a 2-D y are separate series)
         return sosfiltfilt(sos, y, axis=0, padtype=long_pad, padlen=int(min(y.shape[0] - 1, 3.0 * fs / cutoff_hz)))
     return sosfiltfilt(sos, y, axis=0)

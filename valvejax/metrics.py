@@ -15,16 +15,23 @@ NO_DITHER_WINDOW_S = 0.020
 HOLD_SETTLE_S = 0.100  # transients after a corner or step are not vibration
 
 
+def _xp(*arrays):
+    """NumPy when no argument is a JAX array or tracer (NumPy in, NumPy out:
+    eager jnp ops cost ~10 ms per metric on a 6000-sample log), else jnp."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
 def period_average(ts, y, period):
     """Centred moving average of y over one `period` (s), computed exactly for
     any period from the cumulative trapezoid integral (not restricted to a
     whole number of samples). Near the ends the window shrinks."""
-    ts = jnp.asarray(ts)
-    y = jnp.asarray(y)
-    Y = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (y[1:] + y[:-1]) * jnp.diff(ts))])
-    a = jnp.clip(ts - period / 2, ts[0], ts[-1])
-    b = jnp.clip(ts + period / 2, ts[0], ts[-1])
-    return (jnp.interp(b, ts, Y) - jnp.interp(a, ts, Y)) / (b - a)
+    xp = _xp(ts, y, period)
+    ts = xp.asarray(ts, dtype=float)
+    y = xp.asarray(y)
+    Y = xp.concatenate([xp.zeros(1), xp.cumsum(0.5 * (y[1:] + y[:-1]) * xp.diff(ts))])
+    a = xp.clip(ts - period / 2, ts[0], ts[-1])
+    b = xp.clip(ts + period / 2, ts[0], ts[-1])
+    return (xp.interp(b, ts, Y) - xp.interp(a, ts, Y)) / (b - a)
 
 
 def segments(u_cmd, rel_tol=1e-3):
@@ -50,9 +57,9 @@ def _branch(u, y, mask, grid):
     w = np.where(dx > 0, (x - xp[i - 1]) / np.where(dx > 0, dx, 1.0), 1.0)
     w = np.where(x <= xp[0], 0.0, np.where(x >= xp[-1], 1.0, w))  # beyond the ends: the end values
     i = np.where(x <= xp[0], 1, i)
-    yb = jnp.asarray(y)
+    yb = _xp(y).asarray(y)
     lo, hi = yb[order[i - 1]], yb[order[i]]
-    return lo + jnp.asarray(w) * (hi - lo)
+    return lo + (hi - lo) * w
 
 
 def hysteresis_curves(u_cmd, y, *, lo=0.05, hi=0.95, n=181):
@@ -68,26 +75,29 @@ def hysteresis_curves(u_cmd, y, *, lo=0.05, hi=0.95, n=181):
 
 
 def _prep(ts, y, period):
-    return period_average(ts, y, period) if period else jnp.asarray(y)
+    return period_average(ts, y, period) if period else _xp(y).asarray(y)
 
 
 def hysteresis_gaps(ts, u_cmd, y, period=None, **kw):
     """Gaps |up - down| in % of the output span along the command grid."""
     ya = _prep(ts, y, period)
     _, up, down = hysteresis_curves(u_cmd, ya, **kw)
-    span = jnp.max(ya) - jnp.min(ya)
-    return 100.0 * jnp.abs(up - down) / span
+    xp = _xp(ya)
+    span = xp.max(ya) - xp.min(ya)
+    return 100.0 * xp.abs(up - down) / span
 
 
 def hysteresis_pct(ts, u_cmd, y, period=None, **kw):
     """Parker's hysteresis: the largest rising/falling gap, % of span, over
     5-95 % of the command range, after averaging over one dither `period`."""
-    return jnp.max(hysteresis_gaps(ts, u_cmd, y, period, **kw))
+    g = hysteresis_gaps(ts, u_cmd, y, period, **kw)
+    return _xp(g).max(g)
 
 
 def mean_gap_pct(ts, u_cmd, y, period=None, **kw):
     """The mean rising/falling gap, % of span."""
-    return jnp.mean(hysteresis_gaps(ts, u_cmd, y, period, **kw))
+    g = hysteresis_gaps(ts, u_cmd, y, period, **kw)
+    return _xp(g).mean(g)
 
 
 def hysteresis_smooth(ts, u_cmd, y, period=None, tau=0.25, **kw):

@@ -163,13 +163,15 @@ def test_transform_roundtrip_respects_bounds():
 
 
 def test_transform_numpy_path_matches_jax():
-    """to_phys_np (NumPy, used after the solve) equals to_phys and its derivative equals jacfwd's,
-    for the three kinds of bound (log on [lo, hi], hi * sigmoid, linear on [lo, hi])."""
+    """to_phys on NumPy input (used after the solve) equals its jnp path, and dphys_dtheta equals
+    jacfwd's, for the three kinds of bound (log on [lo, hi], hi * sigmoid, linear on [lo, hi])."""
     tr = identify.Transform(np.array([0, 1, 2]), np.array([1e-3, 0.0, -2.0]), np.array([10.0, 5.0, 3.0]))
     th = np.array([-1.3, 0.4, 2.2])
-    p, dp = tr.to_phys_np(th)
+    p = tr.to_phys(th)
+    assert isinstance(p, np.ndarray)
     np.testing.assert_allclose(p, np.asarray(tr.to_phys(jnp.asarray(th))), rtol=1e-13)
-    np.testing.assert_allclose(dp, np.diag(np.asarray(jax.jacfwd(tr.to_phys)(jnp.asarray(th)))), rtol=1e-12)
+    np.testing.assert_allclose(tr.dphys_dtheta(th), np.diag(np.asarray(jax.jacfwd(tr.to_phys)(jnp.asarray(th)))),
+                               rtol=1e-12)
 
 
 def _covered(res, truth, k=3.0):

@@ -57,6 +57,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.special
 
 from . import metrics
 from .logs import Log, fit_method, log_drive, lowpass
@@ -198,24 +199,24 @@ class Transform(eqx.Module):
     hi: np.ndarray
 
     def to_phys(self, th):
-        s = jax.nn.sigmoid(th)
-        llo, lhi = jnp.log(jnp.maximum(self.lo, 1e-300)), jnp.log(jnp.maximum(self.hi, 1e-300))
-        p_log = jnp.exp(llo + (lhi - llo) * s)
-        p_zero = self.hi * s
-        p_lin = self.lo + (self.hi - self.lo) * s
-        return jnp.where(self.kind == 0, p_log, jnp.where(self.kind == 1, p_zero, p_lin))
+        """Physical values at theta (NumPy in, NumPy out; jnp for JAX arrays and tracers)."""
+        xp = jnp if isinstance(th, jax.Array) else np
+        th = xp.asarray(th, dtype=float)
+        s = jax.nn.sigmoid(th) if xp is jnp else scipy.special.expit(th)  # (stable, and so are their derivatives)
+        lo, hi = xp.asarray(self.lo, dtype=float), xp.asarray(self.hi, dtype=float)
+        llo, lhi = xp.log(xp.maximum(lo, 1e-300)), xp.log(xp.maximum(hi, 1e-300))
+        p_log = xp.exp(llo + (lhi - llo) * s)
+        return xp.where(self.kind == 0, p_log, xp.where(self.kind == 1, hi * s, lo + (hi - lo) * s))
 
-    def to_phys_np(self, th):
-        """to_phys in NumPy, and the derivative d phys / d theta (elementwise)."""
+    def dphys_dtheta(self, th):
+        """d phys / d theta, elementwise (NumPy)."""
         th = np.asarray(th, dtype=float)
-        s = 1.0 / (1.0 + np.exp(-th))
-        lo, hi, kind = np.asarray(self.lo, float), np.asarray(self.hi, float), np.asarray(self.kind)
-        llo, lhi = np.log(np.maximum(lo, 1e-300)), np.log(np.maximum(hi, 1e-300))
-        p_log = np.exp(llo + (lhi - llo) * s)
-        p = np.where(kind == 0, p_log, np.where(kind == 1, hi * s, lo + (hi - lo) * s))
+        s = scipy.special.expit(th)
+        lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
         ds = s * (1.0 - s)
-        dp = np.where(kind == 0, p_log * (lhi - llo) * ds, np.where(kind == 1, hi * ds, (hi - lo) * ds))
-        return p, dp
+        span_log = np.log(np.maximum(hi, 1e-300)) - np.log(np.maximum(lo, 1e-300))
+        return np.where(self.kind == 0, self.to_phys(th) * span_log * ds,
+                        np.where(self.kind == 1, hi * ds, (hi - lo) * ds))
 
     def to_theta(self, p):
         p = np.asarray(p, dtype=float)
@@ -890,7 +891,7 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
             n_it += it
             if not np.isfinite(float(st.cost)):
                 break
-            ph = sub[names_k].transform.to_phys_np(st.theta[:len(names_k)])[0]
+            ph = sub[names_k].transform.to_phys(np.asarray(st.theta[:len(names_k)]))
             d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
             offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
@@ -1094,8 +1095,8 @@ def _finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_h
     code = int(s.code)
     converged = code in CONVERGED_CODES
     tr = prob.transform
-    phys, dpd = tr.to_phys_np(theta[:p])
-    sig = 1.0 / (1.0 + np.exp(-theta[:p]))
+    phys, dpd = tr.to_phys(theta[:p]), tr.dphys_dtheta(theta[:p])
+    sig = scipy.special.expit(theta[:p])
     at_bound = (sig < 1e-6) | (sig > 1 - 1e-6)
     # Jacobian in physical units (parameters, then offsets in output units): a parameter at
     # its bound keeps its column, so its correlation with the others inflates their errors

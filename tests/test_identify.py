@@ -85,8 +85,6 @@ def test_truth_sits_at_the_noise_floor_with_the_command_referenced_drive():
     """With the drive current referenced to the command (`logs.filter_current`), the model at the
     true parameters explains the data down to its noise: cost / noise floor within 10 % of 1 (it
     was 78.7 with the whole current low-passed at 20 Hz on this 6 s log, 852 on a 30 s log)."""
-    import jax.numpy as jnp
-
     for seed in (1, 2):
         lg = _log(seed=seed, scale=0.2)
         prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
@@ -282,8 +280,6 @@ def test_hac_covariance_of_correlated_noise():
 def test_drive_noise_reverse_pass_equals_forward_tangents():
     """`drive_noise_covariance` forms J^T dq from one reverse pass per parameter (W = (dq/dc)^T J);
     it must equal the forward tangents dq = (dq/dc) c of the same draws."""
-    import jax.numpy as jnp
-
     from valvejax.logs import current_spline
 
     lg = _log(seed=2, scale=0.1)

@@ -200,7 +200,7 @@ class Transform(eqx.Module):
 
     def to_phys(self, th):
         """Physical values at theta (NumPy in, NumPy out; jnp for JAX arrays and tracers)."""
-        xp = jnp if isinstance(th, jax.Array) else np
+        xp = metrics._xp(th)
         th = xp.asarray(th, dtype=float)
         s = jax.nn.sigmoid(th) if xp is jnp else scipy.special.expit(th)  # (stable, and so are their derivatives)
         lo, hi = xp.asarray(self.lo, dtype=float), xp.asarray(self.hi, dtype=float)
@@ -417,14 +417,14 @@ def _lm_solve(prob: _Problem, theta0, max_iter: int, ftol: float, xtol: float, g
         # six rejections in a row: converged (1) if the model predicts < ftol relative gain, else stuck (5)
         flat = pred <= 1e-3 * s.cost  # the quadratic model promises < 0.1 %: rough at this scale, done
         # ... or converged (8) if the undamped Gauss-Newton step is below 0.5 standard errors
-        dof = max(r0.shape[0] - theta0.shape[0], 1)
-        gn_small = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g) <= 0.25 * s.cost / dof
+        gn2 = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g)  # (undamped Gauss-Newton step)^2 in the H metric
+        gn_small = gn2 <= 0.25 * s.cost / dof
         code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, jnp.where(gn_small, 8, 5)), code)
         # a rejected step where even the undamped Gauss-Newton step is below GN_REJECT_SE standard errors:
         # the cost is rough at that scale and the estimate cannot move by more, so stop (measured on a 6 s
         # log: after 2 iterations the fit sat at the noise floor with a Gauss-Newton step of 0.14 SE, and 14
         # more iterations, 9 of them rejected, moved it by < 0.02 SE)
-        gn_tiny = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g) <= GN_REJECT_SE ** 2 * s.cost / dof
+        gn_tiny = gn2 <= GN_REJECT_SE ** 2 * s.cost / dof
         code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
         return _LMState(theta, r, J, cost, lam, nu, it, code, n_small)

@@ -1,6 +1,6 @@
 """Benchmark: valvejax identification (LM in one jit, forward-mode Jacobians) vs SciPy
 (`least_squares` + `solve_ivp` + 2-point finite-difference Jacobian) on the same logs,
-parameters and start, and batched fitting (`valvejax.batch.fit_many`, vmap over logs)
+parameters and start, and batched fitting (`valvejax.vj.fit_many`, vmap over logs)
 vs fitting the same logs one by one.
 
     taskset -c 0 python experiments/bench_identify.py [--quick] [--n-batch 20] [--no-long-scipy]
@@ -19,8 +19,10 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import least_squares
 
 import valvejax as vj
-from valvejax import batch, identify
-from valvejax.logs import current_spline
+import valvejax as vj
+from valvejax._data.preprocess import current_spline
+from valvejax._data import preprocess as _dprep
+from valvejax._fit import starts as _fstarts
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NAMES = ("Fc", "Fs")
@@ -34,7 +36,7 @@ SCIPY_LADDER = (("RK45", 1e-6, (1e-10, 1e-9, 1e-12)), ("RK45", 1e-8, (1e-12, 1e-
 def scipy_model(lg, solver=SCIPY_LADDER[0]):
     """The same model in NumPy (current-driven spool + LuGre, thesis eq. 5-7, |v| smoothed as in
     valvejax), `solve_ivp` with `solver` = (method, rtol, atol per state), driven by the same current
-    as valvejax: the C2 spline of `logs.current_spline` (the fit to the command plus the low-passed
+    as valvejax: the C2 spline of `_dprep.current_spline` (the fit to the command plus the low-passed
     rest), evaluated from its coefficients. (With np.interp of the same samples instead, the 30 s
     log's model at the truth was 200x the noise: its slow ramps and long holds make the stick-slip
     sequence sensitive to the drive's interpolation.)"""
@@ -54,7 +56,7 @@ def scipy_model(lg, solver=SCIPY_LADDER[0]):
     def simulate(vals):
         q = dict(p, **vals)
         m, k, C, a = q["m"], q["k"], q["C"], q["alpha"]
-        Fc, Fs, vs, s0, s1, s2 = (q[n] for n in identify.LUGRE)
+        Fc, Fs, vs, s0, s1, s2 = (q[n] for n in vj.LUGRE)
 
         def rhs(tt, y):
             x, v, z = y
@@ -119,7 +121,7 @@ class Timer:
 
 def sse_valvejax(lg, vals):
     """Sum of squared output errors of valvejax's model (the fit's solver) at `vals`."""
-    from valvejax.logs import fit_method
+    from valvejax import STEP_POLICY
 
     v = vj.set_params(vj.thesis(), vals)
     q = np.asarray(vj.simulate_log(v, lg, method=fit_method(lg)).q)
@@ -134,7 +136,7 @@ def fit_pct(lg, sse):
 def single(scale, n_warm, run_scipy, scipy_from_scan=False):
     lg = vj.synthetic_log(vj.set_params(vj.thesis(), TRUTH), vj.thesis_exp(scale=scale), fs=1000.0,
                           noise_i_A=2e-5, noise_y=0.03, seed=1, path=f"thesis-exp-{scale}")
-    start = identify.initial_guess(vj.thesis(), [lg], NAMES)
+    start = _fstarts.initial_guess(vj.thesis(), [lg], NAMES)
     walls, cpus = [], []
     for _ in range(1 + n_warm):
         with Timer() as tm:
@@ -145,7 +147,7 @@ def single(scale, n_warm, run_scipy, scipy_from_scan=False):
            "vj_cold_cpu": cpus[0], "vj_warm_cpu": float(np.median(cpus[1:])), "vj_sse_own": sse_valvejax(lg, res.values),
            "sse_truth": sse_valvejax(lg, TRUTH), "sse_noise": float(lg.n * 0.03 ** 2)}
     with Timer() as tsc:
-        scanned, info = identify.scan_starts(vj.thesis(), [lg], NAMES, start, offsets=False)
+        scanned, info = _fstarts.scan_starts(vj.thesis(), [lg], NAMES, start, offsets=False)
     out["scan"] = dict(cpu=tsc.cpu, wall=tsc.wall, start=scanned[0], n_sim=info.get("n_sim", 0))
     # valvejax's LM from the scanned start (no guess, no scan): the start SciPy also gets below
     # (with and without the drive-noise covariance in alternation, so that both see the same host speed)
@@ -183,13 +185,13 @@ def batched(n, scale, fs, n_fit, unbatched=True):
         logs.append(vj.synthetic_log(vj.set_params(vj.thesis(), tr), vj.thesis_exp(scale=scale), fs=fs,
                                      noise_i_A=2e-5, noise_y=0.03, seed=100 + s, path=f"log{s:03d}"))
     with Timer() as c:
-        rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
+        rb = vj.fit_many(vj.thesis(), logs, NAMES, multistart=0)
     with Timer() as w:
-        rb = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0)
+        rb = vj.fit_many(vj.thesis(), logs, NAMES, multistart=0)
     if unbatched:
-        batch.fit_many(vj.thesis(), logs[:1], NAMES, multistart=0, batch=False)  # compile the unbatched solve
+        vj.fit_many(vj.thesis(), logs[:1], NAMES, multistart=0, batch=False)  # compile the unbatched solve
         with Timer() as u:
-            ru = batch.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
+            ru = vj.fit_many(vj.thesis(), logs, NAMES, multistart=0, batch=False)
     else:
         u, ru = Timer(), rb
         u.cpu = u.wall = float("nan")
@@ -220,9 +222,9 @@ def main():
              f"affinity {sorted(os.sched_getaffinity(0))} (one core = `taskset -c 0`); jax {vj._jax.__version__}, "
              f"{vj._jax.devices()}. Synthetic thesis-exp logs (valve A: Fc {TRUTH['Fc']}, Fs {TRUTH['Fs']} N; "
              "2e-5 A current noise, 0.03 L/min flow noise), fit Fc, Fs from the loop-geometry start "
-             "(`identify.initial_guess`) and, for both solvers, from valvejax's scanned start (rows 'from the scanned "
+             "(`_fstarts.initial_guess`) and, for both solvers, from valvejax's scanned start (rows 'from the scanned "
              "start': the same start, where both reach the same minimum), no offsets, multistart=0. valvejax: `vj.fit` (start scan "
-             "`identify.scan_starts` at RK4 1 ms, included in its time; own LM, fixed-step RK4 model at 5e-4 s (`logs.fit_method`), "
+             "`_fstarts.scan_starts` at RK4 1 ms, included in its time; own LM, fixed-step RK4 model at 5e-4 s (`STEP_POLICY.for_fit`), "
              "forward-mode Jacobian); SciPy: `least_squares(trf, jac='2-point', diff_step=1e-3)` on `solve_ivp` of the same "
              "equations driven by the same current spline, with the loosest of RK45 rtol 1e-6, 1e-8, DOP853 rtol 1e-8, "
              "1e-10 whose model at the truth is within 1 % of valvejax's SSE (equal accuracy; row 'SciPy's solver'). valvejax times: median of "
@@ -277,7 +279,7 @@ def main():
     nb = 4 if args.quick else args.n_batch
     b = batched(nb, 0.2, 1000.0, min(nb, 3), unbatched=not args.no_unbatched)
     lines += ["", f"## Batch of {b['n']} logs ({b['duration']:g} s @ {b['fs']:g} Hz each, different truths and "
-              "noise), `batch.fit_many` (vmap over logs in one jit) vs one by one", "",
+              "noise), `vj.fit_many` (vmap over logs in one jit) vs one by one", "",
               "| method | CPU s | wall s | logs per minute (CPU / wall) | mean fit % | converged | total LM iterations |",
               "|---|---|---|---|---|---|---|",
               f"| fit_many, batched (warm) | {b['tb']:.1f} | {b['wb']:.1f} | {60 * b['n'] / b['tb']:.1f} / "

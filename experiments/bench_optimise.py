@@ -18,9 +18,9 @@ import numpy as np
 from scipy.stats import spearmanr
 
 import valvejax as vj
-from valvejax import metrics
-from valvejax import optimise as O
-from valvejax.loss import LossConfig, dither_drive, loss_terms, make_protocol
+from valvejax import _metrics as metrics
+from valvejax._optimise import optimise as O
+from valvejax._optimise.loss import LossConfig, dither_drive, loss_terms, make_protocol
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RES = os.path.join(HERE, "results")

@@ -18,16 +18,17 @@ import os
 import time
 
 import valvejax as vj
-from valvejax import diagnose as D
-from valvejax.effects import LIBRARY
+from valvejax._diagnose import diagnose as D
+from valvejax import LIBRARY
+from valvejax._data import synthetic as _dsyn
 
 
-def one(effect, seed, n_confirm=4, names=D.LUGRE, n_multistart=2, strength=1.0):
-    from valvejax.effects import typical_effect
+def one(effect, seed, n_confirm=4, names=vj.LUGRE, n_multistart=2, strength=1.0):
+    from valvejax import typical_effect
 
     t0 = time.perf_counter()
     hidden = typical_effect(effect, strength) if effect and strength != 1.0 else effect
-    lg = D.hidden_effect_log(hidden, seed=seed)
+    lg = vj.hidden_effect_log(hidden, seed=seed)
     base = D.refit(vj.thesis(), lg, names, max_iter=60)
     dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, n_multistart=n_multistart)
     names = [r["effect"] for r in dg.ranking]
@@ -37,7 +38,7 @@ def one(effect, seed, n_confirm=4, names=D.LUGRE, n_multistart=2, strength=1.0):
             "leader": top["effect"],
             "statistic": top["statistic"], "nrmse_before": top["nrmse_before"],
             "nrmse_after": (dg.best_fit and D._total_nrmse(dg.best_fit, [lg])),
-            "noise_floor": D.noise_floor(lg, 0.5), "verdict_text": dg.verdict_text,
+            "noise_floor": _dsyn.hidden_noise_floor(lg, 0.5), "verdict_text": dg.verdict_text,
             "ranking": [(r["effect"], round(r["statistic"], 1), r["nrmse_after"]) for r in dg.ranking[:4]],
             "time_s": time.perf_counter() - t0}
 
@@ -48,7 +49,7 @@ def main():
     ap.add_argument("--seeds", default="3")
     ap.add_argument("--null-seeds", type=int, default=0)
     ap.add_argument("--out", default=None)
-    ap.add_argument("--names", default=",".join(D.LUGRE), help="fitted parameters (default all of LuGre)")
+    ap.add_argument("--names", default=",".join(vj.LUGRE), help="fitted parameters (default all of LuGre)")
     ap.add_argument("--n-confirm", type=int, default=4)
     ap.add_argument("--n-multistart", type=int, default=2)
     ap.add_argument("--null-seed0", type=int, default=1000)

@@ -10,8 +10,8 @@ import os
 
 
 import valvejax as vj
-from valvejax import optimise as O
-from valvejax.loss import LossConfig
+from valvejax._optimise import optimise as O
+from valvejax._optimise.loss import LossConfig
 from valvejax.plots.optimise import plot_map
 
 HERE = os.path.dirname(os.path.abspath(__file__))

@@ -1,5 +1,5 @@
-"""Which least-squares solver `identify.fit` uses: its own Levenberg-Marquardt
-(`identify._lm_solve`, one while_loop, forward-mode Jacobian) vs
+"""Which least-squares solver `vj.fit` uses: its own Levenberg-Marquardt
+(`_flm.lm_solve`, one while_loop, forward-mode Jacobian) vs
 `optimistix.LevenbergMarquardt` and `optimistix.GaussNewton` (jac="fwd"), on
 the same scaled residual (internal coordinates), log, parameters and start.
 
@@ -22,7 +22,10 @@ import numpy as np
 import optimistix as optx
 
 import valvejax as vj
-from valvejax import identify
+import valvejax as vj
+from valvejax._fit import lm as _flm
+from valvejax._fit import problem as _fproblem
+from valvejax._fit import starts as _fstarts
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -32,25 +35,25 @@ def problem(quick):
     lg = vj.synthetic_log(truth, vj.thesis_exp(scale=0.3 if quick else 0.5), fs=500.0 if quick else 1000.0,
                           noise_i_A=2e-5, noise_y=0.03, seed=7, path="<lm_choice>")
     names = ("Fc", "Fs")
-    prob = identify.make_problem(vj.thesis(), lg, names, offsets=True)
-    g = identify.initial_guess(vj.thesis(), [lg], names)
+    prob = _fproblem.make_problem(vj.thesis(), lg, names, offsets=True)
+    g = _fstarts.initial_guess(vj.thesis(), [lg], names)
     th0 = jnp.asarray(np.concatenate([prob.transform.to_theta([g[n] for n in names]), [0.0]]))
-    sc = identify.scan_starts(vj.thesis(), [lg], names, g)[0][0]  # the start `identify.fit` uses
+    sc = _fstarts.scan_starts(vj.thesis(), [lg], names, g)[0][0]  # the start `vj.fit` uses
     th1 = jnp.asarray(np.concatenate([prob.transform.to_theta([sc[n] for n in names]), [0.0]]))
     return prob, {"loop geometry": th0, "start scan (as vj.fit)": th1}, names
 
 
 def own(prob, th0, max_steps):
-    s = identify._lm_solve(prob, th0, max_steps, 1e-6, 1e-8, 1e-10)
-    return s.theta, float(s.cost), int(s.it), identify.LM_CODES.get(int(s.code), "?")
+    s = _flm.lm_solve(prob, th0, max_steps, 1e-6, 1e-8, 1e-10)
+    return s.theta, float(s.cost), int(s.it), _flm.LM_CODES.get(int(s.code), "?")
 
 
 def make_optx(solver):
     @eqx.filter_jit
     def run(prob, th0, max_steps):
-        sol = optx.least_squares(lambda th, pr: identify._residual(pr, th), solver, th0, args=prob,
+        sol = optx.least_squares(lambda th, pr: _fproblem.residual(pr, th), solver, th0, args=prob,
                                  options={"jac": "fwd"}, max_steps=max_steps, throw=False)
-        r = identify._residual(prob, sol.value)
+        r = _fproblem.residual(prob, sol.value)
         return sol.value, jnp.sum(r * r), sol.stats["num_steps"], sol.result
 
     def call(prob, th0, max_steps):
@@ -66,7 +69,7 @@ def main():
     a = ap.parse_args()
     prob, starts, names = problem(a.quick)
     solvers = {
-        "own LM (identify._lm_solve)": own,
+        "own LM (_flm.lm_solve)": own,
         "optimistix.LevenbergMarquardt(rtol=atol=1e-6)": make_optx(optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)),
         "optimistix.GaussNewton(rtol=atol=1e-6)": make_optx(optx.GaussNewton(rtol=1e-6, atol=1e-6)),
     }
@@ -81,17 +84,17 @@ def main():
             p = np.asarray(prob.transform.to_phys(jnp.asarray(th[:2])))
             rows.append((sname, label, times[0], times[1], cost, n, msg, p[0], p[1]))
             print(rows[-1], flush=True)
-    c0 = {k: float(jnp.sum(identify._residual(prob, v) ** 2)) for k, v in starts.items()}
-    floor = identify.noise_floor(prob)
-    lines = ["# Least-squares solver for identify.fit", "",
+    c0 = {k: float(jnp.sum(_fproblem.residual(prob, v) ** 2)) for k, v in starts.items()}
+    floor = _fproblem.noise_floor(prob)
+    lines = ["# Least-squares solver for vj.fit", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores (shared), jax "
              f"{jax.__version__}, optimistix {optx.__version__ if hasattr(optx, '__version__') else '?'}. "
              f"Problem: Fc, Fs and one offset of the thesis valve from a synthetic log "
              f"({'thesis-exp scale 0.3 at 500 Hz' if a.quick else 'thesis-exp scale 0.5 at 1 kHz'}, truth Fc 0.12, "
              f"Fs 0.25, current noise 2e-5 A, flow noise 0.03 L/min), two starts: the loop geometry "
-             f"(`identify.initial_guess`, cost {c0['loop geometry']:.4g}) and the start scan that `vj.fit` uses "
-             f"(`identify.scan_starts`, cost {c0['start scan (as vj.fit)']:.4g}); noise floor of the data {floor:.4g}; "
-             f"max 60 steps; FixedStep RK4 model (`logs.fit_method`); wall-clock seconds in one process, one solver "
+             f"(`_fstarts.initial_guess`, cost {c0['loop geometry']:.4g}) and the start scan that `vj.fit` uses "
+             f"(`_fstarts.scan_starts`, cost {c0['start scan (as vj.fit)']:.4g}); noise floor of the data {floor:.4g}; "
+             f"max 60 steps; FixedStep RK4 model (`STEP_POLICY.for_fit`); wall-clock seconds in one process, one solver "
              f"after the other.", "",
              "| start | solver | 1st call (s) | 2nd call (s) | final cost | steps | result | Fc | Fs |",
              "|---|---|---|---|---|---|---|---|---|"]

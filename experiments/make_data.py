@@ -1,7 +1,7 @@
 """Regenerate the synthetic ramp logs shipped in valvejax/data/ from known parameters.
 
 There are no real measurements in valvejax: these logs are simulated with
-`valvejax.logs.synthetic_log` from the valve below ("valve A": the thesis
+`valvejax.vj.synthetic_log` from the valve below ("valve A": the thesis
 preset with different friction), plus measurement noise, and the generating
 parameters are written into each file's '#' metadata lines.
 
@@ -11,7 +11,7 @@ parameters are written into each file's '#' metadata lines.
 import os
 
 import valvejax as vj
-from valvejax.logs import synthetic_log, write_log
+from valvejax import synthetic_log, write_log
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DATA = os.path.join(HERE, "..", "valvejax", "data")

@@ -12,9 +12,10 @@ thesis-sim at scale 0.3 (4.5 s) with another noise seed.
 
 import os
 
-from valvejax import diagnose as D
-from valvejax.logs import write_log
-from valvejax.signals import thesis_sim
+from valvejax._diagnose import diagnose as D
+from valvejax import write_log
+from valvejax import thesis_sim
+import valvejax as vj
 
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "valvejax", "data")
 SHIPPED = ("flow_force", "sensor_lag", "overlap", None)
@@ -25,7 +26,7 @@ def main():
         tag = eff or "none"
         for suffix, kw in (("", dict(seed=11)), ("_heldout", dict(seed=12, cmd=thesis_sim(scale=0.3)))):
             path = os.path.join(HERE, f"hidden_{tag}{suffix}.csv")
-            lg = D.hidden_effect_log(eff, path=path, **kw)
+            lg = vj.hidden_effect_log(eff, path=path, **kw)
             write_log(path, lg)
             print(f"wrote {path} ({lg.n} rows)")
 

@@ -16,7 +16,7 @@ import numpy as np  # noqa: E402
 from scipy.signal import butter, filtfilt  # noqa: E402
 
 import valvejax as vj  # noqa: E402
-from valvejax import metrics  # noqa: E402
+from valvejax import _metrics as metrics  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 FS = 2000.0

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import batch, identify
+import valvejax as vj
+from valvejax._fit import batch as _fbatch
+from valvejax._fit import lm as _flm
+from valvejax._fit import problem as _fproblem
 
 NAMES = ("Fc", "Fs")
 FS = 200.0
@@ -34,13 +37,13 @@ LM = (4, 1e-6, 1e-8, 1e-10, 0.05)  # max_iter, ftol, xtol, gtol, se_tol as fit u
 
 def test_structure_key_groups_equal_length_logs(logs):
     v = vj.thesis()
-    p = [identify.make_problem(v, [lg], NAMES) for lg in logs]
+    p = [_fproblem.make_problem(v, [lg], NAMES) for lg in logs]
     lg = logs[0]
     short = vj.log_from_arrays(lg.t[:-20], lg.u[:-20], lg.y[:-20], i=lg.i[:-20], path="short.csv")
-    other = identify.make_problem(v, [short], NAMES)
-    assert batch._structure_key(p[0]) == batch._structure_key(p[1]) == batch._structure_key(p[2])
-    assert batch._structure_key(p[0]) != batch._structure_key(other)
-    b, _ = batch.stack_problems(p)
+    other = _fproblem.make_problem(v, [short], NAMES)
+    assert _fbatch._structure_key(p[0]) == _fbatch._structure_key(p[1]) == _fbatch._structure_key(p[2])
+    assert _fbatch._structure_key(p[0]) != _fbatch._structure_key(other)
+    b, _ = _fbatch.stack_problems(p)
     assert b.ys[0].shape == (3,) + p[0].ys[0].shape
     np.testing.assert_array_equal(np.asarray(b.ys[0][1]), np.asarray(p[1].ys[0]))
 
@@ -48,8 +51,8 @@ def test_structure_key_groups_equal_length_logs(logs):
 def test_batched_fit_equals_one_by_one(logs):
     """A few LM iterations from the same start: the vmapped solve follows the
     same path as the unbatched one on each log, and as `fit` (float rounding only)."""
-    many = batch.fit_many(vj.thesis(), logs, NAMES, **KW)
-    ones = batch.fit_many(vj.thesis(), logs, NAMES, batch=False, **KW)
+    many = vj.fit_many(vj.thesis(), logs, NAMES, **KW)
+    ones = vj.fit_many(vj.thesis(), logs, NAMES, batch=False, **KW)
     assert all(isinstance(r, vj.FitResult) for r in many + ones)
     ref = vj.fit(vj.thesis(), logs[0], NAMES, **KW)  # fit itself compiles once per log: one is enough
     for rb, rs in [(many[0], ref)] + list(zip(many, ones)):
@@ -69,23 +72,23 @@ def test_bad_element_is_reported_and_the_others_finish(logs):
     own status (6, model failed at the start), the others as if solved
     alone; an unusable log comes back as its exception."""
     v = vj.thesis()
-    probs = [identify.make_problem(vj.set_params(v, {"sigma0": 1e9}) if k == 1 else v, [lg], NAMES)
+    probs = [_fproblem.make_problem(vj.set_params(v, {"sigma0": 1e9}) if k == 1 else v, [lg], NAMES)
              for k, lg in enumerate(logs)]
     assert isinstance(probs[0].methods[0], vj.FixedStep)
     th0 = [np.concatenate([p.transform.to_theta([0.12, 0.25]), [0.0]]) for p in probs]
-    sts = batch._run_chunk(probs, th0, *LM[:4], (), LM[4])
+    sts = _fbatch._run_chunk(probs, th0, *LM[:4], (), LM[4])
     assert int(sts[1].code) == 6 and not np.isfinite(float(sts[1].cost))
     for k in (0, 2):
-        alone = identify._lm_solve(batch.dynamic(probs[k]), jnp.asarray(th0[k]), *LM)
+        alone = _flm.lm_solve(_fbatch.dynamic(probs[k]), jnp.asarray(th0[k]), *LM)
         assert int(sts[k].code) == int(alone.code) and np.isfinite(float(alone.cost))
         np.testing.assert_allclose(np.asarray(sts[k].theta), np.asarray(alone.theta), rtol=1e-8)
 
     p_log = vj.log_from_arrays(logs[0].t, logs[0].u, logs[0].y, i=logs[0].i, output="p", path="pressure.csv")
-    res = batch.fit_many(v, [logs[0], p_log, "not a log"], NAMES, **KW)
+    res = vj.fit_many(v, [logs[0], p_log, "not a log"], NAMES, **KW)
     assert isinstance(res[0], vj.FitResult) and np.isfinite(res[0].cost)
     assert isinstance(res[1], ValueError) and "pressure.csv" in str(res[1])
     assert isinstance(res[2], TypeError)
-    assert {1, 2} <= set(batch.failed(res))
+    assert {1, 2} <= set(_fbatch.failed(res))
 
 
 def test_cli_identify_fits_equal_length_logs_as_a_batch(logs, tmp_path, capsys):
@@ -93,7 +96,7 @@ def test_cli_identify_fits_equal_length_logs_as_a_batch(logs, tmp_path, capsys):
     three), reports the bad one and writes every result."""
     import csv
 
-    from valvejax.cli import main
+    from valvejax._cli.main import main
 
     paths = []
     for k, lg in enumerate(logs):
@@ -110,7 +113,7 @@ def test_cli_identify_fits_equal_length_logs_as_a_batch(logs, tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert [os.path.basename(r["log"]) for r in rows] == ["log0.csv", "bad.csv", "log1.csv", "log2.csv"]
     assert rows[1]["error"] and not rows[1]["Fc"]
-    direct = batch.fit_many(vj.thesis(), [vj.read_log(p) for p in paths[:1]], NAMES, **KW)[0]
+    direct = vj.fit_many(vj.thesis(), [vj.read_log(p) for p in paths[:1]], NAMES, **KW)[0]
     assert float(rows[0]["Fc"]) == pytest.approx(direct.values["Fc"], rel=1e-5)
     for p in (paths[0], paths[2], paths[3]):
         assert vj.load_valve(out / (os.path.basename(p) + ".valve.json")) is not None

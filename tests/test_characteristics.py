@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import characteristics as ch
+from valvejax._optimise import characteristics as ch
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import os
 import pytest
 
 import valvejax as vj
-from valvejax.cli import main
+from valvejax._cli.main import main
 
 DATA = os.path.join(os.path.dirname(vj.__file__), "data")
 LOG = os.path.join(DATA, "hidden_flow_force.csv")

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from valvejax import cli
+from valvejax._cli import main as cli
 from valvejax._cli import optimise as cli_opt
 
 KEYS = ("amplitude_pct", "frequency_hz", "hysteresis_pct", "vibration_pct", "baseline_hysteresis_pct",
@@ -73,8 +73,8 @@ def test_cli_optimise_pwm_branch_resimulated_independently(tmp_path):
     import numpy as np
 
     import valvejax as vj
-    from valvejax import metrics
-    from valvejax.optimise import ramp_vibration_pct
+    from valvejax import _metrics as metrics
+    from valvejax._optimise.optimise import ramp_vibration_pct
 
     out = tmp_path / "pwm"
     rc = cli.main(["optimise", "--quick", "--pwm", "--pwm-range", "50,400", "--out", str(out)])

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from valvejax.cli import main
+from valvejax._cli.main import main
 
 
 def test_help_lists_commands(capsys):
@@ -39,7 +39,7 @@ def test_usage_error_exit_2_and_bad_value_exit_1(tmp_path):
 
 
 def test_compile_cache_dir_from_the_environment():
-    from valvejax.cli import compile_cache_dir
+    from valvejax._cli.main import compile_cache_dir
 
     assert compile_cache_dir({"VALVEJAX_CACHE_DIR": "off"}) is None
     assert compile_cache_dir({"VALVEJAX_CACHE_DIR": ""}) is None

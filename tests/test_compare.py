@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import compare as C
-from valvejax.diagnose import ar_fit
+from valvejax._diagnose import compare as C
+from valvejax._diagnose.statistics import ar_fit
 
 DATA = os.path.join(os.path.dirname(vj.__file__), "data")
 

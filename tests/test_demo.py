@@ -2,7 +2,7 @@
 
 import json
 
-from valvejax.cli import main
+from valvejax._cli.main import main
 
 
 def test_demo_quick_runs_every_step_and_writes_the_report(tmp_path):

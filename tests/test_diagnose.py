@@ -10,8 +10,10 @@ import pytest
 from scipy import stats
 
 import valvejax as vj
-from valvejax import diagnose as D
-from valvejax.effects import AbstractEffect
+from valvejax._diagnose import diagnose as D
+from valvejax import AbstractEffect
+from valvejax._diagnose import statistics as _dstat
+from valvejax._data import synthetic as _dsyn
 
 FAST = ("Fc", "Fs")  # the fitted friction in the fast cases (the slow ones fit all of LuGre)
 
@@ -37,7 +39,7 @@ def test_prewhitened_score_test_is_calibrated_and_naive_one_is_not():
     for _ in range(trials):
         y = _ar1(rng, n, 0.8)
         r = y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
-        rej_w += D._lm_statistic(r, X, Z, [n]) > crit
+        rej_w += _dstat.lm_statistic(r, X, Z, [n]) > crit
         Q, _ = np.linalg.qr(X)
         Zm = Z - Q @ (Q.T @ Z)
         g = Zm.T @ r
@@ -49,7 +51,7 @@ def test_prewhitened_score_test_is_calibrated_and_naive_one_is_not():
 
 def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, max_iter=30, **kw):
     """The settings of experiments/diagnose_study.py are base_iter=60, max_iter=40."""
-    lg = D.hidden_effect_log(effect, seed=seed, noise_pct=noise_pct)
+    lg = vj.hidden_effect_log(effect, seed=seed, noise_pct=noise_pct)
     base = D.refit(vj.thesis(), lg, names, max_iter=base_iter)
     dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, max_iter=max_iter, **kw)
     return lg, dg
@@ -58,7 +60,7 @@ def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, ma
 def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
     # one extra start here (default: 3) and no continuation run (the slow tests use both) to keep it short
     lg, dg = _case("flow_force", seed=5, starts=(1.0,), continuation=())
-    floor = D.noise_floor(lg, 0.5)
+    floor = _dsyn.hidden_noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"
     assert dg.ranking[0]["nrmse_before"] > 3 * floor
@@ -98,7 +100,7 @@ def test_no_hidden_effect_gives_no_verdict():
     """One seed here; the false-positive rate over 20 seeds is the slow test below."""
     lg, dg = _case(None, seed=21, n_multistart=0)  # the multi-start's effect on the rate: the slow test
     assert dg.verdict is None, dg.verdict_text
-    assert dg.ranking[0]["nrmse_before"] < 1.1 * D.noise_floor(lg, 0.5)
+    assert dg.ranking[0]["nrmse_before"] < 1.1 * _dsyn.hidden_noise_floor(lg, 0.5)
     assert "no candidate" in dg.verdict_text
 
 
@@ -122,12 +124,12 @@ def test_effect_outside_the_library_gives_none_or_weak_and_its_signature():
     lg, dg = _case(FlowMeterCyclicError(a=jnp.asarray(0.4)), seed=7)
     top = dg.ranking[0]
     if dg.verdict is not None:  # allowed only as a weak improvement: far from the noise floor
-        assert dg.ranking[0]["nrmse_after"] > 2 * D.noise_floor(lg, 0.5)
+        assert dg.ranking[0]["nrmse_after"] > 2 * _dsyn.hidden_noise_floor(lg, 0.5)
     else:  # "none", and the text names what the residual correlates with
         assert "no candidate" in dg.verdict_text
         assert dg.signature["strongest"] in dg.verdict_text
     assert dg.signature["strongest"] in ("position", "current level"), dg.signature
-    assert top["nrmse_before"] > 3 * D.noise_floor(lg, 0.5)
+    assert top["nrmse_before"] > 3 * _dsyn.hidden_noise_floor(lg, 0.5)
 
 
 def _short(reason):
@@ -150,10 +152,10 @@ def _short(reason):
                                             "a refit from the truth reaches 1.17 %")),
 ])
 def test_hidden_effect_ranks_first_full_lugre(effect):
-    lg, dg = _case(effect, seed=3, names=D.LUGRE, n_confirm=4, base_iter=60, max_iter=40)  # as the study
+    lg, dg = _case(effect, seed=3, names=vj.LUGRE, n_confirm=4, base_iter=60, max_iter=40)  # as the study
     assert dg.ranking[0]["effect"] == effect, dg.verdict_text
     assert dg.verdict == effect
-    assert dg.ranking[0]["nrmse_after"] < 1.3 * D.noise_floor(lg, 0.5)
+    assert dg.ranking[0]["nrmse_after"] < 1.3 * _dsyn.hidden_noise_floor(lg, 0.5)
 
 
 @pytest.mark.slow
@@ -165,13 +167,13 @@ def test_false_positive_rate_over_seeds():
 
 @pytest.mark.slow
 def test_two_effects_in_turn():
-    from valvejax.effects import typical_effect
+    from valvejax import typical_effect
 
     vl = vj.thesis().with_effect(typical_effect("flow_force"))
-    lg = D.hidden_effect_log(typical_effect("coil_drift"), valve=vl, seed=9)
+    lg = vj.hidden_effect_log(typical_effect("coil_drift"), valve=vl, seed=9)
     base = D.refit(vj.thesis(), lg, FAST, max_iter=30)
     d1 = D.diagnose(base.valve, lg, names=FAST, baseline=base, n_confirm=2, max_iter=30)
     assert d1.verdict in ("flow_force", "coil_drift")
     d2 = D.diagnose(d1.best_fit.valve, lg, names=FAST, n_confirm=2, max_iter=30)
     assert {d1.verdict, d2.verdict} == {"flow_force", "coil_drift"}
-    assert D._total_nrmse(d2.best_fit, [lg]) < 1.2 * D.noise_floor(lg, 0.5)
+    assert D._total_nrmse(d2.best_fit, [lg]) < 1.2 * _dsyn.hidden_noise_floor(lg, 0.5)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax.effects import EFFECTS, LIBRARY, AbstractEffect, register_effect, typical_effect
+from valvejax import EFFECTS, LIBRARY, AbstractEffect, register_effect, typical_effect
 
 TS = np.arange(0, 1.5 + 1e-9, 1 / 250)
 M = vj.FixedStep(2.5e-4)
@@ -83,7 +83,7 @@ def test_sensor_lag_is_a_first_order_lag(drive):
     """On a clean ramp the lagged output is the true one through tau dy_m/dt = y - y_m (to O(tau0/tau))."""
     from scipy.signal import lfilter
 
-    from valvejax.valve import thesis_valve
+    from helpers import thesis_valve
 
     tau = 0.02
     vl = thesis_valve(friction=vj.NoFriction())
@@ -99,7 +99,7 @@ def test_sensor_lag_is_a_first_order_lag(drive):
 
 
 def test_magnetic_hysteresis_widens_the_loop(drive):
-    from valvejax.valve import thesis_valve
+    from helpers import thesis_valve
 
     vl = thesis_valve(friction=vj.NoFriction())  # no friction: any loop is magnetic
     ts = np.arange(0, 1.5 + 1e-9, 1 / 1000)

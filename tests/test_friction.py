@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax._smooth import smooth_abs, smooth_sign
-from valvejax.valve import thesis_valve
+from valvejax._model.smooth import smooth_abs, smooth_sign
+from helpers import thesis_valve
 
 V = np.concatenate([-np.logspace(-7, -2, 60), np.logspace(-7, -2, 60)])
 

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import identify
+import valvejax as vj
+from valvejax._data import preprocess as _dprep
+from valvejax._fit import fit as _ffit
+from valvejax._fit import lm as _flm
+from valvejax._fit import problem as _fproblem
+from valvejax._fit import starts as _fstarts
+from valvejax._fit import uncertainty as _func
 
 TRUTH = {"Fc": 0.12, "Fs": 0.25}
 
@@ -52,9 +58,9 @@ def test_noise_floor_estimates_white_output_noise():
     vl = vj.set_params(vj.thesis(), TRUTH)
     for noise in (0.03, 0.1):
         lg = vj.synthetic_log(vl, vj.thesis_exp(scale=0.2), fs=500.0, noise_i_A=2e-5, noise_y=noise, seed=3)
-        prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
+        prob = _fproblem.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
         expected = lg.n * (noise / float(prob.spans[0])) ** 2
-        assert abs(identify.noise_floor(prob) / expected - 1) < 0.1, (noise, identify.noise_floor(prob), expected)
+        assert abs(_fproblem.noise_floor(prob) / expected - 1) < 0.1, (noise, _fproblem.noise_floor(prob), expected)
 
 
 def test_scan_finds_the_slip_valley():
@@ -62,7 +68,7 @@ def test_scan_finds_the_slip_valley():
     3 % of the true Fs - Fc and 5 % of Fc, at a cost far below the start's."""
     lg = _log(seed=7, fs=500.0)
     start = {"Fc": 0.126, "Fs": 0.126 + 0.8 * 0.13}
-    pts, info = identify.scan_starts(vj.thesis(), [lg], ("Fc", "Fs"), start)
+    pts, info = _fstarts.scan_starts(vj.thesis(), [lg], ("Fc", "Fs"), start)
     best = pts[0]
     assert abs((best["Fs"] - best["Fc"]) / 0.13 - 1) < 0.03, best
     assert abs(best["Fc"] / 0.12 - 1) < 0.05, best
@@ -75,21 +81,21 @@ def test_scan_crosses_the_valley_when_the_guess_fc_is_low():
     second line (Fs - Fc at the start's Fs) then crosses the true valley: Fs - Fc within 3 %
     and Fc within 5 % of the truth."""
     lg = _log(seed=3, scale=0.2)
-    pts, _ = identify.scan_starts(vj.thesis(), [lg], ("Fc", "Fs"), {"Fc": 0.86 * 0.12, "Fs": 1.004 * 0.25})
+    pts, _ = _fstarts.scan_starts(vj.thesis(), [lg], ("Fc", "Fs"), {"Fc": 0.86 * 0.12, "Fs": 1.004 * 0.25})
     best = pts[0]
     assert abs((best["Fs"] - best["Fc"]) / 0.13 - 1) < 0.03, best
     assert abs(best["Fc"] / 0.12 - 1) < 0.05, best
 
 
 def test_truth_sits_at_the_noise_floor_with_the_command_referenced_drive():
-    """With the drive current referenced to the command (`logs.filter_current`), the model at the
+    """With the drive current referenced to the command (`_dprep.filter_current`), the model at the
     true parameters explains the data down to its noise: cost / noise floor within 10 % of 1 (it
     was 78.7 with the whole current low-passed at 20 Hz on this 6 s log, 852 on a 30 s log)."""
     for seed in (1, 2):
         lg = _log(seed=seed, scale=0.2)
-        prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
+        prob = _fproblem.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
         th = jnp.asarray(prob.transform.to_theta([TRUTH["Fc"], TRUTH["Fs"]]))
-        ratio = float(jnp.sum(identify._residual(prob, th) ** 2)) / identify.noise_floor(prob)
+        ratio = float(jnp.sum(_fproblem.residual(prob, th) ** 2)) / _fproblem.noise_floor(prob)
         assert 0.9 < ratio < 1.1, (seed, ratio)
 
 
@@ -108,8 +114,8 @@ def _state_at(prob, fc, fs):
     import jax.numpy as jnp
 
     th = jnp.asarray(np.concatenate([prob.transform.to_theta([fc, fs]), np.zeros(prob.n_off)]))
-    r = identify._residual(prob, th)
-    return identify._LMState(th, r, None, jnp.sum(r * r), 0.0, 2.0, 1, 1)
+    r = _fproblem.residual(prob, th)
+    return _flm.LMState(th, r, None, jnp.sum(r * r), 0.0, 2.0, 1, 1)
 
 
 def test_multistart_trigger_uses_the_noise_floor():
@@ -117,11 +123,11 @@ def test_multistart_trigger_uses_the_noise_floor():
     accepts it; its cost is many times the noise floor, so `_good` rejects it, while the
     truth passes (the end-to-end restarts: `test_restarts_recover_from_a_wrong_slip_count_slow`)."""
     lg = _log(seed=7, fs=500.0)
-    prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"))
+    prob = _fproblem.make_problem(vj.thesis(), [lg], ("Fc", "Fs"))
     bad, good = _state_at(prob, 0.12, 0.12 + 0.85 * 0.13), _state_at(prob, 0.12, 0.25)
-    assert min(identify._fit_pct_from_state(bad, prob)) > 90.0
-    assert float(bad.cost) > identify.NOISE_RATIO_LIMIT * identify.noise_floor(prob)
-    assert not identify._good(bad, prob, 90.0) and identify._good(good, prob, 90.0)
+    assert min(_ffit.fit_pct_of_state(bad, prob)) > 90.0
+    assert float(bad.cost) > _fstarts.NOISE_RATIO_LIMIT * _fproblem.noise_floor(prob)
+    assert not _ffit.is_good(bad, prob, 90.0) and _ffit.is_good(good, prob, 90.0)
 
 
 @pytest.mark.slow
@@ -137,7 +143,7 @@ def test_restarts_recover_from_a_wrong_slip_count_slow():
 
 
 def test_initial_guess_from_geometry_is_close():
-    g = identify.initial_guess(vj.thesis(), [_log(seed=2, scale=0.2, fs=500.0)], identify.LUGRE)
+    g = _fstarts.initial_guess(vj.thesis(), [_log(seed=2, scale=0.2, fs=500.0)], vj.LUGRE)
     assert abs(g["Fc"] / TRUTH["Fc"] - 1) < 0.25 and abs(g["Fs"] / TRUTH["Fs"] - 1) < 0.25
 
 
@@ -153,17 +159,17 @@ def test_wrong_output_kind_is_a_clear_error():
 
 
 def test_transform_roundtrip_respects_bounds():
-    tr, _ = identify.make_transform(vj.thesis(), identify.LUGRE)
+    tr, _ = _fproblem.make_transform(vj.thesis(), vj.LUGRE)
     p = np.array([0.12, 0.25, 1e-4, 1e5, 470.0, 0.2])
     np.testing.assert_allclose(np.asarray(tr.to_phys(tr.to_theta(p))), p, rtol=1e-9)
     big = np.asarray(tr.to_phys(np.full(6, 50.0)))
-    assert np.all(big <= np.array([vj.params.BOUNDS[n][1] for n in identify.LUGRE]) * (1 + 1e-12))
+    assert np.all(big <= np.array([vj.params.BOUNDS[n][1] for n in vj.LUGRE]) * (1 + 1e-12))
 
 
 def test_transform_numpy_path_matches_jax():
     """to_phys on NumPy input (used after the solve) equals its jnp path, and dphys_dtheta equals
     jacfwd's, for the three kinds of bound (log on [lo, hi], hi * sigmoid, linear on [lo, hi])."""
-    tr = identify.Transform(np.array([0, 1, 2]), np.array([1e-3, 0.0, -2.0]), np.array([10.0, 5.0, 3.0]))
+    tr = _fproblem.Transform(np.array([0, 1, 2]), np.array([1e-3, 0.0, -2.0]), np.array([10.0, 5.0, 3.0]))
     th = np.array([-1.3, 0.4, 2.2])
     p = tr.to_phys(th)
     assert isinstance(p, np.ndarray)
@@ -228,7 +234,7 @@ def test_six_parameter_default_is_honest_slow():
     """The default six-parameter fit of one slow ramp: sigma1 (and others the ramp cannot
     determine) flagged with advice; Fc and Fs either within 5 % or, where not, their standard
     errors cover the truth (the correlation with the undetermined ones inflates them)."""
-    res = vj.fit(vj.thesis(), _log(seed=3), identify.LUGRE, multistart=0, max_iter=40)
+    res = vj.fit(vj.thesis(), _log(seed=3), vj.LUGRE, multistart=0, max_iter=40)
     assert not all(res.identifiable.values())
     assert any("dither" in a or "reversals" in a or "faster ramps" in a for a in res.advice)
     for n, v in TRUTH.items():
@@ -249,9 +255,9 @@ def test_joint_fit_with_offsets_slow():
 
 
 def test_staged_order():
-    assert identify.fit_stages(identify.LUGRE) == [("Fc", "Fs"), ("Fc", "Fs", "vs", "sigma0"), identify.LUGRE]
-    assert identify.fit_stages(("Fc", "Fs", "sensor_lag.tau")) == [("Fc", "Fs"), ("Fc", "Fs", "sensor_lag.tau")]
-    assert identify.fit_stages(("sigma0",)) == [("sigma0",)]
+    assert _ffit.fit_stages(vj.LUGRE) == [("Fc", "Fs"), ("Fc", "Fs", "vs", "sigma0"), vj.LUGRE]
+    assert _ffit.fit_stages(("Fc", "Fs", "sensor_lag.tau")) == [("Fc", "Fs"), ("Fc", "Fs", "sensor_lag.tau")]
+    assert _ffit.fit_stages(("sigma0",)) == [("sigma0",)]
 
 
 def test_hac_covariance_of_correlated_noise():
@@ -270,7 +276,7 @@ def test_hac_covariance_of_correlated_noise():
         b = np.linalg.lstsq(J, e, rcond=None)[0]
         r = e - J @ b
         est.append(b[1])
-        hac.append(np.sqrt(identify.hac_covariance(J, r)[1, 1]))
+        hac.append(np.sqrt(_func.hac_covariance(J, r)[1, 1]))
         iid.append(np.sqrt(r @ r / (n - 2) * np.linalg.inv(J.T @ J)[1, 1]))
     true_sd = np.std(est)
     assert 0.7 < np.mean(hac) / true_sd < 1.3, (np.mean(hac), true_sd)
@@ -280,16 +286,16 @@ def test_hac_covariance_of_correlated_noise():
 def test_drive_noise_reverse_pass_equals_forward_tangents():
     """`drive_noise_covariance` forms J^T dq from one reverse pass per parameter (W = (dq/dc)^T J);
     it must equal the forward tangents dq = (dq/dc) c of the same draws."""
-    from valvejax.logs import current_spline
+    from valvejax._data.preprocess import current_spline
 
     lg = _log(seed=2, scale=0.1)
-    prob = identify.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
+    prob = _fproblem.make_problem(vj.thesis(), [lg], ("Fc", "Fs"), offsets=False)
     p = np.array([TRUTH["Fc"], TRUTH["Fs"]])
-    _, J = identify._res_and_jac_phys(prob, jnp.asarray(p), jnp.zeros(0))
+    _, J = _fproblem.residual_and_jacobian_phys(prob, jnp.asarray(p), jnp.zeros(0))
     J = np.asarray(J)
     C = np.asarray(current_spline(lg, np.random.default_rng(0).normal(0.0, 2e-5, (lg.n, 3))).coef)
-    dq = np.asarray(identify._drive_jvps(prob, 0, jnp.asarray(p), jnp.asarray(np.moveaxis(C, -1, 0))))
-    W = np.asarray(identify._drive_vjps(prob, 0, jnp.asarray(p), jnp.asarray(J.T)))
+    dq = np.asarray(_func._drive_jvps(prob, 0, jnp.asarray(p), jnp.asarray(np.moveaxis(C, -1, 0))))
+    W = np.asarray(_func._drive_vjps(prob, 0, jnp.asarray(p), jnp.asarray(J.T)))
     G_fwd, G_rev = J.T @ dq.T, np.tensordot(W, C, axes=((1, 2), (0, 1)))
     assert np.max(np.abs(G_fwd)) > 0
     np.testing.assert_allclose(G_rev, G_fwd, rtol=1e-7, atol=1e-9 * np.max(np.abs(G_fwd)))

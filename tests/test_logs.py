@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import logs
+from valvejax._data import preprocess as logs
+from valvejax._data import preprocess as _dprep
 
 HEADER = "t,u,i,q\n"
 
@@ -123,21 +124,21 @@ def test_arrays_and_dataframe():
 def test_segments_several_ramps_and_dither_detection():
     t = np.arange(0, 6, 1e-3)
     u = np.interp(t, [0, 1, 1.5, 2.5, 3, 4, 4.5, 5.5, 6], [0, 12, 12, 0, 0, 12, 12, 0, 0])
-    kinds = [s.kind for s in logs.detect_segments(t, u)]
+    kinds = [s.kind for s in _dprep.detect_segments(t, u)]
     assert kinds == ["rising", "hold", "falling", "hold", "rising", "hold", "falling", "hold"]
     ud = u + 0.3 * np.sin(2 * np.pi * 100 * t)
-    assert abs(logs.detect_dither_hz(t, ud) - 100.0) < 1.0
-    assert logs.detect_dither_hz(t, u + np.random.default_rng(0).normal(0, 0.01, t.shape)) is None
-    kinds_d = [s.kind for s in logs.detect_segments(t, ud)]
+    assert abs(_dprep.detect_dither_hz(t, ud) - 100.0) < 1.0
+    assert _dprep.detect_dither_hz(t, u + np.random.default_rng(0).normal(0, 0.01, t.shape)) is None
+    kinds_d = [s.kind for s in _dprep.detect_segments(t, ud)]
     assert kinds_d == kinds
-    avg = logs.dither_average(t, ud, 0.01)
+    avg = _dprep.dither_average(t, ud, 0.01)
     assert np.max(np.abs(avg - u)[500:-500]) < 0.05
 
 
 def test_lowpass_is_zero_phase():
     t = np.arange(0, 2, 1e-3)
     x = np.sin(2 * np.pi * 2 * t)
-    y = logs.lowpass(x + 0.1 * np.sin(2 * np.pi * 200 * t), 1000.0, 20.0)
+    y = _dprep.lowpass(x + 0.1 * np.sin(2 * np.pi * 200 * t), 1000.0, 20.0)
     assert np.max(np.abs(y - x)[200:-200]) < 0.01
 
 
@@ -160,13 +161,13 @@ def test_shipped_logs_read():
 def test_current_noise_std_and_fit_method():
     """The white-noise level of the logged current is found from its part above fs/4, also
     with a 100 Hz dither; the fit's RK4 step divides the sample step evenly."""
-    lg = logs.shipped_log("ramp_valve_A.csv")  # 2e-5 A noise (its README)
-    assert 0.8 < logs.current_noise_std(lg) / 2e-5 < 1.2
-    lgd = logs.shipped_log("ramp_valve_A_dither.csv")
-    assert 0.8 < logs.current_noise_std(lgd) / 2e-5 < 1.2
-    m = logs.fit_method(lg)
-    assert isinstance(m, vj.FixedStep) and m.dt <= logs.FIT_DT_MAX_S and abs((1e-3 / m.dt) - round(1e-3 / m.dt)) < 1e-9
-    sp = logs.current_spline(lg, np.zeros(lg.n))
+    lg = vj.shipped_log("ramp_valve_A.csv")  # 2e-5 A noise (its README)
+    assert 0.8 < _dprep.current_noise_std(lg) / 2e-5 < 1.2
+    lgd = vj.shipped_log("ramp_valve_A_dither.csv")
+    assert 0.8 < _dprep.current_noise_std(lgd) / 2e-5 < 1.2
+    m = vj.STEP_POLICY.for_fit(lg.fs, lg.dither_hz)
+    assert isinstance(m, vj.FixedStep) and m.dt <= vj.STEP_POLICY.fit_dt_max_s and abs((1e-3 / m.dt) - round(1e-3 / m.dt)) < 1e-9
+    sp = _dprep.current_spline(lg, np.zeros(lg.n))
     assert np.allclose(np.asarray(sp.coef), 0.0)  # linear in the current
 
 
@@ -176,19 +177,19 @@ def test_command_referenced_current_keeps_ramp_corners_and_is_linear():
     current everywhere (ends included), while the whole current low-passed at 20 Hz (the thesis's
     filter, reference=False) rounds the ramp corners by > 1e-4 A; it is linear in the current; a
     100 Hz dither in the current passes (rest cut at 300 Hz)."""
-    from valvejax.logs import jax_map
+    from valvejax._data.synthetic import jax_map
 
     vl = vj.set_params(vj.thesis(), {"Fc": 0.12, "Fs": 0.25})
     cmd = vj.thesis_exp(scale=0.2)
     lg = vj.synthetic_log(vl, cmd, fs=1000.0, noise_i_A=2e-5, noise_y=0.03, seed=3)
     exact = np.asarray(jax_map(cmd, lg.t)) / float(vl.R)
-    assert np.max(np.abs(logs.current_for_drive(lg) - exact)) < 2e-6
-    assert np.max(np.abs(logs.current_for_drive(lg, reference=False) - exact)) > 1e-4
+    assert np.max(np.abs(_dprep.current_for_drive(lg) - exact)) < 2e-6
+    assert np.max(np.abs(_dprep.current_for_drive(lg, reference=False) - exact)) > 1e-4
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=lg.n), rng.normal(size=lg.n)
-    np.testing.assert_allclose(logs.filter_current(lg, 2 * a - 3 * b),
-                               2 * logs.filter_current(lg, a) - 3 * logs.filter_current(lg, b), atol=1e-12)
+    np.testing.assert_allclose(_dprep.filter_current(lg, 2 * a - 3 * b),
+                               2 * _dprep.filter_current(lg, a) - 3 * _dprep.filter_current(lg, b), atol=1e-12)
     d = vj.SineDither(jnp.asarray(2.0), jnp.asarray(100.0))  # 2 % of 12 V: 2.4e-3 A through 100 Ohm
     lgd = vj.synthetic_log(vl, cmd, fs=2000.0, noise_i_A=2e-5, noise_y=0.03, seed=3, dither=d)
     exd = (np.asarray(jax_map(cmd, lgd.t)) + np.asarray(jax_map(d, lgd.t))) / float(vl.R)
-    assert np.max(np.abs(logs.current_for_drive(lgd) - exd)) < 0.05 * 2.4e-3
+    assert np.max(np.abs(_dprep.current_for_drive(lgd) - exd)) < 0.05 * 2.4e-3

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import valvejax as vj
-from valvejax.outputs import FlowOutput
+from valvejax import FlowOutput
 
 F = jnp.asarray
 FR = vj.LuGre(Fc=F(1.0), Fs=F(1.5), vs=F(1e-3), sigma0=F(1e5), sigma1=F(np.sqrt(1e5)), sigma2=F(0.4))

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from valvejax import metrics as M
+from valvejax import _metrics as M
 
 T = np.linspace(0, 15, 15001)
 U = np.interp(T, [0, 5, 7.5, 12.5, 15], [0, 12, 12, 0, 0])
@@ -89,7 +89,7 @@ def test_branch_interpolation_equals_jnp_interp():
     import jax.numpy as jnp
     import numpy as np
 
-    from valvejax import metrics
+    from valvejax import _metrics as metrics
 
     rng = np.random.default_rng(0)
     for noisy in (False, True):

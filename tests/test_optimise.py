@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import metrics
-from valvejax import optimise as O
-from valvejax.loss import LossConfig, loss_terms, make_protocol
+from valvejax import _metrics as metrics
+from valvejax._optimise import optimise as O
+from valvejax._optimise.loss import LossConfig, loss_terms, make_protocol
 
 CFG = LossConfig(protocol_scale=0.2, n_phases=1)
 CFG4 = LossConfig(protocol_scale=0.2, n_phases=4)

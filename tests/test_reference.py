@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import metrics
+from valvejax import _metrics as metrics
 
 import reference as R
 

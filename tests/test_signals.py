@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax.valve import thesis_valve
+from helpers import thesis_valve
 
 
 def test_thesis_protocols_follow_contract():
@@ -78,7 +78,7 @@ def test_fourier_pwm_reproduces_switched_ripple():
 
 @pytest.mark.parametrize("kind", ["uniform", "short_last", "uneven"])
 def test_sampled_interval_lookup_matches_numpy_interp(kind):
-    from valvejax.signals import interp_linear, is_gridded
+    from valvejax._signals import interp_linear, is_gridded
 
     rng = np.random.default_rng(1)
     ts = {"uniform": np.arange(200) / 100.0,
@@ -97,7 +97,7 @@ def test_sampled_interval_lookup_matches_numpy_interp(kind):
 def test_log_spline_lookup_matches_scipy():
     from scipy.interpolate import CubicSpline
 
-    from valvejax.logs import Spline
+    from valvejax import Spline
 
     ts = np.append(np.arange(0, 2.0, 0.05), 2.013)  # a log's knots with its last sample appended
     ys = np.sin(3 * ts)

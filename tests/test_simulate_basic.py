@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import metrics
+from valvejax import _metrics as metrics
 
 
 def test_static_gain_without_friction():
     """With no friction the spool settles at x = alpha u / (R k) (eq. 7-8 at rest)."""
-    from valvejax.valve import thesis_valve
+    from helpers import thesis_valve
 
     vl = thesis_valve(friction=vj.NoFriction())
     sol = vj.simulate(vl, vj.VoltageDrive(vj.step(6.0, 0.0, 3.0)), fs=200.0)

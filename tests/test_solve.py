@@ -46,14 +46,14 @@ def test_status_is_traceable_under_jit():
 
 
 def test_method_choice():
-    from valvejax.solve import choose_method
+    from valvejax import STEP_POLICY
 
-    assert isinstance(choose_method(vj.VoltageDrive(vj.thesis_sim())), vj.Adaptive)
-    assert isinstance(choose_method(vj.VoltageDrive(vj.thesis_sim(), vj.SineDither(2.0, 100.0))), vj.FixedStep)
+    assert isinstance(vj.STEP_POLICY.for_drive(vj.VoltageDrive(vj.thesis_sim())), vj.Adaptive)
+    assert isinstance(vj.STEP_POLICY.for_drive(vj.VoltageDrive(vj.thesis_sim(), vj.SineDither(2.0, 100.0))), vj.FixedStep)
     # a step makes fixed-step RK4 unstable: adaptive even with dither
-    assert isinstance(choose_method(vj.VoltageDrive(vj.step(6.0, 0.01, 0.1), vj.SineDither(2.0, 100.0))),
+    assert isinstance(vj.STEP_POLICY.for_drive(vj.VoltageDrive(vj.step(6.0, 0.01, 0.1), vj.SineDither(2.0, 100.0))),
                       vj.Adaptive)
-    m = choose_method(vj.VoltageDrive(vj.thesis_sim(), pwm=vj.FourierPWM(frequency_hz=200.0)))
+    m = vj.STEP_POLICY.for_drive(vj.VoltageDrive(vj.thesis_sim(), pwm=vj.FourierPWM(frequency_hz=200.0)))
     assert isinstance(m, vj.FixedStep) and m.dt <= 1 / (6 * 200 * 12) + 1e-15
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-from valvejax import _tsit5_loop as L
+from valvejax._solve import tsit5 as L
 
 
 def _both(drive, fs=1000.0, **kw):

@@ -1,8 +1,6 @@
 """Helpers shared by the CLI commands."""
 
-import csv
-import os
-import tempfile
+from .._data.io import write_csv_atomic as write_csv_atomic  # noqa: F401  (the commands import it from here)
 
 
 def add_out(p, default="out"):
@@ -22,20 +20,3 @@ def parse_range(text, name):
     if not a < b:
         raise ValueError(f"{name} must have LOW < HIGH, got {text!r}")
     return a, b
-
-
-def write_csv_atomic(path, header, rows):
-    """Write a CSV atomically (temp file + rename)."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".csv")
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh)
-            w.writerow(header)
-            w.writerows(rows)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

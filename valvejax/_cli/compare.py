@@ -3,7 +3,7 @@ errors by regime; figures and comparison.json in --out."""
 
 import os
 
-from ..params import load_valve, write_json_atomic
+from .._data.io import load_valve, write_json_atomic
 from .common import add_out, add_valve
 
 
@@ -16,7 +16,7 @@ def add_log_columns(p):
 
 def read_logs(paths, args):
     """Read every log; return (logs, errors) where errors are messages of the bad ones."""
-    from ..logs import read_log
+    from .._data.io import read_log
 
     logs, errors = [], []
     for p in paths:
@@ -44,7 +44,7 @@ def add_parser(sub):
 
 def compare_to(out, valve, logs, prefix="", offset=True):
     """Run `compare`, write comparison.json and figures; return (result, figures)."""
-    from ..compare import compare, comparison_json
+    from .._diagnose.compare import compare, comparison_json
     from ..plots.diagnose import plot_compare, plot_regimes
 
     c = compare(valve, logs, offset=offset)

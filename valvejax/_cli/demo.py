@@ -5,7 +5,7 @@ import importlib
 import os
 import time
 
-from ..params import write_json_atomic
+from .._data.io import write_json_atomic
 from .common import add_out
 
 STEPS = ("simulate", "identify", "diagnose", "optimise")

@@ -7,7 +7,7 @@ verdict's effect added (diagnosed.valve.json) and figures into --out."""
 import os
 import time
 
-from ..params import load_valve, save_valve, write_json_atomic
+from .._data.io import load_valve, save_valve, write_json_atomic
 from .common import add_out, add_valve
 from .compare import add_log_columns, read_logs
 
@@ -36,7 +36,7 @@ def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=
                 continuation=None):
     """Run `diagnose`, write diagnosis.json, diagnosed.valve.json and figures
     (`continuation`: `diagnose`'s continuation windows, None = its default)."""
-    from ..diagnose import diagnose
+    from .._diagnose.diagnose import diagnose
     from ..plots.diagnose import plot_ranking
 
     dg = diagnose(valve, logs, names=names, candidates=candidates, n_confirm=n_confirm, alpha=alpha,
@@ -79,10 +79,10 @@ DEMO_EFFECT = "flow_force"
 def demo_step(out_dir, ctx):
     """Compare the thesis valve with a shipped log that has a hidden effect,
     diagnose, add the effect, refit, and show the error falling."""
-    from ..diagnose import refit
-    from ..journal import Journal
-    from ..logs import read_log
-    from ..params import thesis
+    from .._diagnose.diagnose import refit
+    from .._diagnose.journal import Journal
+    from .._data.io import read_log
+    from .._model.params import thesis
     from ..plots.diagnose import plot_journal
     from .compare import compare_to
 

@@ -13,9 +13,11 @@ import sys
 
 import numpy as np
 
-from ..identify import LUGRE, fit
-from ..logs import LogError, read_log
-from ..params import load_valve, save_valve
+from .._fit.fit import fit
+from .._model.params import LUGRE
+from .._data.io import read_log
+from .._results import LogError
+from .._data.io import load_valve, save_valve
 from .common import add_out, add_valve, write_csv_atomic
 
 
@@ -137,7 +139,7 @@ def run(args):
             bar.write(f"{path}: skipped: {exc}", file=sys.stderr)
     # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured
     # faster than one by one, experiments/bench_identify.py); a bad log comes back as its exception
-    from ..batch import fit_many
+    from .._fit.batch import fit_many
 
     for c0 in range(0, len(todo), BATCH_CHUNK):
         chunk = todo[c0:c0 + BATCH_CHUNK]
@@ -215,7 +217,7 @@ def demo_step(out_dir, ctx):
     iterations, ~17 s CPU (mostly compilation); full ~28 s CPU. Puts
     ctx["identified_valve"], ctx["fit"] (FitResult), ctx["log"] for the
     diagnose and optimise steps."""
-    from ..logs import shipped_log
+    from .._data.io import shipped_log
     from ..plots.identify import plot_fit
 
     from .. import thesis

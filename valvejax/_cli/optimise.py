@@ -14,7 +14,7 @@ import os
 
 
 from ..loss import DEFAULT_VIBRATION_LIMIT_PCT, DEFAULT_WEIGHT
-from ..params import load_valve, write_json_atomic
+from .._data.io import load_valve, write_json_atomic
 from .common import add_out, add_valve, parse_range, write_csv_atomic
 
 

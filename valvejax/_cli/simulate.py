@@ -5,9 +5,11 @@ import os
 
 import numpy as np
 
-from .. import load_valve, metrics, simulate
-from ..params import write_json_atomic
-from ..signals import FourierPWM, SineDither, VoltageDrive, protocol
+from .. import _metrics as metrics
+from .. import load_valve, simulate
+from .._data.io import write_json_atomic
+from .._drives import FourierPWM, SineDither, VoltageDrive
+from .._signals import protocol
 from .common import add_out, add_valve, write_csv_atomic
 
 

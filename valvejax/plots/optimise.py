@@ -7,7 +7,7 @@ import numpy as np
 
 from . import save_figure
 
-from ..metrics import period_average
+from .._metrics import period_average
 
 
 def _save(fig, path):

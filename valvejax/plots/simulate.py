@@ -5,7 +5,7 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..metrics import period_average
+from .._metrics import period_average
 
 
 def plot_hysteresis(sols: dict, path, xlabel="command u (V)"):

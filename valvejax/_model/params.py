@@ -6,20 +6,21 @@ Every scalar parameter of a valve has a flat name: the core ones (`m`, `R`,
 effects' as `<effect>.<param>` (e.g. `sensor_lag.tau`).
 """
 
-import json
-import os
-import tempfile
+import dataclasses
 
 import equinox as eqx
 import jax.numpy as jnp
 
 from .effects import EFFECTS, effect_params, make_effect
+from . import library  # noqa: F401  (registers the contract effects in EFFECTS)
 from .friction import FRICTION_MODELS, LuGre
-from .outputs import FlowOutput, PressureOutput
+from .output import FlowOutput, PressureOutput
 from .valve import Valve
 
 CORE = ("m", "R", "L", "alpha", "k", "C", "Vmax")
-FRICTION = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
+LUGRE = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
+"""The LuGre friction parameters (thesis eq. 5-7), in the order identification fits them."""
+FRICTION = LUGRE
 
 UNITS = {
     "m": "kg", "R": "Ohm", "L": "H", "alpha": "N/A", "k": "N/m", "C": "N s/m",
@@ -82,8 +83,6 @@ def _where(valve: Valve, name: str):
 
 def param_names(valve: Valve) -> list[str]:
     """All flat parameter names of `valve`."""
-    import dataclasses
-
     names = list(CORE)
     for obj in (valve.friction, valve.output):
         names += [f.name for f in dataclasses.fields(obj) if not f.metadata.get("static", False)]
@@ -138,7 +137,6 @@ def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
         if fname not in FRICTION_MODELS:
             raise ValueError(f"{source}: unknown friction model {fname!r}; known: {sorted(FRICTION_MODELS)}")
         cls = FRICTION_MODELS[fname]
-        import dataclasses
         fields = [f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)]
         fr = cls(**{k: _f(d.get("params", {}).get(k, THESIS.get(k, 0.0))) for k in fields})
         valve = eqx.tree_at(lambda a: a.friction, valve, fr)
@@ -159,36 +157,3 @@ def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
         if not jnp.isfinite(fv):
             raise ValueError(f"{source}: parameter {k!r} is not finite: {val!r}")
     return set_params(valve, {k: float(v) for k, v in params.items()})
-
-
-def load_valve(path: str | os.PathLike | None) -> Valve:
-    """Read a valve file (JSON, contract.md); None gives the thesis preset."""
-    if path is None:
-        return thesis()
-    try:
-        with open(path, encoding="utf-8") as fh:
-            d = json.load(fh)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    return valve_from_dict(d, source=str(path))
-
-
-def write_json_atomic(path, obj) -> None:
-    """Write JSON to `path` atomically (temp file + rename)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=2, default=float)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def save_valve(valve: Valve, path, preset: str = "thesis", extra: dict | None = None) -> None:
-    write_json_atomic(path, valve_to_dict(valve, preset, extra))

@@ -66,10 +66,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import metrics
-from .signals import AbstractPWM, FourierPWM, PiecewiseLinear, SineDither, VoltageDrive, thesis_sim
-from .solve import rk4_step
-from .valve import evaluate
+from .. import _metrics as metrics
+from .._drives import AbstractPWM, FourierPWM, SineDither, VoltageDrive
+from .._signals import PiecewiseLinear, thesis_sim
+from .._solve.methods import STEP_POLICY
+from .._solve.rk4 import simulate_locked
 
 DEFAULT_WEIGHT = 10.0
 DEFAULT_VIBRATION_LIMIT_PCT = 0.1
@@ -175,38 +176,6 @@ def pwm_drive(cmd, pwm_frequency_hz, *, phase=0.0, Vmax=12.0, n_harmonics=12):
     return VoltageDrive(cmd, None, PhasedPWM(Vsupply=Vmax, pwm=pwm, phase=phase))
 
 
-def locked_simulate(valve, drive, t1, lock_hz, n_out_max, samples_per_period=16, substeps=4):
-    """RK4 on a grid locked to `lock_hz`: samples every 1/(lock_hz
-    samples_per_period) s, `substeps` RK4 steps between samples, from 0 to at
-    least t1 (s). Forward-mode differentiable (a `lax.while_loop`, whose trip
-    count depends on lock_hz). Returns (t, q, x, n) with n the index of the
-    last computed sample; later entries repeat the last state."""
-    scale = valve.state_scale()
-    dts = 1.0 / (lock_hz * samples_per_period)
-    h = dts / substeps
-    n_out = jnp.minimum(jnp.ceil(t1 / dts).astype(int), n_out_max)
-    y0 = valve.init_state() / scale
-
-    def substep(c, _):
-        t, y = c
-        return (t + h, rk4_step(valve, drive, scale, t, y, h)), None
-
-    buf = jnp.zeros((n_out_max + 1, y0.shape[0]), dtype=y0.dtype).at[0].set(y0)
-
-    def body(c):
-        j, y, b = c
-        (_, y1), _ = jax.lax.scan(substep, (j * dts, y), None, length=substeps)
-        return j + 1, y1, b.at[j + 1].set(y1)
-
-    _, y_last, buf = jax.lax.while_loop(lambda c: c[0] < n_out, body, (0, y0, buf))
-    idx = jnp.arange(n_out_max + 1)
-    buf = jnp.where((idx > n_out)[:, None], y_last[None, :], buf)
-    ts = idx * dts
-    ys = buf * scale
-    _, obs = jax.vmap(lambda t, y: evaluate(valve, drive, t, y))(ts, ys)
-    return ts, obs["q"], obs["x"], n_out
-
-
 EDGE_S = 1e-3
 
 
@@ -248,8 +217,8 @@ def _phase_terms(ts, q, qa, n, proto: Protocol, cfg: LossConfig, period, windows
 def _one_phase(valve, proto: Protocol, cfg: LossConfig, a, f, fp, phase):
     drive = dither_drive(proto.cmd, a, f, phase=phase, pwm_frequency_hz=fp, Vmax=valve.Vmax)
     lock = f if (cfg.lock == "dither" or fp is None) else fp
-    ts, q, _, n = locked_simulate(valve, drive, proto.t1, lock, n_out_max(proto, cfg),
-                                  cfg.samples_per_period, cfg.substeps)
+    ts, q, _, n = simulate_locked(valve, drive, proto.t1, lock, n_out_max(proto, cfg),
+                                  STEP_POLICY.locked(cfg.samples_per_period, cfg.substeps))
     qa = metrics.period_average(ts, q, 1.0 / f)
     if fp is not None:
         qa = metrics.period_average(ts, qa, 1.0 / fp)
@@ -268,8 +237,8 @@ def ramp_windows(proto: Protocol) -> tuple:
 
 def _one_pwm_phase(valve, proto: Protocol, cfg: LossConfig, fp, phase):
     drive = pwm_drive(proto.cmd, fp, phase=phase, Vmax=valve.Vmax)
-    ts, q, _, n = locked_simulate(valve, drive, proto.t1, fp, n_out_max(proto, cfg),
-                                  cfg.samples_per_period, cfg.substeps)
+    ts, q, _, n = simulate_locked(valve, drive, proto.t1, fp, n_out_max(proto, cfg),
+                                  STEP_POLICY.locked(cfg.samples_per_period, cfg.substeps))
     qa = metrics.period_average(ts, q, 1.0 / fp)
     return _phase_terms(ts, q, qa, n, proto, cfg, 1.0 / fp, ramp_windows(proto))
 

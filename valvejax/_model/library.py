@@ -1,171 +1,19 @@
-"""Physical effects that plug into the valve without editing the core model.
-
-An effect is an `equinox.Module` subclass of `AbstractEffect`. It may
-
-- transform the applied voltage (`voltage`), the coil resistance
-  (`coil_resistance`), the magnetising current (`current`), the solenoid force
-  (`solenoid_force`) or the spool position seen by the output map (`position`);
-- add a force on the spool (`spool_force`, N, positive along +x);
-- scale the friction levels Fc, Fs (`friction_gain`);
-- carry `n_states` extra states of its own (`init_state`, `state_rhs`,
-  `state_scale`) and transform the measured output (`output`).
-
-Every hook defaults to "no change", so a new effect overrides only what it
-needs. Each effect has a `name` (the contract's effect names), documented
-parameters in SI units, and a `null()` classmethod returning the instance at
-which it is off. Registered effects are found by name in `EFFECTS`.
-
-The library (contract.md names, `LIBRARY`): magnetic_hysteresis,
+"""The candidate library (contract.md names, `LIBRARY`): magnetic_hysteresis,
 force_saturation, stroke_force, flow_force, overlap, sensor_lag, coil_drift,
-position_friction, pressure_friction, pwm_ripple. Each has a null value where
-it is exactly off and where the vector field stays smooth and no stiffer than
-the core model, with a finite, informative derivative there (for score
-tests); `typical` gives a realistic strength. A user's own effect is a short
-subclass with `@register_effect` (notebooks/03_diagnose.ipynb writes one).
+position_friction, pressure_friction, pwm_ripple.
+
+Each has a null value where it is exactly off and where the vector field
+stays smooth and no stiffer than the core model, with a finite, informative
+derivative there (for score tests); `typical` gives a realistic strength.
 """
 
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 
-
-class Ctx(NamedTuple):
-    """What a hook sees at one instant (SI units).
-
-    t: time (s); u: applied voltage (V); i: coil current (A); x: spool position
-    (m); v: spool velocity (m/s); z: friction states; s: this effect's own
-    states; valve: the `Valve`.
-    """
-
-    t: Any
-    u: Any
-    i: Any
-    x: Any
-    v: Any
-    z: Any
-    s: Any
-    valve: Any
-
-
-class AbstractEffect(eqx.Module):
-    """Base class of the candidate effects (all hooks default to no change)."""
-
-    name: ClassVar[str] = "abstract"
-    n_states: ClassVar[int] = 0
-    # Metadata used by diagnosis (all optional for a user's own effect):
-    typical: ClassVar[dict] = {}  # a realistic strength {param: value (SI)}
-    bounds: ClassVar[dict] = {}  # {param: (lower, upper)} for refits (identify.bounds_of)
-    nonnegative: ClassVar[tuple] = ()  # parameters that must stay >= 0
-    score: ClassVar[str] = "derivative"  # or "secant" (degenerate derivative at null)
-    needs_voltage_drive: ClassVar[bool] = False  # invisible in current-driven logs
-    signature: ClassVar[str] = ""  # what it looks like in the residuals
-
-    @classmethod
-    def null(cls):
-        """The instance at which the effect is off."""
-        raise NotImplementedError
-
-    def init_state(self, valve):
-        return jnp.zeros((self.n_states,))
-
-    def state_scale(self):
-        """Typical magnitude of each state, for the solver's error norm."""
-        return jnp.ones((self.n_states,))
-
-    def voltage(self, t, u, valve):
-        return u
-
-    def coil_resistance(self, R, ctx: Ctx):
-        return R
-
-    def current(self, i, ctx: Ctx):
-        return i
-
-    def solenoid_force(self, F, ctx: Ctx):
-        return F
-
-    def friction_gain(self, ctx: Ctx):
-        return 1.0
-
-    def spool_force(self, ctx: Ctx):
-        return 0.0
-
-    def position(self, x, ctx: Ctx):
-        return x
-
-    def state_rhs(self, ctx: Ctx, y_raw):
-        return jnp.zeros((self.n_states,))
-
-    def output(self, y, ctx: Ctx):
-        return y
-
-
-EFFECTS: dict[str, type] = {}
-
-
-def register_effect(cls):
-    """Class decorator: make an effect available by its `name`. An effect
-    with `typical` values gets them as `guess` (where identify.fit starts a
-    parameter whose null value sits on its bound)."""
-    if cls.typical and "guess" not in cls.__dict__:
-        cls.guess = dict(cls.typical)
-    EFFECTS[cls.name] = cls
-    return cls
-
-
-def make_effect(name: str, **params):
-    """Build a registered effect from its name and parameters (SI)."""
-    if name not in EFFECTS:
-        raise ValueError(f"unknown effect {name!r}; known: {sorted(EFFECTS)}")
-    cls = EFFECTS[name]
-    base = cls.null()
-    fields = {f: getattr(base, f) for f in _param_fields(base)}
-    unknown = set(params) - set(fields)
-    if unknown:
-        raise ValueError(f"effect {name!r} has no parameter(s) {sorted(unknown)}; it has {sorted(fields)}")
-    fields.update({k: jnp.asarray(v, dtype=float) for k, v in params.items()})
-    return cls(**fields)
-
-
-def _param_fields(effect) -> list[str]:
-    import dataclasses
-
-    return [
-        f.name
-        for f in dataclasses.fields(effect)
-        if not f.metadata.get("static", False)
-    ]
-
-
-def effect_params(effect) -> dict[str, float]:
-    """The effect's (non-static) parameters as floats."""
-    return {f: float(getattr(effect, f)) for f in _param_fields(effect)}
-
-
-# ---------------------------------------------------------------------------
-# Smooth building blocks (SI). `eps` is the smoothing scale in the unit of e.
-
-
-def smooth_clip(e, w, eps):
-    """clip(e, -w, w), smoothed at scale eps: exactly 0 for w = 0 and
-    d/dw at w = 0 equals smooth_sign(e) (so score tests are well defined)."""
-    return 0.5 * (jnp.sqrt((e + w) ** 2 + eps * eps) - jnp.sqrt((e - w) ** 2 + eps * eps))
-
-
-def dead_zone(e, w, eps):
-    """e - clip(e, -w, w): 0 inside the band |e| < w, e -/+ w outside."""
-    return e - smooth_clip(e, w, eps)
-
-
-def _tanh_ratio(u):
-    """tanh(sqrt(u)) / sqrt(u) for u >= 0 (1 - u/3 + ... near 0, smooth)."""
-    small = u < 1e-3
-    us = jnp.where(small, 1.0, jnp.maximum(u, 1e-3))
-    r = jnp.sqrt(us)
-    series = 1.0 - u / 3.0 + 2.0 * u * u / 15.0 - 17.0 * u ** 3 / 315.0
-    return jnp.where(small, series, jnp.tanh(r) / r)
-
+from .effects import EFFECTS, AbstractEffect, make_effect, register_effect
+from .smooth import dead_zone, tanh_ratio
 
 def _output_pressure_bar(ctx, p_full_bar, x_full):
     """The pressure the spool sees (bar): the output itself for a pressure
@@ -249,7 +97,7 @@ class ForceSaturation(AbstractEffect):
 
     def solenoid_force(self, F, ctx):
         F_ref = ctx.valve.alpha * ctx.valve.Vmax / ctx.valve.R
-        return F * _tanh_ratio(self.s * (F / F_ref) ** 2)
+        return F * tanh_ratio(self.s * (F / F_ref) ** 2)
 
 
 @register_effect

@@ -29,10 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .friction import LuGre, Viscous
-from .signals import PiecewiseLinear, Sine, VoltageDrive
-from .solve import FixedStep, simulate
-from .valve import evaluate
+from .._drives import VoltageDrive
+from .._model.friction import LuGre, Viscous
+from .._model.valve import evaluate
+from .._signals import PiecewiseLinear, Sine
+from .._solve.methods import FixedStep
+from .._solve.simulate import simulate
 
 REGIMES = ("sliding", "sticking")
 

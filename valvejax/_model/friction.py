@@ -17,7 +17,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._smooth import smooth_abs, smooth_sign
+from .smooth import smooth_abs, smooth_sign
 
 
 class AbstractFriction(eqx.Module):

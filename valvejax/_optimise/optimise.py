@@ -35,11 +35,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import metrics
+from .. import _metrics as metrics
+from .._drives import FourierPWM, VoltageDrive, pwm_ripple_amplitude
+from .._model.params import set_params
+from .._signals import thesis_sim
+from .._solve.methods import FixedStep
+from .._solve.simulate import simulate
 from .characteristics import characteristics
 from .loss import LossConfig, Protocol, dither_drive, loss_terms, make_protocol, pwm_loss_terms
-from .signals import FourierPWM, VoltageDrive, pwm_ripple_amplitude, thesis_sim
-from .solve import FixedStep, simulate
 
 AMPLITUDE_RANGE = (0.0, 10.0)
 FREQUENCY_RANGE = (50.0, 350.0)
@@ -481,8 +484,6 @@ def valves_from_fit(fit, n=8, seed=0, scale=1.0):
     """`n` valves drawn from a FitResult's parameter uncertainty (Gaussian,
     from stderr and corr, `scale` x stderr), for robust settings. Draws are
     reflected to stay positive."""
-    from .params import set_params
-
     names = list(fit.names)
     mu = np.array([float(fit.values[k]) for k in names])
     sd = np.array([float(fit.stderr[k]) for k in names]) * scale

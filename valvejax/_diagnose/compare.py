@@ -17,7 +17,14 @@ import math
 
 import numpy as np
 
-from . import metrics
+from scipy.signal import welch
+
+from .. import _metrics as metrics
+from .._data.log import as_logs
+from .._data.preprocess import lowpass, simulate_log
+from .._solve.methods import STEP_POLICY
+
+DIAG_METHOD = STEP_POLICY.for_diagnosis()
 
 Z99 = 2.5758293035489004  # two-sided 99 % normal quantile
 N_LAGS = 50
@@ -45,7 +52,6 @@ def autocorrelation(r, max_lag=N_LAGS):
 
 def spectrum(r, fs):
     """One-sided power spectral density (Welch, Hann windows of 1 s or n/4)."""
-    from scipy.signal import welch
 
     nper = int(min(len(r), max(64, min(fs, len(r) // 4))))
     f, p = welch(np.asarray(r, float), fs=fs, nperseg=nper)
@@ -128,7 +134,6 @@ def _regime_masks(log, sol):
 
 
 def _smooth_cmd(log):
-    from .logs import lowpass
 
     u = np.asarray(log.u, float)
     return lowpass(u, log.fs, 5.0) if log.fs > 20 else u
@@ -140,11 +145,8 @@ def residual_signature(fit, logs) -> dict:
     velocity sign (model spool velocity: +, -, at rest), on 10 current (or
     command) level bins, and the share of the largest spectral peak.
     `strongest` names the largest; a white residual has all of them small."""
-    from .diagnose import _as_logs
-    from .logs import simulate_log
-    from .diagnose import DIAG_METHOD
 
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     parts = {"time": [], "position": [], "velocity sign": [], "current level": [], "frequency": []}
     freqs, weights = [], []
     for lg, r in zip(logs, fit.residuals):
@@ -177,7 +179,6 @@ def residual_signature(fit, logs) -> dict:
 
 
 def _loop_metrics(log, y):
-    from .logs import lowpass
 
     t = np.asarray(log.t)
     u = _smooth_cmd(log)
@@ -205,10 +206,8 @@ def compare(valve, logs, *, offset: bool = True) -> dict:
     cross-correlation with 99 % bounds and whether they are white, the
     residual by regime, the spectrum peak and the residual signature.
     offset=True removes the mean residual (a sensor offset) first."""
-    from .diagnose import DIAG_METHOD, _as_logs
-    from .logs import simulate_log
 
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     res_out, arrays, resids = [], [], []
     for lg in logs:
         sol = simulate_log(valve, lg, method=DIAG_METHOD)
@@ -218,13 +217,13 @@ def compare(valve, logs, *, offset: bool = True) -> dict:
         off = float(np.mean(e)) if offset else 0.0
         ym = ym + off
         e = e - off
-        nr = float(np.linalg.norm(e) / max(np.linalg.norm(y - y.mean()), 1e-300))
+        nr = metrics.nrmse(y, ym)
         lags, ac, bound = autocorrelation(e)
         xl, xc = _xcorr(np.asarray(lg.u) - np.mean(lg.u), e, N_LAGS)
         f, p = spectrum(e, lg.fs)
         fpk, share = _peak_share(e, lg.fs)
         regimes = {}
-        span = float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0
+        span = metrics.span(y)
         for k, m in _regime_masks(lg, sol).items():
             if m.sum() == 0:
                 continue

@@ -1,16 +1,16 @@
 """Batched identification: one Levenberg-Marquardt fit per log, many logs at once.
 
 `fit_many(valve, logs, params)` gives the same result per log as
-`identify.fit(valve, log, params)` called log by log, but the logs whose
+`fit(valve, log, params)` called log by log, but the logs whose
 least-squares problems have the same structure (equal length and sampling,
 same drive kind and solver, same fitted names) are solved together: their
 problems are stacked along a batch axis and the whole LM solve
-(`identify._lm_solve`: residual, forward-mode Jacobian, damping loop) is
+(`lm_solve`: residual, forward-mode Jacobian, damping loop) is
 `jax.vmap`ped inside one `eqx.filter_jit`. On a CPU this amortises the
 per-step overhead of the fixed-step solver's loop over the batch: measured
 (experiments/bench_identify.py, 20 logs of 6 s at 1 kHz, Fc and Fs, one
 core of the shared 2-core CPU) 27 CPU s batched vs 54 one by one, 150 with
-`identify.fit` per log, which recompiles for every log (see `dynamic`);
+`fit` per log, which recompiles for every log (see `dynamic`);
 compilation of the batched solve costs ~30 CPU s once per structure and
 batch size. The batch runs until its slowest element stops (finished
 elements idle along), so batches are best of similar logs. Simulations run
@@ -21,10 +21,10 @@ returned list). There is one CPU device here: the batch is not sharded
 across devices.
 
 Starts and multi-start follow `fit`: each log's start is its loop-geometry
-guess refined by `identify.scan_starts` (per log, one vmapped batch of
+guess refined by `scan_starts` (per log, one vmapped batch of
 simulations per line scan); `multistart=k` batches the k extra starts with
 the first; `multistart=None` retries, round by round, only the logs that
-are not good (`identify._good`: not converged, fit below `min_fit_pct`, or
+are not good (`is_good`: not converged, fit below `min_fit_pct`, or
 cost above the noise-floor limit), with the scan's other minima and then
 `fit`'s seeded points, and keeps the best start, exactly as `fit` does.
 """
@@ -39,12 +39,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import identify
-from .identify import LUGRE, FitResult
-from .logs import Log
-from .params import get_param, set_params
+from .._data.log import Log
+from .._model.params import LUGRE, get_param, set_params
+from .fit import FitResult, finish, fit_stages, is_good
+from .lm import lm_solve
+from .problem import make_problem, make_transform, residual
+from .starts import N_RESTARTS, initial_guess, multistart_points, scan_starts
 
-N_FALLBACK_STARTS = identify.N_RESTARTS  # identify.fit's seeded retries when the first start is not good
+N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 
 
 def _structure_key(prob):
@@ -71,7 +73,7 @@ def _numeric(x) -> bool:
 def dynamic(prob):
     """The problem with its numeric Python-scalar leaves (e.g. each log's
     output span) as arrays: `eqx.filter_jit` treats Python scalars as static,
-    so `identify._lm_solve` would recompile for every new log (measured:
+    so `lm_solve` would recompile for every new log (measured:
     16 s per log on this CPU); with arrays one compilation serves every log
     of the same structure."""
     return jax.tree.map(lambda x: jnp.asarray(x) if _numeric(x) and not eqx.is_array(x) else x, prob)
@@ -100,10 +102,10 @@ def stack_problems(probs):
 
 @eqx.filter_jit
 def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float, gtol: float, se_tol: float):
-    """`identify._lm_solve` vmapped over the leading axis of `batched` and `theta0s`."""
+    """`lm_solve` vmapped over the leading axis of `batched` and `theta0s`."""
 
     def one(b, th):
-        return identify._lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol, se_tol)
+        return lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol, se_tol)
 
     return jax.vmap(one)(batched, theta0s)
 
@@ -113,7 +115,7 @@ def _start_ok_batch(batched, shared, theta0s):
     """Whether each element's residual at its start is finite (primal only)."""
 
     def one(b, th):
-        return jnp.all(jnp.isfinite(identify._residual(eqx.combine(b, shared), th)))
+        return jnp.all(jnp.isfinite(residual(eqx.combine(b, shared), th)))
 
     return jax.vmap(one)(batched, theta0s)
 
@@ -133,7 +135,7 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
     for w in tuple(smoothing_s) + (0.0,):
         pw = [eqx.tree_at(lambda pr: pr.smooth_s, p, jnp.asarray(float(w))) for p in probs]
         if len(pw) == 1:
-            out = [identify._lm_solve(dynamic(pw[0]), th[0], *lm)]
+            out = [lm_solve(dynamic(pw[0]), th[0], *lm)]
         else:
             batched, shared = stack_problems(pw)
             ok = np.asarray(_start_ok_batch(batched, shared, jnp.stack(th)))
@@ -142,7 +144,7 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
             # run its failing simulation: it is solved alone (it stops at once, code 6) and its
             # slot in the batch is filled with a copy of a good element (same batch size, no recompile)
             for k in np.flatnonzero(~ok):
-                out[k] = identify._lm_solve(dynamic(pw[k]), th[k], *lm)
+                out[k] = lm_solve(dynamic(pw[k]), th[k], *lm)
             if ok.any():
                 use = [k if ok[k] else int(np.flatnonzero(ok)[0]) for k in range(len(pw))]
                 if not ok.all():
@@ -234,7 +236,7 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
-    Same arguments and defaults as `identify.fit`; `batch=False` solves log
+    Same arguments and defaults as `fit`; `batch=False` solves log
     by log (for comparison), `max_batch` caps the batch size (memory).
     Returns a list, one item per log in order: a `FitResult` (check
     `.converged`), or the exception (ValueError, LogError, ...) that made
@@ -245,7 +247,7 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
         logs = [logs]
     logs = list(logs)
     names = tuple(params)
-    stages = identify.fit_stages(names) if staged else [names]
+    stages = fit_stages(names) if staged else [names]
     out = [None] * len(logs)
     subs, bases, scanned, geom = {}, {}, {}, {}
     for k, lg in enumerate(logs):
@@ -253,18 +255,18 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
             if not isinstance(lg, Log):
                 raise TypeError(f"item {k} is not a Log but {type(lg).__name__}")
             pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-            sub = {names: identify.make_problem(valve, [lg], names, **pk)}
+            sub = {names: make_problem(valve, [lg], names, **pk)}
             for st in stages[:-1]:
-                sub[st] = identify.make_problem(valve, [lg], st, **pk)
-            _, starts_null = identify.make_transform(valve, names)
-            g0 = identify.initial_guess(valve, [lg], names) if guess else {}
+                sub[st] = make_problem(valve, [lg], st, **pk)
+            _, starts_null = make_transform(valve, names)
+            g0 = initial_guess(valve, [lg], names) if guess else {}
             base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
             bad = [n for n, v in base.items() if not np.isfinite(v)]
             if bad:
                 raise ValueError(f"{lg.path}: non-finite starting value for {bad} (from the loop geometry); "
                                  "start from a valve file (--valve) without the guess")
             sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-            scanned[k] = identify.scan_starts(valve, [lg], names, base, **sk)[0] if scan else [base]
+            scanned[k] = scan_starts(valve, [lg], names, base, **sk)[0] if scan else [base]
             subs[k], bases[k], geom[k] = sub, scanned[k][0], base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
@@ -276,7 +278,7 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
     for k in subs:
         items.append(_Start(k, bases[k]))
         if isinstance(multistart, int) and multistart > 0:
-            items += [_Start(k, d) for d in identify._multistart_points(names, bases[k], multistart)]
+            items += [_Start(k, d) for d in multistart_points(names, bases[k], multistart)]
     states, wall = _run_starts(items, **run)
     tried = {k: [] for k in subs}
     spent = {k: 0.0 for k in subs}
@@ -286,10 +288,10 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
     best = {k: min(v, key=_cost) for k, v in tried.items()}
     if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
         sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-        pts = {k: (scanned[k][1:] if scan else identify.scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
-               + identify._multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
+        pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
+               + multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
         for r in range(max([len(v) for v in pts.values()], default=0)):
-            todo = [k for k in subs if r < len(pts[k]) and not identify._good(best[k], subs[k][names], min_fit_pct)]
+            todo = [k for k in subs if r < len(pts[k]) and not is_good(best[k], subs[k][names], min_fit_pct)]
             if not todo:
                 break
             sts, ws = _run_starts([_Start(k, pts[k][r]) for k in todo], **run)
@@ -300,8 +302,8 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
     for k in subs:
         t0 = _time.perf_counter()
         try:
-            res = identify._finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
-                                   max_iter)
+            res = finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
+                         max_iter, current_cutoff_hz)
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:
             out[k] = exc

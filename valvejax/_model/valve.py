@@ -10,8 +10,8 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .effects import AbstractEffect, Ctx
-from .friction import AbstractFriction, LuGre
-from .outputs import AbstractOutput, FlowOutput
+from .friction import AbstractFriction
+from .output import AbstractOutput
 
 
 class Valve(eqx.Module):
@@ -130,18 +130,3 @@ def evaluate(valve: Valve, drive, t, y):
     dy = jnp.concatenate([jnp.stack([di, v, dv]), dz] + ds)
     obs = dict(u=u, i=i, x=x, v=v, z=z[0] if z.shape[0] else jnp.zeros_like(x), q=q, F=F_fric)
     return dy, obs
-
-
-def thesis_valve(friction: AbstractFriction | None = None, output: AbstractOutput | None = None) -> Valve:
-    """The thesis valve (Table 1, Appendix 1)."""
-    from .params import thesis
-
-    vl = thesis()
-    if friction is not None:
-        vl = eqx.tree_at(lambda a: a.friction, vl, friction)
-    if output is not None:
-        vl = eqx.tree_at(lambda a: a.output, vl, output)
-    return vl
-
-
-__all__ = ["Valve", "evaluate", "thesis_valve", "LuGre", "FlowOutput"]

@@ -199,3 +199,38 @@ def summarize(sol, period=None):
         vibration_pct=float(vibration_pct(ts, u, q, period)),
         threshold_pct=float(threshold_pct(ts, u, q, period)),
     )
+
+
+# ------------------------------------------------- fit statistics (one place)
+
+
+def span(y, lo_pct: float = 0.5, hi_pct: float = 99.5) -> float:
+    """The output span of a (noisy) series: the 99.5th minus the 0.5th
+    percentile (robust to a few outliers); 1.0 for a constant series."""
+    y = np.asarray(y, dtype=float)
+    return float(np.percentile(y, hi_pct) - np.percentile(y, lo_pct)) or 1.0
+
+
+def nrmse(y, y_model) -> float:
+    """Normalised RMS error |y - y_model| / |y - mean y| (MATLAB `compare`'s NRMSE)."""
+    y = np.asarray(y, dtype=float)
+    e = y - np.asarray(y_model, dtype=float)
+    return float(np.linalg.norm(e) / max(np.linalg.norm(y - y.mean()), 1e-300))
+
+
+def nrmse_pooled(ys, residuals) -> float:
+    """NRMSE pooled over several series: sqrt(sum |r_k|^2 / sum |y_k - mean y_k|^2)."""
+    num = sum(float(np.sum(np.asarray(r, dtype=float) ** 2)) for r in residuals)
+    den = sum(float(np.sum((np.asarray(y, dtype=float) - np.mean(y)) ** 2)) for y in ys)
+    return float(np.sqrt(num / max(den, 1e-300)))
+
+
+def fit_pct(y, y_model) -> float:
+    """Fit % = 100 (1 - NRMSE) (MATLAB `compare`)."""
+    return 100.0 * (1.0 - nrmse(y, y_model))
+
+
+def relerr_pct(y, y_model) -> float:
+    """The EMPS benchmark's relative error 100 |y - y_model| / |y| (%)."""
+    y = np.asarray(y, dtype=float)
+    return float(100.0 * np.linalg.norm(y - np.asarray(y_model, dtype=float)) / max(np.linalg.norm(y), 1e-300))

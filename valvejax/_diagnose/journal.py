@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .effects import effect_params
-from .params import write_json_atomic
+from .._data.io import write_json_atomic
+from .._data.log import as_logs
+from .._model.effects import effect_params
+from .diagnose import evaluate_fit
 
 
 class Journal:
@@ -20,9 +22,7 @@ class Journal:
         """Add a version. `fit`: a `diagnose.Refit` (or identify's FitResult);
         `logs`: the logs it was fitted on; `heldout`: other logs of the same
         valve, scored with the offset re-estimated (their mean residual)."""
-        from .diagnose import _as_logs, evaluate_fit
-
-        logs = _as_logs(logs)
+        logs = as_logs(logs)
         num = sum(float(np.sum(np.asarray(r) ** 2)) for r in fit.residuals)
         den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in logs)
         nr = float(np.sqrt(num / max(den, 1e-300)))
@@ -30,7 +30,7 @@ class Journal:
              "params": {k: float(v) for k, v in fit.values.items()}, "fit_pct": [float(f) for f in fit.fit_pct],
              "nrmse": nr, "bic": float(fit.bic), "heldout_nrmse": None, "noise_floor": noise_floor, "note": note}
         if heldout is not None:
-            ho = _as_logs(heldout)
+            ho = as_logs(heldout)
             ev = evaluate_fit(fit.valve, ho)
             num = sum(float(np.sum(r ** 2)) for r in ev["residuals"])
             den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in ho)

@@ -58,30 +58,31 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from .effects import EFFECTS, LIBRARY, effect_params
-from .params import get_param, set_params
-from .solve import FixedStep
+from .._data.log import as_logs
+from .._data.preprocess import current_for_drive
+from .._drives import CurrentDrive, VoltageDrive
+from .. import _metrics as metrics
+from .._metrics import period_average
+from .._model.effects import EFFECTS, effect_params
+from .._model.library import LIBRARY, typical_effect
+from .._model.params import LUGRE, get_param, set_params
+from .._signals import LogSignal
+from .._solve.methods import STEP_POLICY
+from .._solve.simulate import simulate
+from .._fit.problem import make_transform
+from .compare import residual_signature
+from .statistics import Whitener, lm_statistic, lr_statistic
 
-DIAG_METHOD = FixedStep(2.5e-4)
-LUGRE = ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
-
-
-def _as_logs(logs):
-    from .identify import _as_logs as as_logs
-
-    return as_logs(logs)
+DIAG_METHOD = STEP_POLICY.for_diagnosis()
 
 
 def _span(y):
-    y = np.asarray(y)
-    return float(np.percentile(y, 99.5) - np.percentile(y, 0.5)) or 1.0
+    return metrics.span(y)
 
 
 def diag_drive(log):
     """The drive of a log for diagnosis: the measured current (low-passed as
     in `logs.current_for_drive`) when the log has one, else the voltage."""
-    from .logs import LogSignal, current_for_drive
-    from .signals import CurrentDrive, VoltageDrive
 
     t = np.asarray(log.t, float)
     u = LogSignal.of(t, np.asarray(log.u, float))  # O(1) interval lookup on the log's uniform grid
@@ -97,8 +98,6 @@ def _drives(logs):
 
 def _outputs(valve, logs, drives, method=DIAG_METHOD):
     """Simulated outputs of every log (tuple of arrays), and a failure flag."""
-    from .solve import simulate
-
     outs, bad = [], jnp.asarray(False)
     for lg, d in zip(logs, drives):
         sol = simulate(valve, d, ts=np.asarray(lg.t), method=method, throw=False)
@@ -160,8 +159,6 @@ class _Problem(eqx.Module):
     def outputs(self, th):
         p = self.transform.to_phys(th)
         vl = set_params(self.valve, {n: p[k] for k, n in enumerate(self.names)})
-        from .solve import simulate
-
         outs, bad = [], jnp.asarray(False)
         for d, ts in zip(self.drives, self.tss):
             sol = simulate(vl, d, ts=np.asarray(ts), method=DIAG_METHOD, throw=False)
@@ -173,8 +170,6 @@ class _Problem(eqx.Module):
         """(model + offset - y)/span, stacked over the logs; with `smooth_s`
         > 0 each log's residual is averaged over a centred window of that
         length (`metrics.period_average`), the continuation of `refit`."""
-        from .metrics import period_average
-
         p = len(self.names)
         outs, bad = self.outputs(theta[:p])
         w = jnp.asarray(self.smooth_s)
@@ -194,8 +189,6 @@ def _res_jac(prob, theta):
 
 
 def _problem(valve, logs, names):
-    from .identify import make_transform
-
     tr, starts = make_transform(valve, names)
     ys = tuple(jnp.asarray(np.asarray(lg.y, dtype=float)) for lg in logs)
     spans = tuple(_span(lg.y) for lg in logs)
@@ -223,7 +216,7 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
     appears or vanishes; averaged over more than a step period the
     staircase is a ramp and the cost is much smoother (used by
     `confirm_refit`, see experiments/results/diagnose_study.md)."""
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     names = tuple(names)
     prob, starts = _problem(valve, logs, names)
     p0 = [starts.get(n, float(get_param(valve, n))) for n in names]
@@ -311,7 +304,7 @@ def _make_refit(prob, logs, names, theta, r, J, converged, it, message):
         offs.append(off)
         res.append(rk)
         ymod.append(y - rk - off)
-        e = float(np.linalg.norm(rk) / max(np.linalg.norm(y - y.mean()), 1e-300))
+        e = metrics.nrmse(y, y - rk)
         nr.append(e)
         fp.append(100.0 * (1.0 - e))
         cost += float(rk @ rk)
@@ -327,7 +320,7 @@ def _make_refit(prob, logs, names, theta, r, J, converged, it, message):
 def evaluate_fit(valve, logs, offsets=None) -> dict:
     """NRMSE and fit % of `valve` on (held-out) logs, with the per-log output
     offset re-estimated (the mean residual) unless `offsets` are given."""
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     outs, bad = _outputs(valve, logs, _drives(logs))
     if bool(bad):
         raise ValueError("evaluate_fit: the simulation failed")
@@ -337,70 +330,11 @@ def evaluate_fit(valve, logs, offsets=None) -> dict:
         e = y - np.asarray(o)
         off = float(np.mean(e)) if offsets is None else float(offsets[k])
         e = e - off
-        v = float(np.linalg.norm(e) / max(np.linalg.norm(y - y.mean()), 1e-300))
+        v = metrics.nrmse(y, y - e)
         nr.append(v)
         fp.append(100 * (1 - v))
         res.append(e)
     return {"nrmse": nr, "fit_pct": fp, "residuals": res}
-
-
-# ------------------------------------------------------- AR prewhitening
-
-
-def ar_fit(r, p_max: int = 30):
-    """AR(p) model of a residual series (Yule-Walker, Levinson-Durbin on
-    the biased autocovariance, so the filter is stable), p in 0..p_max by
-    BIC. Returns (coefficients a_1..a_p, innovation variance)."""
-    r = np.asarray(r, float) - np.mean(r)
-    n = r.shape[0]
-    p_max = int(min(p_max, max(n // 20, 0)))
-    f = np.fft.rfft(r, 2 * n)
-    acov = np.fft.irfft(f * np.conj(f))[: p_max + 1] / n
-    best_bic, best_a, best_s2 = n * math.log(max(acov[0], 1e-300)), np.zeros(0), float(acov[0])
-    a = np.zeros(0)
-    e = float(acov[0])
-    for p in range(1, p_max + 1):
-        if e <= 0:
-            break
-        k = (acov[p] - (a @ acov[1:p][::-1] if p > 1 else 0.0)) / e
-        a = np.concatenate([a - k * a[::-1], [k]])
-        e = e * (1.0 - k * k)
-        bic = n * math.log(max(e, 1e-300)) + p * math.log(n)
-        if bic < best_bic:
-            best_bic, best_a, best_s2 = bic, a.copy(), e
-    return best_a, best_s2
-
-
-def ar_whiten(a, x):
-    """e_t = x_t - sum_k a_k x_{t-k} for t >= p (along axis 0)."""
-    x = np.asarray(x, float)
-    p = len(a)
-    if p == 0:
-        return x
-    out = x[p:].copy()
-    for k in range(1, p + 1):
-        out -= a[k - 1] * x[p - k:x.shape[0] - k]
-    return out
-
-
-class Whitener:
-    """Per-log AR(p) prewhitening fitted to the baseline residuals (scaled)."""
-
-    def __init__(self, residuals_scaled: list, p_max: int = 30):
-        self.models = [ar_fit(r, p_max) for r in residuals_scaled]
-        self.sizes = [len(r) for r in residuals_scaled]
-
-    @property
-    def orders(self):
-        return [len(a) for a, _ in self.models]
-
-    def __call__(self, x):
-        """Whiten a stacked vector or matrix (rows = stacked samples)."""
-        parts, k0 = [], 0
-        for (a, _), n in zip(self.models, self.sizes):
-            parts.append(ar_whiten(a, x[k0:k0 + n]))
-            k0 += n
-        return np.concatenate(parts)
 
 
 # ------------------------------------------------------------ score tests
@@ -433,8 +367,6 @@ class _EtaProblem(eqx.Module):
     tss: tuple = eqx.field(static=True)
 
     def __call__(self, a):
-        from .solve import simulate
-
         vl = set_params(self.valve, {n: a[k] * s for k, (n, s) in enumerate(zip(self.full, self.scales))})
         outs = []
         for d, ts, sp in zip(self.drives, self.tss, self.spans):
@@ -472,7 +404,7 @@ class ScoreTest:
 def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None = None):
     """LM (score) test of each candidate effect at the fitted model `fit`
     (no refit). Returns (list of ScoreTest in the candidates' order, whitener)."""
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     present = {e.name for e in fit.valve.effects}
     if candidates is None:
         candidates = [n for n in _library_order() if n not in present]
@@ -514,48 +446,9 @@ def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None 
         if not np.all(np.isfinite(Z)) or np.max(np.abs(Z)) < 1e-12:
             out.append(ScoreTest(name, 0.0, len(cols), 1.0, mode, False, note or "no effect on the output here"))
             continue
-        lm = _lm_statistic(r_scaled, Xr, Z, sizes)
+        lm = lm_statistic(r_scaled, Xr, Z, sizes)
         out.append(ScoreTest(name, lm, len(cols), float(stats.chi2.sf(lm, len(cols))), mode, not note, note))
     return out, whitener
-
-
-def _lm_statistic(r, X, Z, sizes, p_max: int = 30):
-    """The prewhitened LM statistic of adding columns Z to a fit with
-    Jacobian X and residual r (stacked logs of `sizes`). The AR(p) noise
-    model is fitted, per log, to the residual left after regressing r on
-    [X, Z], so that the effect's own signature is not whitened away; under
-    H0 this is a consistent estimate of the noise process."""
-    A = np.column_stack([X, Z])
-    full = r - A @ np.linalg.lstsq(A, r, rcond=None)[0]
-    parts, k0 = [], 0
-    for n in sizes:
-        parts.append(full[k0:k0 + n])
-        k0 += n
-    wh = Whitener(parts, p_max)
-    rw, Xw, Zw = wh(r), wh(X), wh(Z)
-    Q, _ = np.linalg.qr(Xw)
-    rm = rw - Q @ (Q.T @ rw)
-    Zm = Zw - Q @ (Q.T @ Zw)
-    g = Zm.T @ rm
-    G = Zm.T @ Zm
-    s2 = float(rm @ rm) / max(len(rm) - X.shape[1], 1)
-    return float(g @ np.linalg.lstsq(G, g, rcond=None)[0]) / max(s2, 1e-300)
-
-
-def _lr_statistic(r0, r1, sizes, d, p_max: int = 30):
-    """Likelihood ratio of two nested least-squares fits on residuals
-    prewhitened by the AR(p) model of the larger model's residual r1:
-    (SSR0 - SSR1) / s1^2, and Delta BIC = n log(SSR1/SSR0) + d log n."""
-    parts, k0 = [], 0
-    for n in sizes:
-        parts.append(r1[k0:k0 + n])
-        k0 += n
-    wh = Whitener(parts, p_max)
-    w0, w1 = wh(r0), wh(r1)
-    s0, s1 = float(w0 @ w0), float(w1 @ w1)
-    n = len(w1)
-    lr = max((s0 - s1) / max(s1 / n, 1e-300), 0.0)
-    return lr, float(n * math.log(max(s1, 1e-300) / max(s0, 1e-300)) + d * math.log(n)), wh.orders
 
 
 def _library_order():
@@ -634,9 +527,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
 
     `first`: the from-null run if already done (it is then not repeated).
     """
-    from .effects import typical_effect
-
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     names = tuple(names)
     cls = EFFECTS[effect]
     en = tuple(effect_names_of(effect))
@@ -683,9 +574,7 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
     are redone by `confirm_refit` from `starts` (x typical strength; default
     CONFIRM_STARTS) and the continuation windows `continuation` (default
     CONTINUATION_S; () for none), and the best run is kept."""
-    from .compare import residual_signature
-
-    logs = _as_logs(logs)
+    logs = as_logs(logs)
     names = tuple(names) + tuple(n for e in valve.effects for n in effect_names_of(e.name)
                                  if n not in names and e.name in EFFECTS)
     base = baseline if baseline is not None else refit(valve, logs, names, max_iter=max_iter)
@@ -706,7 +595,7 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
             continue
         r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
         d = t.dof
-        lr, dbic, _ = _lr_statistic(r0, r1, sizes, d)
+        lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
         conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
                           "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
                                                                             effect_names_of(t.effect)}}
@@ -719,7 +608,7 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
         if rf is not refits[e]:
             r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
             d = conf[e]["dof"]
-            lr, dbic, _ = _lr_statistic(r0, r1, sizes, d)
+            lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
             conf[e] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
                        "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
                                                                          effect_names_of(e)}}
@@ -798,56 +687,3 @@ def _supported(r, m, alpha, min_gain):
             and r["nrmse_after"] <= (1.0 - min_gain) * r["nrmse_before"])
 
 
-# ------------------------------------------------- data with a hidden effect
-
-
-def hidden_effect_log(effect=None, *, valve=None, cmd=None, fs: float = 500.0, noise_pct: float = 0.5,
-                      filter_hz: float | None = 50.0, offset: float = 0.0, friction=None, seed: int = 0,
-                      path: str = "<hidden>", method=FixedStep(5e-5)):
-    """A voltage-driven ramp log from a valve with a hidden `effect` (an
-    effect instance, a name at its typical strength, or None), with noise.
-
-    The truth: `valve` (default: the thesis preset) with optional parameter
-    overrides `friction` (a dict), simulated by RK4 at 5e-5 s (finer than
-    diagnosis's 1e-4 s). Measurement: Gaussian
-    noise of std `noise_pct` % of the output span, then a first-order
-    low-pass at `filter_hz` (the sensor's electronics; the noise std after
-    the filter is `noise_pct`), and an `offset`.
-    """
-    from .effects import typical_effect
-    from .logs import log_from_arrays
-    from .params import thesis
-    from .signals import VoltageDrive, thesis_exp
-    from .solve import output_times, simulate
-
-    vl = thesis() if valve is None else valve
-    if friction:
-        vl = set_params(vl, friction)
-    if isinstance(effect, str):
-        effect = typical_effect(effect)
-    if effect is not None:
-        vl = vl.with_effect(effect)
-    cmd = thesis_exp(scale=0.2) if cmd is None else cmd
-    ts = output_times(cmd.t1, fs)
-    sol = simulate(vl, VoltageDrive(cmd), ts=ts, method=method)
-    q = np.asarray(sol.q)
-    rng = np.random.default_rng(seed)
-    span = float(q.max() - q.min())
-    w = rng.normal(0.0, 1.0, ts.shape)
-    if filter_hz:
-        from scipy.signal import lfilter
-
-        c = math.exp(-2 * math.pi * filter_hz / fs)
-        w = lfilter([1 - c], [1, -c], w)
-        w = w / math.sqrt((1 - c) ** 2 / (1 - c * c))
-    y = q + offset + noise_pct / 100.0 * span * w
-    meta = (f"# hidden effect: {effect.name if effect is not None else 'none'}",
-            f"# noise: {noise_pct} % of span, first-order filter {filter_hz} Hz, seed {seed}")
-    return log_from_arrays(ts, np.asarray(sol.u_cmd), y, output=vl.output.name, path=path, meta=meta)
-
-
-def noise_floor(log, noise_pct: float) -> float:
-    """The NRMSE a perfect model would reach on a `hidden_effect_log`."""
-    y = np.asarray(log.y)
-    span = float(np.ptp(y))
-    return noise_pct / 100.0 * span / float(np.std(y))

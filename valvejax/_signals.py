@@ -1,9 +1,9 @@
-"""Commands, protocols, dither and PWM (SI: s, V, A; Hz and % at the edges).
+"""Signals: commands, protocols and sampled measurements (SI: s, V, A).
 
 A signal is an `equinox.Module` with `__call__(t)` and `corners`: the times
-of its kinks and jumps, which `solve` declares to the step-size controller
-(`jump_ts`). A drive combines a command with dither and PWM and tells the
-valve whether it is voltage- or current-driven.
+of its kinks and jumps, which the solver declares to the step-size
+controller (`jump_ts`). Sampled signals (`Sampled`, `LogSignal`, `Spline`)
+find their interval in O(1) on uniform grids (`grid_index`).
 """
 
 from typing import ClassVar
@@ -11,6 +11,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 
 class AbstractSignal(eqx.Module):
@@ -198,196 +199,53 @@ class Sampled(AbstractSignal):
         return float(np.asarray(self.ts)[-1])
 
 
-class SineDither(eqx.Module):
-    """Sinusoidal dither: (amplitude_pct / 100) Vmax sin(2 pi f t + phase) (V).
+class LogSignal(AbstractSignal):
+    """Samples of a log, linearly interpolated; like `Sampled` but with a
+    static end time, so that it can be traced (vmap/jit over drives)."""
 
-    amplitude in % of the supply voltage Vmax (V), frequency in Hz, phase in
-    rad. Differentiable in all three.
-    """
+    ts: jnp.ndarray
+    ys: jnp.ndarray
+    t_end: float = eqx.field(static=True, default=0.0)
+    gridded: bool = eqx.field(static=True, default=False)
 
-    amplitude_pct: float
-    frequency_hz: float
-    Vmax: float = 12.0
-    phase: float = 0.0
+    @classmethod
+    def of(cls, ts, ys):
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(ys, dtype=float), float(np.asarray(ts)[-1]),
+                   is_gridded(ts))
 
     def __call__(self, t):
-        return self.amplitude_pct / 100.0 * self.Vmax * jnp.sin(2 * jnp.pi * self.frequency_hz * t + self.phase)
-
-    @property
-    def period(self):
-        return 1.0 / self.frequency_hz
-
-
-class AbstractPWM(eqx.Module):
-    """Maps a demanded mean voltage (V) to the voltage across the coil (V)."""
-
-    Vsupply: float = 12.0
-
-    def __call__(self, t, u_mean):
-        raise NotImplementedError
-
-    def corners(self, t1) -> tuple:
-        return ()
-
-
-class AveragedPWM(AbstractPWM):
-    """High-frequency PWM, averaged: u = clip(u_mean, 0, Vsupply) (thesis eq. 9)."""
-
-    def __call__(self, t, u_mean):
-        return jnp.clip(u_mean, 0.0, self.Vsupply)
-
-
-def _duty(u_mean, Vsupply):
-    return jnp.clip(u_mean / Vsupply, 0.0, 1.0)
-
-
-class SwitchedPWM(AbstractPWM):
-    """Low-frequency switched PWM (thesis 5.1): Vsupply while the carrier
-    phase is below the duty cycle D = u_mean / Vsupply, else 0.
-
-    Its current ripple through the coil acts as dither, with an amplitude that
-    depends on D and the PWM frequency (Fig. 16-17). Exact switching is not
-    differentiable in frequency_hz: use `FourierPWM` for gradients.
-    """
-
-    frequency_hz: float = 200.0
-
-    def __call__(self, t, u_mean):
-        D = _duty(u_mean, self.Vsupply)
-        ph = jnp.mod(t * self.frequency_hz, 1.0)
-        return jnp.where(ph < D, self.Vsupply, 0.0)
-
-    def corners(self, t1):
-        f = float(self.frequency_hz)
-        return tuple(np.arange(1, int(np.floor(t1 * f)) + 1) / f)
-
-
-class FourierPWM(AbstractPWM):
-    """The switched PWM wave as its Fourier series, truncated at n_harmonics
-    with Lanczos sigma factors: smooth, and differentiable in frequency_hz.
-
-    u = Vs [D + sum_n sigma_n/(n pi) (sin(2 pi n D) cos(n th) + (1 - cos(2 pi n D)) sin(n th))],
-    th = 2 pi f t. The coil (R/L corner 159 Hz for the thesis valve) filters
-    the harmonics, so a few suffice for the current ripple.
-    """
-
-    frequency_hz: float = 200.0
-    n_harmonics: int = eqx.field(static=True, default=12)
-
-    def __call__(self, t, u_mean):
-        D = _duty(u_mean, self.Vsupply)
-        n = jnp.arange(1, self.n_harmonics + 1, dtype=float)
-        th = 2 * jnp.pi * self.frequency_hz * t
-        sig = jnp.sinc(n / (self.n_harmonics + 1))
-        terms = sig / (n * jnp.pi) * (jnp.sin(2 * jnp.pi * n * D) * jnp.cos(n * th)
-                                      + (1 - jnp.cos(2 * jnp.pi * n * D)) * jnp.sin(n * th))
-        return self.Vsupply * (D + jnp.sum(terms))
-
-
-def pwm_ripple_amplitude(duty, frequency_hz, R, L, Vsupply=12.0):
-    """Peak-to-peak steady-state current ripple (A) of an RL coil under PWM.
-
-    dI = (Vs/R) (1 - e^{-D T/tau})(1 - e^{-(1-D) T/tau}) / (1 - e^{-T/tau}),
-    T = 1/f, tau = L/R. Largest at D = 0.5; falls as 1/f at high frequency.
-    """
-    T = 1.0 / frequency_hz
-    tau = L / R
-    a = jnp.exp(-duty * T / tau)
-    b = jnp.exp(-(1 - duty) * T / tau)
-    return Vsupply / R * (1 - a) * (1 - b) / (1 - jnp.exp(-T / tau))
-
-
-class AbstractDrive(eqx.Module):
-    """What drives the valve: a voltage or a prescribed current."""
-
-    current_driven: ClassVar[bool] = False
-
-    def voltage(self, t):
-        raise NotImplementedError
-
-    def command(self, t):
-        raise NotImplementedError
-
-    def current(self, t):
-        raise NotImplementedError
-
-    @property
-    def t1(self) -> float:
-        raise NotImplementedError
-
-    @property
-    def corners(self) -> tuple:
-        return ()
-
-    @property
-    def dither_period(self):
-        return None
-
-
-class VoltageDrive(AbstractDrive):
-    """u(t) = pwm(command(t) + dither(t)) across the coil (eq. 8)."""
-
-    cmd: AbstractSignal
-    dither: SineDither | None = None
-    pwm: AbstractPWM = AveragedPWM()
-
-    def voltage(self, t):
-        u = self.cmd(t)
-        if self.dither is not None:
-            u = u + self.dither(t)
-        return self.pwm(t, u)
-
-    def command(self, t):
-        return self.cmd(t)
+        return interp_linear(self.ts, self.ys, t, self.gridded)
 
     @property
     def t1(self):
-        return self.cmd.t1
-
-    @property
-    def corners(self):
-        c = set(self.cmd.corners) | set(self.pwm.corners(self.t1))
-        return tuple(sorted(t for t in c if 0.0 < t < self.t1))
-
-    @property
-    def dither_period(self):
-        if self.dither is not None:
-            return 1.0 / self.dither.frequency_hz
-        if isinstance(self.pwm, (SwitchedPWM, FourierPWM)):
-            return 1.0 / self.pwm.frequency_hz
-        return None
+        return self.t_end
 
 
-class CurrentDrive(AbstractDrive):
-    """A prescribed coil current i(t) (A), bypassing the coil equation; `cmd`
-    is the command voltage (V) that the metrics are plotted against."""
+class Spline(AbstractSignal):
+    """A C2 cubic spline through samples (knots ts in s, static count);
+    `coef` (4, n-1) are the per-interval polynomial coefficients in
+    (t - ts[k]), highest power first (scipy's CubicSpline, not-a-knot)."""
 
-    cur: AbstractSignal
-    cmd: AbstractSignal
-    dither_frequency_hz: float | None = eqx.field(static=True, default=None)
+    ts: jnp.ndarray
+    coef: jnp.ndarray
+    t_end: float = eqx.field(static=True, default=0.0)
+    gridded: bool = eqx.field(static=True, default=False)
 
-    current_driven: ClassVar[bool] = True
+    @classmethod
+    def through(cls, ts, ys):
+        cs = CubicSpline(np.asarray(ts, float), np.asarray(ys, float))
+        return cls(jnp.asarray(ts, dtype=float), jnp.asarray(cs.c, dtype=float), float(np.asarray(ts)[-1]),
+                   is_gridded(ts))
 
-    def voltage(self, t):
-        return self.cmd(t)
-
-    def command(self, t):
-        return self.cmd(t)
-
-    def current(self, t):
-        return self.cur(t)
+    def __call__(self, t):
+        k = grid_index(self.ts, t, self.gridded)
+        d = t - self.ts[k]
+        c = self.coef[:, k]
+        return ((c[0] * d + c[1]) * d + c[2]) * d + c[3]
 
     @property
     def t1(self):
-        return self.cmd.t1
-
-    @property
-    def corners(self):
-        return tuple(sorted(set(self.cmd.corners) | set(self.cur.corners)))
-
-    @property
-    def dither_period(self):
-        return None if self.dither_frequency_hz is None else 1.0 / self.dither_frequency_hz
+        return self.t_end
 
 
 def protocol(spec: str, Vmax: float = 12.0) -> AbstractSignal:

@@ -1,0 +1,40 @@
+"""Shared test helpers: valves, logs, finite differences, tree comparison and
+the independent SciPy oracle (`reference.py`)."""
+
+import equinox as eqx
+import jax
+import numpy as np
+
+import valvejax as vj
+
+
+def thesis_valve(friction=None, output=None):
+    """The thesis preset with its friction law and/or output map replaced."""
+    vl = vj.thesis()
+    if friction is not None:
+        vl = eqx.tree_at(lambda a: a.friction, vl, friction)
+    if output is not None:
+        vl = eqx.tree_at(lambda a: a.output, vl, output)
+    return vl
+
+
+def central_difference(f, x, h):
+    """Central differences of f (array -> array) at x, step h per coordinate
+    (a scalar or one per coordinate): columns d f / d x_k."""
+    x = np.asarray(x, dtype=float)
+    h = np.broadcast_to(np.asarray(h, dtype=float), x.shape)
+    cols = []
+    for k in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[k] = h.flat[k]
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2.0 * h.flat[k]))
+    return np.stack(cols, axis=-1)
+
+
+def tree_allclose(a, b, rtol=1e-7, atol=0.0) -> bool:
+    """True when two pytrees have the same structure and all leaves are close."""
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    if ta != tb:
+        return False
+    return all(np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol) for x, y in zip(la, lb))

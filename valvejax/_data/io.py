@@ -1,0 +1,113 @@
+"""All file access: atomic writes (JSON, CSV, text), valve files, logs, and
+the data shipped inside the package.
+
+Every result valvejax writes goes through `write_text_atomic` (a temporary
+file in the same folder, then `os.replace`), so a reader never sees half a
+file and an interrupted run leaves the previous version intact.
+"""
+
+import csv
+import io
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from .._model.params import thesis, valve_from_dict, valve_to_dict
+from .._model.valve import Valve
+from .._results import LogError, ValveFileError
+from .log import Log, parse_log_text
+
+DATA_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
+"""The folder of the data shipped in the package (valvejax/data)."""
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write `text` to `path` atomically (temp file in the same folder + rename)."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write JSON to `path` atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=2, default=float) + "\n")
+
+
+def write_csv_atomic(path, header, rows) -> None:
+    """Write a CSV (a header row, then `rows`) atomically."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    write_text_atomic(path, buf.getvalue())
+
+
+def read_json(path):
+    """Read a JSON file; a syntax error names the file."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise ValveFileError(f"{path}: not valid JSON ({exc})") from None
+
+
+def read_log(path, **kw) -> Log:
+    """Read and validate a ramp-log CSV (contract.md, "Measured log"); see
+    `parse_log_text` for the keywords. A missing file, a folder or an
+    unreadable file is a `LogError` naming the path."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise LogError(f"{path}: is a directory, not a log file")
+    if not os.path.exists(path):
+        raise LogError(f"{path}: no such log file")
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise LogError(f"{path}: cannot be read ({exc.strerror})") from None
+    return parse_log_text(raw, path, **kw)
+
+
+def write_log(path, log: Log, fmt: str = "%.7g") -> None:
+    """Write a log as the contract's CSV (metadata lines, then t,u[,i],q|p), atomically."""
+    cols = ["t", "u"] + (["i"] if log.i is not None else []) + [log.output]
+    data = [np.asarray(log.t), np.asarray(log.u)] + ([np.asarray(log.i)] if log.i is not None else []) + \
+        [np.asarray(log.y)]
+    buf = io.StringIO()
+    for m in log.meta:
+        buf.write((m if m.startswith("#") else "# " + m) + "\n")
+    buf.write(",".join(cols) + "\n")
+    np.savetxt(buf, np.column_stack(data), fmt=fmt, delimiter=",")
+    write_text_atomic(path, buf.getvalue())
+
+
+def shipped_path(name: str) -> str:
+    """The path of a file shipped in valvejax/data."""
+    return os.path.join(DATA_DIR, name)
+
+
+def shipped_log(name: str = "ramp_valve_A.csv") -> Log:
+    """A log shipped in valvejax/data/ (see its README.md)."""
+    return read_log(shipped_path(name))
+
+
+def load_valve(path: str | os.PathLike | None) -> Valve:
+    """Read a valve file (JSON, contract.md); None gives the thesis preset."""
+    if path is None:
+        return thesis()
+    return valve_from_dict(read_json(path), source=str(path))
+
+
+def save_valve(valve: Valve, path, preset: str = "thesis", extra: dict | None = None) -> None:
+    write_json_atomic(path, valve_to_dict(valve, preset, extra))

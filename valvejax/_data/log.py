@@ -1,0 +1,300 @@
+"""Measured ramp logs: the `Log` container, parsing and validation.
+
+A `Log` holds uniform samples of time t (s), command voltage u (V), coil
+current i (A, optional) and one output y (flow `q` in L/min or pressure `p`
+in bar), plus the CSV's `#` metadata lines and notes on what was done to it
+(resampling). Parsers validate everything and raise `LogError` naming the
+file, the column and the first bad row (contract.md, "Measured log").
+Reading files is `io.read_log`; preprocessing is `preprocess.py`.
+"""
+
+from __future__ import annotations
+
+import os
+
+import equinox as eqx
+import numpy as np
+
+from .._results import LogError
+
+# Plausible physical ranges (edges of the contract's units). Values beyond
+# them are almost always a unit mistake (mA for A, Pa for bar, ms for s).
+RANGES = {
+    "u": (-100.0, 100.0),  # V
+    "i": (-20.0, 20.0),  # A (a proportional solenoid draws < 5 A)
+    "q": (-1e4, 1e4),  # L/min
+    "p": (-50.0, 2000.0),  # bar
+}
+UNIT_HINTS = {
+    "u": "V (is it in mV?)",
+    "i": "A (is it in mA? divide by 1000)",
+    "q": "L/min (is it in mL/min or m^3/s?)",
+    "p": "bar (is it in Pa or psi? 1 bar = 1e5 Pa = 14.5 psi)",
+}
+UNEVEN_REL_TOL = 0.01  # a time step further than 1 % from the median is uneven
+THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
+
+
+class Log(eqx.Module):
+    """A validated, uniformly sampled ramp log (SI; output in its unit).
+
+    t: time (s); u: command voltage (V); i: coil current (A) or None; y: the
+    output; output: "q" (flow, L/min) or "p" (pressure, bar); path: where it
+    came from; meta: the `#` metadata lines; notes: what was done to it;
+    dither_hz: the dither frequency detected in the current or command (Hz),
+    or None.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    i: np.ndarray | None
+    y: np.ndarray
+    output: str = eqx.field(static=True, default="q")
+    path: str = eqx.field(static=True, default="<array>")
+    meta: tuple = eqx.field(static=True, default=())
+    notes: tuple = eqx.field(static=True, default=())
+    dither_hz: float | None = eqx.field(static=True, default=None)
+
+    @property
+    def n(self) -> int:
+        return int(np.shape(self.t)[0])
+
+    @property
+    def fs(self) -> float:
+        """Sampling rate (Hz)."""
+        return float((self.n - 1) / (float(self.t[-1]) - float(self.t[0])))
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1]) - float(self.t[0])
+
+    @property
+    def name(self) -> str:
+        return os.path.basename(self.path)
+
+    @property
+    def dither_period(self) -> float | None:
+        return None if self.dither_hz is None else 1.0 / self.dither_hz
+
+    def metadata(self) -> dict:
+        """`# key: value` (or `key=value`) metadata lines as a dict of strings."""
+        out = {}
+        for line in self.meta:
+            s = line.lstrip("#").strip()
+            for sep in (":", "="):
+                if sep in s:
+                    k, v = s.split(sep, 1)
+                    out[k.strip()] = v.strip()
+                    break
+        return out
+
+
+def _detect_delimiter(header: str) -> str:
+    counts = {d: header.count(d) for d in (",", ";", "\t")}
+    best = max(counts, key=counts.get)
+    return best if counts[best] > 0 else ","
+
+
+def _output_kind(colname: str) -> str:
+    c = colname.strip().lower()
+    if c in ("p", "pressure") or "press" in c or c.startswith("p_") or "bar" in c:
+        return "p"
+    return "q"
+
+
+def parse_log_text(raw: bytes, path: str = "<text>", *, time: str = "t", voltage: str = "u",
+                   current: str | None = None, output: str | None = None, output_kind: str | None = None,
+                   resample: bool = True) -> Log:
+    """Parse and validate the bytes of a ramp-log CSV (contract.md); `path`
+    names it in messages (`io.read_log` reads the file).
+
+    Delimiter `,` `;` or tab is detected; with `;` or tab a decimal comma is
+    accepted; a UTF-8 BOM and CRLF are fine; `#` lines before the header are
+    kept as metadata. Column names: `time`, `voltage`, `current` (default:
+    `i` when present; a name given explicitly must exist) and `output`
+    (default: `q`, else `p`). `output_kind` ("q" or "p") defaults to what the
+    output's name suggests. Uneven sampling is resampled to the median step
+    and reported in `Log.notes`.
+    """
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise LogError(f"{path}: not a UTF-8 text file ({exc})") from None
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    meta, k = [], 0
+    while k < len(lines) and (lines[k].startswith("#") or not lines[k].strip()):
+        if lines[k].startswith("#"):
+            meta.append(lines[k].rstrip())
+        k += 1
+    if k >= len(lines):
+        raise LogError(f"{path}: no header row (the file is empty or only has '#' lines)")
+    header_line = k + 1
+    delim = _detect_delimiter(lines[k])
+    names = [c.strip().strip('"').strip() for c in lines[k].split(delim)]
+    body = [(ln_no, ln) for ln_no, ln in enumerate(lines[k + 1:], start=header_line + 1) if ln.strip()]
+    if not body:
+        raise LogError(f"{path}: no data rows after the header (line {header_line})")
+    rows = []
+    for ln_no, ln in body:
+        cells = [c.strip().strip('"').strip() for c in ln.split(delim)]
+        rows.append((ln_no, cells))
+    decimal_comma = delim in (";", "\t")
+
+    def column(name, role):
+        if name not in names:
+            raise LogError(f"{path}: missing column {name!r} ({role}); the header (line {header_line}) has "
+                           f"{names}; map another name with --{role} / {role}=...")
+        j = names.index(name)
+        vals = np.empty(len(rows))
+        for r, (ln_no, cells) in enumerate(rows):
+            cell = cells[j] if j < len(cells) else ""
+            if decimal_comma:
+                cell = cell.replace(",", ".")
+            try:
+                v = float(cell)
+            except ValueError:
+                what = "an empty cell" if cell == "" else f"non-numeric cell {cell!r}"
+                raise LogError(f"{path}: column {name!r}, row {r + 1} (line {ln_no}): {what}") from None
+            if not np.isfinite(v):
+                raise LogError(f"{path}: column {name!r}, row {r + 1} (line {ln_no}): value {cell!r} is not finite")
+            vals[r] = v
+        return vals
+
+    if output is None:
+        output = "q" if "q" in names else "p" if "p" in names else None
+        if output is None:
+            raise LogError(f"{path}: missing output column: neither 'q' (flow) nor 'p' (pressure) in the header "
+                           f"(line {header_line}) {names}; name it with --output COLUMN")
+    cur_name = current if current is not None else ("i" if "i" in names else None)
+    t = column(time, "time")
+    u = column(voltage, "voltage")
+    i = column(cur_name, "current") if cur_name is not None else None
+    y = column(output, "output")
+    kind = output_kind or _output_kind(output)
+    line_of = [ln for ln, _ in rows]
+    return _validated(path, t, u, i, y, kind, tuple(meta),
+                      colnames=dict(t=time, u=voltage, i=cur_name, y=output), line_of=line_of,
+                      resample=resample)
+
+
+def log_from_arrays(t, u, y, i=None, output: str = "q", path: str = "<array>", meta=(),
+                    resample: bool = True) -> Log:
+    """A validated `Log` from arrays: t (s), u (V), y (output), i (A) or None."""
+    def arr(x, name):
+        a = np.asarray(x, dtype=float).reshape(-1)
+        return a
+    t, u, y = arr(t, "t"), arr(u, "u"), arr(y, "y")
+    i = None if i is None else arr(i, "i")
+    for name, a in (("u", u), ("y", y), ("i", i)):
+        if a is not None and a.shape != t.shape:
+            raise LogError(f"{path}: column {name!r} has {a.shape[0]} values but 't' has {t.shape[0]}")
+    for name, a in (("t", t), ("u", u), ("i", i), ("y", y)):
+        if a is not None and not np.all(np.isfinite(a)):
+            r = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {float(a[r])} is not finite")
+    if output not in ("q", "p"):
+        raise LogError(f"{path}: output must be 'q' (flow) or 'p' (pressure), not {output!r}")
+    return _validated(path, t, u, i, y, output, tuple(meta), colnames=dict(t="t", u="u", i="i", y=output),
+                      line_of=None, resample=resample)
+
+
+def log_from_dataframe(df, *, time: str = "t", voltage: str = "u", current: str | None = None,
+                       output: str | None = None, output_kind: str | None = None,
+                       path: str = "<DataFrame>", resample: bool = True) -> Log:
+    """A validated `Log` from a pandas DataFrame (same column rules as `read_log`)."""
+    cols = [str(c) for c in df.columns]
+    if output is None:
+        output = "q" if "q" in cols else "p" if "p" in cols else None
+        if output is None:
+            raise LogError(f"{path}: missing output column: neither 'q' nor 'p' in {cols}")
+    cur = current if current is not None else ("i" if "i" in cols else None)
+    data = {}
+    for role, name in (("time", time), ("voltage", voltage), ("current", cur), ("output", output)):
+        if name is None:
+            continue
+        if name not in cols:
+            raise LogError(f"{path}: missing column {name!r} ({role}); the DataFrame has {cols}")
+        import pandas as pd
+
+        raw = df[name]
+        num = pd.to_numeric(raw, errors="coerce")
+        bad = np.flatnonzero(num.isna().to_numpy() & ~raw.isna().to_numpy())
+        if bad.size:
+            r = int(bad[0])
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: non-numeric cell {raw.iloc[r]!r}")
+        a = num.to_numpy(dtype=float)
+        if not np.all(np.isfinite(a)):
+            r = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise LogError(f"{path}: column {name!r}, row {r + 1}: value {float(a[r])} is not finite")
+        data[role] = a
+    kind = output_kind or _output_kind(output)
+    return _validated(path, data["time"], data["voltage"], data.get("current"), data["output"], kind, (),
+                      colnames=dict(t=time, u=voltage, i=cur, y=output), line_of=None, resample=resample)
+
+
+def _where(r, line_of):
+    return f"row {r + 1}" + (f" (line {line_of[r]})" if line_of is not None else "")
+
+
+def _validated(path, t, u, i, y, kind, meta, *, colnames, line_of, resample) -> Log:
+    """Check time, ranges and ramps; resample uneven sampling."""
+    tn = colnames["t"]
+    if t.shape[0] < 10:
+        raise LogError(f"{path}: only {t.shape[0]} data rows; a ramp log needs many more")
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        r = int(bad[0]) + 1
+        what = "duplicated" if dt[bad[0]] == 0 else "decreasing"
+        raise LogError(f"{path}: column {tn!r}, {_where(r, line_of)}: {what} time "
+                       f"({t[r - 1]!r} then {t[r]!r}); time must be strictly increasing")
+    checks = [("u", u, colnames["u"]), ("i", i, colnames["i"]), (kind, y, colnames["y"])]
+    for role, a, cname in checks:
+        if a is None:
+            continue
+        lo, hi = RANGES[role]
+        out = np.flatnonzero((a < lo) | (a > hi))
+        if out.size:
+            r = int(out[0])
+            raise LogError(f"{path}: column {cname!r}, {_where(r, line_of)}: value {a[r]:g} is outside the "
+                           f"physical range [{lo:g}, {hi:g}] {UNIT_HINTS[role]}")
+    dur = t[-1] - t[0]
+    if dur > 1e5:
+        raise LogError(f"{path}: column {tn!r}: the log lasts {dur:g} s; is time in ms? (it must be in s)")
+    notes = []
+    med = float(np.median(dt))
+    if np.max(np.abs(dt - med)) > UNEVEN_REL_TOL * med:
+        if not resample:
+            r = int(np.flatnonzero(np.abs(dt - med) > UNEVEN_REL_TOL * med)[0]) + 1
+            raise LogError(f"{path}: column {tn!r}, {_where(r, line_of)}: uneven sampling (step {dt[r - 1]:g} s, "
+                           f"median {med:g} s)")
+        n = int(np.floor(dur / med + 1e-9)) + 1
+        tu = t[0] + np.arange(n) * med
+        notes.append(f"resampled from uneven sampling (steps {dt.min():.3g}..{dt.max():.3g} s, "
+                     f"{t.shape[0]} samples) to a uniform {1 / med:.6g} Hz ({n} samples) by linear interpolation")
+        u = np.interp(tu, t, u)
+        y = np.interp(tu, t, y)
+        i = None if i is None else np.interp(tu, t, i)
+        t = tu
+    else:
+        t = t[0] + np.arange(t.shape[0]) * (dur / (t.shape[0] - 1))  # exactly uniform
+    segs = detect_segments(t, u)
+    if not has_full_ramp(segs, u):
+        raise LogError(f"{path}: column {colnames['u']!r}: no complete ramp (the command must rise over at least "
+                       f"half its range and fall back; found {describe_segments(segs)})")
+    src = i if i is not None else u
+    f_d = detect_dither_hz(t, src)
+    if f_d is not None:
+        notes.append(f"dither detected at {f_d:.4g} Hz in the {'current' if i is not None else 'command'}")
+    return Log(t=t, u=u, i=i, y=y, output=kind, path=str(path), meta=tuple(meta), notes=tuple(notes),
+               dither_hz=f_d)
+
+
+def as_logs(logs) -> list[Log]:
+    """A `Log` or a non-empty sequence of `Log`s, as a list."""
+    if isinstance(logs, Log):
+        return [logs]
+    logs = list(logs)
+    if not logs or not all(isinstance(lg, Log) for lg in logs):
+        raise TypeError("logs must be a Log or a non-empty list of Logs")
+    return logs

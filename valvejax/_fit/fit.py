@@ -1,0 +1,441 @@
+"""Output-error identification of friction (and any other) parameters from
+ramp logs, with Gauss-Newton uncertainty and identifiability advice.
+
+The model is simulated over the whole log (driven by the measured current,
+or by the voltage when the log has none, see `logs.log_drive`) and compared
+with the measured output. The current is referenced to the command
+(`logs.filter_current`: its fit to the command plus the rest low-passed at
+1 Hz): on synthetic thesis-exp logs the model at the true parameters then
+sits at the data's noise floor (cost / floor 0.98-1.01 on 6, 15 and 30 s
+logs), where the thesis's 20 Hz low-pass of the whole current left it at 79x
+(6 s) and 852x (30 s) and moved the best fit away from the truth.
+Residuals are scaled by each log's output span:
+
+    r_k(theta) = (y_model,k(theta) + o_k - y_k) / span_k
+
+with o_k an optional per-log sensor offset (a nuisance term). Parameters are
+reparametrised onto R by their physical bounds (`params.BOUNDS`): log-scale
+sigmoid for positive bounds, `hi sigmoid(theta)` when the lower bound is 0,
+linear sigmoid otherwise. The solver is Levenberg-Marquardt (Nielsen's
+damping update, Marquardt scaling) written as one `lax.while_loop` under one
+`eqx.filter_jit`; each iteration takes the residual and its forward-mode
+Jacobian (`jax.jacfwd`) in one pass; it was measured against
+`optimistix.LevenbergMarquardt` and `GaussNewton` (experiments/lm_choice.py,
+results/lm_choice.md). The model runs on fixed-step RK4 (`STEP_POLICY.for_fit`, 5e-4 s):
+forward-mode Jacobians through diffrax's adaptive Tsit5 were measured wrong
+where the spool sticks at rest (entries 1e7 times the finite difference on
+the final hold of a ramp log), RK4's match finite differences. With more
+than Fc, Fs the fit is staged (`fit_stages`).
+
+Starts: the loop geometry (`initial_guess`), then line scans of the cost
+over Fs - Fc and Fc (`scan_starts`, vmapped RK4 at 1 ms): with stick-slip
+the cost is rough across Fs - Fc (the slip heights set the slip count), the
+basin of the true minimum is ~ +-3 % wide there and the geometry guesses it
+only within 10-35 % (and Fc up to 14 % low: a second line at the start's
+Fs). A fit is "good" when converged, fit % >= min_fit_pct
+and its cost is below NOISE_RATIO_LIMIT times the noise floor estimated
+from the data (`noise_floor`); otherwise `fit` restarts from the scan's
+other minima and seeded points.
+
+Uncertainty, in physical coordinates (a parameter at its bound keeps its
+Jacobian column): the Gauss-Newton covariance s^2 (J^T J)^-1, s^2 = cost/(n-p),
+and a Newey-West sandwich with Andrews' data-driven bandwidth (residuals of
+stick-slip fits are correlated in time); `stderr` is the larger of the two,
+plus the covariance caused by noise in the measured current that drives the
+model (`drive_noise_covariance`, errors in variables): measured on 12 seeded
+15 s logs, the sandwich alone covered the truth at 3 SE in 88 % of the
+estimates (errors 2x the SE in RMS), with the drive-noise term in 100 %
+(RMS error/SE 0.83).
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import scipy.special
+
+from .. import _metrics as metrics
+from .._data.log import Log, as_logs
+from .._data.preprocess import lowpass
+from .._model.params import LUGRE, get_param, param_names, set_params
+from .lm import CONVERGED_CODES, code_message, lm_solve
+from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys)
+from .starts import N_RESTARTS, NOISE_RATIO_LIMIT, initial_guess, multistart_points, scan_starts
+from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
+
+
+
+
+ADVICE = {
+    "Fc": "a slow full ramp up and down with holds (the loop width sets Fc)",
+    "Fs": "a slow ramp with stick-slip, or a reversal from rest (breakaway sets Fs)",
+    "vs": "ramps at several speeds (the Stribeck curve needs a range of spool velocities)",
+    "sigma0": "small reversals (a few % of the range) or dither: pre-sliding stiffness shows only there",
+    "sigma1": "dither or faster small reversals (bristle damping acts at high frequency)",
+    "sigma2": "faster ramps (viscous friction grows with spool velocity)",
+    "Kq": "a log whose output spans the full range",
+    "Kp": "a log whose output spans the full range",
+    "p0": "a log that starts from zero current",
+}
+REL_SE_LIMIT = 0.3
+
+
+class FitResult(eqx.Module):
+    """The result of `fit` (physical units; per-log lists in the order of the logs).
+
+    values, stderr: fitted parameters and standard errors; corr: their
+    correlation matrix (order of `names`); fit_pct = 100 (1 - NRMSE) per log
+    (MATLAB `compare`); residuals: measured minus model; sigma: noise std in
+    the output's unit (first log's span); cost: sum of squared residuals
+    (output units); bic = n log(cost/n) + p log n; identifiable: name -> bool;
+    advice: what test would determine the rest; hysteresis_measured/model: %
+    of span per log; offsets: per-log sensor offsets (output unit).
+    """
+
+    valve: object
+    names: tuple
+    values: dict
+    stderr: dict
+    corr: np.ndarray
+    fit_pct: list
+    nrmse: list
+    residuals: list
+    y_model: list
+    sigma: float
+    n_data: int
+    cost: float
+    converged: bool
+    message: str
+    n_iter: int
+    identifiable: dict
+    advice: list
+    hysteresis_measured: list
+    hysteresis_model: list
+    bic: float
+    offsets: list
+    offsets_stderr: list
+    stderr_iid: dict
+    stderr_hac: dict
+    rel_stderr: dict
+    initial: dict
+    n_starts: int
+    time_s: float
+    log_paths: list
+    stderr_conditional: dict | None = None  # as if the non-identifiable parameters were known
+
+    def summary(self) -> str:
+        """A few lines for humans."""
+        lines = [f"{'converged' if self.converged else 'NOT converged'}: {self.message} "
+                 f"({self.n_iter} iterations, {self.n_starts} start(s), {self.time_s:.1f} s)"]
+        for n in self.names:
+            flag = "" if self.identifiable[n] else "  (not identifiable)"
+            lines.append(f"  {n:>14s} = {self.values[n]:.5g} +- {self.stderr[n]:.2g}{flag}")
+        for k, p in enumerate(self.log_paths):
+            lines.append(f"  {p}: fit {self.fit_pct[k]:.2f} %, hysteresis measured "
+                         f"{self.hysteresis_measured[k]:.2f} % vs model {self.hysteresis_model[k]:.2f} %, "
+                         f"offset {self.offsets[k]:+.3g} +- {self.offsets_stderr[k]:.2g}")
+        lines += [f"  advice: {a}" for a in self.advice]
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        """Standard errors and fit statistics (json-able), for the valve file."""
+        return {
+            "fitted": list(self.names), "stderr": dict(self.stderr), "stderr_iid": dict(self.stderr_iid),
+            "stderr_hac": dict(self.stderr_hac),
+            "correlation": np.asarray(self.corr).tolist(), "identifiable": dict(self.identifiable),
+            "advice": list(self.advice), "fit_pct": list(self.fit_pct), "nrmse": list(self.nrmse),
+            "sigma": self.sigma, "n_data": self.n_data, "cost": self.cost, "bic": self.bic,
+            "converged": self.converged, "message": self.message, "n_iter": self.n_iter,
+            "n_starts": self.n_starts, "hysteresis_measured_pct": list(self.hysteresis_measured),
+            "hysteresis_model_pct": list(self.hysteresis_model), "offsets": list(self.offsets),
+            "offsets_stderr": list(self.offsets_stderr), "initial": dict(self.initial),
+            "logs": list(self.log_paths), "time_s": self.time_s,
+            "stderr_conditional": dict(self.stderr_conditional or {}),
+        }
+
+
+
+def fit_stages(names) -> list[tuple]:
+    """The staged order of a fit (each stage starts from the last): the
+    friction levels Fc, Fs with the other model parameters (Kq, ...) first
+    (the loop width and jumps determine them from any start), then effect
+    parameters ("effect.param", from their start value), then vs and sigma0,
+    then all. Stages that add nothing are dropped. (Fitting a 3 ms sensor lag
+    together with Fc, Fs from the start was measured to end in a local minimum:
+    Fc 0.076 for 0.12, tau 61 ms, fit 96 %.)"""
+    names = tuple(names)
+    first = {n for n in names if n in ("Fc", "Fs") or (n not in LUGRE and "." not in n)}
+    effects = first | {n for n in names if "." in n}
+    second = effects | {n for n in names if n in ("vs", "sigma0")}
+    out = []
+    for st in (first, effects, second, set(names)):
+        t = tuple(n for n in names if n in st)
+        if t and (not out or len(t) > len(out[-1])):
+            out.append(t)
+    return out
+
+
+def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60, joint=None,
+        guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
+        current_cutoff_hz="auto", min_fit_pct: float = 90.0,
+        smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None,
+        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None) -> FitResult:
+    """Fit `params` (flat names, effect parameters as "effect.param") of
+    `valve` to one log or jointly to several logs of one valve (shared
+    physics, a per-log output offset when `offsets`).
+
+    The start comes from the loop geometry (`initial_guess`) when `guess`,
+    else from `valve`; scan: then Fc, Fs from two line scans of the cost
+    (`scan_starts`). staged: fit in the stages of `fit_stages` (Fc, Fs
+    and non-LuGre parameters; + vs, sigma0; all), each from the last.
+    multistart: None = extra starts only when the first is not good (`_good`:
+    not converged, fit below `min_fit_pct`, or cost above NOISE_RATIO_LIMIT
+    times the noise floor estimated from the data, `noise_floor`): the scan's
+    other local minima, then seeded points; an int = that many extra seeded
+    starts always; 0 = never. The best start wins. `joint` is accepted for
+    symmetry with the CLI (a list of logs is always joint). A stage stops
+    when the relative cost reduction is below ftol, the step below xtol
+    (internal coordinates) or below `se_tol` standard errors (Gauss-Newton metric).
+    method: the solver of the model (default `STEP_POLICY.for_fit`, fixed-step RK4,
+    with `dt_max_s` as its largest step when given).
+    drive_noise: add the covariance caused by noise in the measured current
+    (`drive_noise_covariance`) to the standard errors.
+
+    smoothing_s (continuation, off by default; measured not to help the
+    6-parameter fit): first match model and data both averaged over these
+    windows (s, widest first), then the raw outputs.
+    """
+    t_start = _time.perf_counter()
+    logs = as_logs(logs)
+    names = tuple(params)
+    pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+    prob = make_problem(valve, logs, names, **pk)
+    _, starts_null = make_transform(valve, names)
+    g0 = initial_guess(valve, logs, names) if guess else {}
+    base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
+    sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+    scanned = scan_starts(valve, logs, names, base, **sk)[0] if scan else [base]
+    starts = scanned[:1]
+    if isinstance(multistart, int) and multistart > 0:
+        starts += multistart_points(names, starts[0], multistart)
+    stages = fit_stages(names) if staged else [names]
+    sub = {}  # stage names -> problem (built once; its valve is replaced per start)
+    for st in stages[:-1]:
+        sub[st] = make_problem(valve, logs, st, **pk)
+    sub[names] = prob
+
+    def solve(pr, th):
+        n_it = 0
+        st = None
+        for w in tuple(smoothing_s) + (0.0,):
+            pw = eqx.tree_at(lambda q: q.smooth_s, pr, jnp.asarray(float(w)))
+            st = lm_solve(pw, th, int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
+            n_it += int(st.it)
+            if np.isfinite(float(st.cost)):
+                th = st.theta
+        return st, n_it
+
+    def run(d):
+        d = dict(d)
+        offs = np.zeros(prob.n_off)
+        n_it, st = 0, None
+        for names_k in stages:
+            fixed = {n: v for n, v in d.items() if n not in names_k}
+            pr = sub[names_k]
+            if fixed:
+                pr = eqx.tree_at(lambda q: q.valve, pr, set_params(prob.valve, fixed))
+            th = jnp.asarray(np.concatenate([pr.transform.to_theta([d[n] for n in names_k]), offs]))
+            st, it = solve(pr, th)
+            n_it += it
+            if not np.isfinite(float(st.cost)):
+                break
+            ph = sub[names_k].transform.to_phys(np.asarray(st.theta[:len(names_k)]))
+            d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
+            offs = np.asarray(st.theta[len(names_k):])
+        return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
+
+    def cost_of(s):
+        return float(s.cost) if np.isfinite(float(s.cost)) else np.inf
+
+    results = [run(d) for d in starts]
+    best = min(results, key=cost_of)
+    if multistart is None and not is_good(best, prob, min_fit_pct):
+        others = scanned[1:] if scan else scan_starts(valve, logs, names, base, **sk)[0]
+        for d in others + multistart_points(names, starts[0], N_RESTARTS):
+            results.append(run(d))
+            best = min(results, key=cost_of)
+            if is_good(best, prob, min_fit_pct):
+                break
+    return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise)
+
+
+
+def fit_pct_of_state(s, prob):
+    r = np.asarray(s.r)
+    out, k0 = [], 0
+    for y, sp in zip(prob.ys, prob.spans):
+        n = y.shape[0]
+        rk = r[k0:k0 + n] * sp
+        yk = np.asarray(y)
+        out.append(metrics.fit_pct(yk, yk + rk))
+        k0 += n
+    return out
+
+
+def is_good(s, prob, min_fit_pct, noise_ratio: float | None = None):
+    """Converged, fit % >= min_fit_pct in every log, and cost <= noise_ratio
+    (default NOISE_RATIO_LIMIT) times the noise floor (`noise_floor`)."""
+    c = int(s.code)
+    lim = NOISE_RATIO_LIMIT if noise_ratio is None else noise_ratio
+    return c in CONVERGED_CODES and np.isfinite(float(s.cost)) and min(fit_pct_of_state(s, prob)) >= min_fit_pct \
+        and float(s.cost) <= lim * noise_floor(prob)
+
+
+
+def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True) -> FitResult:
+    p = len(names)
+    theta = np.asarray(s.theta)
+    J = np.asarray(s.J)
+    r = np.asarray(s.r)
+    n = r.shape[0]
+    m = theta.shape[0]
+    code = int(s.code)
+    converged = code in CONVERGED_CODES
+    tr = prob.transform
+    phys, dpd = tr.to_phys(theta[:p]), tr.dphys_dtheta(theta[:p])
+    sig = scipy.special.expit(theta[:p])
+    at_bound = (sig < 1e-6) | (sig > 1 - 1e-6)
+    # Jacobian in physical units (parameters, then offsets in output units): a parameter at
+    # its bound keeps its column, so its correlation with the others inflates their errors
+    offs_span = theta[p:]
+    if np.any(at_bound) and np.all(np.isfinite(r)):
+        _, Jph = residual_and_jacobian_phys(prob, jnp.asarray(phys), jnp.asarray(offs_span))
+        Jph = np.asarray(Jph)
+    else:
+        D = np.concatenate([dpd, np.ones(prob.n_off)])  # offsets are in output units already
+        Jph = J / np.where(D == 0, 1e-300, D)
+    cost_scaled = float(np.sum(r * r)) if np.all(np.isfinite(r)) else float("nan")
+    s2 = cost_scaled / max(n - m, 1)
+    ok = np.all(np.isfinite(Jph)) and np.isfinite(s2)
+    H = Jph.T @ Jph if ok else None
+    cov_iid_p = s2 * inv_psd(H) if ok else np.full((m, m), np.nan)
+    segs, k0 = [], 0
+    for y in prob.ys:
+        segs.append((k0, k0 + y.shape[0]))
+        k0 += y.shape[0]
+    cov_hac_p = hac_covariance(Jph, r, None, segs) if ok else np.full((m, m), np.nan)
+    cov_drive = drive_noise_covariance(prob, logs, phys, Jph, current_cutoff_hz=cutoff_hz) if ok and drive_noise \
+        else np.zeros((m, m))
+    cov_hac_p = cov_hac_p + cov_drive
+    cov_iid_p = cov_iid_p + cov_drive
+    se_iid = np.sqrt(np.maximum(np.diag(cov_iid_p), 0))
+    se_hac = np.sqrt(np.maximum(np.diag(cov_hac_p), 0))
+    se = np.maximum(se_iid, se_hac)
+    # the larger of the two, as a covariance: HAC correlations with the larger variances
+    c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
+    cov = c_hac * np.outer(se, se)
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = (cov / np.outer(sd, sd))[:p, :p]
+    values = {nm: float(phys[k]) for k, nm in enumerate(names)}
+    stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
+    rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}
+    ident, advice = {}, []
+    for k, nm in enumerate(names):
+        okk = np.isfinite(rel[nm]) and rel[nm] <= REL_SE_LIMIT and not at_bound[k]
+        ident[nm] = bool(okk)
+        if not okk:
+            why = "it sits at its bound" if at_bound[k] else f"relative standard error {rel[nm]:.2g}"
+            advice.append(f"{nm} is not identifiable from these logs ({why}); to determine it, record "
+                          f"{ADVICE.get(nm, 'a test that excites it')}")
+    # errors of the identifiable ones if the others were known (conditional), for comparison
+    se_cond = dict(stderr)
+    bad = [k for k in range(p) if not ident[names[k]]]
+    keep = [k for k in range(m) if k not in bad]
+    if bad and ok and keep:
+        Jk = Jph[:, keep]
+        ck = np.sqrt(np.maximum(np.diag(np.maximum(s2 * inv_psd(Jk.T @ Jk),
+                                                   hac_covariance(Jk, r, None, segs))), 0))
+        for j, k in enumerate(keep):
+            if k < p:
+                se_cond[names[k]] = float(ck[j])
+        good = [names[k] for k in range(p) if ident[names[k]]]
+        if good:
+            advice.append(f"the standard errors of {', '.join(good)} include the uncertainty of "
+                          f"{', '.join(names[k] for k in bad)} (marginal); `stderr_conditional` gives them as if "
+                          "those were known")
+    fixed = [nm for nm in LUGRE if nm not in names and nm in param_names(prob.valve)]
+    if fixed:
+        advice.append(f"all standard errors are conditional on the fixed {', '.join(fixed)}")
+    for a in range(p):
+        for b in range(a + 1, p):
+            if abs(corr[a, b]) > 0.98 and ident[names[a]] and ident[names[b]]:
+                advice.append(f"{names[a]} and {names[b]} are strongly correlated ({corr[a, b]:+.3f}); "
+                              "their combination is better determined than either")
+    vl = set_params(prob.valve, values)
+    fitp, nrmse, resid, ymod, hm, hmod, offs, offs_se = [], [], [], [], [], [], [], []
+    k0 = 0
+    total_cost = 0.0
+    for j, (lg, y, sp) in enumerate(zip(logs, prob.ys, prob.spans)):
+        nk = y.shape[0]
+        rk = r[k0:k0 + nk] * sp  # model + offset - measured
+        k0 += nk
+        yk = np.asarray(y)
+        e = -rk
+        resid.append(e)
+        off = float(theta[p + j]) if prob.n_off else 0.0  # output units (r = (model + off - y)/span)
+        offs.append(off)
+        offs_se.append(float(se[p + j]) if prob.n_off else 0.0)
+        ym = yk + rk - off  # the model without the offset
+        ymod.append(ym)
+        nr = metrics.nrmse(yk, yk + rk)
+        nrmse.append(nr)
+        fitp.append(100.0 * (1.0 - nr))
+        total_cost += float(np.sum(rk * rk))
+        hm.append(_hyst(lg, yk - off))
+        hmod.append(_hyst(lg, ym))
+    sigma = float(math.sqrt(s2) * prob.spans[0])
+    bic = float(n * math.log(max(total_cost, 1e-300) / n) + m * math.log(n))
+    msg = code_message(code)
+    if not converged:
+        msg = "did not converge: " + msg + " (try --fit with fewer parameters, a better --valve start, or more logs)"
+    return FitResult(valve=vl, names=names, values=values, stderr=stderr, corr=corr, fit_pct=fitp, nrmse=nrmse,
+                     residuals=resid, y_model=ymod, sigma=sigma, n_data=int(n), cost=total_cost,
+                     converged=converged, message=msg, n_iter=int(s.it), identifiable=ident, advice=advice,
+                     hysteresis_measured=hm, hysteresis_model=hmod, bic=bic, offsets=offs, offsets_stderr=offs_se,
+                     stderr_iid={nm: float(se_iid[k]) for k, nm in enumerate(names)},
+                     stderr_hac={nm: float(se_hac[k]) for k, nm in enumerate(names)}, rel_stderr=rel,
+                     initial=dict(initial), n_starts=int(n_starts), time_s=_time.perf_counter() - t_start,
+                     log_paths=[lg.path for lg in logs], stderr_conditional=se_cond)
+
+
+
+def _corr_lags(r, max_lags: int = 200):
+    """Newey-West lags: where the residual autocorrelation first drops below 0.1 (times 2)."""
+    r = np.asarray(r) - np.mean(r)
+    n = r.shape[0]
+    if n < 10:
+        return 0
+    f = np.fft.rfft(r, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    ac = ac / max(ac[0], 1e-300)
+    below = np.flatnonzero(ac[: max_lags + 1] < 0.1)
+    lag = int(below[0]) if below.size else max_lags
+    return min(2 * lag, max_lags, n - 1)
+
+
+def _hyst(lg: Log, y):
+    """Hysteresis (% of span) of an output over the log's command, the output
+    low-passed at 20 Hz (the thesis's processing) and averaged over the dither period."""
+    try:
+        yy = np.asarray(y)
+        if lg.fs > 80:
+            yy = lowpass(yy, lg.fs, 20.0)
+        u = lowpass(np.asarray(lg.u), lg.fs, 5.0) if lg.fs > 20 else np.asarray(lg.u)
+        return float(metrics.hysteresis_pct(np.asarray(lg.t), u, yy, lg.dither_period))
+    except Exception:
+        return float("nan")
+

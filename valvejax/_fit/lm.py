@@ -1,0 +1,115 @@
+"""The one Levenberg-Marquardt solver (Nielsen's damping update, Marquardt
+scaling), written as one `lax.while_loop` under one `eqx.filter_jit`: each
+iteration takes the residual and its forward-mode Jacobian (`jax.jacfwd`) in
+one pass; rejected steps cost a primal residual only. Its stop reasons are
+`RESULTS` items (`LM_RESULTS`, `CONVERGED`). It was measured against
+`optimistix.LevenbergMarquardt` and `GaussNewton` (benchmarks/lm_choice.py,
+benchmarks/results/lm_choice.md)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._results import CONVERGED, LM_RESULTS, message
+from .problem import FitProblem, noise_floor_jnp, residual, residual_and_jacobian
+
+
+class LMState(eqx.Module):
+    theta: jnp.ndarray
+    r: jnp.ndarray
+    J: jnp.ndarray
+    cost: jnp.ndarray
+    lam: jnp.ndarray
+    nu: jnp.ndarray
+    it: jnp.ndarray
+    code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start, 7 step < se_tol SE
+    n_small: jnp.ndarray = 0  # accepted steps in a row that met the ftol or se_tol test
+
+
+CONVERGED_CODES = tuple(LM_RESULTS.index(r) for r in CONVERGED)
+"""The LM loop's codes (indices into `LM_RESULTS`) that count as converged."""
+
+
+def code_message(code: int) -> str:
+    """The message of an LM loop code."""
+    return message(LM_RESULTS[int(code)])
+N_SMALL = 3
+GN_REJECT_SE = 0.2  # see code 9
+
+
+@eqx.filter_jit
+def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, gtol: float, se_tol: float = 0.0):
+    """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)."""
+    r0, J0 = residual_and_jacobian(prob, theta0)
+    c0 = jnp.sum(r0 * r0)
+    floor = noise_floor_jnp(prob)
+    ok0 = jnp.isfinite(c0) & jnp.all(jnp.isfinite(J0))
+    # the damping multiplies diag(H) (Marquardt scaling), so lam is dimensionless: 1e-3 (it was
+    # 1e-3 max diag(H), ~800 on a 15 s log: the first ~8 iterations were near-zero steps)
+    lam0 = jnp.full_like(c0, 1e-3)
+    s0 = LMState(theta0, r0, J0, c0, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.where(ok0, 0, 6), jnp.asarray(0))
+
+    def cond(s):
+        return s.code == 0
+
+    def body(s):
+        g = s.J.T @ s.r
+        H = s.J.T @ s.J
+        D = jnp.maximum(jnp.diag(H), 1e-12 * jnp.max(jnp.diag(H)) + 1e-300)
+        A = H + s.lam * jnp.diag(D)
+        delta = -jnp.linalg.solve(A, g)
+        th_t = s.theta + delta
+        r_t = residual(prob, th_t)  # primal only; the Jacobian only for accepted steps
+        c_t = jnp.sum(r_t * r_t)
+        pred = -(2.0 * g @ delta + delta @ H @ delta)
+        rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
+        acc0 = jnp.isfinite(c_t) & (rho > 1e-4)
+        r_t, J_t = jax.lax.cond(acc0, lambda: residual_and_jacobian(prob, th_t), lambda: (s.r, s.J))
+        acc = acc0 & jnp.all(jnp.isfinite(J_t)) & jnp.all(jnp.isfinite(r_t))
+        lam_acc = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        lam = jnp.where(acc, lam_acc, s.lam * s.nu)
+        nu = jnp.where(acc, 2.0, 2.0 * s.nu)
+        theta = jnp.where(acc, th_t, s.theta)
+        r = jnp.where(acc, r_t, s.r)
+        J = jnp.where(acc, J_t, s.J)
+        cost = jnp.where(acc, c_t, s.cost)
+        it = s.it + 1
+        small_f = acc & ((s.cost - c_t) <= ftol * s.cost)
+        small_x = acc & (jnp.linalg.norm(delta) <= xtol * (jnp.linalg.norm(s.theta) + xtol))
+        g_new = J.T @ r
+        small_g = jnp.max(jnp.abs(g_new)) <= gtol * jnp.maximum(cost, 1e-300)
+        # a step shorter than se_tol standard errors (in the Gauss-Newton metric, noise from the cost)
+        # (and a relative cost reduction below 1e-4: early on the cost overstates the noise)
+        # ... or, whatever the cost does, a step below se_tol standard errors with the noise at most the
+        # data's noise floor (far from the fit the cost overstates it): on a stick-slip log such steps
+        # keep lowering the cost by % (slips flip) without moving the estimate
+        dof = max(r0.shape[0] - theta0.shape[0], 1)
+        step2 = delta @ H @ delta
+        small_se = acc & (((step2 <= se_tol ** 2 * s.cost / dof) & ((s.cost - c_t) <= 1e-4 * s.cost))
+                          | (step2 <= se_tol ** 2 * jnp.minimum(s.cost, floor) / dof))
+        # ftol and se_tol count only after N_SMALL such steps in a row: on a stick-slip cost surface a
+        # single tiny step is often a kink (measured: stopping there left Fc 6 % off, 6 SE)
+        n_small = jnp.where(acc, jnp.where(small_f | small_se, s.n_small + 1, 0), s.n_small)
+        many = n_small >= N_SMALL
+        code = jnp.where(small_f & many, 1, jnp.where(small_x, 2, jnp.where(small_g, 3,
+                                                                            jnp.where(small_se & many, 7, 0))))
+        # six rejections in a row: converged (1) if the model predicts < ftol relative gain, else stuck (5)
+        flat = pred <= 1e-3 * s.cost  # the quadratic model promises < 0.1 %: rough at this scale, done
+        # ... or converged (8) if the undamped Gauss-Newton step is below 0.5 standard errors
+        gn2 = g @ jnp.linalg.solve(H + 1e-12 * jnp.diag(D), g)  # (undamped Gauss-Newton step)^2 in the H metric
+        gn_small = gn2 <= 0.25 * s.cost / dof
+        code = jnp.where((code == 0) & (nu > 100.0), jnp.where(flat, 1, jnp.where(gn_small, 8, 5)), code)
+        # a rejected step where even the undamped Gauss-Newton step is below GN_REJECT_SE standard errors:
+        # the cost is rough at that scale and the estimate cannot move by more, so stop (measured on a 6 s
+        # log: after 2 iterations the fit sat at the noise floor with a Gauss-Newton step of 0.14 SE, and 14
+        # more iterations, 9 of them rejected, moved it by < 0.02 SE)
+        gn_tiny = gn2 <= GN_REJECT_SE ** 2 * s.cost / dof
+        code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)
+        code = jnp.where((code == 0) & (it >= max_iter), 4, code)
+        return LMState(theta, r, J, cost, lam, nu, it, code, n_small)
+
+    return jax.lax.while_loop(cond, body, s0)
+
+

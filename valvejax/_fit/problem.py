@@ -1,0 +1,320 @@
+"""The one least-squares problem of valvejax: output error over one or
+several logs, with bounds by reparametrisation and per-log offsets.
+
+    r_k(theta) = (y_model,k(theta) + o_k - y_k) / span_k
+
+with o_k an optional per-log sensor offset (a nuisance term). Parameters are
+reparametrised onto R by their physical bounds (`BOUNDS` in `_model/params.py`,
+an effect's `bounds`): log-scale sigmoid for positive bounds, `hi
+sigmoid(theta)` when the lower bound is 0, linear sigmoid otherwise. The model
+is driven by the measured current referenced to the command
+(`preprocess.filter_current`) or by the voltage, and integrated by fixed-step
+RK4 (`STEP_POLICY.for_fit`). `fit`, `fit_many`, the diagnosis's refits and
+the joint fit all solve this problem with `lm.lm_solve`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.special
+
+from .. import _metrics as metrics
+from .._data.log import Log, as_logs
+from .._data.preprocess import log_drive, simulate_log
+from .._model.params import BOUNDS, get_param, param_names, set_params
+from .._solve.methods import STEP_POLICY
+from .._solve.simulate import integrate
+
+# Bounds of effect parameters not in BOUNDS: (lower, upper, start when the valve
+# holds the null value). Effects may instead define a ClassVar
+# `bounds = {"param": (lo, hi)}` and `guess = {"param": value}`.
+EFFECT_BOUNDS = {"sensor_lag.tau": (0.0, 1.0, 2e-3)}
+
+
+def bounds_of(valve, name: str):
+    """(lower, upper, start-if-null) for a flat parameter name."""
+    if name in BOUNDS:
+        lo, hi = BOUNDS[name]
+        return float(lo), float(hi), None
+    if name in EFFECT_BOUNDS:
+        return EFFECT_BOUNDS[name]
+    if "." in name:
+        eff, par = name.split(".", 1)
+        try:
+            e = valve.effect(eff)
+        except KeyError:
+            e = None
+        b = getattr(type(e), "bounds", None) if e is not None else None
+        if isinstance(b, dict) and par in b:
+            g = getattr(type(e), "guess", {}) or {}
+            lo, hi = b[par]
+            return float(lo), float(hi), g.get(par)
+    v = float(get_param(valve, name))
+    if v > 0:
+        return v * 1e-4, v * 1e4, None
+    if v < 0:
+        return v * 1e4, -v * 1e4, None
+    raise ValueError(f"no bounds known for parameter {name!r} (its value is 0); give the effect a `bounds` "
+                     f"ClassVar or fix it")
+
+
+class Transform(eqx.Module):
+    """theta (R^p) <-> physical values, per parameter: kind 0 log-sigmoid on
+    [lo, hi] (lo > 0), 1 hi*sigmoid (lo == 0), 2 linear sigmoid on [lo, hi]."""
+
+    kind: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def to_phys(self, th):
+        """Physical values at theta (NumPy in, NumPy out; jnp for JAX arrays and tracers)."""
+        xp = metrics._xp(th)
+        th = xp.asarray(th, dtype=float)
+        s = jax.nn.sigmoid(th) if xp is jnp else scipy.special.expit(th)  # (stable, and so are their derivatives)
+        lo, hi = xp.asarray(self.lo, dtype=float), xp.asarray(self.hi, dtype=float)
+        llo, lhi = xp.log(xp.maximum(lo, 1e-300)), xp.log(xp.maximum(hi, 1e-300))
+        p_log = xp.exp(llo + (lhi - llo) * s)
+        return xp.where(self.kind == 0, p_log, xp.where(self.kind == 1, hi * s, lo + (hi - lo) * s))
+
+    def dphys_dtheta(self, th):
+        """d phys / d theta, elementwise (NumPy)."""
+        th = np.asarray(th, dtype=float)
+        s = scipy.special.expit(th)
+        lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        ds = s * (1.0 - s)
+        span_log = np.log(np.maximum(hi, 1e-300)) - np.log(np.maximum(lo, 1e-300))
+        return np.where(self.kind == 0, self.to_phys(th) * span_log * ds,
+                        np.where(self.kind == 1, hi * ds, (hi - lo) * ds))
+
+    def to_theta(self, p):
+        p = np.asarray(p, dtype=float)
+        lo, hi, kind = np.asarray(self.lo), np.asarray(self.hi), np.asarray(self.kind)
+        eps = 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_log = (np.log(np.clip(p, lo * (1 + eps), hi * (1 - eps))) - np.log(np.maximum(lo, 1e-300))) / \
+                (np.log(hi) - np.log(np.maximum(lo, 1e-300)))
+            s_zero = np.clip(p, hi * 1e-12, hi * (1 - eps)) / hi
+            s_lin = (np.clip(p, lo + eps * (hi - lo), hi - eps * (hi - lo)) - lo) / (hi - lo)
+        s = np.where(kind == 0, s_log, np.where(kind == 1, s_zero, s_lin))
+        s = np.clip(s, 1e-12, 1 - 1e-12)
+        return np.log(s) - np.log1p(-s)
+
+
+def make_transform(valve, names) -> tuple[Transform, dict]:
+    kinds, los, his, starts = [], [], [], {}
+    for n in names:
+        lo, hi, start = bounds_of(valve, n)
+        kinds.append(0 if lo > 0 else 1 if lo == 0 else 2)
+        los.append(lo)
+        his.append(hi)
+        v = float(get_param(valve, n))
+        if start is not None and not (lo < v < hi):
+            starts[n] = float(start)
+    return Transform(np.asarray(kinds), np.asarray(los, float), np.asarray(his, float)), starts
+
+
+
+class FitProblem(eqx.Module):
+    """Everything the residual needs for one set of logs (arrays are leaves)."""
+
+    valve: object
+    drives: tuple
+    ts: tuple
+    ys: tuple
+    spans: tuple
+    y0s: tuple
+    methods: tuple = eqx.field(static=True)
+    hs: tuple = eqx.field(static=True)
+    names: tuple = eqx.field(static=True)
+    n_off: int = eqx.field(static=True)
+    transform: Transform
+    smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
+
+
+def model_outputs(prob: FitProblem, th_phys):
+    """Simulated outputs of every log at physical-coordinate theta."""
+    p = prob.transform.to_phys(th_phys)
+    vl = set_params(prob.valve, {n: p[k] for k, n in enumerate(prob.names)})
+    outs, bad = [], jnp.asarray(False)
+    for d, t, y0, m, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
+        sol = integrate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), m, "forward", h)
+        outs.append(sol.q)
+        bad = bad | (sol.status != 0)
+    return tuple(outs), bad
+
+
+def smoother(prob):
+    w = jnp.asarray(prob.smooth_s)
+
+    def sm(t, y):
+        return jnp.where(w > 0, metrics.period_average(t, y, jnp.where(w > 0, w, 1.0)), y)
+
+    return sm
+
+
+def offset_matrix(prob):
+    cols = []
+    for k, (y, s) in enumerate(zip(prob.ys, prob.spans)):
+        cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(1.0 / s))
+    return jnp.concatenate(cols)
+
+
+def residual(prob: FitProblem, theta):
+    """Scaled residual vector (model + offset - measured)/span (primal only)."""
+    p = len(prob.names)
+    sm = smoother(prob)
+    outs, bad = model_outputs(prob, theta[:p])
+    r = jnp.concatenate([(sm(t, o) - sm(t, y)) / s for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans)])
+    if prob.n_off:
+        r = r + offset_matrix(prob) @ theta[p:]
+    return jnp.where(bad, jnp.nan, r)
+
+
+def residual_and_jacobian(prob: FitProblem, theta):
+    """Scaled residual vector (model + offset - measured)/span and its Jacobian."""
+    p = len(prob.names)
+    th_phys, offs = theta[:p], theta[p:]
+
+    w = jnp.asarray(prob.smooth_s)
+
+    def sm(t, y):
+        return jnp.where(w > 0, metrics.period_average(t, y, jnp.where(w > 0, w, 1.0)), y)
+
+    def f(tp):
+        outs, bad = model_outputs(prob, tp)
+        q = jnp.concatenate([sm(t, o) / s for t, o, s in zip(prob.ts, outs, prob.spans)])
+        return q, (q, bad)
+
+    Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(th_phys)
+    yk = jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)])
+    r = q - yk
+    if prob.n_off:
+        cols = []
+        for k, (y, s) in enumerate(zip(prob.ys, prob.spans)):
+            cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(1.0 / s))
+        E = jnp.concatenate(cols)
+        r = r + E @ offs
+        J = jnp.concatenate([Jp, E], axis=1)
+    else:
+        J = Jp
+    r = jnp.where(bad, jnp.nan, r)
+    return r, J
+
+
+
+def check_names(valve, names):
+    known = param_names(valve)
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ValueError(f"cannot fit unknown parameter(s) {bad}; this valve has {known}"
+                         + ("; add the effect first (--effects NAME)" if any("." in b for b in bad) else ""))
+    if len(set(names)) != len(names):
+        raise ValueError(f"parameter names repeat: {list(names)}")
+
+
+def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", method=None,
+                 dt_max_s: float | None = None) -> FitProblem:
+    """The least-squares problem of `fit` (for `residual_fn` and batching).
+    method: the model's solver for every log (default `STEP_POLICY.for_fit` per
+    log, with `dt_max_s` as its largest RK4 step when given)."""
+    logs = as_logs(logs)
+    names = tuple(names)
+    check_names(valve, names)
+    tr, _ = make_transform(valve, names)
+    drives, ts, ys, spans, y0s, methods, hs = [], [], [], [], [], [], []
+    for lg in logs:
+        if lg.output != valve.output.name:
+            raise ValueError(f"{lg.path}: the log's output is {lg.output!r} but the valve's is {valve.output.name!r}; "
+                             "use a valve file with the matching output")
+        d = log_drive(lg, cutoff_hz=current_cutoff_hz)
+        drives.append(d)
+        t = jnp.asarray(lg.t)
+        ts.append(t)
+        y = np.asarray(lg.y)
+        ys.append(jnp.asarray(y))
+        spans.append(jnp.asarray(metrics.span(y)))  # a leaf: no recompilation per log
+        y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
+        methods.append(STEP_POLICY.for_fit(lg.fs, lg.dither_hz, dt_max_s) if method is None else method)
+        hs.append(float(lg.t[1] - lg.t[0]))
+    return FitProblem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
+                    y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
+                    n_off=len(logs) if offsets else 0, transform=tr)
+
+
+def residual_fn(valve, logs, names, *, offsets=False, current_cutoff_hz="auto"):
+    """theta -> stacked scaled residuals (model + offsets - measured)/span, theta
+    in the fit's internal coordinates (see `Transform`; offsets appended in
+    the output's unit). Returns (fn, theta_at_valve)."""
+    prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
+    th0 = np.concatenate([prob.transform.to_theta([float(get_param(valve, n)) for n in names]),
+                          np.zeros(prob.n_off)])
+
+    @jax.jit
+    def fn(theta):
+        return residual_and_jacobian(prob, theta)[0]
+
+    return fn, th0
+
+
+def model_output(valve, log: Log, current_cutoff_hz="auto"):
+    """The simulated output of `valve` driven as in `log`, at log.t (numpy)."""
+    return np.asarray(simulate_log(valve, log, current_cutoff_hz=current_cutoff_hz).q)
+
+
+
+def noise_floor_jnp(prob: FitProblem):
+    """`noise_floor` in jnp (inside the LM loop)."""
+    tot = 0.0
+    for y, s in zip(prob.ys, prob.spans):
+        d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+        sig = jnp.median(jnp.abs(d2 - jnp.median(d2))) / 0.6745 / math.sqrt(6.0)
+        tot = tot + y.shape[0] * (sig / s) ** 2
+    return tot
+
+
+def noise_floor(prob: FitProblem) -> float:
+    """The cost (sum of squared scaled residuals) that white measurement
+    noise alone would give: sum over logs of n_k (sigma_k / span_k)^2, with
+    sigma_k from the median absolute second difference of the measured
+    output (robust to ramps and to the few stick-slip jumps; for white noise
+    var(y[k+1] - 2 y[k] + y[k-1]) = 6 sigma^2). Noise the sensor filtered
+    is underestimated (the floor is then low and the fit judged worse)."""
+    tot = 0.0
+    for y, s in zip(prob.ys, prob.spans):
+        y = np.asarray(y)
+        d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+        sig = float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / math.sqrt(6.0)
+        tot += y.shape[0] * (sig / float(s)) ** 2
+    return tot
+
+
+
+@eqx.filter_jit
+def residual_and_jacobian_phys(prob: FitProblem, p, offs):
+    """Scaled residuals and their Jacobian in physical coordinates: d r / d p
+    (parameter units) and d r / d offset (output units), also at a bound."""
+
+    def f(pp):
+        vl = set_params(prob.valve, {n: pp[k] for k, n in enumerate(prob.names)})
+        outs = []
+        for d, t, y0, mth, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
+            sol = integrate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), mth,
+                            "forward", h)
+            outs.append(sol.q)
+        q = jnp.concatenate([o / s for o, s in zip(outs, prob.spans)])
+        return q, q
+
+    Jp, q = jax.jacfwd(f, has_aux=True)(p)
+    r = q - jnp.concatenate([y / s for y, s in zip(prob.ys, prob.spans)])
+    if prob.n_off:
+        E = offset_matrix(prob)
+        r = r + E @ offs
+        Jp = jnp.concatenate([Jp, E], axis=1)
+    return r, Jp
+
+

@@ -6,6 +6,7 @@ import pytest
 
 import valvejax as vj
 from valvejax._data import preprocess as logs
+from valvejax._data import filters as _dfilt
 from valvejax._data import preprocess as _dprep
 
 HEADER = "t,u,i,q\n"
@@ -124,21 +125,21 @@ def test_arrays_and_dataframe():
 def test_segments_several_ramps_and_dither_detection():
     t = np.arange(0, 6, 1e-3)
     u = np.interp(t, [0, 1, 1.5, 2.5, 3, 4, 4.5, 5.5, 6], [0, 12, 12, 0, 0, 12, 12, 0, 0])
-    kinds = [s.kind for s in _dprep.detect_segments(t, u)]
+    kinds = [s.kind for s in _dfilt.detect_segments(t, u)]
     assert kinds == ["rising", "hold", "falling", "hold", "rising", "hold", "falling", "hold"]
     ud = u + 0.3 * np.sin(2 * np.pi * 100 * t)
-    assert abs(_dprep.detect_dither_hz(t, ud) - 100.0) < 1.0
-    assert _dprep.detect_dither_hz(t, u + np.random.default_rng(0).normal(0, 0.01, t.shape)) is None
-    kinds_d = [s.kind for s in _dprep.detect_segments(t, ud)]
+    assert abs(_dfilt.detect_dither_hz(t, ud) - 100.0) < 1.0
+    assert _dfilt.detect_dither_hz(t, u + np.random.default_rng(0).normal(0, 0.01, t.shape)) is None
+    kinds_d = [s.kind for s in _dfilt.detect_segments(t, ud)]
     assert kinds_d == kinds
-    avg = _dprep.dither_average(t, ud, 0.01)
+    avg = _dfilt.dither_average(t, ud, 0.01)
     assert np.max(np.abs(avg - u)[500:-500]) < 0.05
 
 
 def test_lowpass_is_zero_phase():
     t = np.arange(0, 2, 1e-3)
     x = np.sin(2 * np.pi * 2 * t)
-    y = _dprep.lowpass(x + 0.1 * np.sin(2 * np.pi * 200 * t), 1000.0, 20.0)
+    y = _dfilt.lowpass(x + 0.1 * np.sin(2 * np.pi * 200 * t), 1000.0, 20.0)
     assert np.max(np.abs(y - x)[200:-200]) < 0.01
 
 

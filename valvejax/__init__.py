@@ -126,8 +126,8 @@ from ._data.io import (  # noqa: E402
     write_log as write_log,
 )
 from ._data.log import Log as Log, log_from_arrays as log_from_arrays, log_from_dataframe as log_from_dataframe  # noqa: E402
+from ._data.filters import detect_segments as detect_segments  # noqa: E402
 from ._data.preprocess import (  # noqa: E402
-    detect_segments as detect_segments,
     log_drive as log_drive,
     simulate_log as simulate_log,
 )

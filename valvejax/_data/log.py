@@ -16,6 +16,7 @@ import equinox as eqx
 import numpy as np
 
 from .._results import LogError
+from .filters import describe_segments, detect_dither_hz, detect_segments, has_full_ramp
 
 # Plausible physical ranges (edges of the contract's units). Values beyond
 # them are almost always a unit mistake (mA for A, Pa for bar, ms for s).

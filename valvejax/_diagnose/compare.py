@@ -21,7 +21,8 @@ from scipy.signal import welch
 
 from .. import _metrics as metrics
 from .._data.log import as_logs
-from .._data.preprocess import lowpass, simulate_log
+from .._data.filters import lowpass
+from .._data.preprocess import simulate_log
 from .._solve.methods import STEP_POLICY
 
 DIAG_METHOD = STEP_POLICY.for_diagnosis()

@@ -60,7 +60,7 @@ import scipy.special
 
 from .. import _metrics as metrics
 from .._data.log import Log, as_logs
-from .._data.preprocess import lowpass
+from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .lm import CONVERGED_CODES, code_message, lm_solve
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys)

@@ -138,7 +138,7 @@ def run(args):
             rows.append(_row(path, names, err=str(exc)))
             bar.write(f"{path}: skipped: {exc}", file=sys.stderr)
     # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured
-    # faster than one by one, experiments/bench_identify.py); a bad log comes back as its exception
+    # faster than one by one, benchmarks/bench_identify.py); a bad log comes back as its exception
     from .._fit.batch import fit_many
 
     for c0 in range(0, len(todo), BATCH_CHUNK):

@@ -8,7 +8,7 @@ problems are stacked along a batch axis and the whole LM solve
 (`lm_solve`: residual, forward-mode Jacobian, damping loop) is
 `jax.vmap`ped inside one `eqx.filter_jit`. On a CPU this amortises the
 per-step overhead of the fixed-step solver's loop over the batch: measured
-(experiments/bench_identify.py, 20 logs of 6 s at 1 kHz, Fc and Fs, one
+(benchmarks/bench_identify.py, 20 logs of 6 s at 1 kHz, Fc and Fs, one
 core of the shared 2-core CPU) 27 CPU s batched vs 54 one by one, 150 with
 `fit` per log, which recompiles for every log (see `dynamic`);
 compilation of the batched solve costs ~30 CPU s once per structure and

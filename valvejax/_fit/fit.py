@@ -20,7 +20,7 @@ linear sigmoid otherwise. The solver is Levenberg-Marquardt (Nielsen's
 damping update, Marquardt scaling) written as one `lax.while_loop` under one
 `eqx.filter_jit`; each iteration takes the residual and its forward-mode
 Jacobian (`jax.jacfwd`) in one pass; it was measured against
-`optimistix.LevenbergMarquardt` and `GaussNewton` (experiments/lm_choice.py,
+`optimistix.LevenbergMarquardt` and `GaussNewton` (benchmarks/lm_choice.py,
 results/lm_choice.md). The model runs on fixed-step RK4 (`STEP_POLICY.for_fit`, 5e-4 s):
 forward-mode Jacobians through diffrax's adaptive Tsit5 were measured wrong
 where the spool sticks at rest (entries 1e7 times the finite difference on

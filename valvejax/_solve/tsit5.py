@@ -3,7 +3,7 @@
 diffrax's `diffeqsolve` runs every Runge-Kutta stage inside a checkpointed
 while loop and every step through its generic controller, saving and event
 machinery: on this 4-state valve that is ~3.4 us per step against ~0.3 us of
-vector-field work (experiments/bench_simulate.py). This loop takes diffrax's
+vector-field work (benchmarks/bench_simulate.py). This loop takes diffrax's
 Tsit5 tableau (`diffrax.Tsit5.tableau`) and the polynomials of its 5th-order
 dense interpolation and runs them unrolled inside one
 `lax.while_loop`, with diffrax's PI rule (safety 0.9, factor in [0.2, 10],

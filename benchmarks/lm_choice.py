@@ -3,11 +3,11 @@
 `optimistix.LevenbergMarquardt` and `optimistix.GaussNewton` (jac="fwd"), on
 the same scaled residual (internal coordinates), log, parameters and start.
 
-    python experiments/lm_choice.py [--quick]
+    python benchmarks/lm_choice.py [--quick]
 
 Each solver is called twice; the table shows the first call (compile + solve)
 and the second (solve only), the final cost (sum of squared scaled residuals),
-the number of steps and Fc, Fs. Writes experiments/results/lm_choice.md.
+the number of steps and Fc, Fs. Writes benchmarks/results/lm_choice.md.
 """
 
 import argparse

@@ -6,7 +6,7 @@ fraction of the flow span. LSODA's rtol is swept and the loosest setting whose
 error is at most valvejax's is timed. The gradient row is d(loss)/d(amplitude,
 frequency) of the dithered run: jacfwd in valvejax, central differences
 (4 extra solves) with SciPy. Medians of repeated runs after compilation.
-Run: python experiments/bench_simulate.py [--quick]
+Run: python benchmarks/bench_simulate.py [--quick]
 """
 
 import os

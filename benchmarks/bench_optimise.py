@@ -2,9 +2,9 @@
 optax refinement) against dense grid searches, side by side in one run, plus
 the evidence behind the loss design (protocol ranking, gradient checks).
 
-Writes experiments/results/bench_optimise.md and
-experiments/results/optimise_gradients.md. Run:
-    /work/venv/bin/python experiments/bench_optimise.py [--quick]
+Writes benchmarks/results/bench_optimise.md and
+benchmarks/results/optimise_gradients.md. Run:
+    /work/venv/bin/python benchmarks/bench_optimise.py [--quick]
 """
 
 import argparse

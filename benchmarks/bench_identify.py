@@ -3,9 +3,9 @@
 parameters and start, and batched fitting (`valvejax.vj.fit_many`, vmap over logs)
 vs fitting the same logs one by one.
 
-    taskset -c 0 python experiments/bench_identify.py [--quick] [--n-batch 20] [--no-long-scipy]
+    taskset -c 0 python benchmarks/bench_identify.py [--quick] [--n-batch 20] [--no-long-scipy]
 
-Prints markdown tables and saves them to experiments/results/bench_identify.md. Wall-clock
+Prints markdown tables and saves them to benchmarks/results/bench_identify.md. Wall-clock
 times on this machine; run under `taskset -c 0` for one core.
 """
 

@@ -13,6 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import Array, Float, RealScalarLike
 from ._signals import AbstractSignal
 
 class SineDither(eqx.Module):
@@ -22,10 +23,10 @@ class SineDither(eqx.Module):
     rad. Differentiable in all three.
     """
 
-    amplitude_pct: float
-    frequency_hz: float
-    Vmax: float = 12.0
-    phase: float = 0.0
+    amplitude_pct: RealScalarLike
+    frequency_hz: RealScalarLike
+    Vmax: RealScalarLike = 12.0
+    phase: RealScalarLike = 0.0
 
     def __call__(self, t):
         return self.amplitude_pct / 100.0 * self.Vmax * jnp.sin(2 * jnp.pi * self.frequency_hz * t + self.phase)
@@ -101,11 +102,22 @@ class FourierPWM(AbstractPWM):
         return self.Vsupply * (D + jnp.sum(terms))
 
 
-def pwm_ripple_amplitude(duty, frequency_hz, R, L, Vsupply=12.0):
-    """Peak-to-peak steady-state current ripple (A) of an RL coil under PWM.
+def pwm_ripple_amplitude(duty: RealScalarLike, frequency_hz: RealScalarLike, R: RealScalarLike,
+                         L: RealScalarLike, Vsupply: RealScalarLike = 12.0) -> Float[Array, ""]:
+    """Peak-to-peak steady-state current ripple of an RL coil under PWM
+    (thesis 5.1, Fig. 16-17):
 
     dI = (Vs/R) (1 - e^{-D T/tau})(1 - e^{-(1-D) T/tau}) / (1 - e^{-T/tau}),
     T = 1/f, tau = L/R. Largest at D = 0.5; falls as 1/f at high frequency.
+
+    **Arguments:**
+
+    - `duty`: the duty cycle D (0-1).
+    - `frequency_hz`: the PWM frequency f (Hz).
+    - `R`: coil resistance (Ohm); `L`: coil inductance (H).
+    - `Vsupply`: the supply voltage Vs (V).
+
+    **Returns:** the ripple dI (A, peak to peak).
     """
     T = 1.0 / frequency_hz
     tau = L / R

@@ -11,20 +11,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import Array, Float, RealScalarLike, Series, Times
+
 NO_DITHER_WINDOW_S = 0.020
 HOLD_SETTLE_S = 0.100  # transients after a corner or step are not vibration
 
 
 def _xp(*arrays):
     """NumPy when no argument is a JAX array or tracer (NumPy in, NumPy out:
-    eager jnp ops cost ~10 ms per metric on a 6000-sample log), else jnp."""
+    eager jnp ops are slow on log-sized arrays), else jnp."""
     return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
-def period_average(ts, y, period):
-    """Centred moving average of y over one `period` (s), computed exactly for
-    any period from the cumulative trapezoid integral (not restricted to a
-    whole number of samples). Near the ends the window shrinks."""
+def period_average(ts: Times, y: Series, period: RealScalarLike) -> Float[Array, " n"]:
+    """Centred moving average of `y` over one `period`, computed exactly for any
+    period from the cumulative trapezoid integral (not restricted to a whole
+    number of samples). Near the ends the window shrinks.
+
+    **Arguments:**
+
+    - `ts`: sample times (s), increasing.
+    - `y`: the series at `ts` (any unit).
+    - `period`: the averaging window (s), e.g. the dither period.
+
+    **Returns:** the averaged series at `ts`, in the unit of `y` (NumPy for NumPy
+    input, else a JAX array).
+    """
     xp = _xp(ts, y, period)
     ts = xp.asarray(ts, dtype=float)
     y = xp.asarray(y)
@@ -47,7 +59,7 @@ def _branch(u, y, mask, grid):
     """y of one branch (mask) linearly interpolated onto the command grid, as
     jnp.interp on the branch sorted by command; the command is concrete, so
     the indices and weights are found in NumPy and only y is traced (jnp.interp's
-    search inside a jacfwd cost ~1 s of compilation of the dither gradient)."""
+    search inside a jacfwd is slow to compile)."""
     idx = np.flatnonzero(mask)
     order = idx[np.argsort(u[idx], kind="stable")]
     xp = u[order]
@@ -87,15 +99,37 @@ def hysteresis_gaps(ts, u_cmd, y, period=None, **kw):
     return 100.0 * xp.abs(up - down) / span
 
 
-def hysteresis_pct(ts, u_cmd, y, period=None, **kw):
-    """Parker's hysteresis: the largest rising/falling gap, % of span, over
-    5-95 % of the command range, after averaging over one dither `period`."""
+def hysteresis_pct(ts: Times, u_cmd: Series, y: Series, period: RealScalarLike | None = None,
+                   **kw) -> Float[Array, ""]:
+    """Parker's hysteresis (contract.md, "Metrics as reported"): the largest gap
+    between the rising and the falling output-vs-command curves, over 5-95 % of
+    the command range, after averaging the output over one dither `period`.
+
+    **Arguments:**
+
+    - `ts`: sample times (s).
+    - `u_cmd`: the command without dither (V) at `ts`; it must rise and fall.
+    - `y`: the output at `ts` (its unit: L/min, bar, m).
+    - `period`: the dither period (s), or None for no averaging.
+    - `**kw`: `lo`, `hi` (the command range as fractions, 0.05 and 0.95) and `n`
+      (grid points, 181).
+
+    **Returns:** the hysteresis in % of the output span (0-d; differentiable in `y`
+    where the max is attained).
+    """
     g = hysteresis_gaps(ts, u_cmd, y, period, **kw)
     return _xp(g).max(g)
 
 
-def mean_gap_pct(ts, u_cmd, y, period=None, **kw):
-    """The mean rising/falling gap, % of span."""
+def mean_gap_pct(ts: Times, u_cmd: Series, y: Series, period: RealScalarLike | None = None,
+                 **kw) -> Float[Array, ""]:
+    """The mean gap between the rising and falling curves (as `hysteresis_pct`,
+    with the mean instead of the max).
+
+    **Arguments:** as `hysteresis_pct`.
+
+    **Returns:** the mean gap in % of the output span.
+    """
     g = hysteresis_gaps(ts, u_cmd, y, period, **kw)
     return _xp(g).mean(g)
 
@@ -137,9 +171,20 @@ def hold_mask(ts, u_cmd, window, settle=HOLD_SETTLE_S):
     return m
 
 
-def vibration_pct(ts, u_cmd, y, period=None):
-    """RMS of y minus its moving average over one dither period (20 ms
-    without dither) during the steady holds, % of the output span."""
+def vibration_pct(ts: Times, u_cmd: Series, y: Series, period: RealScalarLike | None = None) -> Float[Array, ""]:
+    """Vibration (contract.md): the RMS of `y` minus its moving average over one
+    dither period during the steady holds of the command (from 0.1 s after a
+    hold starts), in % of the output span; without dither the window is 20 ms.
+
+    **Arguments:**
+
+    - `ts`: sample times (s).
+    - `u_cmd`: the command without dither (V), whose holds are used.
+    - `y`: the output at `ts`.
+    - `period`: the dither period (s), or None.
+
+    **Returns:** the vibration in % of the output span (0-d, differentiable in `y`).
+    """
     window = period if period else NO_DITHER_WINDOW_S
     y = jnp.asarray(y)
     ya = period_average(ts, y, window)
@@ -150,9 +195,20 @@ def vibration_pct(ts, u_cmd, y, period=None):
     return 100.0 * jnp.sqrt(ms + 1e-30) / span
 
 
-def step_metrics(ts, y, t_step=0.0, band=0.02):
-    """Rise time (10-90 %), settling time (within `band` of the final value
-    for good), overshoot (% of the step) and final value of a step response."""
+def step_metrics(ts: Times, y: Series, t_step: float = 0.0, band: float = 0.02) -> dict[str, float]:
+    """Figures of a step response.
+
+    **Arguments:**
+
+    - `ts`: sample times (s).
+    - `y`: the response at `ts`.
+    - `t_step`: the time of the step (s).
+    - `band`: the settling band, a fraction of the step.
+
+    **Returns:** a dict with `rise_time_s` (10-90 %, s), `settling_time_s` (within
+    `band` of the final value for good, s, from `t_step`), `overshoot_pct` (% of
+    the step) and `final` (the mean of the last 5 % of `y`, its unit).
+    """
     t = np.asarray(ts)
     y = np.asarray(y)
     k0 = np.searchsorted(t, t_step)
@@ -172,9 +228,19 @@ def step_metrics(ts, y, t_step=0.0, band=0.02):
     return dict(rise_time_s=float(t90 - t10), settling_time_s=float(t_set), overshoot_pct=overshoot, final=yf)
 
 
-def threshold_pct(ts, u_cmd, y, period=None, level=0.01):
+def threshold_pct(ts: Times, u_cmd: Series, y: Series, period: RealScalarLike | None = None,
+                  level: float = 0.01) -> float:
     """Reversal threshold: the command change after the top reversal needed
-    before the output has fallen by `level` of its span, % of command range."""
+    before the output has fallen by `level` of its span.
+
+    **Arguments:**
+
+    - `ts`, `u_cmd`, `y`, `period`: as `hysteresis_pct`.
+    - `level`: the output change that counts as a response, a fraction of the span.
+
+    **Returns:** the threshold in % of the command range (NaN if the output never
+    falls that far).
+    """
     u = np.asarray(u_cmd)
     ya = np.asarray(_prep(ts, y, period))
     _, falling, _ = segments(u)
@@ -189,9 +255,17 @@ def threshold_pct(ts, u_cmd, y, period=None, level=0.01):
     return float(100.0 * (u[k0] - u[moved[0]]) / (u.max() - u.min()))
 
 
-def summarize(sol, period=None):
-    """hysteresis_pct, mean_gap_pct, vibration_pct, threshold_pct of a
-    ramp `Solution` (period: the dither period in s, or None)."""
+def summarize(sol, period: float | None = None) -> dict[str, float]:
+    """The reported metrics of a ramp simulation.
+
+    **Arguments:**
+
+    - `sol`: a `Solution` of a ramp protocol (its `ts`, `u_cmd` and `q`).
+    - `period`: the dither period (s), or None.
+
+    **Returns:** a dict of `hysteresis_pct`, `mean_gap_pct`, `vibration_pct`
+    (% of the output span) and `threshold_pct` (% of the command range).
+    """
     ts, u, q = np.asarray(sol.ts), np.asarray(sol.u_cmd), sol.q
     return dict(
         hysteresis_pct=float(hysteresis_pct(ts, u, q, period)),
@@ -204,15 +278,31 @@ def summarize(sol, period=None):
 # ------------------------------------------------- fit statistics (one place)
 
 
-def span(y, lo_pct: float = 0.5, hi_pct: float = 99.5) -> float:
-    """The output span of a (noisy) series: the 99.5th minus the 0.5th
-    percentile (robust to a few outliers); 1.0 for a constant series."""
+def span(y: Series, lo_pct: float = 0.5, hi_pct: float = 99.5) -> float:
+    """The span of a (noisy) series: the `hi_pct`-th minus the `lo_pct`-th
+    percentile (robust to a few outliers).
+
+    **Arguments:**
+
+    - `y`: the series.
+    - `lo_pct`, `hi_pct`: the percentiles (%).
+
+    **Returns:** the span in the unit of `y`; 1.0 for a constant series.
+    """
     y = np.asarray(y, dtype=float)
     return float(np.percentile(y, hi_pct) - np.percentile(y, lo_pct)) or 1.0
 
 
-def nrmse(y, y_model) -> float:
-    """Normalised RMS error |y - y_model| / |y - mean y| (MATLAB `compare`'s NRMSE)."""
+def nrmse(y: Series, y_model: Series) -> float:
+    """Normalised RMS error `||y - y_model|| / ||y - mean(y)||` (MATLAB `compare`'s NRMSE).
+
+    **Arguments:**
+
+    - `y`: the measured series.
+    - `y_model`: the model's series (same shape and unit).
+
+    **Returns:** the NRMSE (dimensionless; 0 is a perfect fit).
+    """
     y = np.asarray(y, dtype=float)
     e = y - np.asarray(y_model, dtype=float)
     return float(np.linalg.norm(e) / max(np.linalg.norm(y - y.mean()), 1e-300))
@@ -225,12 +315,22 @@ def nrmse_pooled(ys, residuals) -> float:
     return float(np.sqrt(num / max(den, 1e-300)))
 
 
-def fit_pct(y, y_model) -> float:
-    """Fit % = 100 (1 - NRMSE) (MATLAB `compare`)."""
+def fit_pct(y: Series, y_model: Series) -> float:
+    """Fit % = 100 (1 - NRMSE) (MATLAB `compare`).
+
+    **Arguments:** as `nrmse`.
+
+    **Returns:** the fit in % (100 is perfect; negative is worse than the mean).
+    """
     return 100.0 * (1.0 - nrmse(y, y_model))
 
 
-def relerr_pct(y, y_model) -> float:
-    """The EMPS benchmark's relative error 100 |y - y_model| / |y| (%)."""
+def relerr_pct(y: Series, y_model: Series) -> float:
+    """The EMPS benchmark's relative error `100 ||y - y_model|| / ||y||`.
+
+    **Arguments:** as `nrmse`.
+
+    **Returns:** the relative error in %.
+    """
     y = np.asarray(y, dtype=float)
     return float(100.0 * np.linalg.norm(y - np.asarray(y_model, dtype=float)) / max(np.linalg.norm(y), 1e-300))

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from ._custom_types import Array, ArrayLike, Float, RealScalarLike
+
 
 class AbstractSignal(eqx.Module):
     """u(t) with declared corner times and an end time t1 (s)."""
@@ -36,7 +38,7 @@ class PiecewiseLinear(AbstractSignal):
     """
 
     times: tuple = eqx.field(static=True)
-    values: jnp.ndarray
+    values: Float[ArrayLike, " k"]
 
     def __call__(self, t):
         # a sum over the (few, static) segments: no search loop and no gather
@@ -60,9 +62,17 @@ class PiecewiseLinear(AbstractSignal):
         return float(self.times[-1])
 
 
-def ramp(levels_and_durations, t_start=0.0) -> PiecewiseLinear:
-    """Build a piecewise-linear command from [(duration_s, end_level_V), ...]
-    starting at level 0 V (or the first level when duration is 0)."""
+def ramp(levels_and_durations, t_start: float = 0.0) -> PiecewiseLinear:
+    """A piecewise-linear command from 0 V through a list of segments.
+
+    **Arguments:**
+
+    - `levels_and_durations`: `[(duration_s, end_level_V), ...]`; a segment of
+      duration 0 jumps to its level.
+    - `t_start`: the start time (s).
+
+    **Returns:** a `PiecewiseLinear` command (V).
+    """
     times, values = [t_start], [0.0]
     for dur, lev in levels_and_durations:
         times.append(times[-1] + float(dur))
@@ -70,30 +80,61 @@ def ramp(levels_and_durations, t_start=0.0) -> PiecewiseLinear:
     return PiecewiseLinear(tuple(times), jnp.asarray(values, dtype=float))
 
 
-def thesis_sim(Vmax=12.0, scale=1.0) -> PiecewiseLinear:
-    """`thesis-sim`: 0->Vmax over 5 s, hold 2.5 s, Vmax->0 over 5 s, hold 2.5 s.
+def thesis_sim(Vmax: float = 12.0, scale: float = 1.0) -> PiecewiseLinear:
+    """The `thesis-sim` protocol (contract.md): 0 -> Vmax over 5 s, hold 2.5 s,
+    Vmax -> 0 over 5 s, hold 2.5 s (15 s).
 
-    `scale` shortens every segment (tests use short versions)."""
+    **Arguments:**
+
+    - `Vmax`: the top level (V).
+    - `scale`: multiplies every duration (tests use short versions).
+
+    **Returns:** a `PiecewiseLinear` command (V).
+    """
     s = float(scale)
     return ramp([(5 * s, Vmax), (2.5 * s, Vmax), (5 * s, 0.0), (2.5 * s, 0.0)])
 
 
-def thesis_exp(Vmax=12.0, scale=1.0) -> PiecewiseLinear:
-    """`thesis-exp` (section 8.1): 5 s at 0, 5 s up, 10 s at Vmax, 5 s down, 5 s at 0."""
+def thesis_exp(Vmax: float = 12.0, scale: float = 1.0) -> PiecewiseLinear:
+    """The `thesis-exp` protocol (thesis section 8.1): 5 s at 0 V, 5 s up, 10 s at
+    Vmax, 5 s down, 5 s at 0 V (30 s).
+
+    **Arguments:** as `thesis_sim`.
+
+    **Returns:** a `PiecewiseLinear` command (V).
+    """
     s = float(scale)
     return ramp([(5 * s, 0.0), (5 * s, Vmax), (10 * s, Vmax), (5 * s, 0.0), (5 * s, 0.0)])
 
 
-def step(level, t_step=0.0, t_end=0.1, v0=0.0) -> PiecewiseLinear:
-    """A step from v0 to `level` (V) at t_step (s), held until t_end."""
+def step(level: float, t_step: float = 0.0, t_end: float = 0.1, v0: float = 0.0) -> PiecewiseLinear:
+    """A step command.
+
+    **Arguments:**
+
+    - `level`: the level after the step (V).
+    - `t_step`: the time of the step (s); at 0 the command starts at `level`.
+    - `t_end`: the end time (s).
+    - `v0`: the level before the step (V).
+
+    **Returns:** a `PiecewiseLinear` command (V) with a jump at `t_step`.
+    """
     if t_step <= 0.0:
         return PiecewiseLinear((0.0, float(t_end)), jnp.asarray([level, level], dtype=float))
     return PiecewiseLinear((0.0, float(t_step), float(t_step), float(t_end)),
                            jnp.asarray([v0, v0, level, level], dtype=float))
 
 
-def staircase(levels, hold=0.2) -> PiecewiseLinear:
-    """Steps through `levels` (V), each held `hold` seconds."""
+def staircase(levels, hold: float = 0.2) -> PiecewiseLinear:
+    """Steps through `levels`.
+
+    **Arguments:**
+
+    - `levels`: the levels (V), in order.
+    - `hold`: how long each level is held (s).
+
+    **Returns:** a `PiecewiseLinear` command (V).
+    """
     times, values = [0.0], [float(levels[0])]
     t = 0.0
     for a, b in zip(levels[:-1], levels[1:]):
@@ -249,8 +290,18 @@ class Spline(AbstractSignal):
 
 
 def protocol(spec: str, Vmax: float = 12.0) -> AbstractSignal:
-    """Parse a CLI protocol: thesis-sim, thesis-exp, step:V[:T], sine:OFFSET:AMP:HZ:T,
-    chirp:OFFSET:AMP:F0:F1:T, staircase:V1,V2,...[:HOLD]."""
+    """Parse a command-line protocol (`valvejax simulate --protocol`).
+
+    **Arguments:**
+
+    - `spec`: `thesis-sim`, `thesis-exp`, `step:V[:T]`, `sine:OFFSET:AMP:HZ:T`,
+      `chirp:OFFSET:AMP:F0:F1:T` or `staircase:V1,V2,...[:HOLD]` (V, Hz, s).
+    - `Vmax`: the top level of the thesis protocols (V).
+
+    **Returns:** the command signal (V).
+
+    **Raises:** `ValueError` for an unknown or malformed `spec`.
+    """
     name, _, rest = spec.partition(":")
     args = [a for a in rest.split(":") if a] if rest else []
     try:

@@ -98,16 +98,42 @@ def shipped_path(name: str) -> str:
 
 
 def shipped_log(name: str = "ramp_valve_A.csv") -> Log:
-    """A log shipped in valvejax/data/ (see its README.md)."""
+    """A log shipped in the package (`valvejax/data/`, described in its README.md).
+
+    **Arguments:**
+
+    - `name`: the file name.
+
+    **Returns:** the validated `Log`.
+    """
     return read_log(shipped_path(name))
 
 
 def load_valve(path: str | os.PathLike | None) -> Valve:
-    """Read a valve file (JSON, contract.md); None gives the thesis preset."""
+    """Read a valve file (JSON, contract.md, "Valve file").
+
+    **Arguments:**
+
+    - `path`: the file, or None for the `thesis` preset.
+
+    **Returns:** the `Valve`.
+
+    **Raises:** `ValveFileError` for invalid JSON; `ValueError` naming the file
+    for unknown or invalid contents.
+    """
     if path is None:
         return thesis()
     return valve_from_dict(read_json(path), source=str(path))
 
 
-def save_valve(valve: Valve, path, preset: str = "thesis", extra: dict | None = None) -> None:
+def save_valve(valve: Valve, path: str | os.PathLike, preset: str = "thesis", extra: dict | None = None) -> None:
+    """Write `valve` as the contract's valve file, atomically.
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `path`: the JSON file to write.
+    - `preset`: the preset it is based on.
+    - `extra`: further top-level keys (standard errors, fit statistics).
+    """
     write_json_atomic(path, valve_to_dict(valve, preset, extra))

@@ -30,7 +30,7 @@ THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
 
 @functools.lru_cache(maxsize=64)
 def _butter_sos(order: int, wn: float):
-    """Butterworth low-pass sections (designed once per order and cutoff: ~2 ms each)."""
+    """Butterworth low-pass sections (designed once per order and cutoff, then cached)."""
     return butter(order, wn, output="sos")
 
 
@@ -40,8 +40,8 @@ def lowpass(y, fs: float, cutoff_hz: float, order: int = 5, long_pad: str | None
     the cutoff is at or above Nyquist. long_pad "even" or "odd": pad the ends
     by three periods of the cutoff (at most the series' length) with that
     reflection instead of scipy's few samples (odd). Odd reflection pins the
-    ends to the first and last raw samples (measured: end errors of 1.7x the
-    noise std at 1 Hz): "even" for noise; "odd" keeps a sinusoid (dither)."""
+    ends to the first and last raw samples (their noise stays in the ends):
+    "even" for noise; "odd" keeps a sinusoid (dither)."""
     y = np.asarray(y, dtype=float)
     wn = cutoff_hz / (fs / 2.0)
     if wn >= 1.0:
@@ -180,15 +180,12 @@ def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", referenc
     stay sharp. reference=False: the whole current low-passed ("auto": 20 Hz,
     the thesis's Appendix, or 3x the dither frequency). cutoff None: unfiltered.
 
-    Why (measured on synthetic thesis-exp logs, true current = command / R
-    logged with 2e-5 A noise, scaled cost at the true Fc, Fs over the data's
-    noise floor): a 6 s log 78.7 with the 20 Hz low-pass of the whole current
-    (it rounds the ramp corners over ~50 ms), 1.12 with the reference and its
-    rest at 20 Hz, 0.99 with the rest at 5, 2 or 1 Hz; a 30 s log 852 at 20 Hz
-    either way, 1020 with the rest at 5 Hz, 1.02 at 2 Hz and 1.01 without any
-    rest: on its slow ramps and long holds even 5 Hz of filtered noise in the
-    force shifts the stuck spool (the LuGre model creeps under small vibrating
-    forces) and the staircase after it."""
+    Why: a low-pass of the whole current rounds the ramp corners, and on slow
+    ramps and long holds even a few Hz of filtered noise in the force shifts
+    the stuck spool (the LuGre model creeps under small vibrating forces) and
+    the staircase after it; the cost at the true parameters stays near the
+    noise floor only with the reference and a ~1 Hz rest (the comparison
+    belongs in `experiments/results/bench_identify.md`)."""
     i = np.asarray(i, float)
     if reference and log.u is not None:
         fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)

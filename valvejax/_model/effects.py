@@ -111,8 +111,19 @@ def register_effect(cls):
     return cls
 
 
-def make_effect(name: str, **params):
-    """Build a registered effect from its name and parameters (SI)."""
+def make_effect(name: str, **params) -> AbstractEffect:
+    """Build a registered effect from its name and parameters.
+
+    **Arguments:**
+
+    - `name`: a name in `EFFECTS` (the contract's effect names, or a user's own).
+    - `**params`: parameter values (SI); the others stay at the effect's null
+      (off) value.
+
+    **Returns:** the effect, to add with `Valve.with_effect`.
+
+    **Raises:** `ValueError` for an unknown effect or parameter.
+    """
     if name not in EFFECTS:
         raise ValueError(f"unknown effect {name!r}; known: {sorted(EFFECTS)}")
     cls = EFFECTS[name]
@@ -133,6 +144,6 @@ def _param_fields(effect) -> list[str]:
     ]
 
 
-def effect_params(effect) -> dict[str, float]:
-    """The effect's (non-static) parameters as floats."""
+def effect_params(effect: AbstractEffect) -> dict[str, float]:
+    """The effect's (non-static) parameters as a dict of name -> float (SI)."""
     return {f: float(getattr(effect, f)) for f in _param_fields(effect)}

@@ -327,8 +327,16 @@ class PWMRipple(AbstractEffect):
         return i + self.A * jnp.sin(2.0 * jnp.pi * self.frequency_hz * ctx.t)
 
 
-def typical_effect(name: str, strength: float = 1.0):
-    """The effect `name` at `strength` times its typical (realistic) size."""
+def typical_effect(name: str, strength: float = 1.0) -> AbstractEffect:
+    """An effect at a realistic size.
+
+    **Arguments:**
+
+    - `name`: a name in `EFFECTS`.
+    - `strength`: multiplies every value of the effect's `typical` parameters.
+
+    **Returns:** the effect.
+    """
     cls = EFFECTS[name]
     return make_effect(name, **{k: strength * v for k, v in cls.typical.items()})
 

@@ -11,6 +11,7 @@ import dataclasses
 import equinox as eqx
 import jax.numpy as jnp
 
+from .._custom_types import ArrayLike, Float, RealScalarLike
 from .effects import EFFECTS, effect_params, make_effect
 from . import library  # noqa: F401  (registers the contract effects in EFFECTS)
 from .friction import FRICTION_MODELS, LuGre
@@ -47,9 +48,17 @@ def _f(x):
 
 
 def thesis(output: str = "flow") -> Valve:
-    """The `thesis` preset (Table 1): LuGre friction, flow output Q = Kq x.
+    """The `thesis` preset (Table 1 / Appendix 1): LuGre friction (eq. 5-7) and
+    flow output Q = Kq x (eq. 10), Kq = 1e5 (L/min)/m.
 
-    output="pressure" gives the AP04G2YR relief-valve pressure map instead.
+    **Arguments:**
+
+    - `output`: `"flow"`, or `"pressure"` for the AP04G2YR relief valve's set
+      pressure p = p0 + Kp x (bar).
+
+    **Returns:** the `Valve` (SI parameters: m 0.4 kg, R 100 Ohm, L 0.1 H, alpha
+    20 N/A, k 17000 N/m, C 0.2 N s/m, Fc 0.1 N, Fs 0.2 N, vs 1e-4 m/s,
+    sigma0 1e5 N/m, sigma1 470 N s/m, sigma2 0.2 N s/m, Vmax 12 V).
     """
     p = THESIS
     fr = LuGre(Fc=_f(p["Fc"]), Fs=_f(p["Fs"]), vs=_f(p["vs"]), sigma0=_f(p["sigma0"]),
@@ -82,7 +91,15 @@ def _where(valve: Valve, name: str):
 
 
 def param_names(valve: Valve) -> list[str]:
-    """All flat parameter names of `valve`."""
+    """All flat parameter names of `valve`.
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+
+    **Returns:** the core names, then the friction's and the output's, then the
+    effects' as `<effect>.<param>` (units in `UNITS`).
+    """
     names = list(CORE)
     for obj in (valve.friction, valve.output):
         names += [f.name for f in dataclasses.fields(obj) if not f.metadata.get("static", False)]
@@ -91,24 +108,51 @@ def param_names(valve: Valve) -> list[str]:
     return names
 
 
-def get_param(valve: Valve, name: str):
+def get_param(valve: Valve, name: str) -> Float[ArrayLike, ""]:
+    """One parameter of `valve` by its flat name (SI; see `UNITS`).
+
+    **Raises:** `KeyError` for a name the valve does not have.
+    """
     return _where(valve, name)(valve)
 
 
-def get_params(valve: Valve, names=None) -> dict:
+def get_params(valve: Valve, names: list[str] | None = None) -> dict[str, Float[ArrayLike, ""]]:
+    """The named parameters of `valve` (all of `param_names(valve)` by default)
+    as a dict of flat name -> value (SI)."""
     names = param_names(valve) if names is None else names
     return {n: get_param(valve, n) for n in names}
 
 
-def set_params(valve: Valve, values: dict) -> Valve:
-    """A copy of `valve` with the named parameters replaced (traceable)."""
+def set_params(valve: Valve, values: dict[str, RealScalarLike]) -> Valve:
+    """A copy of `valve` with the named parameters replaced.
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `values`: flat name -> value (SI; see `UNITS`). Values may be traced, so
+      `jax.jacfwd` of a function of `set_params(valve, {...})` works.
+
+    **Returns:** the new `Valve`.
+
+    **Raises:** `KeyError` for an unknown name.
+    """
     for name, val in values.items():
         valve = eqx.tree_at(_where(valve, name), valve, jnp.asarray(val, dtype=float))
     return valve
 
 
 def valve_to_dict(valve: Valve, preset: str = "thesis", extra: dict | None = None) -> dict:
-    """The contract's valve-file dictionary."""
+    """The contract's valve-file dictionary (contract.md, "Valve file").
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `preset`: the preset it is based on.
+    - `extra`: further top-level keys (e.g. standard errors and fit statistics).
+
+    **Returns:** `{"preset", "friction", "output", "params", "effects", ...extra}`
+    with SI floats.
+    """
     core = {n: float(get_param(valve, n)) for n in param_names(valve) if "." not in n}
     d = {"preset": preset, "friction": _friction_name(valve), "output": valve.output.name,
          "params": core,
@@ -126,7 +170,19 @@ def _friction_name(valve):
 
 
 def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
-    """Build a valve from the contract's valve-file dictionary."""
+    """Build a valve from the contract's valve-file dictionary.
+
+    **Arguments:**
+
+    - `d`: the dictionary (`preset`, `friction`, `output`, `params`, `effects`);
+      parameters it omits take the preset's values.
+    - `source`: the file name to put in error messages.
+
+    **Returns:** the `Valve`.
+
+    **Raises:** `ValueError` naming `source` for an unknown preset, friction
+    model, effect or parameter, or a non-numeric or non-finite value.
+    """
     preset = d.get("preset", "thesis")
     if preset not in PRESETS:
         raise ValueError(f"{source}: unknown preset {preset!r}; known: {sorted(PRESETS)}")

@@ -9,29 +9,41 @@ current and its state stays at 0.
 import equinox as eqx
 import jax.numpy as jnp
 
+from .._custom_types import Array, Float, RealScalarLike, State
 from .effects import AbstractEffect, Ctx
 from .friction import AbstractFriction
 from .output import AbstractOutput
 
 
 class Valve(eqx.Module):
-    """A direct-acting proportional valve (thesis section 7.1).
+    """A direct-acting proportional valve (thesis section 7.1): coil
+    `L di/dt + R i = u - alpha dx/dt` (eq. 8), spool `m x'' = alpha i - k x - C x' - F`
+    (eq. 7), a friction law `F` (eq. 1-7), an output map (eq. 10) and effects.
 
-    m: spool mass (kg); R: coil resistance (Ohm); L: coil inductance (H);
-    alpha: magnetic coupling (N/A = V s/m); k: spring rate (N/m); C: viscous
-    damping (N s/m); Vmax: supply voltage (V), the reference of dither %.
+    **Fields:**
+
+    - `m`: spool mass (kg).
+    - `R`: coil resistance (Ohm).
+    - `L`: coil inductance (H).
+    - `alpha`: magnetic coupling (N/A = V s/m).
+    - `k`: spring rate (N/m).
+    - `C`: viscous damping (N s/m).
+    - `friction`: the friction law (`LuGre` for the thesis preset).
+    - `output`: the output map (`FlowOutput` or `PressureOutput`).
+    - `effects`: a tuple of `AbstractEffect`s (the discrepancy library).
+    - `Vmax`: supply voltage (V), the reference of dither amplitudes in %.
     """
 
-    m: float
-    R: float
-    L: float
-    alpha: float
-    k: float
-    C: float
+    m: RealScalarLike
+    R: RealScalarLike
+    L: RealScalarLike
+    alpha: RealScalarLike
+    k: RealScalarLike
+    C: RealScalarLike
     friction: AbstractFriction
     output: AbstractOutput
     effects: tuple = ()
-    Vmax: float = 12.0
+    Vmax: RealScalarLike = 12.0
 
     @property
     def n_friction_states(self) -> int:
@@ -80,11 +92,21 @@ def _split(valve: Valve, y):
     return i, x, v, z, ss
 
 
-def evaluate(valve: Valve, drive, t, y):
-    """The vector field and the observed quantities at (t, y), physical units.
+def evaluate(valve: Valve, drive, t: RealScalarLike, y: State) -> tuple[State, dict[str, Float[Array, ""]]]:
+    """The vector field (eq. 7, 8 and the friction and effect states) and the
+    observed quantities at one instant, in physical units.
 
-    Returns (dy/dt, dict of u, i, x, v, z, q) where q is the measured output
-    after all effects.
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `drive`: a `VoltageDrive` or `CurrentDrive`.
+    - `t`: time (s).
+    - `y`: the state [i (A), x (m), v (m/s), friction states, effect states].
+
+    **Returns:** `(dy/dt, obs)`: the state derivative (SI per s) and a dict of `u`
+    (applied voltage, V), `i` (A), `x` (m), `v` (m/s), `z` (bristle deflection,
+    m, 0 without friction states), `q` (the output after all effects, its
+    unit) and `F` (friction force, N).
     """
     i_state, x, v, z, ss = _split(valve, y)
     u = drive.voltage(t)

@@ -4,18 +4,15 @@ in the PWM frequency alone (`pwm_loss_terms`, thesis 6.2 second branch).
 
 Why a dedicated, dither-locked integration. With the core's fixed step
 (RK4, dt = 1e-4 s) the loss is smooth in frequency on the scale of 0.01-10
-Hz, but its derivative by automatic differentiation is not that slope: at
-2 %-100 Hz on `thesis_sim(scale=0.4)` AD gives dH/df = -0.41 %/Hz while
-central differences over 0.1-8 Hz give +0.041 (experiments/results/
-optimise_gradients.md). The cause is the time grid: the spool velocity
+Hz, but its derivative by automatic differentiation is not that slope (not even
+its sign: `experiments/results/optimise_gradients.md`). The cause is the time grid: the spool velocity
 crosses zero twice per dither period, the smoothed |v| of LuGre has its
 kink there (eps_v = 1e-9 m/s, far below what one step resolves), and the
 step error at each crossing depends on where the crossing falls inside its
 step. Changing f moves the k-th crossing by ~t_k/f, so the discrete loss is
 a fine saw-tooth in f (period ~1e-3 Hz) whose local slope, summed over
 thousands of crossings, is systematically off; longer runs make it worse.
-Averaging over dither phases does not remove it (measured: same -0.41 with
-1, 4 and 8 phases). Here the time grid is instead locked to the dither:
+Averaging over dither phases does not remove it. Here the time grid is instead locked to the dither:
 `samples_per_period * substeps` RK4 steps per dither period, so every
 crossing falls at the same place in its step whatever f is, and the loss is
 smooth in f down to the finest scale (AD = central differences, tested).
@@ -24,17 +21,14 @@ The reported numbers are re-simulated with the core `simulate`.
 PWM branch (`pwm_loss_terms`): no sine dither; the low-frequency PWM
 carrier (`FourierPWM`) is the only ripple and the grid is locked to it
 (`lock="pwm"`), so the loss is smooth in the PWM frequency the same way
-(AD = central differences over 0.01, 1 and 4 Hz, tested and tabulated in
-optimise_gradients.md). Its `vibration` is measured over the ramps (5-95 %
+(AD = central differences, tested; tabulated in `experiments/results/optimise_gradients.md`). Its `vibration` is measured over the ramps (5-95 %
 of the command range) instead of the holds: on `thesis_sim` the holds are
 at 0 V and Vmax, i.e. duty 0 and 1, where PWM has no ripple at all.
 
-Limitation (measured, not fixed): with sine dither AND low-frequency PWM
-both on (`loss_terms(..., pwm_frequency_hz=...)`), the two ripples beat
-(2 %-100 Hz dither with 150 Hz PWM: the pattern repeats every 20 ms and
-drifts as either frequency moves), and no single lock makes the loss
-smooth: AD gives dH/df_pwm = -0.53 %/Hz against -0.52 by differences over
-0.01 Hz but +0.040 over 1 Hz. That joint mode is therefore not offered by
+Limitation (not fixed): with sine dither AND low-frequency PWM both on
+(`loss_terms(..., pwm_frequency_hz=...)`), the two ripples beat (the pattern
+drifts as either frequency moves), and no single lock makes the loss smooth:
+AD matches differences over small steps only (`experiments/results/optimise_gradients.md`). That joint mode is therefore not offered by
 the optimiser; only maps (`dither_map(..., pwm_frequency_hz=...)`) use it.
 
 The output is averaged over exactly one dither period (a trapezoid over

@@ -58,8 +58,7 @@ class _FrozenCurrent(AbstractDrive):
 def rk4_solve(valve, drive, ts, y0, method: FixedStep, h_out: float):
     """Current drives (a measured current's spline: the fits) are presampled;
     voltage drives are evaluated in the loop: formulas (ramps, sine dither)
-    are cheaper there than rows read from an array (measured, thesis-sim 2 %
-    100 Hz: 18.3-20.2 ms evaluated, 24.7-25.7 ms presampled)."""
+    are cheaper there than rows read from an array (see `experiments/results/bench_simulate.md`)."""
     if drive.current_driven:
         return _rk4_presampled(valve, drive, ts, y0, method, h_out)
     return _rk4_direct(valve, drive, ts, y0, method, h_out)
@@ -67,8 +66,8 @@ def rk4_solve(valve, drive, ts, y0, method: FixedStep, h_out: float):
 
 def _rk4_direct(valve, drive, ts, y0, method: FixedStep, h_out: float):
     """RK4 at h = h_out / n_sub between samples, the drive evaluated in the loop
-    (the substeps in an inner scan: unrolled, the 2 % 100 Hz gradient compiled in
-    3.0-3.8 s instead of 1.9-2.2 s and ran 88-129 ms instead of ~45)."""
+    (the substeps in an inner scan, which compiles and runs faster than unrolled
+    substeps: see `experiments/results/bench_simulate.md`)."""
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub
@@ -96,10 +95,8 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
     """RK4 at h = h_out / n_sub between samples for a current drive. The drive is evaluated
     beforehand on the grid of stage times (every h/2), vectorised, and enters
     the loop as scanned rows: inside the loop the vector field then does no
-    signal lookups or sines (measured on a 6 s current-driven log at 2.5e-4 s,
-    one core: a simulation 16.8 -> 7.7 ms, its 2-parameter jacfwd 40.6 ->
-    31.4 ms, outputs equal to 1e-13). Unrolling more samples per scan
-    iteration was measured slower (jacfwd 36 ms at 2, 64 ms at 4)."""
+    signal lookups or sines (faster, same outputs; one sample per scan
+    iteration: unrolling more was slower; see `experiments/results/bench_simulate.md`)."""
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub

@@ -1,7 +1,8 @@
 """Integration with diffrax (float64): solver, step control, adjoints,
 batching and failure reporting.
 
-Two methods, chosen from measurements on this problem (benchmarks/bench_simulate.py):
+Two methods, chosen from measurements on this problem (`experiments/bench_simulate.py`;
+the numbers are in `experiments/results/bench_simulate.md`):
 
 - `Adaptive`: Tsit5 with a PI controller (pcoeff = icoeff = 0.3) on a state
   scaled by per-state magnitudes (0.1 A, 1e-4 m, 1e-3 m/s, 1e-6 m: one atol
@@ -9,15 +10,14 @@ Two methods, chosen from measurements on this problem (benchmarks/bench_simulate
   in `jump_ts`, and the step bounded by `stable_dtmax` (the explicit
   stability limit of the sticking valve's stiff modes, without which
   forward-mode tangents blow up). Fast without dither, when the solver can
-  take long steps between stick-slip events (thesis-sim: ~7700 steps).
-  In forward mode it runs in `tsit5.solve_tsit5`: diffrax's Tsit5
-  tableau, dense output and PI rule in one lean `lax.while_loop`, about 2x
-  faster here than `diffeqsolve` (whose stages run in a checkpointed inner
+  take long steps between stick-slip events. In forward mode it runs in
+  `tsit5.solve_tsit5`: diffrax's Tsit5 tableau, dense output and PI rule in
+  one lean `lax.while_loop` (diffeqsolve's stages run in a checkpointed inner
   loop); reverse mode, or `engine="diffeqsolve"`, uses `diffrax.diffeqsolve`.
 - `FixedStep`: classical RK4 at constant dt in `lax.scan` (checkpointed per
   output sample for reverse mode). With dither the solution oscillates all the
   time and an adaptive solver pays for error control and rejected steps
-  without gaining step length (2 % 100 Hz: 109k adaptive steps vs 60k RK4).
+  without gaining step length (step counts: `experiments/results/bench_simulate.md`).
 
 `simulate(method=None)` picks between them by `STEP_POLICY.for_drive`
 (`methods.py`). Failures (max steps, non-finite state) are `RESULTS` items:
@@ -105,14 +105,13 @@ STABILITY_FACTOR = 3.0
 def stable_dtmax(valve, drive, y_rest):
     """Largest step (s) that keeps Tsit5 stable on the stiff modes of the
     resting (sticking) valve: STABILITY_FACTOR / spectral radius of the vector
-    field's Jacobian at rest (coil R/L, bristle stiffness and damping;
-    ~923 1/s for the thesis valve, so ~3.25e-3 s).
+    field's Jacobian at rest (coil R/L, bristle stiffness and damping).
 
     The step controller watches the state only. While the spool sticks the
     state is nearly constant and Tsit5's steps grow past its stability limit;
     the state does not notice (its perturbations are round-off) but the
-    forward-mode tangents do and blow up (jacfwd reached 1e25-1e52 on
-    thesis-exp without this bound; with it, it agrees with finite differences).
+    forward-mode tangents do and blow up; with this bound jacfwd agrees with
+    finite differences (tests/test_gradients.py; numbers in `experiments/results/bench_simulate.md`).
     """
     scale = valve.state_scale()
     J = jax.jacfwd(lambda y: scaled_rhs(0.0, y, (valve, drive, scale)))(y_rest / scale)
@@ -260,8 +259,17 @@ def simulate(valve: Valve, drive: AbstractDrive, *, fs: float = 1000.0, ts: Arra
 
 
 def check(sol: Solution) -> Solution:
-    """Raise `SimulationError` if any element of `sol` failed (eager use only;
-    a traced `sol` passes through)."""
+    """Raise if any element of `sol` failed (eager use only; a traced `sol`
+    passes through).
+
+    **Arguments:**
+
+    - `sol`: a `Solution`, batched (`simulate_batch`) or not.
+
+    **Returns:** `sol` unchanged.
+
+    **Raises:** `SimulationError` naming the failure and the batch elements.
+    """
     status = sol.status
     if isinstance(status, jax.core.Tracer):
         return sol
@@ -278,8 +286,17 @@ def check(sol: Solution) -> Solution:
 def simulate_batch(valves: Valve, drive: AbstractDrive, *, fs: float = 1000.0, ts: ArrayLike | None = None,
                    method: AbstractMethod | None = None,
                    adjoint: dfx.AbstractAdjoint = dfx.ForwardMode()) -> Solution:
-    """`simulate` vmapped over a batch of valves (a leading axis on every
-    array leaf of `valves`). Never raises: read `Solution.result` per element."""
+    """`simulate` vmapped over a batch of valves.
+
+    **Arguments:**
+
+    - `valves`: a `Valve` with a leading batch axis on every array leaf (e.g.
+      from `jax.vmap` of `set_params`).
+    - `drive`, `fs`, `ts`, `method`, `adjoint`: as `simulate`.
+
+    **Returns:** a `Solution` with a leading batch axis. It never raises: read
+    `Solution.status` / `Solution.result` per element, or call `check`.
+    """
     if ts is None:
         ts = output_times(drive.t1, fs)
     ts = np.asarray(ts, dtype=float)

@@ -15,7 +15,7 @@ from .._metrics import period_average
 
 @functools.lru_cache(maxsize=64)
 def _butter_sos(order: int, wn: float):
-    """Butterworth low-pass sections (designed once per order and cutoff: ~2 ms each)."""
+    """Butterworth low-pass sections (designed once per order and cutoff, then cached)."""
     return butter(order, wn, output="sos")
 
 
@@ -25,8 +25,8 @@ def lowpass(y, fs: float, cutoff_hz: float, order: int = 5, long_pad: str | None
     the cutoff is at or above Nyquist. long_pad "even" or "odd": pad the ends
     by three periods of the cutoff (at most the series' length) with that
     reflection instead of scipy's few samples (odd). Odd reflection pins the
-    ends to the first and last raw samples (measured: end errors of 1.7x the
-    noise std at 1 Hz): "even" for noise; "odd" keeps a sinusoid (dither)."""
+    ends to the first and last raw samples (their noise stays in the ends):
+    "even" for noise; "odd" keeps a sinusoid (dither)."""
     y = np.asarray(y, dtype=float)
     wn = cutoff_hz / (fs / 2.0)
     if wn >= 1.0:

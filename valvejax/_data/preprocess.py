@@ -43,15 +43,13 @@ def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", referenc
     stay sharp. reference=False: the whole current low-passed ("auto": 20 Hz,
     the thesis's Appendix, or 3x the dither frequency). cutoff None: unfiltered.
 
-    Why (measured on synthetic thesis-exp logs, true current = command / R
-    logged with 2e-5 A noise, scaled cost at the true Fc, Fs over the data's
-    noise floor): a 6 s log 78.7 with the 20 Hz low-pass of the whole current
-    (it rounds the ramp corners over ~50 ms), 1.12 with the reference and its
-    rest at 20 Hz, 0.99 with the rest at 5, 2 or 1 Hz; a 30 s log 852 at 20 Hz
-    either way, 1020 with the rest at 5 Hz, 1.02 at 2 Hz and 1.01 without any
-    rest: on its slow ramps and long holds even 5 Hz of filtered noise in the
-    force shifts the stuck spool (the LuGre model creeps under small vibrating
-    forces) and the staircase after it."""
+    Why: the thesis's 20 Hz low-pass of the whole current rounds the ramp
+    corners, and on slow ramps with long holds even a few Hz of filtered
+    noise in the force shifts the stuck spool (the LuGre model creeps under
+    small vibrating forces) and the staircase after it; with the command
+    reference and its rest at 1 Hz the model at the true parameters sits at
+    the data's noise floor (benchmarks/README.md, "Measurements behind the
+    code's choices")."""
     i = np.asarray(i, float)
     if reference and log.u is not None:
         fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)

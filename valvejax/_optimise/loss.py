@@ -5,7 +5,7 @@ in the PWM frequency alone (`pwm_loss_terms`, thesis 6.2 second branch).
 Why a dedicated, dither-locked integration. With the core's fixed step
 (RK4, dt = 1e-4 s) the loss is smooth in frequency on the scale of 0.01-10
 Hz, but its derivative by automatic differentiation is not that slope (not even
-its sign: `experiments/results/optimise_gradients.md`). The cause is the time grid: the spool velocity
+its sign: `benchmarks/results/optimise_gradients.md`). The cause is the time grid: the spool velocity
 crosses zero twice per dither period, the smoothed |v| of LuGre has its
 kink there (eps_v = 1e-9 m/s, far below what one step resolves), and the
 step error at each crossing depends on where the crossing falls inside its
@@ -21,14 +21,14 @@ The reported numbers are re-simulated with the core `simulate`.
 PWM branch (`pwm_loss_terms`): no sine dither; the low-frequency PWM
 carrier (`FourierPWM`) is the only ripple and the grid is locked to it
 (`lock="pwm"`), so the loss is smooth in the PWM frequency the same way
-(AD = central differences, tested; tabulated in `experiments/results/optimise_gradients.md`). Its `vibration` is measured over the ramps (5-95 %
+(AD = central differences, tested; tabulated in `benchmarks/results/optimise_gradients.md`). Its `vibration` is measured over the ramps (5-95 %
 of the command range) instead of the holds: on `thesis_sim` the holds are
 at 0 V and Vmax, i.e. duty 0 and 1, where PWM has no ripple at all.
 
 Limitation (not fixed): with sine dither AND low-frequency PWM both on
 (`loss_terms(..., pwm_frequency_hz=...)`), the two ripples beat (the pattern
 drifts as either frequency moves), and no single lock makes the loss smooth:
-AD matches differences over small steps only (`experiments/results/optimise_gradients.md`). That joint mode is therefore not offered by
+AD matches differences over small steps only (`benchmarks/results/optimise_gradients.md`). That joint mode is therefore not offered by
 the optimiser; only maps (`dither_map(..., pwm_frequency_hz=...)`) use it.
 
 The output is averaged over exactly one dither period (a trapezoid over

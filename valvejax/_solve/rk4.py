@@ -58,7 +58,7 @@ class _FrozenCurrent(AbstractDrive):
 def rk4_solve(valve, drive, ts, y0, method: FixedStep, h_out: float):
     """Current drives (a measured current's spline: the fits) are presampled;
     voltage drives are evaluated in the loop: formulas (ramps, sine dither)
-    are cheaper there than rows read from an array (see `experiments/results/bench_simulate.md`)."""
+    are cheaper there than rows read from an array (see `benchmarks/results/bench_simulate.md`)."""
     if drive.current_driven:
         return _rk4_presampled(valve, drive, ts, y0, method, h_out)
     return _rk4_direct(valve, drive, ts, y0, method, h_out)
@@ -67,7 +67,7 @@ def rk4_solve(valve, drive, ts, y0, method: FixedStep, h_out: float):
 def _rk4_direct(valve, drive, ts, y0, method: FixedStep, h_out: float):
     """RK4 at h = h_out / n_sub between samples, the drive evaluated in the loop
     (the substeps in an inner scan, which compiles and runs faster than unrolled
-    substeps: see `experiments/results/bench_simulate.md`)."""
+    substeps: see `benchmarks/results/bench_simulate.md`)."""
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub
@@ -96,7 +96,7 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
     beforehand on the grid of stage times (every h/2), vectorised, and enters
     the loop as scanned rows: inside the loop the vector field then does no
     signal lookups or sines (faster, same outputs; one sample per scan
-    iteration: unrolling more was slower; see `experiments/results/bench_simulate.md`)."""
+    iteration: unrolling more was slower; see `benchmarks/results/bench_simulate.md`)."""
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub

@@ -2,7 +2,7 @@
 batching and failure reporting.
 
 Two methods, chosen from measurements on this problem (`experiments/bench_simulate.py`;
-the numbers are in `experiments/results/bench_simulate.md`):
+the numbers are in `benchmarks/results/bench_simulate.md`):
 
 - `Adaptive`: Tsit5 with a PI controller (pcoeff = icoeff = 0.3) on a state
   scaled by per-state magnitudes (0.1 A, 1e-4 m, 1e-3 m/s, 1e-6 m: one atol
@@ -17,7 +17,7 @@ the numbers are in `experiments/results/bench_simulate.md`):
 - `FixedStep`: classical RK4 at constant dt in `lax.scan` (checkpointed per
   output sample for reverse mode). With dither the solution oscillates all the
   time and an adaptive solver pays for error control and rejected steps
-  without gaining step length (step counts: `experiments/results/bench_simulate.md`).
+  without gaining step length (step counts: `benchmarks/results/bench_simulate.md`).
 
 `simulate(method=None)` picks between them by `STEP_POLICY.for_drive`
 (`methods.py`). Failures (max steps, non-finite state) are `RESULTS` items:
@@ -111,7 +111,7 @@ def stable_dtmax(valve, drive, y_rest):
     state is nearly constant and Tsit5's steps grow past its stability limit;
     the state does not notice (its perturbations are round-off) but the
     forward-mode tangents do and blow up; with this bound jacfwd agrees with
-    finite differences (tests/test_gradients.py; numbers in `experiments/results/bench_simulate.md`).
+    finite differences (tests/test_gradients.py; numbers in `benchmarks/results/bench_simulate.md`).
     """
     scale = valve.state_scale()
     J = jax.jacfwd(lambda y: scaled_rhs(0.0, y, (valve, drive, scale)))(y_rest / scale)

@@ -40,7 +40,7 @@ def scipy_model(lg, solver=SCIPY_LADDER[0]):
     rest), evaluated from its coefficients. (With np.interp of the same samples instead, the 30 s
     log's model at the truth was 200x the noise: its slow ramps and long holds make the stick-slip
     sequence sensitive to the drive's interpolation.)"""
-    p = dict(vj.params.THESIS)
+    p = dict(vj._model.params.THESIS)
     t = np.asarray(lg.t)
     sp = current_spline(lg, np.asarray(lg.i))
     coef, t0, h, n = np.asarray(sp.coef), float(t[0]), float(t[1] - t[0]), t.shape[0]

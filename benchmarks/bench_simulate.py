@@ -69,7 +69,7 @@ def lsoda(knots, t_eval, dither, rtol):
 def main(quick=False):
     os.makedirs(OUT, exist_ok=True)
     n_rep = 3 if quick else 7
-    ts = vj.solve.output_times(15.0, FS)
+    ts = vj._solve.methods.output_times(15.0, FS)
     global CMD_NP
     CMD_NP = np.interp(ts, [0, 5, 7.5, 12.5, 15], [0, 12, 12, 0, 0])
     knots = R.thesis_sim_knots(1.0)
@@ -99,7 +99,7 @@ def main(quick=False):
                                          lambda: lsoda(knots, ts, d, chosen[0]), n_rep, 3)
         rows.append(dict(case=f"forward, {label}", vj_ms=t_vj * 1e3, vj_err=err_vj, compile_s=t_compile,
                          sp_ms=t_ls * 1e3, sp_err=chosen[1], sp_rtol=chosen[0],
-                         note=f"{vj.solve.vj.STEP_POLICY.for_drive(drive)}, {int(sol.n_steps)} steps"))
+                         note=f"{vj.STEP_POLICY.for_drive(drive)}, {int(sol.n_steps)} steps"))
         if d is None:
             # the same adaptive Tsit5 through diffrax's own loop (the engine choice), and at rtol 1e-7
             for label2, m2 in [("diffrax diffeqsolve loop", vj.Adaptive(engine="diffeqsolve")),
@@ -113,7 +113,7 @@ def main(quick=False):
         if label == "2 % 100 Hz":
             # the forward run's step size (choose_method sizes it for 350 Hz when
             # the frequency is traced, so pass the concrete choice)
-            m = vj.solve.vj.STEP_POLICY.for_drive(drive)
+            m = vj.STEP_POLICY.for_drive(drive)
 
             def loss(theta):
                 dr = vj.VoltageDrive(vj.thesis_sim(), vj.SineDither(theta[0], theta[1]))

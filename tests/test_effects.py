@@ -32,7 +32,7 @@ def test_library_has_the_contract_names():
     for n in LIBRARY:
         cls = EFFECTS[n]
         assert cls.__doc__ and len(cls.__doc__) > 80, n
-        assert cls.typical and set(cls.typical) == set(vj.effects.effect_params(cls.null())), n
+        assert cls.typical and set(cls.typical) == set(vj.effect_params(cls.null())), n
         assert set(cls.bounds) == set(cls.typical), n
 
 
@@ -105,8 +105,8 @@ def test_magnetic_hysteresis_widens_the_loop(drive):
     ts = np.arange(0, 1.5 + 1e-9, 1 / 1000)
     s0 = vj.simulate(vl, drive, ts=ts, method=M)
     s1 = vj.simulate(vl.with_effect(vj.make_effect("magnetic_hysteresis", w=2e-3)), drive, ts=ts, method=M)
-    h0 = float(vj.metrics.hysteresis_pct(ts, s0.u_cmd, s0.q))
-    h1 = float(vj.metrics.hysteresis_pct(ts, s1.u_cmd, s1.q))
+    h0 = float(vj.hysteresis_pct(ts, s0.u_cmd, s0.q))
+    h1 = float(vj.hysteresis_pct(ts, s1.u_cmd, s1.q))
     assert h1 > h0 + 2.0  # 2 w / (full current 0.12 A) = 3.3 % of span; h0: the dynamic lag only
 
 

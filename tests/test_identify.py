@@ -163,7 +163,7 @@ def test_transform_roundtrip_respects_bounds():
     p = np.array([0.12, 0.25, 1e-4, 1e5, 470.0, 0.2])
     np.testing.assert_allclose(np.asarray(tr.to_phys(tr.to_theta(p))), p, rtol=1e-9)
     big = np.asarray(tr.to_phys(np.full(6, 50.0)))
-    assert np.all(big <= np.array([vj.params.BOUNDS[n][1] for n in vj.LUGRE]) * (1 + 1e-12))
+    assert np.all(big <= np.array([vj.BOUNDS[n][1] for n in vj.LUGRE]) * (1 + 1e-12))
 
 
 def test_transform_numpy_path_matches_jax():

@@ -166,6 +166,7 @@ from ._optimise.optimise import (  # noqa: E402
     recommend as recommend,
     resimulate as resimulate,
     resimulate_pwm as resimulate_pwm,
+    Robust as Robust,
     valves_from_fit as valves_from_fit,
 )
 

@@ -13,7 +13,7 @@ no PWM ripple there); map.csv has one row per PWM frequency."""
 import os
 
 
-from ..loss import DEFAULT_VIBRATION_LIMIT_PCT, DEFAULT_WEIGHT
+from .._optimise.loss import DEFAULT_VIBRATION_LIMIT_PCT, DEFAULT_WEIGHT
 from .._data.io import load_valve, write_json_atomic
 from .common import add_out, add_valve, parse_range, write_csv_atomic
 
@@ -65,7 +65,7 @@ def add_parser(sub):
 
 
 def _bounds(args):
-    from ..optimise import Bounds
+    from .._optimise.optimise import Bounds
 
     a = parse_range(args.amplitude_range, "--amplitude-range")
     f = parse_range(args.frequency_range, "--frequency-range")
@@ -142,7 +142,7 @@ def _write_pwm_outputs(out, rec, res, extras):
 
 
 def run(args):
-    from ..optimise import recommend
+    from .._optimise.optimise import recommend
 
     if args.weight < 0:
         raise ValueError("--weight must be >= 0")
@@ -161,7 +161,7 @@ def run(args):
 def demo_step(out_dir, ctx):
     """Optimise dither for ctx["identified_valve"] (else the thesis valve)."""
     from .. import thesis
-    from ..optimise import recommend
+    from .._optimise.optimise import recommend
 
     valve = ctx.get("identified_valve")
     which = "identified valve"

@@ -73,7 +73,12 @@ class Linearisation(eqx.Module):
 
 
 def linearise(valve, u0=6.0, regime="sliding") -> Linearisation:
-    """Jacobians (jax.jacfwd) of the vector field about the equilibrium at u0 (V)."""
+    """The linearisation dy = A y + B du, dq = C y + D du (jax.jacfwd of the
+    vector field) about the equilibrium at `u0` (V), in `regime` "sliding"
+    (friction replaced by its viscous part) or "sticking" (the full friction at v = 0).
+
+    **Returns:** a `Linearisation` (SI; state as in `Valve`).
+    """
     vl = _regime_valve(valve, regime)
     A, B, C, D = _jacobians(vl, jnp.asarray(u0, dtype=float))
     return Linearisation(A=A, B=B, C=C, D=D, Bi=A[:, 0], regime=regime)
@@ -122,12 +127,22 @@ def _crossing(f, y, level):
 
 
 def characteristics(valve, u0=6.0, f_min=0.1, f_max=5000.0, n=2000) -> dict:
-    """Natural frequency, damping ratio and -3 dB cut-off for both regimes,
-    and the coil's electrical corner (Hz). Keys: natural_frequency_hz,
-    cutoff_frequency_hz (sliding), natural_frequency_sticking_hz,
-    cutoff_frequency_sticking_hz, damping_ratio_sliding,
-    damping_ratio_sticking, coil_corner_hz, plus analytic reference values
-    sqrt(k/m)/2pi and, for LuGre, sqrt((k+sigma0)/m)/2pi."""
+    """The valve's characteristics (thesis 6.1 after Wang 2016) from a JAX
+    linearisation about the equilibrium at `u0`, in both regimes.
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `u0`: the command (V) of the operating point.
+    - `f_min`, `f_max`, `n`: the log-spaced frequency grid (Hz) of the response.
+
+    **Returns:** a dict (Hz unless stated): `natural_frequency_hz` and
+    `cutoff_frequency_hz` (sliding regime: the spool on its spring),
+    `natural_frequency_sticking_hz`, `cutoff_frequency_sticking_hz` (LuGre
+    bristles as a spring in parallel), `damping_ratio_sliding`,
+    `damping_ratio_sticking` (dimensionless), `coil_corner_hz` (R / (2 pi L)),
+    and the analytic references sqrt(k/m)/2pi and, for LuGre, sqrt((k+sigma0)/m)/2pi.
+    """
     f = np.geomspace(f_min, f_max, n)
     out = {"operating_point_V": float(u0)}
     for regime in REGIMES:
@@ -210,8 +225,18 @@ def sine_gain(valve, f_hz, u0=6.0, amplitude_V=0.5, regime="sliding", periods=12
 
 
 def sweep_check(valve, freqs_hz, u0=6.0, regime="sliding", amplitude_V=None) -> dict:
-    """Simulated sine sweep against the linearisation: gains normalised by
-    the linear DC gain, at each frequency (Hz)."""
+    """A simulated sine sweep against the linearisation.
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `freqs_hz`: the frequencies (Hz).
+    - `u0`: the operating command (V); `amplitude_V`: the sine amplitude (V, default small).
+    - `regime`: "sliding" or "sticking" (as `linearise`).
+
+    **Returns:** a dict with the simulated and linear gains, normalised by the
+    linear DC gain, at each frequency.
+    """
     amp = amplitude_V if amplitude_V is not None else (0.5 if regime == "sliding" else 0.02)
     lin = linearise(valve, u0, regime)
     g0 = float(np.abs(np.asarray(frequency_response(lin, [1e-6], "q")))[0])

@@ -27,6 +27,7 @@ the recommendation with the core `simulate` on the full `thesis_sim`
 protocol (independently of the loss's locked integrator).
 """
 
+import enum
 import time
 
 import equinox as eqx
@@ -72,6 +73,21 @@ def _check_pwm_cfg(cfg: LossConfig, lo, hi):
     if dt > PWM_DT_MAX_S:
         raise ValueError(f"locked RK4 step {dt:.3g} s at {lo:g} Hz exceeds {PWM_DT_MAX_S:g} s: use "
                          "pwm_config(...) or more cfg.substeps")
+
+
+class Robust(enum.Enum):
+    """How a fleet's losses combine into one objective: their mean (the
+    expected loss) or their maximum (the worst case)."""
+
+    MEAN = "mean"
+    WORST = "worst"
+
+
+def _robust(robust) -> Robust:
+    try:
+        return Robust(robust.value if isinstance(robust, Robust) else robust)
+    except ValueError:
+        raise ValueError(f"robust must be Robust.MEAN or Robust.WORST, not {robust!r}") from None
 
 
 class Bounds(eqx.Module):
@@ -127,8 +143,20 @@ def _row(valves, proto, cfg, amps, f, fp):
 
 def dither_map(valve, amplitudes, frequencies, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
                pwm_frequency_hz=None) -> dict:
-    """The loss terms on a grid: dict of arrays [n_freq, n_amp] (TERMS, ok),
-    plus amplitude_pct, frequency_hz and the wall time (s)."""
+    """The loss terms on a grid of dither settings.
+
+    **Arguments:**
+
+    - `valve`: the `Valve`.
+    - `amplitudes`: dither amplitudes (% of Vmax); `frequencies`: dither frequencies (Hz).
+    - `cfg`: the `LossConfig` (default `LossConfig()`); `proto`: the loss protocol
+      (default `thesis_sim` at `cfg.protocol_scale`).
+    - `pwm_frequency_hz`: a low-frequency PWM carrier (Hz) on top, or None.
+
+    **Returns:** a dict of arrays [n_freq, n_amp] per term (`loss`, `hysteresis`,
+    `vibration`, `oscillation`, `resonance`, `limit`, in percentage points) and
+    `ok`, plus `amplitude_pct`, `frequency_hz` and the wall time `seconds`.
+    """
     cfg = cfg or LossConfig()
     proto = proto or make_protocol(valve.Vmax, cfg.protocol_scale)
     amps = jnp.asarray(amplitudes, dtype=float)
@@ -151,7 +179,7 @@ def dither_map(valve, amplitudes, frequencies, *, cfg: LossConfig | None = None,
 def _fleet_loss(valves, proto, cfg, setting, robust):
     vals = [loss_terms(v, proto, cfg, *setting) for v in valves]
     L = jnp.stack([v["loss"] for v in vals])
-    if robust == "worst":
+    if robust is Robust.WORST:
         obj = jnp.max(L)
     else:
         obj = jnp.mean(L)
@@ -176,7 +204,7 @@ def _value_and_grad(theta, valves, proto, cfg, bounds, robust):
 def _pwm_fleet(valves, proto, cfg, fp, robust):
     vals = [pwm_loss_terms(v, proto, cfg, fp) for v in valves]
     L = jnp.stack([v["loss"] for v in vals])
-    obj = jnp.max(L) if robust == "worst" else jnp.mean(L)
+    obj = jnp.max(L) if robust is Robust.WORST else jnp.mean(L)
     terms = jnp.stack([obj] + [jnp.mean(jnp.stack([v[k] for v in vals])) for k in TERMS[1:]] + [jnp.max(L)])
     return terms, jnp.all(jnp.stack([v["ok"] for v in vals]))
 
@@ -194,11 +222,12 @@ def _pwm_jvp(valves, proto, cfg, fp, robust):
 
 
 def pwm_value_and_grad(valves, pwm_frequency_hz, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
-                       robust="mean") -> tuple:
+                       robust: Robust = Robust.MEAN) -> tuple:
     """The PWM-branch loss at `pwm_frequency_hz` (Hz) for a valve or a list of
     valves and its derivatives in the PWM frequency (per Hz), by forward-mode
     AD: (terms dict, d terms / d f_pwm dict, ok). Keys as TERMS plus
     "worst"; "loss" is the fleet objective (mean or worst over valves)."""
+    robust = _robust(robust)
     fp = float(pwm_frequency_hz)
     cfg = cfg or pwm_config((min(fp, PWM_RANGE[0]), max(fp, PWM_RANGE[1])))
     valves = list(valves) if isinstance(valves, (list, tuple)) else [valves]
@@ -213,11 +242,12 @@ def pwm_value_and_grad(valves, pwm_frequency_hz, *, cfg: LossConfig | None = Non
 
 
 def pwm_map(valves, pwm_frequencies, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
-            robust="mean") -> dict:
+            robust: Robust = Robust.MEAN) -> dict:
     """The PWM-branch loss terms on a 1-D grid of PWM frequencies (Hz): dict
     of arrays [n] (TERMS, "objective", "worst", "gradient" = d objective /
     d f_pwm in 1/Hz, ok), pwm_frequency_hz and the wall time (s). Each cell
     is one forward-mode evaluation (value and slope)."""
+    robust = _robust(robust)
     fps = np.asarray(pwm_frequencies, dtype=float)
     cfg = cfg or pwm_config((min(fps.min(), PWM_RANGE[0]), max(fps.max(), PWM_RANGE[1])))
     valves = list(valves) if isinstance(valves, (list, tuple)) else [valves]
@@ -314,19 +344,31 @@ def _refine(starts, vg, to_set, lr, max_iter, rtol, patience):
 
 def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = None, pwm=False,
              map_amplitudes=None, map_frequencies=None, map_pwm_frequencies=None, n_starts=3, lr=0.25,
-             max_iter=25, rtol=2e-3, patience=4, robust="mean", proto=None) -> OptimiseResult:
-    """Minimise the loss for one valve or a list of valves (a fleet, or
-    samples of one valve's parameter uncertainty: `robust` = "mean" for the
-    expected loss, "worst" for the worst case).
+             max_iter=25, rtol=2e-3, patience=4, robust: Robust = Robust.MEAN, proto=None) -> OptimiseResult:
+    """Minimise the dither loss (hysteresis + w vibration + penalties, `loss.py`)
+    for one valve or a fleet: a coarse map, then Adam (optax) from its best cells.
 
-    pwm=False (dither branch): over sine-dither amplitude and frequency, map
-    on map_amplitudes x map_frequencies. pwm=True (PWM branch): over the PWM
-    frequency alone, no sine dither, map on map_pwm_frequencies (default the
-    centres of 8 equal cells of bounds.pwm); cfg default `pwm_config(bounds.pwm)`."""
+    **Arguments:**
+
+    - `valves`: a `Valve`, or a list (a fleet, or draws of one valve's
+      parameter uncertainty, `valves_from_fit`).
+    - `bounds`: the amplifier's `Bounds` (amplitude % of Vmax, frequency Hz, PWM Hz).
+    - `cfg`: the `LossConfig` (default `LossConfig()`, or `pwm_config(bounds.pwm)` with `pwm`).
+    - `pwm`: False for the dither branch (sine dither amplitude and frequency),
+      True for the PWM branch (the PWM frequency alone, no sine dither; thesis 6.2).
+    - `map_amplitudes`, `map_frequencies`, `map_pwm_frequencies`: the map's cells.
+    - `n_starts`: refinements from the best cells; `lr`: Adam's step;
+      `max_iter`, `rtol`, `patience`: a start stops when the best loss has not
+      improved by more than `rtol` (relative) for `patience` iterations, or after `max_iter`.
+    - `robust`: `Robust.MEAN` (expected loss over the valves) or `Robust.WORST` (worst case).
+    - `proto`: the loss protocol (default `thesis_sim` at `cfg.protocol_scale`).
+
+    **Returns:** an `OptimiseResult`: the best setting found (the best map cell
+    when no refinement beats it), its loss terms, every start's path and the map.
+    """
     bounds = bounds or Bounds()
     valves = list(valves) if isinstance(valves, (list, tuple)) else [valves]
-    if robust not in ("mean", "worst"):
-        raise ValueError(f"robust must be 'mean' or 'worst', not {robust!r}")
+    robust = _robust(robust)
     if pwm:
         return _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_iter, rtol, patience,
                              robust, proto)
@@ -339,7 +381,7 @@ def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = N
     t0 = time.perf_counter()
     maps = [dither_map(v, amps, freqs, cfg=cfg, proto=proto) for v in valves]
     stack = np.stack([m["loss"] for m in maps])
-    obj_map = stack.max(0) if robust == "worst" else stack.mean(0)
+    obj_map = stack.max(0) if robust is Robust.WORST else stack.mean(0)
     obj_map = np.where(np.all(np.stack([m["ok"] for m in maps]), 0), obj_map, np.inf)
     mp = {k: np.mean(np.stack([m[k] for m in maps]), 0) for k in TERMS}
     mp.update(objective=obj_map, amplitude_pct=amps, frequency_hz=freqs,
@@ -426,10 +468,16 @@ def _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_it
 
 
 def resimulate(valve, amplitude_pct, frequency_hz, pwm_frequency_hz=None, *, cmd=None, fs=4000.0, dt=None):
-    """The setting simulated with the core `simulate` (FixedStep RK4) on
-    `cmd` (default the full `thesis_sim`); returns (Solution, metrics dict
-    with hysteresis_pct, vibration_pct, mean_gap_pct, threshold_pct).
-    amplitude 0 and no PWM: no dither (the baseline)."""
+    """A dither setting simulated with the core `simulate` (fixed-step RK4).
+
+    **Arguments:** `valve`; `amplitude_pct` (% of Vmax; 0 with no PWM: no dither,
+    the baseline); `frequency_hz` (Hz); `pwm_frequency_hz` (a low-frequency PWM
+    carrier, Hz, or None); `cmd` (default the full `thesis_sim`); `fs` (output
+    rate, Hz); `dt` (RK4 step, s; default min(1e-4, 1/(40 f))).
+
+    **Returns:** `(Solution, metrics)` with `hysteresis_pct`, `vibration_pct`,
+    `mean_gap_pct`, `threshold_pct` (% of the output span).
+    """
     cmd = cmd if cmd is not None else thesis_sim(float(valve.Vmax))
     if amplitude_pct <= 0 and pwm_frequency_hz is None:
         drive, period = VoltageDrive(cmd), None
@@ -481,9 +529,14 @@ def resimulate_pwm(valve, pwm_frequency_hz, *, cmd=None, fs=4000.0, dt=None, n_h
 
 
 def valves_from_fit(fit, n=8, seed=0, scale=1.0):
-    """`n` valves drawn from a FitResult's parameter uncertainty (Gaussian,
-    from stderr and corr, `scale` x stderr), for robust settings. Draws are
-    reflected to stay positive."""
+    """Valves drawn from a fit's parameter uncertainty, for robust settings.
+
+    **Arguments:** `fit` (a `FitResult`); `n` draws; `seed`; `scale` (times the
+    standard errors). Draws are Gaussian (stderr and correlation) and reflected
+    to stay positive.
+
+    **Returns:** a list of `n` valves.
+    """
     names = list(fit.names)
     mu = np.array([float(fit.values[k]) for k in names])
     sd = np.array([float(fit.stderr[k]) for k in names]) * scale
@@ -521,20 +574,32 @@ def resonance_modes(chars) -> tuple:
 
 
 def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vibration_limit_pct=None,
-              quick=False, cfg: LossConfig | None = None, valves=None, robust="mean", **opt_kw) -> tuple:
-    """The recommendation for `valve` (or a robust one over `valves`):
-    returns (recommendation dict per contract.md, OptimiseResult, extras with
-    the before/after Solutions).
+              quick=False, cfg: LossConfig | None = None, valves=None, robust: Robust = Robust.MEAN, **opt_kw) -> tuple:
+    """The recommended amplifier setting for `valve`, with the evidence behind it
+    (contract.md, `recommendation.json`).
 
-    pwm=False: the dither branch (high-frequency PWM + sine dither), "mode":
-    "dither". pwm=True: the PWM branch (thesis 6.2: lower the PWM frequency,
-    no external dither), "mode": "pwm": the dict carries amplitude_pct = 0
-    (no sine dither), frequency_hz = pwm_frequency_hz = the optimised PWM
-    frequency (the ripple's frequency, what the rule check uses), and
-    vibration_pct is the ripple over the ramps (`ramp_vibration_pct`; the
-    holds of thesis-sim are at duty 0 and 1, where PWM has no ripple), with
-    the holds' value in hold_vibration_pct. The baseline is always the
-    high-frequency (averaged) PWM without dither."""
+    **Arguments:**
+
+    - `valve`: the `Valve` (e.g. `FitResult.valve`).
+    - `bounds`: the amplifier's `Bounds`.
+    - `weight`: w, % hysteresis per % vibration in the loss (default `LossConfig`'s).
+    - `pwm`: the PWM branch (no sine dither; the PWM frequency is the setting).
+    - `vibration_limit_pct`: the acceptability limit (% RMS of the output span).
+    - `quick`: a short protocol and a small map (tests, the demo's --quick).
+    - `cfg`: a full `LossConfig` instead of `weight` / `vibration_limit_pct`.
+    - `valves`, `robust`: a robust setting over these valves (`Robust.MEAN` or `Robust.WORST`).
+    - `**opt_kw`: passed to `optimise`.
+
+    **Returns:** `(recommendation, OptimiseResult, extras)`: the recommendation
+    dict (`amplitude_pct`, `frequency_hz`, `hysteresis_pct`, `vibration_pct`,
+    `baseline_hysteresis_pct`, `natural_frequency_hz`, `cutoff_frequency_hz`,
+    the rule check, the loss and optimiser details), the optimiser's result,
+    and the before/after `Solution`s of the re-simulation with the core
+    `simulate` on `thesis_sim` (independently of the loss's locked integrator).
+    In the PWM branch `amplitude_pct` is 0, `frequency_hz` is the PWM frequency
+    and `vibration_pct` is the ripple over the ramps (the holds of thesis-sim
+    are at duty 0 and 1, where PWM has no ripple).
+    """
     bounds = bounds or Bounds()
     chars = characteristics(valve)
     kw = {}
@@ -608,7 +673,7 @@ def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vi
                       "stop_reasons": res.stop_reasons, "n_map_evals": res.n_map_evals,
                       "n_grad_evals": res.n_grad_evals, "seconds_map": res.seconds_map,
                       "seconds_refine": res.seconds_refine, "seconds_total": t_opt,
-                      "robust": robust if valves is not None else None,
+                      "robust": _robust(robust).value if valves is not None else None,
                       "n_valves": len(fleet)},
         "notes": [],
         "metrics_after": after,

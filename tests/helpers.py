@@ -1,11 +1,29 @@
 """Shared test helpers: valves, logs, finite differences, tree comparison and
 the independent SciPy oracle (`reference.py`)."""
 
+import os
+
 import equinox as eqx
 import jax
 import numpy as np
 
 import valvejax as vj
+
+DATA = os.path.join(os.path.dirname(vj.__file__), "data")  # the shipped logs
+
+
+def shipped_log(name="ramp_valve_A.csv"):
+    """A log shipped in valvejax/data/, read with `vj.read_log`."""
+    return vj.read_log(os.path.join(DATA, name))
+
+
+def shipped_params(name="ramp_valve_A.csv"):
+    """The parameters a shipped synthetic log was generated with, read from
+    its `# valve: ... Fc=0.12, Fs=0.25, ...` metadata line (not hard-coded)."""
+    import re
+
+    meta = shipped_log(name).metadata()
+    return {k: float(v) for k, v in re.findall(r"(\w+)=([-+0-9.eE]+)", meta["valve"])}
 
 
 def thesis_valve(friction=None, output=None):

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import stats
+from scipy.signal import lfilter
 
 import valvejax as vj
 from valvejax._diagnose import diagnose as D
@@ -20,32 +21,42 @@ FAST = ("Fc", "Fs")  # the fitted friction in the fast cases (the slow ones fit 
 
 def _ar1(rng, n, phi):
     w = rng.normal(size=n)
-    x = np.zeros(n)
-    for k in range(1, n):
-        x[k] = phi * x[k - 1] + w[k]
-    return x
+    w[0] = 0.0  # x[0] = 0, x[k] = phi x[k-1] + w[k]
+    return lfilter([1.0], [1.0, -phi], w)
+
+
+def _binomial_band(alpha, trials, coverage=0.999):
+    """The central `coverage` interval of the rejection rate of a test of
+    size alpha over `trials` independent draws."""
+    lo, hi = stats.binom.interval(coverage, trials, alpha)
+    return lo / trials, hi / trials
 
 
 def test_prewhitened_score_test_is_calibrated_and_naive_one_is_not():
     """Linear model with AR(1) noise (phi 0.8): the prewhitened LM statistic
-    rejects at about alpha, the statistic that assumes white noise far more."""
+    rejects at alpha (inside the 99.9 % binomial band around alpha over the
+    draws: [0.034, 0.066] for 2000 draws; measured 0.0575 with this seed), the
+    statistic that assumes white noise far more. Both sides of the band can
+    fail: a statistic that is too small (e.g. over-whitened) rejects too
+    rarely."""
     rng = np.random.default_rng(0)
-    n, alpha, trials = 1500, 0.05, 300
+    n, alpha, trials = 1500, 0.05, 2000
     t = np.linspace(0, 1, n)
     X = np.column_stack([np.ones(n), t])
     Z = np.sin(2 * np.pi * 3 * t)[:, None]  # a smooth candidate direction, not in the model
     crit = stats.chi2.isf(alpha, 1)
+    Q, _ = np.linalg.qr(X)
+    Zm = Z - Q @ (Q.T @ Z)
     rej_w = rej_naive = 0
     for _ in range(trials):
         y = _ar1(rng, n, 0.8)
         r = y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
         rej_w += _dstat.lm_statistic(r, X, Z, [n]) > crit
-        Q, _ = np.linalg.qr(X)
-        Zm = Z - Q @ (Q.T @ Z)
         g = Zm.T @ r
         naive = float(g @ np.linalg.solve(Zm.T @ Zm, g)) / (r @ r / (n - 2))
         rej_naive += naive > crit
-    assert rej_w / trials < 2.5 * alpha
+    lo, hi = _binomial_band(alpha, trials)
+    assert lo <= rej_w / trials <= hi, (rej_w / trials, lo, hi)
     assert rej_naive / trials > 4 * alpha
 
 
@@ -63,6 +74,9 @@ def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
     floor = _dsyn.hidden_noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"
+    assert dg.verdict_text.startswith("flow_force is supported:")
+    assert dg.best_fit is dg.refits["flow_force"]
+    assert [e.name for e in dg.best_fit.valve.effects] == ["flow_force"]
     assert dg.ranking[0]["nrmse_before"] > 3 * floor
     assert dg.ranking[0]["nrmse_after"] < 1.2 * floor
     kf = dg.refits["flow_force"].values["flow_force.Kf"]
@@ -97,11 +111,24 @@ def test_verdict_is_the_best_refit_or_none():
 
 
 def test_no_hidden_effect_gives_no_verdict():
-    """One seed here; the false-positive rate over 20 seeds is the slow test below."""
+    """One seed here; the false-positive rate over 20 seeds is the slow test
+    below. No verdict means: no effect is added (the best fit is the
+    baseline), and every refitted candidate fails at least one of the
+    criteria of a verdict, recomputed here from the ranking's numbers."""
     lg, dg = _case(None, seed=21, n_multistart=0)  # the multi-start's effect on the rate: the slow test
     assert dg.verdict is None, dg.verdict_text
+    assert dg.best_fit is dg.baseline and len(dg.best_fit.valve.effects) == 0
     assert dg.ranking[0]["nrmse_before"] < 1.1 * _dsyn.hidden_noise_floor(lg, 0.5)
-    assert "no candidate" in dg.verdict_text
+    m, alpha = len(dg.ranking), dg.alpha
+    refitted = [r for r in dg.ranking if r["nrmse_after"] is not None]
+    assert refitted, "the leaders are refitted even without an effect"
+    for r in refitted:
+        verdict_ok = (r["p_value"] * m < alpha and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10
+                      and r["nrmse_after"] <= 0.9 * r["nrmse_before"])
+        assert not verdict_ok, r
+        assert r["nrmse_after"] > 0.9 * r["nrmse_before"], r  # no refit takes 10 % off the noise
+    assert " is supported:" not in dg.verdict_text
+    assert dg.to_dict()["verdict"] is None
 
 
 class FlowMeterCyclicError(AbstractEffect):

@@ -8,6 +8,7 @@ import pytest
 
 import valvejax as vj
 from valvejax._model.smooth import smooth_abs, smooth_sign
+from valvejax._solve.methods import output_times
 from helpers import thesis_valve
 
 V = np.concatenate([-np.logspace(-7, -2, 60), np.logspace(-7, -2, 60)])
@@ -61,7 +62,7 @@ def test_lugre_steady_state_is_the_stribeck_curve():
 
 def test_lugre_valve_trajectory_converges_as_eps_to_zero():
     """The valve's ramp response with the smoothed |v| converges as eps_v -> 0."""
-    ts = vj.solve.output_times(3.0, 500.0)
+    ts = output_times(3.0, 500.0)
     drive = vj.VoltageDrive(vj.thesis_sim(scale=0.2))
     base = vj.thesis().friction
     qs = []

@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 
 import valvejax as vj
+from valvejax._solve.methods import output_times
 
-TS = vj.solve.output_times(0.6, 1000.0)
+from helpers import central_difference
+
+TS = output_times(0.6, 1000.0)
 CMD = vj.thesis_sim(scale=0.04)  # 0.6 s ramp up/down
 
 
@@ -19,7 +22,7 @@ def _loss_model(theta, adjoint="forward", method="auto"):
     return jnp.mean(sol.q ** 2)
 
 
-TS_D = vj.solve.output_times(0.4, 1000.0)
+TS_D = output_times(0.4, 1000.0)
 CMD_D = vj.PiecewiseLinear((0.0, 0.4), jnp.asarray([3.0, 9.0]))
 
 
@@ -38,13 +41,8 @@ def _loss_dither(theta, adjoint="forward", method="auto"):
 
 
 def _fd(f, theta, rel=1e-5):
-    g = []
-    for j in range(len(theta)):
-        h = rel * abs(theta[j])
-        e = np.zeros(len(theta))
-        e[j] = h
-        g.append((float(f(theta + e)) - float(f(theta - e))) / (2 * h))
-    return np.array(g)
+    """Central differences with a step of `rel` times each coordinate."""
+    return central_difference(lambda th: float(f(th)), theta, rel * np.abs(theta))
 
 
 THETA_M = np.array([0.1, 17000.0, 470.0])
@@ -96,6 +94,6 @@ def test_forward_mode_jacobian_through_stick_slip_stays_finite():
 
     J = np.asarray(jax.jacfwd(q)(0.1))
     tight = vj.Adaptive(rtol=1e-10, atol=1e-10)
-    fd = (np.asarray(q(0.1 + 1e-7, tight)) - np.asarray(q(0.1 - 1e-7, tight))) / 2e-7
+    fd = central_difference(lambda x: q(float(x[0]), tight), [0.1], 1e-7)[:, 0]
     assert np.all(np.isfinite(J))
     assert np.max(np.abs(J - fd)) < 0.02 * np.max(np.abs(fd))

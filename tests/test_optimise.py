@@ -10,9 +10,15 @@ import valvejax as vj
 from valvejax import _metrics as metrics
 from valvejax._optimise import optimise as O
 from valvejax._optimise.loss import LossConfig, loss_terms, make_protocol
+from valvejax._solve.methods import output_times
+
+import reference as R
+from helpers import central_difference
 
 CFG = LossConfig(protocol_scale=0.2, n_phases=1)
 CFG4 = LossConfig(protocol_scale=0.2, n_phases=4)
+HYST_TOL = 1e-3  # % points: recommendation (FixedStep RK4) vs the SciPy oracle (measured 2.6e-5)
+VIB_RTOL = 1e-3  # measured 1.4e-6
 
 
 @pytest.fixture(scope="module")
@@ -41,13 +47,11 @@ def test_gradient_matches_central_differences(fns, point):
     f, J = fns
     x = jnp.asarray(point)
     j = np.asarray(J(x))
-    for k, h in ((0, 0.1), (1, 1.0)):
-        e = np.zeros(2)
-        e[k] = h
-        fd = (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h)
+    fd = central_difference(f, point, (0.1, 1.0))  # [term, coordinate]
+    for k in range(2):
         for term in range(3):
-            assert j[term, k] == pytest.approx(fd[term], rel=0.1, abs=1e-3 if k == 0 else 2e-5), \
-                (point, "amplitude" if k == 0 else "frequency", term, j[term, k], fd[term])
+            assert j[term, k] == pytest.approx(fd[term, k], rel=0.1, abs=1e-3 if k == 0 else 2e-5), \
+                (point, "amplitude" if k == 0 else "frequency", term, j[term, k], fd[term, k])
 
 
 def test_frequency_gradient_is_smooth_at_three_scales(fns):
@@ -56,8 +60,7 @@ def test_frequency_gradient_is_smooth_at_three_scales(fns):
     x = jnp.asarray([2.0, 100.0])
     g = np.asarray(J(x))[:, 1]
     for h in (1e-4, 0.1, 4.0):
-        e = jnp.asarray([0.0, h])
-        fd = (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h)
+        fd = central_difference(lambda fr: f(jnp.asarray([2.0, fr[0]])), [100.0], h)[:, 0]
         assert np.allclose(g[:2], fd[:2], rtol=0.1, atol=2e-5), (h, g, fd)
 
 
@@ -85,21 +88,47 @@ def test_bounds_by_reparametrisation():
         O.Bounds(amplitude=(3.0, 1.0))
 
 
+# A case whose optimum lies off the coarse map: amplitude at most 8 %, map cells at 4 and 7 % x 150 and 250 Hz.
+# The loss falls with amplitude until the vibration barrier, so the optimum sits on the barrier's edge near
+# (7.5-8 %, 125-130 Hz), between and outside the cells; the best cell (7 %, 150 Hz) is 11 % above the dense
+# grid's best (measured 7.016 vs 6.238 on the grid below); the refinement reaches 6.31 (measured).
+OFF_MAP_BOUNDS = O.Bounds(amplitude=(0.0, 8.0), frequency=(50.0, 350.0))
+OFF_MAP = dict(map_amplitudes=[4.0, 7.0], map_frequencies=[150.0, 250.0], n_starts=1, lr=0.15, max_iter=16,
+               patience=6)
+
+
 @pytest.fixture(scope="module")
 def grid_and_opt(proto):
     vl = vj.thesis()
-    b = O.Bounds(amplitude=(0.0, 10.0), frequency=(50.0, 350.0))
-    amps, freqs = np.linspace(1, 10, 10), np.linspace(50, 350, 13)
+    b = OFF_MAP_BOUNDS
+    amps, freqs = np.arange(0.5, 8.01, 0.5), np.arange(50.0, 351.0, 15.0)  # the dense grid, over the bounds
     grid = O.dither_map(vl, amps, freqs, cfg=CFG, proto=proto)
-    res = O.optimise(vl, bounds=b, cfg=CFG, proto=proto, n_starts=2, max_iter=12)
+    res = O.optimise(vl, bounds=b, cfg=CFG, proto=proto, **OFF_MAP)
     return grid, res, b
 
 
-def test_optimiser_matches_or_beats_dense_grid(grid_and_opt):
+def test_gradient_refinement_beats_the_map_and_finds_the_dense_grid_optimum(grid_and_opt, proto):
+    """The gradient refinement, not the map, finds the optimum: the result
+    beats the best map cell by more than 7 %, is within 2 % of the dense
+    grid's minimum (or below it) and near its setting, and its loss is the
+    loss at the returned setting."""
     grid, res, b = grid_and_opt
-    best_grid = float(np.min(grid["loss"]))
-    assert res.loss <= 1.02 * best_grid
-    assert res.n_map_evals + res.n_grad_evals < grid["loss"].size
+    best_cell = float(np.min(res.map["objective"]))
+    dense = grid["loss"]
+    fi, ai = np.unravel_index(int(np.argmin(dense)), dense.shape)
+    dense_min, a_opt, f_opt = float(dense[fi, ai]), grid["amplitude_pct"][ai], grid["frequency_hz"][fi]
+    assert dense_min < 0.93 * best_cell, (dense_min, best_cell)  # the case: the optimum is off the map
+    assert res.loss < 0.93 * best_cell, (res.loss, best_cell)
+    assert res.loss <= 1.02 * dense_min, (res.loss, dense_min)
+    assert abs(res.amplitude_pct - a_opt) <= 1.0 and abs(res.frequency_hz - f_opt) <= 15.0, \
+        ((res.amplitude_pct, res.frequency_hz), (a_opt, f_opt))
+    assert (res.amplitude_pct, res.frequency_hz) not in [(a, f) for a in OFF_MAP["map_amplitudes"]
+                                                           for f in OFF_MAP["map_frequencies"]]
+    # the loss at the returned setting, re-evaluated (a row of the dense grid's shape: no new compilation)
+    again = float(O.dither_map(vj.thesis(), np.full(grid["amplitude_pct"].size, res.amplitude_pct),
+                               [res.frequency_hz], cfg=CFG, proto=proto)["loss"][0, 0])
+    assert res.loss == pytest.approx(again, rel=1e-6)
+    assert res.n_map_evals + res.n_grad_evals < dense.size
 
 
 def test_optimiser_paths_stay_in_bounds_and_stop(grid_and_opt):
@@ -139,18 +168,27 @@ def test_robust_refinement_over_two_valves(proto):
 
 
 def test_recommendation_resimulated_independently():
+    """The recommended setting (quick) re-simulated by the independent SciPy
+    oracle (tests/reference.py, DOP853, no valvejax code) on the same
+    protocol: the recommendation's hysteresis, vibration and no-dither
+    baseline agree with the metrics of the oracle's flow."""
     vl = vj.thesis()
     rec, res, extras = O.recommend(vl, quick=True)
     b = O.Bounds()
     assert b.amplitude[0] <= rec["amplitude_pct"] <= b.amplitude[1]
     assert b.frequency[0] <= rec["frequency_hz"] <= b.frequency[1]
-    # independent re-simulation with the core model and the exact metric
-    cmd = vj.thesis_sim(scale=0.2)
-    drive = vj.VoltageDrive(cmd, vj.SineDither(rec["amplitude_pct"], rec["frequency_hz"]))
-    sol = vj.simulate(vl, drive, fs=4000.0, method=vj.FixedStep(1e-4))
-    h = float(metrics.hysteresis_pct(sol.ts, sol.u_cmd, sol.q, 1 / rec["frequency_hz"]))
-    assert rec["hysteresis_pct"] == pytest.approx(h, abs=0.05)
-    assert rec["hysteresis_pct"] < rec["baseline_hysteresis_pct"]
+    a, f = rec["amplitude_pct"], rec["frequency_hz"]
+    assert a > 0
+    ts = output_times(15.0 * 0.2, 4000.0)  # recommend(quick=True) evaluates on thesis-sim scale 0.2
+    t, u, _, q = R.reference(R.thesis_sim_knots(0.2), ts, dither=(a, f))
+    h = float(metrics.hysteresis_pct(t, u, q, 1.0 / f))
+    vib = float(metrics.vibration_pct(t, u, q, 1.0 / f))
+    assert rec["hysteresis_pct"] == pytest.approx(h, abs=HYST_TOL), (rec["hysteresis_pct"], h)
+    assert rec["vibration_pct"] == pytest.approx(vib, rel=VIB_RTOL), (rec["vibration_pct"], vib)
+    t0, u0, _, q0 = R.reference(R.thesis_sim_knots(0.2), ts)
+    h0 = float(metrics.hysteresis_pct(t0, u0, q0, None))
+    assert rec["baseline_hysteresis_pct"] == pytest.approx(h0, abs=HYST_TOL), (rec["baseline_hysteresis_pct"], h0)
+    assert h < 0.5 * h0
     for key in ("amplitude_pct", "frequency_hz", "hysteresis_pct", "vibration_pct", "baseline_hysteresis_pct",
                 "natural_frequency_hz", "cutoff_frequency_hz"):
         assert np.isfinite(rec[key])
@@ -162,9 +200,10 @@ PCFG = O.pwm_config(protocol_scale=0.2)  # 4 carrier phases, 7 substeps (stable 
 
 
 def _pwm_fd(valve, proto, fp, h):
-    vp = O.pwm_value_and_grad(valve, fp + h, cfg=PCFG, proto=proto)[0]
-    vm = O.pwm_value_and_grad(valve, fp - h, cfg=PCFG, proto=proto)[0]
-    return np.array([(vp[k] - vm[k]) / (2 * h) for k in ("hysteresis", "vibration", "loss")])
+    def terms(x):
+        v = O.pwm_value_and_grad(valve, float(x[0]), cfg=PCFG, proto=proto)[0]
+        return np.array([v[k] for k in ("hysteresis", "vibration", "loss")])
+    return central_difference(terms, [fp], h)[:, 0]
 
 
 @pytest.mark.parametrize("fp", [230.0])

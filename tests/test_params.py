@@ -6,6 +6,8 @@ import pytest
 
 import valvejax as vj
 
+from helpers import tree_allclose
+
 
 def test_thesis_preset_is_table_1():
     vl = vj.thesis()
@@ -23,8 +25,8 @@ def test_valve_file_roundtrip_with_effect(tmp_path):
     assert d["preset"] == "thesis" and d["params"]["Fc"] == 0.12 and d["effects"]["sensor_lag"]["tau"] == 0.01
     back = vj.load_valve(p)
     assert vj.param_names(back) == vj.param_names(vl)
-    for n in vj.param_names(vl):
-        assert float(vj.get_param(back, n)) == float(vj.get_param(vl, n))
+    assert tree_allclose(back, vl, rtol=0.0)  # the whole valve: structure, static fields and every leaf
+    assert not tree_allclose(vj.set_params(back, {"Fc": 0.13}), vl, rtol=1e-3)
 
 
 def test_contract_example_valve_file_loads(tmp_path):

@@ -95,17 +95,24 @@ def _runs(lab):
 
 
 def has_full_ramp(segs: list[Segment], u) -> bool:
-    """True when a rise over >= half the command range is followed by a fall
-    over >= half of it (one complete ramp up and down)."""
+    """True when the command rises over >= half its range and later falls
+    back over >= half of it (one complete ramp up and down); a rise or a fall
+    may pause on holds (a staircase of plateaus counts)."""
     span = float(np.ptp(np.asarray(u)))
     if span <= 0:
         return False
-    rose = False
+    rise_lo, fall_hi, rose = None, None, False
     for s in segs:
-        if s.kind == "rising" and s.u1 - s.u0 >= 0.5 * span:
-            rose = True
-        if s.kind == "falling" and rose and s.u0 - s.u1 >= 0.5 * span:
-            return True
+        if s.kind == "rising":
+            rise_lo = s.u0 if rise_lo is None else rise_lo
+            rose = rose or s.u1 - rise_lo >= 0.5 * span
+            fall_hi = None
+        elif s.kind == "falling":
+            rise_lo = None
+            if rose:
+                fall_hi = s.u0 if fall_hi is None else fall_hi
+                if fall_hi - s.u1 >= 0.5 * span:
+                    return True
     return False
 
 
@@ -138,3 +145,50 @@ def detect_dither_hz(t, x, *, f_min_hz: float = 30.0, min_fraction: float = 0.3)
 
 
 # ------------------------------------------------------------- simulation
+
+
+HOLD_MIN_S = 0.3  # holds shorter than this are not used by `noise_std`
+HOLD_SETTLE_S = 0.15  # the start of a hold skipped by `noise_std` (the spool settles)
+
+
+def noise_std(t, u, y, dither_hz: float | None = None) -> float:
+    """The std of the measurement noise on a series y (its unit), robust to
+    coloured (sensor-filtered) noise.
+
+    On the command's holds (`detect_segments`, at least HOLD_MIN_S long,
+    their first HOLD_SETTLE_S skipped) the true output is nearly constant, so
+    the spread of y there is the noise whatever its spectrum: y is regressed
+    per hold on a quadratic in time (creep) and, with dither, on the first
+    three harmonics of the dither frequency (the modelled ripple), and the
+    residual variances are pooled. Without usable holds: the median absolute
+    second difference (exact for white noise: var(y[k+1] - 2 y[k] + y[k-1]) =
+    6 sigma^2; it underestimates noise that a sensor filtered). The larger of
+    the two is returned when both exist (the second difference never
+    overestimates white noise)."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+    sig_d2 = float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / np.sqrt(6.0)
+    fs = (len(t) - 1) / (t[-1] - t[0])
+    num, den = 0.0, 0
+    for s in detect_segments(t, u):
+        if s.kind != "hold":
+            continue
+        a = s.start + int(round(HOLD_SETTLE_S * fs))
+        b = s.stop - 2
+        if (b - a) / fs < HOLD_MIN_S - HOLD_SETTLE_S or b - a < 20:
+            continue
+        tt = t[a:b] - t[a]
+        cols = [np.ones_like(tt), tt, tt * tt]
+        if dither_hz:
+            for k in (1, 2, 3):
+                w = 2.0 * np.pi * k * dither_hz
+                if k * dither_hz < 0.45 * fs:
+                    cols += [np.sin(w * tt), np.cos(w * tt)]
+        A = np.stack(cols, axis=1)
+        res = y[a:b] - A @ np.linalg.lstsq(A, y[a:b], rcond=None)[0]
+        num += float(res @ res)
+        den += (b - a) - A.shape[1]
+    if den <= 0:
+        return sig_d2
+    return max(sig_d2, float(np.sqrt(num / den)))

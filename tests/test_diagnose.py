@@ -58,8 +58,10 @@ def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, ma
 
 
 def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
-    # one extra start here (default: 3) and no continuation run (the slow tests use both) to keep it short
-    lg, dg = _case("flow_force", seed=5, starts=(1.0,), continuation=())
+    # one extra start here (default: 3) and no continuation run (the slow tests use both) to keep it short;
+    # two confirmations: at the least-squares baseline (its friction absorbs the flow force, Fc 0.137 for 0.1)
+    # pwm_ripple's score statistic (83) is above flow_force's (45)
+    lg, dg = _case("flow_force", seed=5, n_confirm=2, starts=(1.0,), continuation=())
     floor = _dsyn.hidden_noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"

@@ -3,20 +3,15 @@ of the leaders, a verdict, and logs with a hidden effect to test it on.
 
 The steps (issue 4):
 
-1. `refit(valve, logs, names)`: a least-squares fit (output error, a
+1. `refit(valve, logs, names)`: the least-squares fit (output error, a
    per-log offset) that diagnosis uses for the baseline and for each
-   confirmation. It is a compact Levenberg-Marquardt loop around one jitted
-   residual+Jacobian step, with the model integrated by fixed-step RK4 at
-   dt = 2.5e-4 s (`DIAG_METHOD`; within 1e-5 of the span of a 2.5e-5 s
-   solution for every library effect on the test logs) and forward-mode Jacobians (`jax.jacfwd`).
-   `identify.fit` is the user-facing fit (adaptive steps, multistart,
-   advice); diagnosis refits up to a dozen models, and on this 2-core CPU
-   `identify.fit` took 13-165 s per 6 s log while this loop takes a few
-   seconds, and forward-mode derivatives through the adaptive solver with
-   declared corners were found to blow up (1e34) after the first stick-slip
-   event while RK4's match finite differences. Parameter coordinates are
-   `identify.make_transform`'s (the physical bounds), so both fit the same
-   problem.
+   confirmation. It is `fit`'s engine: the problem of `make_problem`, the
+   jitted Levenberg-Marquardt `lm_solve` and the result of `finish` (a
+   `FitResult`; `Refit` is its name here), without `fit`'s geometric
+   starts, scans, stages and drive-noise covariance. The model is
+   integrated by fixed-step RK4 at `STEP_POLICY.for_diagnosis()` (2.5e-4 s;
+   within 1e-5 of the span of a 2.5e-5 s solution for every library effect
+   on the test logs), with forward-mode Jacobians (`jax.jacfwd`).
 2. `score_tests(fit, logs, candidates)`: the Lagrange-multiplier (score)
    test of every candidate at its null value, with no refit: with the
    residual r, J_theta (fitted parameters and offsets) and J_eta (the
@@ -49,8 +44,8 @@ The steps (issue 4):
 
 from __future__ import annotations
 
-import dataclasses
 import math
+import time as _time
 
 import equinox as eqx
 import jax
@@ -59,146 +54,40 @@ import numpy as np
 from scipy import stats
 
 from .._data.log import as_logs
-from .._data.preprocess import current_for_drive
-from .._drives import CurrentDrive, VoltageDrive
 from .. import _metrics as metrics
-from .._metrics import period_average
 from .._model.effects import EFFECTS, effect_params
 from .._model.library import LIBRARY, typical_effect
 from .._model.params import LUGRE, get_param, set_params
-from .._signals import LogSignal
-from .._solve.methods import STEP_POLICY
-from .._solve.simulate import simulate
-from .._fit.problem import make_transform
-from .compare import residual_signature
+from .._results import LM_RESULTS, RESULTS
+from .._fit.fit import FitResult, finish
+from .._fit.lm import lm_continued
+from .._fit.problem import FitProblem, make_problem, make_transform, residual, simulate_outputs
+from .._fit.starts import scan_starts
+from .compare import DIAG_METHOD, residual_signature
 from .statistics import Whitener, lm_statistic, lr_statistic
 
-DIAG_METHOD = STEP_POLICY.for_diagnosis()
-
-
-def _span(y):
-    return metrics.span(y)
-
-
-def diag_drive(log):
-    """The drive of a log for diagnosis: the measured current (low-passed as
-    in `logs.current_for_drive`) when the log has one, else the voltage."""
-
-    t = np.asarray(log.t, float)
-    u = LogSignal.of(t, np.asarray(log.u, float))  # O(1) interval lookup on the log's uniform grid
-    if log.i is not None:
-        cur = LogSignal.of(t, current_for_drive(log))
-        return CurrentDrive(cur, u, dither_frequency_hz=log.dither_hz)
-    return VoltageDrive(u)
-
-
-def _drives(logs):
-    return [diag_drive(lg) for lg in logs]
-
-
-def _outputs(valve, logs, drives, method=DIAG_METHOD):
-    """Simulated outputs of every log (tuple of arrays), and a failure flag."""
-    outs, bad = [], jnp.asarray(False)
-    for lg, d in zip(logs, drives):
-        sol = simulate(valve, d, ts=np.asarray(lg.t), method=method, throw=False)
-        outs.append(sol.q)
-        bad = bad | (sol.status != 0) | ~jnp.all(jnp.isfinite(sol.q))
-    return tuple(outs), bad
-
-
-# --------------------------------------------------------------- refitting
-
-
-@dataclasses.dataclass
-class Refit:
-    """A least-squares fit (diagnosis's own, see module docstring).
-
-    valve: the fitted valve; names: fitted parameters; values: their values;
-    offsets: per-log output offsets (output unit); residuals: measured minus
-    model minus offset, per log (output unit); nrmse, fit_pct per log
-    (fit = 100 (1 - NRMSE), NRMSE = |r| / |y - mean y|); cost: sum of squared
-    residuals (output units); bic = n log(cost/n) + p log n; J: Jacobian of
-    the scaled residual (per span) in the fit coordinates, offsets last.
-    """
-
-    valve: object
-    names: tuple
-    values: dict
-    offsets: list
-    residuals: list
-    y_model: list
-    nrmse: list
-    fit_pct: list
-    cost: float
-    bic: float
-    n_data: int
-    converged: bool
-    n_iter: int
-    message: str
-    theta: np.ndarray
-    J: np.ndarray
-    spans: list
-
-    def to_dict(self) -> dict:
-        return {"names": list(self.names), "values": dict(self.values), "offsets": list(self.offsets),
-                "nrmse": list(self.nrmse), "fit_pct": list(self.fit_pct), "cost": self.cost, "bic": self.bic,
-                "n_data": self.n_data, "converged": self.converged, "n_iter": self.n_iter,
-                "message": self.message}
-
-
-class _Problem(eqx.Module):
-    valve: object
-    drives: tuple
-    ys: tuple
-    spans: tuple
-    transform: object
-    names: tuple = eqx.field(static=True)
-    tss: tuple = eqx.field(static=True)
-    smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on the residual (continuation; 0 = raw)
-
-    def outputs(self, th):
-        p = self.transform.to_phys(th)
-        vl = set_params(self.valve, {n: p[k] for k, n in enumerate(self.names)})
-        outs, bad = [], jnp.asarray(False)
-        for d, ts in zip(self.drives, self.tss):
-            sol = simulate(vl, d, ts=np.asarray(ts), method=DIAG_METHOD, throw=False)
-            outs.append(sol.q)
-            bad = bad | (sol.status != 0)
-        return outs, bad
-
-    def residual(self, theta):
-        """(model + offset - y)/span, stacked over the logs; with `smooth_s`
-        > 0 each log's residual is averaged over a centred window of that
-        length (`metrics.period_average`), the continuation of `refit`."""
-        p = len(self.names)
-        outs, bad = self.outputs(theta[:p])
-        w = jnp.asarray(self.smooth_s)
-        parts = []
-        for k, (o, y, s, ts) in enumerate(zip(outs, self.ys, self.spans, self.tss)):
-            rk = (o + theta[p + k] * s - y) / s
-            rs = period_average(jnp.asarray(ts), rk, jnp.where(w > 0, w, 1.0))
-            parts.append(jnp.where(w > 0, rs, rk))
-        r = jnp.concatenate(parts)
-        return jnp.where(bad | ~jnp.all(jnp.isfinite(r)), jnp.nan, r)
-
-
-@eqx.filter_jit
-def _res_jac(prob, theta):
-    r = prob.residual(theta)
-    return r, jax.jacfwd(prob.residual)(theta)
-
-
-def _problem(valve, logs, names):
-    tr, starts = make_transform(valve, names)
-    ys = tuple(jnp.asarray(np.asarray(lg.y, dtype=float)) for lg in logs)
-    spans = tuple(_span(lg.y) for lg in logs)
-    tss = tuple(tuple(float(t) for t in np.asarray(lg.t)) for lg in logs)
-    prob = _Problem(valve=valve, drives=tuple(_drives(logs)), ys=ys, spans=spans, transform=tr,
-                    names=tuple(names), tss=tss)
-    return prob, starts
-
+Refit = FitResult
+"""The result of `refit` (and of `confirm_refit`): a `FitResult` from the
+fit's own finish path (`_fit.fit.finish`, without the drive-noise
+covariance), with `theta` and `jacobian` in the fit coordinates."""
 
 START_FACTORS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)
+LM_TOL = dict(ftol=1e-6, xtol=1e-9, gtol=0.0, se_tol=0.0)  # refit's stopping rules (no se_tol / gtol stop)
+
+
+def refit_problem(valve, logs, names, *, offsets: bool = True) -> FitProblem:
+    """The least-squares problem of diagnosis: `make_problem` with the model
+    integrated by RK4 at `STEP_POLICY.for_diagnosis()` (one per-log offset
+    when `offsets`)."""
+    return make_problem(valve, logs, names, offsets=offsets, method=DIAG_METHOD)
+
+
+_cost_jit = eqx.filter_jit(lambda prob, theta: jnp.sum(residual(prob, theta) ** 2))
+
+
+def _cost(prob, theta) -> float:
+    c = float(_cost_jit(prob, jnp.asarray(theta)))
+    return c if np.isfinite(c) else np.inf
 
 
 def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: float = 1e-6,
@@ -206,122 +95,44 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
     """Least-squares fit of `names` (flat names, effects as "effect.param")
     and one output offset per log, starting from `valve` (an effect
     parameter at its null value on a bound starts at the best of
-    START_FACTORS times the effect's `guess`, by cost).
-    Levenberg-Marquardt with Nielsen's damping update; returns `Refit`.
+    START_FACTORS times the effect's `guess`, by cost). The problem is
+    `refit_problem`, the solver `lm_solve` (`lm_continued`), the result
+    `fit`'s (`finish`, without the drive-noise covariance).
 
     smooth_s: continuation windows (s, widest first): the fit is first run
-    on residuals averaged over each window, then on the raw residuals (up
+    on model and data averaged over each window, then on the raw outputs (up
     to `max_iter` iterations each). A stick-slip staircase makes the raw
     output-error cost jump whenever a slip moves by a sample or a step
     appears or vanishes; averaged over more than a step period the
     staircase is a ramp and the cost is much smoother (used by
     `confirm_refit`, see experiments/results/diagnose_study.md)."""
+    t0 = _time.perf_counter()
     logs = as_logs(logs)
     names = tuple(names)
-    prob, starts = _problem(valve, logs, names)
+    prob = refit_problem(valve, logs, names)
+    _, starts = make_transform(valve, names)
     p0 = [starts.get(n, float(get_param(valve, n))) for n in names]
-    off0 = np.zeros(len(logs)) if offsets0 is None else np.asarray(offsets0, float) / np.asarray(prob.spans)
-    theta = np.concatenate([np.asarray(prob.transform.to_theta(p0)), off0])
+    off0 = np.zeros(len(logs)) if offsets0 is None else np.asarray(offsets0, float)
+
+    def theta_of(p):
+        return np.concatenate([np.asarray(prob.transform.to_theta(p)), off0])
+
     for n in starts:  # a parameter starting off its null bound: pick the best of a few sizes
         k = names.index(n)
-        best = (np.inf, theta)
-        for f in START_FACTORS:
-            pk = list(p0)
-            pk[k] = f * starts[n]
-            th = np.concatenate([np.asarray(prob.transform.to_theta(pk)), off0])
-            rr = np.asarray(_res_jac(prob, jnp.asarray(th))[0])
-            c = float(rr @ rr) if np.all(np.isfinite(rr)) else np.inf
-            if c < best[0]:
-                best = (c, th)
-        theta = best[1]
-        p0 = list(np.asarray(prob.transform.to_phys(jnp.asarray(theta[:len(names)]))))
-    r = np.asarray(_res_jac(prob, jnp.asarray(theta))[0])
-    if not np.all(np.isfinite(r)):
+        cands = [[f * starts[n] if j == k else v for j, v in enumerate(p0)] for f in START_FACTORS]
+        p0 = min(cands, key=lambda pk: _cost(prob, theta_of(pk)))
+    st = lm_continued(prob, theta_of(p0), smooth_s, max_iter=max_iter, **{**LM_TOL, "ftol": ftol, "xtol": xtol})
+    if LM_RESULTS[int(st.code)] == RESULTS.bad_start:
         raise ValueError("refit: the model fails at the starting parameters")
-    n_it = 0
-    for w in tuple(float(w) for w in smooth_s if w > 0):
-        pw = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(w))
-        th, *_, it, _ = _lm(pw, theta, max_iter, ftol, xtol)
-        theta, n_it = th, n_it + it
-    theta, r, J, converged, it, code = _lm(prob, theta, max_iter, ftol, xtol)
-    return _make_refit(prob, logs, names, theta, r, J, converged, n_it + it, code)
-
-
-def _lm(prob, theta, max_iter, ftol, xtol):
-    """Levenberg-Marquardt (Nielsen's damping update) on `prob.residual`
-    from `theta`; returns (theta, r, J, converged, iterations, message)."""
-    r, J = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(theta)))
-    if not np.all(np.isfinite(r)):
-        raise ValueError("refit: the model fails at the starting parameters")
-    cost = float(r @ r)
-    lam, nu = 1e-3 * float(np.max(np.diag(J.T @ J))), 2.0
-    code, it = "maximum number of iterations reached", 0
-    converged = False
-    for it in range(1, max_iter + 1):
-        g = J.T @ r
-        H = J.T @ J
-        D = np.maximum(np.diag(H), 1e-12 * np.max(np.diag(H)) + 1e-300)
-        try:
-            delta = -np.linalg.solve(H + lam * np.diag(D), g)
-        except np.linalg.LinAlgError:
-            delta = -np.linalg.lstsq(H + lam * np.diag(D), g, rcond=None)[0]
-        th_t = theta + delta
-        r_t, J_t = (np.asarray(a) for a in _res_jac(prob, jnp.asarray(th_t)))
-        c_t = float(r_t @ r_t) if np.all(np.isfinite(r_t)) else np.inf
-        pred = -(2.0 * g @ delta + delta @ H @ delta)
-        rho = (cost - c_t) / max(pred, 1e-300)
-        if np.isfinite(c_t) and rho > 1e-4:
-            small_f = (cost - c_t) <= ftol * cost
-            small_x = np.linalg.norm(delta) <= xtol * (np.linalg.norm(theta) + xtol)
-            theta, cost, r, J = th_t, c_t, r_t, J_t
-            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-            nu = 2.0
-            if small_f or small_x:
-                code, converged = ("relative cost reduction below ftol" if small_f else "relative step below xtol"), True
-                break
-        else:
-            lam *= nu
-            nu *= 2.0
-            if lam > 1e16:
-                code, converged = "no acceptable step (at a minimum within precision)", True
-                break
-    return theta, r, J, converged, it, code
-
-
-def _make_refit(prob, logs, names, theta, r, J, converged, it, message):
-    p = len(names)
-    phys = np.asarray(prob.transform.to_phys(jnp.asarray(theta[:p])))
-    values = {n: float(phys[k]) for k, n in enumerate(names)}
-    valve = set_params(prob.valve, values)
-    res, ymod, nr, fp, offs = [], [], [], [], []
-    k0, cost = 0, 0.0
-    for k, (lg, s) in enumerate(zip(logs, prob.spans)):
-        n = lg.n
-        rk = -r[k0:k0 + n] * s  # measured - model - offset
-        k0 += n
-        y = np.asarray(lg.y, float)
-        off = float(theta[p + k] * s)
-        offs.append(off)
-        res.append(rk)
-        ymod.append(y - rk - off)
-        e = metrics.nrmse(y, y - rk)
-        nr.append(e)
-        fp.append(100.0 * (1.0 - e))
-        cost += float(rk @ rk)
-    n_all = int(r.shape[0])
-    m = int(theta.shape[0])
-    bic = float(n_all * math.log(max(cost, 1e-300) / n_all) + m * math.log(n_all))
-    return Refit(valve=valve, names=tuple(names), values=values, offsets=offs, residuals=res, y_model=ymod,
-                 nrmse=nr, fit_pct=fp, cost=cost, bic=bic, n_data=n_all, converged=bool(converged),
-                 n_iter=int(it), message=message, theta=np.asarray(theta), J=np.asarray(J),
-                 spans=list(prob.spans))
+    return finish(prob, logs, names, st, 1, dict(zip(names, p0)), t0, max_iter, drive_noise=False)
 
 
 def evaluate_fit(valve, logs, offsets=None) -> dict:
     """NRMSE and fit % of `valve` on (held-out) logs, with the per-log output
     offset re-estimated (the mean residual) unless `offsets` are given."""
     logs = as_logs(logs)
-    outs, bad = _outputs(valve, logs, _drives(logs))
+    prob = refit_problem(valve, logs, (), offsets=False)
+    outs, bad = _outputs_jit(prob)
     if bool(bad):
         raise ValueError("evaluate_fit: the simulation failed")
     nr, fp, res = [], [], []
@@ -335,6 +146,9 @@ def evaluate_fit(valve, logs, offsets=None) -> dict:
         fp.append(100 * (1 - v))
         res.append(e)
     return {"nrmse": nr, "fit_pct": fp, "residuals": res}
+
+
+_outputs_jit = eqx.filter_jit(lambda prob: simulate_outputs(prob, {}))
 
 
 # ------------------------------------------------------------ score tests
@@ -355,33 +169,15 @@ def _eta_scale(name, par):
     return float(v) if v else 1.0
 
 
-class _EtaProblem(eqx.Module):
-    """Outputs as a function of the candidates' parameters (scaled by their
-    typical values), all candidates on the valve, the fitted ones fixed."""
-
-    valve: object
-    drives: tuple
-    spans: tuple
-    full: tuple = eqx.field(static=True)
-    scales: tuple = eqx.field(static=True)
-    tss: tuple = eqx.field(static=True)
-
-    def __call__(self, a):
-        vl = set_params(self.valve, {n: a[k] * s for k, (n, s) in enumerate(zip(self.full, self.scales))})
-        outs = []
-        for d, ts, sp in zip(self.drives, self.tss, self.spans):
-            outs.append(simulate(vl, d, ts=np.asarray(ts), method=DIAG_METHOD, throw=False).q / sp)
-        return jnp.concatenate(outs)
+def _eta_outputs(prob, full, scales, a):
+    """The outputs per span of `prob` (all candidates on its valve, at null)
+    with the candidates' parameters `full` at a * scales (their typical values)."""
+    outs, _ = simulate_outputs(prob, {n: a[k] * sc for k, (n, sc) in enumerate(zip(full, scales))})
+    return jnp.concatenate([o / sp for o, sp in zip(outs, prob.spans)])
 
 
-@eqx.filter_jit
-def _eta_jac(prob, a):
-    return jax.jacfwd(prob)(a)
-
-
-@eqx.filter_jit
-def _eta_out(prob, a):
-    return prob(a)
+_eta_jac = eqx.filter_jit(jax.jacfwd(_eta_outputs, argnums=3))
+_eta_out = eqx.filter_jit(_eta_outputs)
 
 
 def _with_null(valve, candidates):
@@ -390,8 +186,10 @@ def _with_null(valve, candidates):
     return valve
 
 
-@dataclasses.dataclass
-class ScoreTest:
+class ScoreTest(eqx.Module):
+    """One candidate's score test: the LM statistic, its degrees of freedom and
+    p-value, the mode ("derivative" or "secant"), and whether it could be tested."""
+
     effect: str
     statistic: float
     dof: int
@@ -419,16 +217,13 @@ def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None 
     pairs = _eta_names(fit.valve, candidates)
     full = tuple(f"{e}.{p}" for e, p in pairs)
     scales = tuple(_eta_scale(e, p) for e, p in pairs)
-    vall = _with_null(fit.valve, candidates)
-    tss = tuple(tuple(float(t) for t in np.asarray(lg.t)) for lg in logs)
-    prob = _EtaProblem(valve=vall, drives=tuple(_drives(logs)), spans=tuple(spans), full=full, scales=scales,
-                       tss=tss)
+    prob = refit_problem(_with_null(fit.valve, candidates), logs, (), offsets=False)  # the refit's drives and model
     a0 = jnp.zeros(len(full))
-    Jeta = np.asarray(_eta_jac(prob, a0))  # d(model/span)/d(a)
+    Jeta = np.asarray(_eta_jac(prob, full, scales, a0))  # d(model/span)/d(a)
     f0 = None
     voltage_driven = all(lg.i is None for lg in logs)
     sizes = [lg.n for lg in logs]
-    Xr = fit.J  # d(model + offset)/d theta per span, fit coordinates (offsets last)
+    Xr = fit.jacobian  # d(model + offset)/d theta per span, fit coordinates (offsets last)
     out = []
     for name in candidates:
         cols = [k for k, (e, _) in enumerate(pairs) if e == name]
@@ -436,8 +231,8 @@ def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None 
         mode = getattr(cls, "score", "derivative")
         if mode == "secant":
             if f0 is None:
-                f0 = np.asarray(_eta_out(prob, a0))
-            Z = np.column_stack([np.asarray(_eta_out(prob, a0.at[k].set(1.0))) - f0 for k in cols])
+                f0 = np.asarray(_eta_out(prob, full, scales, a0))
+            Z = np.column_stack([np.asarray(_eta_out(prob, full, scales, a0.at[k].set(1.0))) - f0 for k in cols])
         else:
             Z = Jeta[:, cols]
         note = ""
@@ -459,8 +254,7 @@ def _library_order():
 # ------------------------------------------------------------ diagnosis
 
 
-@dataclasses.dataclass
-class Diagnosis:
+class Diagnosis(eqx.Module):
     """The result of `diagnose`: `ranking` (best first, dicts with effect,
     statistic, p_value, nrmse_before, nrmse_after, ...), `verdict` (an
     effect name or None), the baseline and the confirming refits."""
@@ -477,8 +271,8 @@ class Diagnosis:
 
     def to_dict(self) -> dict:
         return {"ranking": self.ranking, "verdict": self.verdict, "verdict_text": self.verdict_text,
-                "alpha": self.alpha, "baseline": self.baseline.to_dict(),
-                "refits": {k: v.to_dict() for k, v in self.refits.items()},
+                "alpha": self.alpha, "baseline": _fit_dict(self.baseline),
+                "refits": {k: _fit_dict(v) for k, v in self.refits.items()},
                 "whitening_ar_orders": self.whitening_orders, "residual_signature": self.signature,
                 "notes": self.notes}
 
@@ -486,6 +280,11 @@ class Diagnosis:
     def best_fit(self) -> Refit:
         """The refit with the verdict's effect on (the baseline if none)."""
         return self.refits[self.verdict] if self.verdict else self.baseline
+
+
+def _fit_dict(fit: Refit) -> dict:
+    """A refit as JSON: `FitResult.to_dict` with the fitted values."""
+    return {"values": dict(fit.values), **fit.to_dict()}
 
 
 def _total_nrmse(fit: Refit, logs):
@@ -503,6 +302,18 @@ STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
 CONTINUATION_S = (0.1, 0.03)  # residual-averaging windows (s) of the continuation run of a confirmation
 
 
+def scanned_valve(fit: Refit, logs, names):
+    """`fit.valve` with Fc, Fs from `fit`'s start scan (`scan_starts`, the
+    other parameters at their values; the current Fc, Fs compete and stay
+    when best). The baseline's friction absorbs a missing effect (measured
+    on hidden_flow_force.csv: Fs 0.232 for 0.2) and stick-slip makes the
+    cost rough across Fs - Fc, so a refit from there with the effect on
+    stops in the next valley (NRMSE 2.5 %, truth 1.17 %)."""
+    vals = {n: float(get_param(fit.valve, n)) for n in names}
+    best = scan_starts(fit.valve, logs, names, vals, method=DIAG_METHOD, n_keep=1)[0][0]
+    return set_params(fit.valve, {n: best[n] for n in ("Fc", "Fs") if n in best})
+
+
 def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40,
                   first: Refit | None = None, continuation=None) -> Refit:
     """The refit of `base` with `effect` added, the best (least cost) of
@@ -511,7 +322,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
 
     - from null: stage 1 the effect (and offsets) alone, the rest at the
       baseline (its start picked by cost among START_FACTORS x guess);
-      stage 2 everything;
+      stage 2 everything, Fc and Fs from the start scan (`scanned_valve`);
     - for each f in `starts` (default CONFIRM_STARTS) times the effect's
       typical strength (effects with `typical` values): stage 1 the
       effect with Fc, Fs (the friction that absorbed the effect in the
@@ -534,7 +345,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
     if first is None:
         vl = base.valve.with_effect(cls.null())
         rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
-        first = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+        first = refit(scanned_valve(rf, logs, names + en), logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
     best = first
     starts = CONFIRM_STARTS if starts is None else tuple(starts)
     if not cls.typical:

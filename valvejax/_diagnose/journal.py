@@ -19,7 +19,7 @@ class Journal:
         self.entries: list[dict] = []
 
     def record(self, label: str, fit, logs, heldout=None, noise_floor: float | None = None, note: str = ""):
-        """Add a version. `fit`: a `diagnose.Refit` (or identify's FitResult);
+        """Add a version. `fit`: a `FitResult` (from `fit` or `refit`);
         `logs`: the logs it was fitted on; `heldout`: other logs of the same
         valve, scored with the offset re-estimated (their mean residual)."""
         logs = as_logs(logs)

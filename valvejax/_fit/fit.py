@@ -62,7 +62,7 @@ from .. import _metrics as metrics
 from .._data.log import Log, as_logs
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
-from .lm import CONVERGED_CODES, code_message, lm_solve
+from .lm import CONVERGED_CODES, code_message, lm_continued
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys)
 from .starts import N_RESTARTS, NOISE_RATIO_LIMIT, initial_guess, multistart_points, scan_starts
 from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
@@ -126,6 +126,9 @@ class FitResult(eqx.Module):
     time_s: float
     log_paths: list
     stderr_conditional: dict | None = None  # as if the non-identifiable parameters were known
+    theta: np.ndarray | None = None  # the solution in the fit coordinates (`Transform`), offsets last
+    jacobian: np.ndarray | None = None  # d(scaled residual)/d theta at `theta` (score tests)
+    spans: list | None = None  # output span per log (the residual's scale)
 
     def summary(self) -> str:
         """A few lines for humans."""
@@ -228,17 +231,6 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
         sub[st] = make_problem(valve, logs, st, **pk)
     sub[names] = prob
 
-    def solve(pr, th):
-        n_it = 0
-        st = None
-        for w in tuple(smoothing_s) + (0.0,):
-            pw = eqx.tree_at(lambda q: q.smooth_s, pr, jnp.asarray(float(w)))
-            st = lm_solve(pw, th, int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
-            n_it += int(st.it)
-            if np.isfinite(float(st.cost)):
-                th = st.theta
-        return st, n_it
-
     def run(d):
         d = dict(d)
         offs = np.zeros(prob.n_off)
@@ -249,8 +241,8 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
             if fixed:
                 pr = eqx.tree_at(lambda q: q.valve, pr, set_params(prob.valve, fixed))
             th = jnp.asarray(np.concatenate([pr.transform.to_theta([d[n] for n in names_k]), offs]))
-            st, it = solve(pr, th)
-            n_it += it
+            st = lm_continued(pr, th, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, se_tol=se_tol)
+            n_it += int(st.it)
             if not np.isfinite(float(st.cost)):
                 break
             ph = sub[names_k].transform.to_phys(np.asarray(st.theta[:len(names_k)]))
@@ -409,7 +401,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
                      stderr_iid={nm: float(se_iid[k]) for k, nm in enumerate(names)},
                      stderr_hac={nm: float(se_hac[k]) for k, nm in enumerate(names)}, rel_stderr=rel,
                      initial=dict(initial), n_starts=int(n_starts), time_s=_time.perf_counter() - t_start,
-                     log_paths=[lg.path for lg in logs], stderr_conditional=se_cond)
+                     log_paths=[lg.path for lg in logs], stderr_conditional=se_cond, theta=theta, jacobian=J,
+                     spans=[float(sp) for sp in prob.spans])
 
 
 

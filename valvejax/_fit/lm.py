@@ -11,6 +11,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._results import CONVERGED, LM_RESULTS, message
 from .problem import FitProblem, noise_floor_jnp, residual, residual_and_jacobian
@@ -113,3 +114,19 @@ def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, 
     return jax.lax.while_loop(cond, body, s0)
 
 
+
+
+def lm_continued(prob: FitProblem, theta0, smoothing_s=(), *, max_iter: int, ftol: float, xtol: float,
+                 gtol: float, se_tol: float = 0.0) -> LMState:
+    """`lm_solve` first on model and data averaged over each window of
+    `smoothing_s` (s, widest first; the continuation), each run from the
+    last, then on the raw outputs. Returns the last run's state with `it` the
+    iterations of all runs."""
+    theta, n_it, st = jnp.asarray(theta0), 0, None
+    for w in tuple(float(w) for w in smoothing_s if w > 0) + (0.0,):
+        pw = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(w))
+        st = lm_solve(pw, theta, int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
+        n_it += int(st.it)
+        if np.isfinite(float(st.cost)):
+            theta = st.theta
+    return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))

@@ -136,16 +136,23 @@ class FitProblem(eqx.Module):
     smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
 
 
-def model_outputs(prob: FitProblem, th_phys):
-    """Simulated outputs of every log at physical-coordinate theta."""
-    p = prob.transform.to_phys(th_phys)
-    vl = set_params(prob.valve, {n: p[k] for k, n in enumerate(prob.names)})
+def simulate_outputs(prob: FitProblem, values: dict):
+    """Simulated outputs of every log with the named parameters of
+    `prob.valve` set to `values` (physical units; any names, traceable), and
+    a failure flag."""
+    vl = set_params(prob.valve, values)
     outs, bad = [], jnp.asarray(False)
     for d, t, y0, m, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
         sol = integrate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), m, "forward", h)
         outs.append(sol.q)
         bad = bad | (sol.status != 0)
     return tuple(outs), bad
+
+
+def model_outputs(prob: FitProblem, th):
+    """Simulated outputs of every log at the fit coordinates `th` of `prob.names`."""
+    p = prob.transform.to_phys(th)
+    return simulate_outputs(prob, {n: p[k] for k, n in enumerate(prob.names)})
 
 
 def smoother(prob):
@@ -176,35 +183,24 @@ def residual(prob: FitProblem, theta):
 
 
 def residual_and_jacobian(prob: FitProblem, theta):
-    """Scaled residual vector (model + offset - measured)/span and its Jacobian."""
+    """Scaled residual vector (model + offset - measured)/span and its Jacobian
+    in the fit coordinates (offsets last)."""
     p = len(prob.names)
-    th_phys, offs = theta[:p], theta[p:]
+    sm = smoother(prob)
 
-    w = jnp.asarray(prob.smooth_s)
-
-    def sm(t, y):
-        return jnp.where(w > 0, metrics.period_average(t, y, jnp.where(w > 0, w, 1.0)), y)
-
-    def f(tp):
-        outs, bad = model_outputs(prob, tp)
+    def f(th):
+        outs, bad = model_outputs(prob, th)
         q = jnp.concatenate([sm(t, o) / s for t, o, s in zip(prob.ts, outs, prob.spans)])
         return q, (q, bad)
 
-    Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(th_phys)
-    yk = jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)])
-    r = q - yk
+    Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(theta[:p])
+    r = q - jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)])
+    J = Jp
     if prob.n_off:
-        cols = []
-        for k, (y, s) in enumerate(zip(prob.ys, prob.spans)):
-            cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(1.0 / s))
-        E = jnp.concatenate(cols)
-        r = r + E @ offs
+        E = offset_matrix(prob)
+        r = r + E @ theta[p:]
         J = jnp.concatenate([Jp, E], axis=1)
-    else:
-        J = Jp
-    r = jnp.where(bad, jnp.nan, r)
-    return r, J
-
+    return jnp.where(bad, jnp.nan, r), J
 
 
 def check_names(valve, names):
@@ -300,12 +296,7 @@ def residual_and_jacobian_phys(prob: FitProblem, p, offs):
     (parameter units) and d r / d offset (output units), also at a bound."""
 
     def f(pp):
-        vl = set_params(prob.valve, {n: pp[k] for k, n in enumerate(prob.names)})
-        outs = []
-        for d, t, y0, mth, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
-            sol = integrate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), mth,
-                            "forward", h)
-            outs.append(sol.q)
+        outs, _ = simulate_outputs(prob, {n: pp[k] for k, n in enumerate(prob.names)})
         q = jnp.concatenate([o / s for o, s in zip(outs, prob.spans)])
         return q, q
 

@@ -124,7 +124,7 @@ def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: 
     st = lm_continued(prob, theta_of(p0), smooth_s, max_iter=max_iter, **{**LM_TOL, "ftol": ftol, "xtol": xtol})
     if LM_RESULTS[int(st.code)] == RESULTS.bad_start:
         raise ValueError("refit: the model fails at the starting parameters")
-    return finish(prob, logs, names, st, 1, dict(zip(names, p0)), t0, max_iter, drive_noise=False)
+    return finish(prob, logs, names, st, 1, dict(zip(names, p0)), t0, max_iter, drive_noise=False, assess=False)
 
 
 def evaluate_fit(valve, logs, offsets=None) -> dict:

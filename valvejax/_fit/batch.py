@@ -303,7 +303,7 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
         t0 = _time.perf_counter()
         try:
             res = finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
-                         max_iter, cutoff_hz=current_cutoff_hz)
+                         max_iter, cutoff_hz=current_cutoff_hz, start_costs=[_cost(st) for st in tried[k]])
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:
             out[k] = exc

@@ -63,7 +63,10 @@ from .._data.log import Log, as_logs
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .lm import CONVERGED_CODES, code_message, lm_continued
-from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys)
+from .._solve.methods import FixedStep
+from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
+                      simulate_solutions)
+from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .starts import N_RESTARTS, NOISE_RATIO_LIMIT, initial_guess, multistart_points, scan_starts
 from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
 
@@ -81,7 +84,7 @@ ADVICE = {
     "Kp": "a log whose output spans the full range",
     "p0": "a log that starts from zero current",
 }
-REL_SE_LIMIT = 0.3
+REL_SE_LIMIT = DETERMINED_REL_SE  # relative standard error above which a parameter is not determined by the logs
 
 
 class FitResult(eqx.Module):
@@ -129,13 +132,20 @@ class FitResult(eqx.Module):
     theta: np.ndarray | None = None  # the solution in the fit coordinates (`Transform`), offsets last
     jacobian: np.ndarray | None = None  # d(scaled residual)/d theta at `theta` (score tests)
     spans: list | None = None  # output span per log (the residual's scale)
+    status: str = "ok"  # "ok", "suspect" or "failed" (status.py); see status_reason
+    status_reason: str = ""
+    noise_ratio: float = float("nan")  # cost / the noise floor estimated from the data
+    white: bool = False  # every log's residual passes the whiteness test
+    reproducibility: tuple | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
 
     def summary(self) -> str:
         """A few lines for humans."""
-        lines = [f"{'converged' if self.converged else 'NOT converged'}: {self.message} "
+        lines = [f"{self.status}: {self.status_reason}",
+                 f"{'converged' if self.converged else 'NOT converged'}: {self.message} "
                  f"({self.n_iter} iterations, {self.n_starts} start(s), {self.time_s:.1f} s)"]
         for n in self.names:
-            flag = "" if self.identifiable[n] else "  (not identifiable)"
+            flag = "" if self.identifiable[n] else "  (not determined by this log)"
+            flag += "" if self.status == "ok" else f"  [standard error of a {self.status} fit]"
             lines.append(f"  {n:>14s} = {self.values[n]:.5g} +- {self.stderr[n]:.2g}{flag}")
         for k, p in enumerate(self.log_paths):
             lines.append(f"  {p}: fit {self.fit_pct[k]:.2f} %, hysteresis measured "
@@ -158,6 +168,9 @@ class FitResult(eqx.Module):
             "offsets_stderr": list(self.offsets_stderr), "initial": dict(self.initial),
             "logs": list(self.log_paths), "time_s": self.time_s,
             "stderr_conditional": dict(self.stderr_conditional or {}),
+            "status": self.status, "status_reason": self.status_reason, "noise_ratio": self.noise_ratio,
+            "white_residual": self.white, "stderr_valid": self.status == "ok",
+            "reproducibility": None if self.reproducibility is None else list(self.reproducibility),
         }
 
 
@@ -262,7 +275,8 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
             best = min(results, key=cost_of)
             if is_good(best, prob, min_fit_pct):
                 break
-    return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise)
+    return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
+                  start_costs=[cost_of(st) for st in results])
 
 
 
@@ -288,7 +302,8 @@ def is_good(s, prob, min_fit_pct, noise_ratio: float | None = None):
 
 
 
-def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True) -> FitResult:
+def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True,
+           start_costs=None, assess: bool = True) -> FitResult:
     p = len(names)
     theta = np.asarray(s.theta)
     J = np.asarray(s.J)
@@ -336,13 +351,19 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
     rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}
     ident, advice = {}, []
+    values_all = {**values}
+    sols = simulate_solutions(prob, values_all) if assess and np.all(np.isfinite(r)) else None
+    v_max = float(max(np.max(np.abs(np.asarray(sl.v))) for sl in sols)) if sols is not None else None
+    dithered = any(lg.dither_hz is not None for lg in logs)
+    vs_now = values.get("vs", float(get_param(prob.valve, "vs")) if "vs" in param_names(prob.valve) else None)
     for k, nm in enumerate(names):
         okk = np.isfinite(rel[nm]) and rel[nm] <= REL_SE_LIMIT and not at_bound[k]
         ident[nm] = bool(okk)
         if not okk:
             why = "it sits at its bound" if at_bound[k] else f"relative standard error {rel[nm]:.2g}"
-            advice.append(f"{nm} is not identifiable from these logs ({why}); to determine it, record "
-                          f"{ADVICE.get(nm, 'a test that excites it')}")
+            what = advice_for(nm, dither=dithered, v_max=v_max, vs=vs_now,
+                              base=ADVICE.get(nm, "a test that excites it"))
+            advice.append(f"{nm} is not determined by these logs ({why}); to determine it, record {what}")
     # errors of the identifiable ones if the others were known (conditional), for comparison
     se_cond = dict(stderr)
     bad = [k for k in range(p) if not ident[names[k]]]
@@ -394,6 +415,27 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     msg = code_message(code)
     if not converged:
         msg = "did not converge: " + msg + " (try --fit with fewer parameters, a better --valve start, or more logs)"
+    # the honest end state (status.py)
+    floor = noise_floor(prob)
+    ratio = cost_scaled / floor if floor > 0 else float("inf")
+    white = all(whiteness(e)[0] for e in resid)
+    repro = None
+    if sols is not None and all(isinstance(mt, FixedStep) for mt in prob.methods):
+        fine = simulate_solutions(prob, values_all, tuple(FixedStep(mt.dt / 4.0) for mt in prob.methods))
+        d_rms, d_max = 0.0, 0.0
+        for a, b, sg, sp in zip(sols, fine, prob.sigmas, prob.spans):
+            dq = np.asarray(a.q) - np.asarray(b.q)
+            d_rms = max(d_rms, float(np.sqrt(np.mean(dq * dq)) / max(float(sg), 1e-300)))
+            d_max = max(d_max, float(np.max(np.abs(dq)) / float(sp)))
+        repro = (d_rms, d_max)
+    finite = np.isfinite(cost_scaled) and all(np.isfinite(f) for f in fitp)
+    status, reason = classify(converged=converged, finite=finite, at_bound=[nm for k, nm in enumerate(names) if at_bound[k]],
+                              noise_ratio=ratio, white=white,
+                              start_costs=list(start_costs) if start_costs is not None else [cost_scaled],
+                              reproducible=repro)
+    if status != "ok":
+        advice.insert(0, f"the fit is {status}: {reason}; its standard errors are those of a {status} fit and "
+                         "understate the real uncertainty")
     return FitResult(valve=vl, names=names, values=values, stderr=stderr, corr=corr, fit_pct=fitp, nrmse=nrmse,
                      residuals=resid, y_model=ymod, sigma=sigma, n_data=int(n), cost=total_cost,
                      converged=converged, message=msg, n_iter=int(s.it), identifiable=ident, advice=advice,
@@ -402,7 +444,9 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
                      stderr_hac={nm: float(se_hac[k]) for k, nm in enumerate(names)}, rel_stderr=rel,
                      initial=dict(initial), n_starts=int(n_starts), time_s=_time.perf_counter() - t_start,
                      log_paths=[lg.path for lg in logs], stderr_conditional=se_cond, theta=theta, jacobian=J,
-                     spans=[float(sp) for sp in prob.spans])
+                     spans=[float(sp) for sp in prob.spans], status=status, status_reason=reason,
+                     noise_ratio=float(ratio), white=bool(white),
+                     reproducibility=None if repro is None else tuple(float(x) for x in repro))
 
 
 

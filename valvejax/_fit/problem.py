@@ -24,6 +24,7 @@ import numpy as np
 import scipy.special
 
 from .. import _metrics as metrics
+from .._data.filters import noise_std
 from .._data.log import Log, as_logs
 from .._data.preprocess import log_drive, simulate_log
 from .._model.params import BOUNDS, get_param, param_names, set_params
@@ -133,20 +134,27 @@ class FitProblem(eqx.Module):
     names: tuple = eqx.field(static=True)
     n_off: int = eqx.field(static=True)
     transform: Transform
+    sigmas: tuple = ()  # the measurement noise std of each log (output unit, `filters.noise_std`)
     smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
 
 
-def simulate_outputs(prob: FitProblem, values: dict):
-    """Simulated outputs of every log with the named parameters of
-    `prob.valve` set to `values` (physical units; any names, traceable), and
-    a failure flag."""
+def simulate_solutions(prob: FitProblem, values: dict, methods=None) -> list:
+    """The `Solution` of every log with the named parameters of `prob.valve`
+    set to `values` (physical units; any names, traceable); `methods`
+    replaces the problem's solver per log (e.g. a finer step)."""
     vl = set_params(prob.valve, values)
-    outs, bad = [], jnp.asarray(False)
-    for d, t, y0, m, h in zip(prob.drives, prob.ts, prob.y0s, prob.methods, prob.hs):
-        sol = integrate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), m, "forward", h)
-        outs.append(sol.q)
+    methods = prob.methods if methods is None else methods
+    return [integrate(vl, d, t, vl.init_state(i0=y0) if d.current_driven else vl.init_state(), m, "forward", h)
+            for d, t, y0, m, h in zip(prob.drives, prob.ts, prob.y0s, methods, prob.hs)]
+
+
+def simulate_outputs(prob: FitProblem, values: dict):
+    """Simulated outputs of every log (`simulate_solutions`) and a failure flag."""
+    sols = simulate_solutions(prob, values)
+    bad = jnp.asarray(False)
+    for sol in sols:
         bad = bad | (sol.status != 0)
-    return tuple(outs), bad
+    return tuple(sol.q for sol in sols), bad
 
 
 def model_outputs(prob: FitProblem, th):
@@ -222,7 +230,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", 
     names = tuple(names)
     check_names(valve, names)
     tr, _ = make_transform(valve, names)
-    drives, ts, ys, spans, y0s, methods, hs = [], [], [], [], [], [], []
+    drives, ts, ys, spans, y0s, methods, hs, sigmas = [], [], [], [], [], [], [], []
     for lg in logs:
         if lg.output != valve.output.name:
             raise ValueError(f"{lg.path}: the log's output is {lg.output!r} but the valve's is {valve.output.name!r}; "
@@ -234,12 +242,13 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", 
         y = np.asarray(lg.y)
         ys.append(jnp.asarray(y))
         spans.append(jnp.asarray(metrics.span(y)))  # a leaf: no recompilation per log
+        sigmas.append(jnp.asarray(noise_std(lg.t, lg.u, y, lg.dither_hz)))
         y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
         methods.append(STEP_POLICY.for_fit(lg.fs, lg.dither_hz, dt_max_s) if method is None else method)
         hs.append(float(lg.t[1] - lg.t[0]))
     return FitProblem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
                     y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
-                    n_off=len(logs) if offsets else 0, transform=tr)
+                    n_off=len(logs) if offsets else 0, transform=tr, sigmas=tuple(sigmas))
 
 
 def residual_fn(valve, logs, names, *, offsets=False, current_cutoff_hz="auto"):
@@ -266,28 +275,19 @@ def model_output(valve, log: Log, current_cutoff_hz="auto"):
 def noise_floor_jnp(prob: FitProblem):
     """`noise_floor` in jnp (inside the LM loop)."""
     tot = 0.0
-    for y, s in zip(prob.ys, prob.spans):
-        d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
-        sig = jnp.median(jnp.abs(d2 - jnp.median(d2))) / 0.6745 / math.sqrt(6.0)
+    for y, s, sig in zip(prob.ys, prob.spans, prob.sigmas):
         tot = tot + y.shape[0] * (sig / s) ** 2
     return tot
 
 
 def noise_floor(prob: FitProblem) -> float:
-    """The cost (sum of squared scaled residuals) that white measurement
-    noise alone would give: sum over logs of n_k (sigma_k / span_k)^2, with
-    sigma_k from the median absolute second difference of the measured
-    output (robust to ramps and to the few stick-slip jumps; for white noise
-    var(y[k+1] - 2 y[k] + y[k-1]) = 6 sigma^2). Noise the sensor filtered
-    is underestimated (the floor is then low and the fit judged worse)."""
-    tot = 0.0
-    for y, s in zip(prob.ys, prob.spans):
-        y = np.asarray(y)
-        d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
-        sig = float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / math.sqrt(6.0)
-        tot += y.shape[0] * (sig / float(s)) ** 2
-    return tot
-
+    """The cost (sum of squared scaled residuals) that the measurement noise
+    alone would give: sum over logs of n_k (sigma_k / span_k)^2, sigma_k the
+    noise std estimated from the data (`filters.noise_std`: the spread on the
+    command's holds, so sensor-filtered noise counts in full; the median
+    second difference where a log has no holds)."""
+    return float(sum(np.shape(y)[0] * (float(sig) / float(s)) ** 2
+                     for y, s, sig in zip(prob.ys, prob.spans, prob.sigmas)))
 
 
 @eqx.filter_jit

@@ -162,7 +162,7 @@ SCAN_SECOND_LINE = 3.0  # see scan_starts (the 1 ms model costs 1.0-1.2x the flo
 # 2e-5 A current and 0.03 L/min flow noise): 2.0-7.5 at the truth or the fit of 15 s logs (500 Hz, 1 kHz;
 # noise in the current that drives the model moves slips, so the truth is above the floor), 10.5 at
 # the best fit of a 6 s log; 62-320 in wrong slip-count minima that still fit > 90 %.
-NOISE_RATIO_LIMIT = 20.0
+NOISE_RATIO_LIMIT = 3.0
 N_RESTARTS = 2  # seeded restarts (after the scan's other minima) when the first start is not good
 
 

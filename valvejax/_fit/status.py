@@ -83,22 +83,25 @@ def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: floa
     """
     if not finite:
         return "failed", "the model or its fit is not finite"
+    reasons = []
     if at_bound:
-        return "suspect", f"{', '.join(at_bound)} at a bound of the physical range"
+        reasons.append(f"{', '.join(at_bound)} at a bound of the physical range")
     if reproducible is not None and (reproducible[0] > REPRODUCIBLE_SIGMA or reproducible[1] > REPRODUCIBLE_SPAN):
-        return "suspect", (f"ill-conditioned: the model output moves by {reproducible[0]:.2g} noise stds RMS "
-                           f"({100 * reproducible[1]:.2g} % of the span at worst) when the solver step is refined "
-                           "(a marginal stick-slip event), so the log cannot be reproduced at the solver's accuracy")
+        reasons.append(f"ill-conditioned: the model output moves by {reproducible[0]:.2g} noise stds RMS "
+                       f"({100 * reproducible[1]:.2g} % of the span at worst) when the solver step is refined "
+                       "(a marginal stick-slip event), so the log cannot be reproduced at the solver's accuracy")
     if not converged:
-        return "suspect", "the optimiser did not stop by its rules (see message)"
-    if noise_ratio <= OK_NOISE_RATIO or white:
-        why = f"cost {noise_ratio:.2f} x the noise floor" + (", white residual" if white else "")
-        return "ok", why
-    costs = sorted(float(c) for c in start_costs if np.isfinite(c))
-    if len(costs) >= 2 and costs[-1] > (1.0 + SAME_COST_RTOL) * costs[0]:
-        return "suspect", (f"local minimum: the {len(costs)} starts ended at different costs "
-                           f"(best {costs[0]:.4g}, worst {costs[-1]:.4g}) and the best is {noise_ratio:.2g} x the "
-                           "noise floor")
-    n = f"all {len(costs)} starts" if len(costs) >= 2 else "the fit"
-    return "suspect", (f"model misses something: {n} end at {noise_ratio:.2g} x the noise floor with a "
-                       "non-white residual; run `valvejax diagnose` to find the missing effect")
+        reasons.append("the optimiser did not stop by its rules (see message)")
+    at_floor = noise_ratio <= OK_NOISE_RATIO or white
+    if not at_floor:
+        costs = sorted(float(c) for c in start_costs if np.isfinite(c))
+        if len(costs) >= 2 and costs[-1] > (1.0 + SAME_COST_RTOL) * costs[0]:
+            reasons.append(f"local minimum: the {len(costs)} starts ended at different costs (best {costs[0]:.4g}, "
+                           f"worst {costs[-1]:.4g}) and the best is {noise_ratio:.2g} x the noise floor")
+        else:
+            n = f"all {len(costs)} starts end" if len(costs) >= 2 else "the fit ends"
+            reasons.append(f"model misses something: {n} at {noise_ratio:.2g} x the noise floor with a non-white "
+                           "residual; run `valvejax diagnose` to find the missing effect")
+    if reasons:
+        return "suspect", "; ".join(reasons)
+    return "ok", f"cost {noise_ratio:.2f} x the noise floor" + (", white residual" if white else "")

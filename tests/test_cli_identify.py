@@ -33,8 +33,8 @@ def test_batch_of_bad_logs_reports_each_and_exits_1(tmp_path, capsys):
     assert "mA.csv: skipped" in err and "column 'i'" in err and "nan.csv: skipped" in err and "missing.csv" in err
     with open(out / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert [r["converged"] for r in rows] == ["False"] * 3
-    assert "row 2" in rows[1]["error"]
+    assert [r["status"] for r in rows] == ["failed"] * 3
+    assert "row 2" in rows[1]["status_reason"]
 
 
 @pytest.mark.slow

@@ -32,7 +32,7 @@ def test_simulate_writes_contract_files(tmp_path):
 
 
 def test_usage_error_exit_2_and_bad_value_exit_1(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "valvejax.cli", "simulate", "--fs", "abc"],
+    r = subprocess.run([sys.executable, "-m", "valvejax", "simulate", "--fs", "abc"],
                        capture_output=True, text=True)
     assert r.returncode == 2
     assert main(["simulate", "--protocol", "ramp", "--out", str(tmp_path)]) == 1

@@ -224,7 +224,7 @@ def test_four_parameters_and_identifiability_slow():
         if ok:
             assert abs(res.values[n] - truth[n]) <= 3 * res.stderr[n], (n, res.values[n], res.stderr[n])
         else:
-            assert any(a.startswith(n + " is not identifiable") and "record" in a for a in res.advice), res.advice
+            assert any(a.startswith(n + " is not determined") and "record" in a for a in res.advice), res.advice
     if not res.identifiable["sigma0"]:
         assert any("sigma0" in a and ("reversals" in a or "dither" in a) for a in res.advice)
 

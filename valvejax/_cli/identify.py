@@ -80,21 +80,22 @@ def save_result(path, res, preset="thesis"):
 def _row(log_path, names, res=None, err=None):
     row = [log_path]
     if res is None:
-        return row + [""] * (2 * len(names) + 5) + ["False", err]
+        return row + ["failed", err] + [""] * (2 * len(names) + 6) + ["False"]
+    row += [res.status, res.status_reason]
     for n in names:
         row += [f"{res.values[n]:.6g}", f"{res.stderr[n]:.3g}"]
     row += [f"{np.mean(res.fit_pct):.3f}", f"{np.mean(res.hysteresis_measured):.3f}",
-            f"{np.mean(res.hysteresis_model):.3f}", f"{res.sigma:.4g}", str(res.n_iter), str(res.converged),
-            "" if res.converged else res.message]
+            f"{np.mean(res.hysteresis_model):.3f}", f"{res.sigma:.4g}", f"{res.noise_ratio:.3g}", str(res.n_iter),
+            str(res.converged)]
     return row
 
 
 def _header(names):
-    h = ["log"]
+    h = ["log", "status", "status_reason"]
     for n in names:
         h += [n, f"{n}_stderr"]
-    return h + ["fit_pct", "hysteresis_measured_pct", "hysteresis_model_pct", "sigma", "n_iter", "converged",
-                "error"]
+    return h + ["fit_pct", "hysteresis_measured_pct", "hysteresis_model_pct", "sigma", "noise_ratio", "n_iter",
+                "converged"]
 
 
 def _read(args, path):
@@ -153,10 +154,10 @@ def run(args):
                     raise res
                 save_result(result_path(args.out, path), res)
                 rows[k] = _row(path, names, res)
-                print(f"{path}: fit {res.fit_pct[0]:.2f} %, " + ", ".join(
-                    f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.converged else f" [{res.message}]"),
-                    file=sys.stderr)
-                if not res.converged:
+                print(f"{path}: {res.status}, fit {res.fit_pct[0]:.2f} %, " + ", ".join(
+                    f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.status == "ok" else
+                                                                      f" [{res.status_reason}]"), file=sys.stderr)
+                if res.status == "failed":
                     n_bad += 1
             except (LogError, ValueError, FileNotFoundError, RuntimeError, TypeError) as exc:
                 n_bad += 1
@@ -164,9 +165,9 @@ def run(args):
                 print(f"{path}: skipped: {exc}", file=sys.stderr)
         write_csv_atomic(summary_path, _header(names), rows)  # progress is saved after every batch
     write_csv_atomic(summary_path, _header(names), rows)
-    ok = len(args.logs) - n_bad
-    print(f"identified {ok} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit) "
-          f"-> {summary_path}")
+    counts = {st: sum(1 for r in rows if len(r) > 1 and r[1] == st) for st in ("ok", "suspect", "failed")}
+    print(f"identified {len(args.logs) - n_bad} of {len(args.logs)} log(s): {counts['ok']} ok, {counts['suspect']} "
+          f"suspect, {counts['failed']} failed ({n_done} already done, skipped; --redo to refit) -> {summary_path}")
     return 1 if n_bad else 0
 
 
@@ -177,12 +178,12 @@ def _row_from_file(path, rp, names):
         d = json.load(fh)
     idn = d.get("identification", {})
     vals = {**d.get("params", {}), **{f"{k}.{p}": v for k, ps in d.get("effects", {}).items() for p, v in ps.items()}}
-    row = [path]
+    row = [path, idn.get("status", ""), idn.get("status_reason", "")]
     for n in names:
         row += [f"{vals.get(n, float('nan')):.6g}", f"{idn.get('stderr', {}).get(n, float('nan')):.3g}"]
     row += [f"{np.mean(idn.get('fit_pct', [np.nan])):.3f}", f"{np.mean(idn.get('hysteresis_measured_pct', [np.nan])):.3f}",
             f"{np.mean(idn.get('hysteresis_model_pct', [np.nan])):.3f}", f"{idn.get('sigma', np.nan):.4g}",
-            str(idn.get("n_iter", "")), str(idn.get("converged", "")), "" if idn.get("converged") else idn.get("message", "")]
+            f"{idn.get('noise_ratio', np.nan):.3g}", str(idn.get("n_iter", "")), str(idn.get("converged", ""))]
     return row
 
 
@@ -206,7 +207,7 @@ def _run_joint(args, valve, names, summary_path):
     write_csv_atomic(summary_path, _header(names), rows)
     print(res.summary())
     print(f"-> {rp}, {summary_path}")
-    return 1 if (n_bad or not res.converged) else 0
+    return 1 if (n_bad or res.status == "failed") else 0
 
 
 def demo_step(out_dir, ctx):
@@ -235,11 +236,12 @@ def demo_step(out_dir, ctx):
     ctx["log"] = lg
     lines = [f"identified {', '.join(names)} of valve A from {os.path.basename(lg.path)} "
              f"({lg.duration:.1f} s, synthetic, truth Fc 0.12 N, Fs 0.25 N): fit {res.fit_pct[0]:.2f} %, "
-             f"{'converged' if res.converged else 'NOT converged: ' + res.message} ({res.n_iter} iterations)"]
+             f"{res.status}: {res.status_reason} ({res.n_iter} iterations)"]
     lines += [f"{n} = {res.values[n]:.4g} +- {res.stderr[n]:.2g}"
               + ("" if res.identifiable[n] else " (not identifiable)") for n in names]
     lines += [f"hysteresis measured {res.hysteresis_measured[0]:.2f} % vs model {res.hysteresis_model[0]:.2f} %"]
     lines += res.advice[:3]
     return {"summary": lines, "figures": [os.path.relpath(fig, out_dir)],
             "results": {"values": res.values, "stderr": res.stderr, "fit_pct": res.fit_pct,
-                        "converged": res.converged, "n_iter": res.n_iter, "identifiable": res.identifiable}}
+                        "converged": res.converged, "status": res.status, "status_reason": res.status_reason,
+                        "n_iter": res.n_iter, "identifiable": res.identifiable}}

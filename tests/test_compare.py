@@ -32,7 +32,7 @@ def test_compare_true_model_is_near_the_noise_floor(none_log):
     for k in ("sticking", "sliding", "rising", "falling", "hold", "position 1/4", "command level 4/4"):
         assert k in r["regimes"], k
     assert set(c["residual_signature"]["r2"]) == {"time", "position", "velocity sign", "current level", "frequency"}
-    assert "_arrays" not in C.comparison_json(c)
+    assert "arrays" not in c.to_dict() and len(c.arrays) == 1
 
 
 def test_compare_shows_the_misfit_of_a_missing_overlap(none_log, overlap_log):

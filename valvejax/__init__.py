@@ -139,7 +139,7 @@ from ._fit.fit import FitResult as FitResult, fit as fit  # noqa: E402
 from ._fit.problem import model_output as model_output, residual_fn as residual_fn  # noqa: E402
 
 # diagnosis
-from ._diagnose.compare import compare as compare  # noqa: E402
+from ._diagnose.compare import Comparison as Comparison, compare as compare  # noqa: E402
 from ._diagnose.diagnose import (  # noqa: E402
     Diagnosis as Diagnosis,
     Refit as Refit,

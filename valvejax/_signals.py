@@ -6,14 +6,13 @@ controller (`jump_ts`). Sampled signals (`Sampled`, `LogSignal`, `Spline`)
 find their interval in O(1) on uniform grids (`grid_index`).
 """
 
-from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from ._custom_types import Array, ArrayLike, Float, RealScalarLike
+from ._custom_types import ArrayLike, Float
 
 
 class AbstractSignal(eqx.Module):

@@ -44,12 +44,12 @@ def add_parser(sub):
 
 def compare_to(out, valve, logs, prefix="", offset=True):
     """Run `compare`, write comparison.json and figures; return (result, figures)."""
-    from .._diagnose.compare import compare, comparison_json
+    from .._diagnose.compare import compare
     from ..plots.diagnose import plot_compare, plot_regimes
 
     c = compare(valve, logs, offset=offset)
     os.makedirs(out, exist_ok=True)
-    write_json_atomic(os.path.join(out, f"{prefix}comparison.json"), comparison_json(c))
+    write_json_atomic(os.path.join(out, f"{prefix}comparison.json"), c.to_dict())
     figs = []
     for k, lg in enumerate(logs):
         tag = f"{prefix}{os.path.splitext(os.path.basename(lg.path))[0]}"

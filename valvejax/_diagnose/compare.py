@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import numpy as np
 
 from scipy.signal import welch
@@ -140,18 +141,24 @@ def _smooth_cmd(log):
     return lowpass(u, log.fs, 5.0) if log.fs > 20 else u
 
 
-def residual_signature(fit, logs) -> dict:
-    """What the residual correlates with (pooled over the logs): R^2 of the
-    residual on a cubic in time, on 10 position bins (the model's x), on the
-    velocity sign (model spool velocity: +, -, at rest), on 10 current (or
-    command) level bins, and the share of the largest spectral peak.
-    `strongest` names the largest; a white residual has all of them small."""
+def residual_signature(valve, residuals, logs) -> dict:
+    """What the residual correlates with (pooled over the logs).
+
+    **Arguments:** `valve` (the model, simulated for its spool position and
+    velocity), `residuals` (measured minus model, one array per log, output
+    unit), `logs`.
+
+    **Returns:** a dict: `r2` (the R^2 of the residual on a cubic in time, on
+    10 position bins of the model's x, on the velocity sign (+, -, at rest),
+    on 10 current (or command) level bins, and the share of the largest
+    spectral peak), `peak_frequency_hz`, `strongest` (the largest) and
+    `strongest_text`. A white residual has all of them small."""
 
     logs = as_logs(logs)
     parts = {"time": [], "position": [], "velocity sign": [], "current level": [], "frequency": []}
     freqs, weights = [], []
-    for lg, r in zip(logs, fit.residuals):
-        sol = simulate_log(fit.valve, lg, method=DIAG_METHOD)
+    for lg, r in zip(logs, residuals):
+        sol = simulate_log(valve, lg, method=DIAG_METHOD)
         t = np.asarray(lg.t)
         v = np.asarray(sol.v)
         vmax = max(float(np.max(np.abs(v))), 1e-300)
@@ -199,15 +206,47 @@ def _loop_metrics(log, y):
     return out
 
 
-def compare(valve, logs, *, offset: bool = True) -> dict:
-    """Compare `valve` with measured logs. Returns a json-able dict per log
-    (`logs`: a list of dicts) plus the arrays the figures need under
-    `_arrays` (not written to JSON): fit %, NRMSE, offset, loop metrics
-    measured vs model, residual autocorrelation and command-residual
-    cross-correlation with 99 % bounds and whether they are white, the
-    residual by regime, the spectrum peak and the residual signature.
-    offset=True removes the mean residual (a sensor offset) first."""
+class Comparison(eqx.Module):
+    """The result of `compare`.
 
+    **Fields:** `logs` (one json-able dict per log: fit %, NRMSE, offset, loop
+    metrics measured vs model, whiteness tests, regimes, spectrum peak),
+    `residual_signature` (see `residual_signature`), `output`, `output_unit`,
+    and `arrays` (per log: t, u, y, y_model, e, the spectrum and
+    correlations, for the figures; not written to JSON). `c["logs"]` reads a
+    field as a dict would.
+    """
+
+    logs: tuple
+    residual_signature: dict
+    output: str
+    output_unit: str
+    arrays: tuple
+
+    def to_dict(self) -> dict:
+        """The json-able part (`comparison.json`)."""
+        return {"logs": list(self.logs), "residual_signature": self.residual_signature, "output": self.output,
+                "output_unit": self.output_unit}
+
+    def __getitem__(self, key):
+        return self.to_dict()[key]
+
+
+def compare(valve, logs, *, offset: bool = True) -> Comparison:
+    """Compare `valve` with measured logs (MATLAB `compare` and `resid`, and more).
+
+    **Arguments:**
+
+    - `valve`: the model (e.g. a fitted `FitResult.valve`).
+    - `logs`: a `Log` or a list of them.
+    - `offset`: remove the mean residual (a sensor offset) first.
+
+    **Returns:** a `Comparison`: per log fit % = 100 (1 - NRMSE), the offset,
+    hysteresis, threshold and slope measured vs model, the residual
+    autocorrelation and command-residual cross-correlation with 99 % bounds
+    +-2.576/sqrt(n) and whether they pass, the residual by regime, the
+    spectrum peak, and what the residual correlates with.
+    """
     logs = as_logs(logs)
     res_out, arrays, resids = [], [], []
     for lg in logs:
@@ -232,7 +271,7 @@ def compare(valve, logs, *, offset: bool = True) -> dict:
                           "mean": float(np.mean(e[m])), "rms_pct_span": float(100 * np.sqrt(np.mean(e[m] ** 2)) / span)}
         meas, mod = _loop_metrics(lg, y), _loop_metrics(lg, ym)
         res_out.append({
-            "log": lg.path, "n": lg.n, "fs_hz": lg.fs, "fit_pct": 100 * (1 - nr), "nrmse": nr, "offset": off,
+            "log": lg.path, "n": lg.n, "fs_hz": lg.fs, "fit_pct": metrics.fit_pct(y, ym), "nrmse": nr, "offset": off,
             "rms_residual": float(np.sqrt(np.mean(e ** 2))), "span": span,
             "measured": meas, "model": mod,
             "autocorrelation": {"lags": lags.tolist(), "values": ac.tolist(), "bound99": bound,
@@ -248,16 +287,6 @@ def compare(valve, logs, *, offset: bool = True) -> dict:
                        "f": f, "psd": p, "lags": lags, "ac": ac, "xlags": xl, "xc": xc, "bound": bound})
         resids.append(e)
 
-    class _F:  # the minimal fit-like view residual_signature needs
-        pass
-
-    fv = _F()
-    fv.valve, fv.residuals = valve, resids
-    sig = residual_signature(fv, logs)
-    return {"logs": res_out, "residual_signature": sig, "output": valve.output.name,
-            "output_unit": valve.output.unit, "_arrays": arrays}
-
-
-def comparison_json(c: dict) -> dict:
-    """`compare`'s result without the arrays (for comparison.json)."""
-    return {k: v for k, v in c.items() if not k.startswith("_")}
+    sig = residual_signature(valve, resids, logs)
+    return Comparison(logs=tuple(res_out), residual_signature=sig, output=valve.output.name,
+                      output_unit=valve.output.unit, arrays=tuple(arrays))

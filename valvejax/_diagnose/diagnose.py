@@ -44,7 +44,6 @@ The steps (issue 4):
 
 from __future__ import annotations
 
-import math
 import time as _time
 
 import equinox as eqx
@@ -288,9 +287,7 @@ def _fit_dict(fit: Refit) -> dict:
 
 
 def _total_nrmse(fit: Refit, logs):
-    num = sum(float(r @ r) for r in fit.residuals)
-    den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in logs)
-    return math.sqrt(num / max(den, 1e-300))
+    return metrics.nrmse_pooled([lg.y for lg in logs], fit.residuals)
 
 
 def effect_names_of(name: str):
@@ -438,7 +435,7 @@ def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, a
     verdict, text = _verdict(ranking, nr0, m, alpha, min_gain)
     notes = []
     final = refits[verdict] if verdict else base
-    sig = residual_signature(final, logs)
+    sig = residual_signature(final.valve, final.residuals, logs)
     if verdict is None:
         text += f". The residual correlates most with {sig['strongest']} ({sig['strongest_text']})"
     if not all(lg.i is None for lg in logs):

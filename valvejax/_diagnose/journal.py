@@ -4,9 +4,9 @@ step by step (`plots.diagnose.plot_journal`)."""
 
 from __future__ import annotations
 
-import numpy as np
 
 from .._data.io import write_json_atomic
+from .._metrics import nrmse_pooled
 from .._data.log import as_logs
 from .._model.effects import effect_params
 from .diagnose import evaluate_fit
@@ -23,18 +23,14 @@ class Journal:
         `logs`: the logs it was fitted on; `heldout`: other logs of the same
         valve, scored with the offset re-estimated (their mean residual)."""
         logs = as_logs(logs)
-        num = sum(float(np.sum(np.asarray(r) ** 2)) for r in fit.residuals)
-        den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in logs)
-        nr = float(np.sqrt(num / max(den, 1e-300)))
+        nr = nrmse_pooled([lg.y for lg in logs], fit.residuals)
         e = {"label": label, "effects": {ef.name: effect_params(ef) for ef in fit.valve.effects},
              "params": {k: float(v) for k, v in fit.values.items()}, "fit_pct": [float(f) for f in fit.fit_pct],
              "nrmse": nr, "bic": float(fit.bic), "heldout_nrmse": None, "noise_floor": noise_floor, "note": note}
         if heldout is not None:
             ho = as_logs(heldout)
             ev = evaluate_fit(fit.valve, ho)
-            num = sum(float(np.sum(r ** 2)) for r in ev["residuals"])
-            den = sum(float(np.sum((np.asarray(lg.y) - np.mean(lg.y)) ** 2)) for lg in ho)
-            e["heldout_nrmse"] = float(np.sqrt(num / max(den, 1e-300)))
+            e["heldout_nrmse"] = nrmse_pooled([lg.y for lg in ho], ev["residuals"])
         self.entries.append(e)
         return e
 

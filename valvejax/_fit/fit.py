@@ -64,7 +64,7 @@ from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .lm import CONVERGED_CODES, code_message, lm_continued
 from .._solve.methods import FixedStep
-from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
+from .problem import (make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
                       simulate_solutions)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .starts import N_RESTARTS, NOISE_RATIO_LIMIT, initial_guess, multistart_points, scan_starts

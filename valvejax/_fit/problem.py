@@ -15,7 +15,6 @@ the joint fit all solve this problem with `lm.lm_solve`.
 
 from __future__ import annotations
 
-import math
 
 import equinox as eqx
 import jax

@@ -10,7 +10,7 @@ import numpy as np
 
 from .._data.log import Log
 from .._data.filters import detect_segments, lowpass
-from .._model.params import set_params
+from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
 from .problem import FitProblem, make_problem, model_outputs, noise_floor
 

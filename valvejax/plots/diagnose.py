@@ -16,7 +16,7 @@ def _save(fig, path):
 def plot_compare(comparison: dict, path, k: int = 0, title: str = ""):
     """Six panels for log k of `compare(...)`: time series, loop, residual,
     autocorrelation and command cross-correlation (99 % bounds), spectrum."""
-    a = comparison["_arrays"][k]
+    a = comparison.arrays[k]
     c = comparison["logs"][k]
     unit = comparison.get("output_unit", "")
     fig, ax = plt.subplots(2, 3, figsize=(13, 6.5))

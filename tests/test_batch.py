@@ -112,7 +112,7 @@ def test_cli_identify_fits_equal_length_logs_as_a_batch(logs, tmp_path, capsys):
     with open(out / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [os.path.basename(r["log"]) for r in rows] == ["log0.csv", "bad.csv", "log1.csv", "log2.csv"]
-    assert rows[1]["error"] and not rows[1]["Fc"]
+    assert rows[1]["status"] == "failed" and rows[1]["status_reason"] and not rows[1]["Fc"]
     direct = vj.fit_many(vj.thesis(), [vj.read_log(p) for p in paths[:1]], NAMES, **KW)[0]
     assert float(rows[0]["Fc"]) == pytest.approx(direct.values["Fc"], rel=1e-5)
     for p in (paths[0], paths[2], paths[3]):

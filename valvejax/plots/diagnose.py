@@ -13,12 +13,12 @@ def _save(fig, path):
     return save_figure(fig, path, dpi=100)
 
 
-def plot_compare(comparison: dict, path, k: int = 0, title: str = ""):
+def plot_compare(comparison, path, k: int = 0, title: str = ""):
     """Six panels for log k of `compare(...)`: time series, loop, residual,
     autocorrelation and command cross-correlation (99 % bounds), spectrum."""
     a = comparison.arrays[k]
     c = comparison["logs"][k]
-    unit = comparison.get("output_unit", "")
+    unit = comparison.output_unit
     fig, ax = plt.subplots(2, 3, figsize=(13, 6.5))
     ax[0, 0].plot(a["t"], a["y"], lw=0.7, label="measured")
     ax[0, 0].plot(a["t"], a["y_model"], lw=0.9, label="model")
@@ -45,7 +45,7 @@ def plot_compare(comparison: dict, path, k: int = 0, title: str = ""):
     return _save(fig, path)
 
 
-def plot_regimes(comparison: dict, path, k: int = 0):
+def plot_regimes(comparison, path, k: int = 0):
     """Residual RMS (% of span) and mean per regime for log k."""
     reg = comparison["logs"][k]["regimes"]
     names = list(reg)

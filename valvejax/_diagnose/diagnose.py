@@ -199,8 +199,19 @@ class ScoreTest(eqx.Module):
 
 
 def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None = None):
-    """LM (score) test of each candidate effect at the fitted model `fit`
-    (no refit). Returns (list of ScoreTest in the candidates' order, whitener)."""
+    """The Lagrange-multiplier (score) test of each candidate effect at the
+    fitted model, with no refit (module docstring, step 2).
+
+    **Arguments:**
+
+    - `fit`: the baseline fit (a `FitResult` from `refit` or `fit`).
+    - `logs`: the logs it was fitted on.
+    - `candidates`: effect names (default: the library, less those on the valve).
+    - `whitener`: an AR prewhitener (default: fitted to `fit`'s residuals).
+
+    **Returns:** `(tests, whitener)`: a `ScoreTest` per candidate in order
+    (statistic chi^2 with `dof` degrees of freedom, p-value, whether testable).
+    """
     logs = as_logs(logs)
     present = {e.name for e in fit.valve.effects}
     if candidates is None:
@@ -254,9 +265,14 @@ def _library_order():
 
 
 class Diagnosis(eqx.Module):
-    """The result of `diagnose`: `ranking` (best first, dicts with effect,
-    statistic, p_value, nrmse_before, nrmse_after, ...), `verdict` (an
-    effect name or None), the baseline and the confirming refits."""
+    """The result of `diagnose`.
+
+    **Fields:** `ranking` (best first: dicts with effect, statistic, p_value,
+    nrmse_before, nrmse_after, lr, delta_bic, ...; contract.md), `verdict` (an
+    effect name or None), `verdict_text` (why), `baseline` (the refit without
+    a candidate), `refits` (effect name -> its confirming refit),
+    `whitening_orders` (AR orders per log), `signature` (what the final
+    residual correlates with), `alpha`, `notes`."""
 
     ranking: list
     verdict: str | None
@@ -372,16 +388,27 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
 def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
              starts=None, n_multistart: int = 2, continuation=None) -> Diagnosis:
-    """Rank every candidate effect for `valve` (a fitted model) on `logs`.
+    """Which candidate effect is missing from `valve` on `logs`?
 
-    The baseline is refitted (from `valve`, so at an exact least-squares
-    optimum) unless `baseline` is given; every candidate gets a score test;
-    the `n_confirm` leaders are refitted with the effect on. Verdict: see the
-    module docstring. `names`: the fitted parameters (plus those of effects
-    already on the valve). The `n_multistart` confirmations of least cost
-    are redone by `confirm_refit` from `starts` (x typical strength; default
-    CONFIRM_STARTS) and the continuation windows `continuation` (default
-    CONTINUATION_S; () for none), and the best run is kept."""
+    **Arguments:**
+
+    - `valve`: the model (e.g. a fitted `FitResult.valve`).
+    - `logs`: a `Log` or a list of logs of one valve.
+    - `names`: the parameters refitted with each candidate (plus those of
+      effects already on the valve).
+    - `candidates`: effect names (default: the library).
+    - `n_confirm`: how many leaders of the score tests are refitted with their effect.
+    - `alpha`: the significance level (Bonferroni-corrected over the candidates).
+    - `min_gain`: the relative NRMSE drop a verdict needs.
+    - `baseline`: the baseline refit if already done (default: refitted from `valve`).
+    - `max_iter`: Levenberg-Marquardt iterations per refit.
+    - `starts`, `n_multistart`, `continuation`: the `n_multistart` confirmations
+      of least cost are redone by `confirm_refit` from `starts` (x typical
+      strength; default CONFIRM_STARTS) and the continuation windows (s,
+      default CONTINUATION_S; () for none), and the best run is kept.
+
+    **Returns:** a `Diagnosis` (the verdict rule: module docstring, step 3).
+    """
     logs = as_logs(logs)
     names = tuple(names) + tuple(n for e in valve.effects for n in effect_names_of(e.name)
                                  if n not in names and e.name in EFFECTS)

@@ -45,7 +45,7 @@ def problem(quick):
 
 def own(prob, th0, max_steps):
     s = _flm.lm_solve(prob, th0, max_steps, 1e-6, 1e-8, 1e-10)
-    return s.theta, float(s.cost), int(s.it), _flm.LM_CODES.get(int(s.code), "?")
+    return s.theta, float(s.cost), int(s.it), _flm.code_message(int(s.code))
 
 
 def make_optx(solver):

@@ -44,7 +44,7 @@ from .._model.params import LUGRE, get_param, set_params
 from .fit import FitResult, finish, fit_stages, is_good
 from .lm import lm_solve
 from .problem import make_problem, make_transform, residual
-from .starts import N_RESTARTS, initial_guess, multistart_points, scan_starts
+from .starts import DEFAULT_RANGE, N_RESTARTS, global_starts_many, initial_guess, multistart_points, scan_starts
 
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 
@@ -232,11 +232,13 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
              guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
              current_cutoff_hz="auto", min_fit_pct: float = 90.0, smoothing_s=(), staged: bool = True,
              se_tol: float = 0.05, method=None, batch: bool = True, max_batch: int | None = 64,
-             scan: bool = True, dt_max_s: float | None = None):
+             scan: bool = True, dt_max_s: float | None = None, search=DEFAULT_RANGE):
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
-    Same arguments and defaults as `fit`; `batch=False` solves log
+    Same arguments and defaults as `fit`; the global phase's grid
+    (`search`, see `GlobalRange`) runs batched across logs of equal
+    structure (`global_starts_many`); `batch=False` solves log
     by log (for comparison), `max_batch` caps the batch size (memory).
     Returns a list, one item per log in order: a `FitResult` (check
     `.converged`), or the exception (ValueError, LogError, ...) that made
@@ -266,10 +268,23 @@ def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_it
                 raise ValueError(f"{lg.path}: non-finite starting value for {bad} (from the loop geometry); "
                                  "start from a valve file (--valve) without the guess")
             sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-            scanned[k] = scan_starts(valve, [lg], names, base, **sk)[0] if scan else [base]
-            subs[k], bases[k], geom[k] = sub, scanned[k][0], base
+            if not scan or search is None:
+                scanned[k] = scan_starts(valve, [lg], names, base, **sk)[0] if scan else [base]
+                bases[k] = scanned[k][0]
+            subs[k], geom[k] = sub, base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
+    if scan and search is not None and subs:  # the global phase, its grid batched across logs
+        ks = list(subs)
+        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+        gs = global_starts_many(valve, [logs[k] for k in ks], names, [geom[k] for k in ks], search, **sk)
+        for k, g in zip(ks, gs):
+            if isinstance(g, Exception):
+                out[k] = g
+                del subs[k]
+            else:
+                scanned[k] = g[0]
+                bases[k] = scanned[k][0]
     lm_kw = dict(max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=tuple(smoothing_s),
                  se_tol=se_tol)
     run = dict(subs=subs, names=names, stages=stages, n_off=1 if offsets else 0, lm_kw=lm_kw, batch=batch,

@@ -64,7 +64,8 @@ from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .lm import CONVERGED_CODES, code_message, lm_solve
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, residual_and_jacobian_phys)
-from .starts import N_RESTARTS, NOISE_RATIO_LIMIT, initial_guess, multistart_points, scan_starts
+from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, global_starts, initial_guess, multistart_points,
+                     scan_starts)
 from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
 
 
@@ -183,14 +184,18 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
         guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
         current_cutoff_hz="auto", min_fit_pct: float = 90.0,
         smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None,
-        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None) -> FitResult:
+        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None,
+        search=DEFAULT_RANGE) -> FitResult:
     """Fit `params` (flat names, effect parameters as "effect.param") of
     `valve` to one log or jointly to several logs of one valve (shared
     physics, a per-log output offset when `offsets`).
 
     The start comes from the loop geometry (`initial_guess`) when `guess`,
-    else from `valve`; scan: then Fc, Fs from two line scans of the cost
-    (`scan_starts`). staged: fit in the stages of `fit_stages` (Fc, Fs
+    else from `valve`; scan: then the global phase over `search` (a
+    `GlobalRange`, default Fc 0.02-0.5 N, Fs/Fc 1.05-3, vs 1e-5-1e-3 m/s,
+    sigma0 1e4-1e6 N/m: a vmapped grid over the range, line scans around its
+    best cells, vs and sigma0 levels; `global_starts`), or with search=None
+    only the line scans of Fc, Fs around the guess (`scan_starts`). staged: fit in the stages of `fit_stages` (Fc, Fs
     and non-LuGre parameters; + vs, sigma0; all), each from the last.
     multistart: None = extra starts only when the first is not good (`_good`:
     not converged, fit below `min_fit_pct`, or cost above NOISE_RATIO_LIMIT
@@ -218,7 +223,12 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
     g0 = initial_guess(valve, logs, names) if guess else {}
     base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
     sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-    scanned = scan_starts(valve, logs, names, base, **sk)[0] if scan else [base]
+    if not scan:
+        scanned = [base]
+    elif search is not None:
+        scanned = global_starts(valve, logs, names, base, search, **sk)[0]
+    else:
+        scanned = scan_starts(valve, logs, names, base, **sk)[0]
     starts = scanned[:1]
     if isinstance(multistart, int) and multistart > 0:
         starts += multistart_points(names, starts[0], multistart)

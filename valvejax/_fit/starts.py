@@ -3,11 +3,14 @@ and the vmapped line scans of the stick-slip valley."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _metrics as metrics
 from .._data.log import Log
 from .._data.filters import detect_segments, lowpass
 from .._model.params import set_params
@@ -187,7 +190,7 @@ def scan_costs(prob: FitProblem, thetas):
 
 
 def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz="auto", n_keep: int = 4,
-                prob=None, method=None, dt_max_s=None):
+                prob=None, method=None, dt_max_s=None, d_factors=None):
     """Better starts for Fc, Fs by two cheap line scans of the cost (one
     vmapped batch of simulations each, RK4 at SCAN_DT_S, the other
     parameters at `base`): Fs - Fc over SCAN_D factors of the start's at the
@@ -204,7 +207,8 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     cost. Returns (starts, info): `base` with (Fc, Fs) replaced by the best
     point, then the next ones (best first, up to n_keep in all, for
     restarts); info has the scan's costs. Unchanged `[base]` when Fc or Fs
-    is not fitted."""
+    is not fitted. d_factors: (lo, hi, n) in place of SCAN_D (the global
+    phase scans Fs - Fc over its whole Fs/Fc range)."""
     if "Fc" not in names or "Fs" not in names:
         return [dict(base)], {}
     fixed = {n: v for n, v in base.items() if n not in ("Fc", "Fs")}
@@ -225,7 +229,8 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
         return np.concatenate([np.asarray(scan_costs(prob, jnp.asarray(th[k:k + SCAN_BATCH])))
                                for k in range(0, m, SCAN_BATCH)])[:n]
 
-    ds = d0 * np.exp(np.linspace(np.log(SCAN_D[0]), np.log(SCAN_D[1]), SCAN_D[2]))
+    dl, dh, dn = SCAN_D if d_factors is None else d_factors
+    ds = d0 * np.exp(np.linspace(np.log(dl), np.log(dh), int(dn)))
     # Fs - Fc along two lines: at the start's Fc and at the start's Fs (measured on a 30 s log: the
     # geometry's Fc was 14 % low and its Fs 0.4 % off; at the start's Fc the best Fs - Fc was 19 % off,
     # a wrong valley at 29x the noise floor, while the line at the start's Fs crosses the true valley)
@@ -278,3 +283,255 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     return out, info
 
 
+
+
+# ------------------------------------------------------------------ global phase
+
+@dataclasses.dataclass(frozen=True)
+class GlobalRange:
+    """The physical range the global start phase covers (`fit(search=...)`,
+    `fit_many(search=...)`), and the phase's sizes. Default: the range of
+    issue 12, Fc 0.02-0.5 N, Fs/Fc 1.05-3, vs 1e-5-1e-3 m/s, sigma0 1e4-1e6
+    N/m (sigma1, sigma2 start at the valve's values, as before).
+
+    The phase (`global_starts`):
+
+    1. a grid, log-spaced: `n_Fc` levels of Fc over the range plus the loop
+       geometry's Fc (`initial_guess`, which does not depend on the preset's
+       friction), times `n_ratio` levels of Fs/Fc, `n_vs` of vs and
+       `n_sigma0` of sigma0; one vmapped batch of simulations per
+       SCAN_BATCH points, on the logs decimated (block means) to at most
+       `fs_max_hz` (logs with dither are not decimated) and RK4 at `dt_s`
+       (default `STEP_POLICY.fit_dt_max_s`; 1 ms ranked the truth of a
+       5 kHz reference log at 28x the noise floor, below a wrong point);
+    2. the `n_cells` best grid points refined by `scan_starts`'s line scans
+       in Fs - Fc (`n_d` points over the whole Fs/Fc range at the point's
+       Fc: the grid's coarse Fs/Fc levels miss the narrow valleys of the
+       stick-slip staircase) and Fc (vs, sigma0 at the grid point's);
+    3. vs over `n_vs_scan` and sigma0 over `n_sigma0_scan` levels of their
+       range at each refined (Fc, Fs);
+    4. the refined points ranked on the fit's own model.
+    """
+
+    Fc: tuple = (0.02, 0.5)
+    Fs_over_Fc: tuple = (1.05, 3.0)
+    vs: tuple = (1e-5, 1e-3)
+    sigma0: tuple = (1e4, 1e6)
+    n_Fc: int = 6
+    n_ratio: int = 4
+    n_vs: int = 3
+    n_sigma0: int = 1
+    n_cells: int = 2
+    n_vs_scan: int = 5
+    n_sigma0_scan: int = 3
+    n_d: int = 121
+    fs_max_hz: float = 1000.0
+    dt_s: float | None = None
+    smooth_s: float = 0.0
+
+    def grid(self, fc_extra=()):
+        """The grid's points as (Fc, Fs, vs, sigma0) rows."""
+        fcs = list(np.geomspace(*self.Fc, self.n_Fc)) + [float(f) for f in fc_extra]
+        rat = np.geomspace(*self.Fs_over_Fc, self.n_ratio)
+        vss = np.geomspace(*self.vs, self.n_vs)
+        s0s = np.geomspace(*self.sigma0, self.n_sigma0 + 2)[1:-1] if self.n_sigma0 > 0 else [np.sqrt(np.prod(self.sigma0))]
+        return np.array([(f, f * r, w, s) for f in fcs for r in rat for w in vss for s in s0s])
+
+
+DEFAULT_RANGE = GlobalRange()
+GLOBAL_NAMES = ("Fc", "Fs", "vs", "sigma0")
+
+
+def decimate_log(lg: Log, fs_max_hz: float) -> Log:
+    """The log in block means of k samples (k = floor(fs / fs_max_hz)); unchanged
+    when k <= 1 or the log has dither (its ripple would alias)."""
+    k = int(np.floor(lg.fs / float(fs_max_hz) + 1e-9)) if fs_max_hz else 1
+    if k <= 1 or lg.dither_hz is not None:
+        return lg
+    n = (lg.n // k) * k
+
+    def blk(a):
+        return None if a is None else np.asarray(a, float)[:n].reshape(-1, k).mean(1)
+
+    return eqx.tree_at(lambda q: (q.t, q.u, q.i, q.y), lg, (blk(lg.t), blk(lg.u), blk(lg.i), blk(lg.y)),
+                       is_leaf=lambda x: x is None)
+
+
+def _cost_impl(prob: FitProblem, th):
+    p = len(prob.names)
+    outs, bad = model_outputs(prob, th[:p])
+    w = jnp.asarray(prob.smooth_s)
+    c = 0.0
+    for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans):
+        r = (o - y) / s
+        r = jnp.where(w > 0, metrics.period_average(t, r, jnp.where(w > 0, w, 1.0)), r)
+        if prob.n_off:
+            r = r - jnp.mean(r)
+        c = c + jnp.sum(r * r)
+    return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
+
+
+@eqx.filter_jit
+def grid_costs(prob: FitProblem, thetas):
+    """`scan_costs` with the problem's `smooth_s` window on the residual."""
+    return jax.vmap(lambda th: _cost_impl(prob, th))(thetas)
+
+
+@eqx.filter_jit
+def grid_costs_batch(batched, shared, thetas):
+    """`grid_costs` vmapped over problems stacked by `batch.stack_problems`
+    (thetas: logs x points x parameters)."""
+    return jax.vmap(lambda b, th: jax.vmap(lambda t: _cost_impl(eqx.combine(b, shared), t))(th))(batched, thetas)
+
+
+def _pad(th, batch=SCAN_BATCH):
+    n = th.shape[0]
+    m = -(-n // batch) * batch
+    return np.concatenate([th, np.repeat(th[-1:], m - n, axis=0)]), n
+
+
+def _chunked(prob, th):
+    th, n = _pad(np.asarray(th))
+    return np.concatenate([np.asarray(grid_costs(prob, jnp.asarray(th[k:k + SCAN_BATCH])))
+                           for k in range(0, th.shape[0], SCAN_BATCH)])[:n]
+
+
+def _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz):
+    gn = tuple(n for n in GLOBAL_NAMES if n in names)
+    fixed = {n: v for n, v in base.items() if n not in gn}
+    vl = set_params(valve, fixed) if fixed else valve
+    dlogs = [decimate_log(lg, search.fs_max_hz) for lg in logs]
+    dt = STEP_POLICY.fit_dt_max_s if search.dt_s is None else float(search.dt_s)
+    prob = make_problem(vl, dlogs, gn, offsets=offsets, current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
+    prob = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(float(search.smooth_s)))
+    pts = search.grid([base["Fc"]] if "Fc" in base else [])
+    cols = [GLOBAL_NAMES.index(n) for n in gn]
+    pts = pts[:, cols]
+    if "vs" not in gn or "sigma0" not in gn:  # a level that is not fitted: keep the unique rows
+        pts = np.unique(pts, axis=0)
+    return gn, vl, dlogs, dt, prob, pts
+
+
+def grid_search(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
+                current_cutoff_hz="auto"):
+    """Step 1 of the global phase (see `GlobalRange`): the grid's costs.
+    Returns (names of the grid, points (physical), costs, noise floor of the grid's problem)."""
+    gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz)
+    th = np.stack([prob.transform.to_theta(list(p)) for p in pts])
+    return gn, pts, _chunked(prob, th), noise_floor(prob)
+
+
+def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalRange = DEFAULT_RANGE, *,
+                 offsets=True, current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+    """Steps 2-4 of the global phase (see `GlobalRange`) from the grid's
+    costs. Returns (starts, info): dicts of every name in `names` (others at
+    `base`), best first on the fit's model."""
+    order = [i for i in np.argsort(costs) if np.isfinite(costs[i])]
+    if not order:
+        order = [0]
+    cells = [dict(base, **{n: float(pts[i][j]) for j, n in enumerate(gn)}) for i in order[:max(search.n_cells, 1)]]
+    dt = STEP_POLICY.fit_dt_max_s if search.dt_s is None else float(search.dt_s)
+    dlogs = [decimate_log(lg, search.fs_max_hz) for lg in logs]
+    cands, n_sim = [], int(len(pts))
+    for cell in cells:
+        fixed = {n: v for n, v in cell.items() if n not in ("Fc", "Fs")}
+        line = make_problem(set_params(valve, fixed), dlogs, ("Fc", "Fs"), offsets=offsets,
+                            current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
+        fc, d0 = cell["Fc"], max(cell["Fs"] - cell["Fc"], 0.05 * cell["Fc"])
+        dfac = ((search.Fs_over_Fc[0] - 1) * fc / d0, (search.Fs_over_Fc[1] - 1) * fc / d0, search.n_d)
+        pts_l, info_l = scan_starts(valve, dlogs, names, cell, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
+                                    n_keep=2, prob=line, dt_max_s=dt, d_factors=dfac)
+        n_sim += info_l.get("n_sim", 0)
+        best = pts_l[0]
+        sub = tuple(n for n in ("vs", "sigma0") if n in names)
+        if sub:
+            fixed = {n: v for n, v in best.items() if n not in sub}
+            pr = make_problem(set_params(valve, fixed), dlogs, sub, offsets=offsets,
+                              current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
+            lv = {"vs": np.geomspace(*search.vs, search.n_vs_scan),
+                  "sigma0": np.geomspace(*search.sigma0, search.n_sigma0_scan)}
+            grid = [[best[n]] + list(lv[n]) for n in sub]
+            rows = np.array(np.meshgrid(*grid, indexing="ij")).reshape(len(sub), -1).T
+            c = _chunked(pr, np.stack([pr.transform.to_theta(list(r)) for r in rows]))
+            n_sim += len(rows)
+            k = int(np.argmin(np.where(np.isfinite(c), c, np.inf)))
+            best = dict(best, **{n: float(rows[k][j]) for j, n in enumerate(sub)})
+        cands.append(best)
+        cands += pts_l[1:]
+    # rank on the fit's model
+    fixed = {n: v for n, v in base.items() if n not in gn}
+    fine = make_problem(set_params(valve, fixed) if fixed else valve, logs, gn, offsets=offsets,
+                        current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+    th = np.stack([fine.transform.to_theta([c[n] for n in gn]) for c in cands])
+    c_fine = _chunked(fine, th)
+    n_sim += len(cands)
+    order = [i for i in np.argsort(c_fine) if np.isfinite(c_fine[i])] or [0]
+    out = [cands[i] for i in order[:max(n_keep, 1)]]
+    return out, {"cells": cells, "candidates": cands, "cost_fine": c_fine, "n_sim": n_sim}
+
+
+def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
+                  current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+    """The global start phase over `search`'s physical range (see
+    `GlobalRange`): grid, line scans around its best cells, vs and sigma0
+    levels, ranking on the fit's model. `base`: the loop-geometry guess
+    (its Fc joins the grid; its other values are kept for the names not
+    searched). Returns (starts, info) like `scan_starts`; `[base]` when Fc
+    or Fs is not fitted."""
+    if "Fc" not in names or "Fs" not in names:
+        return [dict(base)], {}
+    gn, pts, costs, floor = grid_search(valve, logs, names, base, search, offsets=offsets,
+                                        current_cutoff_hz=current_cutoff_hz)
+    out, info = refine_cells(valve, logs, names, base, gn, pts, costs, search, offsets=offsets,
+                             current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s, n_keep=n_keep)
+    info.update(grid=pts, grid_costs=costs, grid_floor=floor)
+    return out, info
+
+
+def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
+                       current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+    """`global_starts` for many logs fitted separately (`fit_many`): the grid
+    runs batched across logs of equal structure (one vmapped call per
+    SCAN_BATCH points for all of them); the refinement runs per log.
+    bases: one dict per log. Returns a list of (starts, info) or exceptions."""
+    from .batch import _structure_key, stack_problems  # (batch imports this module)
+
+    out = [None] * len(logs)
+    if "Fc" not in names or "Fs" not in names:
+        return [([dict(b)], {}) for b in bases]
+    setups, groups = {}, {}
+    for k, (lg, b) in enumerate(zip(logs, bases)):
+        try:
+            gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, [lg], names, b, search, offsets, current_cutoff_hz)
+            setups[k] = (gn, prob, pts)
+            groups.setdefault((_structure_key(prob), pts.shape), []).append(k)
+        except Exception as exc:
+            out[k] = exc
+    costs = {}
+    for idx in groups.values():
+        if len(idx) == 1:
+            gn, prob, pts = setups[idx[0]]
+            costs[idx[0]] = _chunked(prob, np.stack([prob.transform.to_theta(list(p)) for p in pts]))
+            continue
+        batched, shared = stack_problems([setups[k][1] for k in idx])
+        ths = []
+        for k in idx:
+            gn, prob, pts = setups[k]
+            th, n = _pad(np.stack([prob.transform.to_theta(list(p)) for p in pts]))
+            ths.append(th)
+        ths = np.stack(ths)
+        c = np.concatenate([np.asarray(grid_costs_batch(batched, shared, jnp.asarray(ths[:, j:j + SCAN_BATCH])))
+                            for j in range(0, ths.shape[1], SCAN_BATCH)], axis=1)[:, :n]
+        for m, k in enumerate(idx):
+            costs[k] = c[m]
+    for k in setups:
+        gn, prob, pts = setups[k]
+        try:
+            st, info = refine_cells(valve, [logs[k]], names, bases[k], gn, pts, costs[k], search, offsets=offsets,
+                                    current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s,
+                                    n_keep=n_keep)
+            info.update(grid=pts, grid_costs=costs[k])
+            out[k] = (st, info)
+        except Exception as exc:
+            out[k] = exc
+    return out

@@ -190,7 +190,7 @@ def scan_costs(prob: FitProblem, thetas):
 
 
 def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz="auto", n_keep: int = 4,
-                prob=None, method=None, dt_max_s=None, d_factors=None):
+                prob=None, method=None, dt_max_s=None, d_factors=None, rerank: bool = True):
     """Better starts for Fc, Fs by two cheap line scans of the cost (one
     vmapped batch of simulations each, RK4 at SCAN_DT_S, the other
     parameters at `base`): Fs - Fc over SCAN_D factors of the start's at the
@@ -208,7 +208,9 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     point, then the next ones (best first, up to n_keep in all, for
     restarts); info has the scan's costs. Unchanged `[base]` when Fc or Fs
     is not fitted. d_factors: (lo, hi, n) in place of SCAN_D (the global
-    phase scans Fs - Fc over its whole Fs/Fc range)."""
+    phase scans Fs - Fc over its whole Fs/Fc range). rerank=False: the
+    candidates ranked by the scan's own costs (when `prob` already is the
+    model to rank on)."""
     if "Fc" not in names or "Fs" not in names:
         return [dict(base)], {}
     fixed = {n: v for n, v in base.items() if n not in ("Fc", "Fs")}
@@ -270,16 +272,20 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
             break
     b0 = (float(base["Fc"]), fs0)
     cand = [b0] + [c for c in cand if c != b0][:N_RERANK - 1]
-    fine = make_problem(prob.valve, logs, ("Fc", "Fs"), offsets=offsets, current_cutoff_hz=current_cutoff_hz,
-                        method=method, dt_max_s=dt_max_s)
-    th = np.stack([tr.to_theta(list(c)) for c in cand])
-    th = np.concatenate([th, np.repeat(th[-1:], N_RERANK - th.shape[0], axis=0)])
-    c_fine = np.asarray(scan_costs(fine, jnp.asarray(th)))[:len(cand)]
+    if rerank:
+        fine = make_problem(prob.valve, logs, ("Fc", "Fs"), offsets=offsets, current_cutoff_hz=current_cutoff_hz,
+                            method=method, dt_max_s=dt_max_s)
+        th = np.stack([tr.to_theta(list(c)) for c in cand])
+        th = np.concatenate([th, np.repeat(th[-1:], N_RERANK - th.shape[0], axis=0)])
+        c_fine = np.asarray(scan_costs(fine, jnp.asarray(th)))[:len(cand)]
+    else:
+        ci = {p: c for p, c in zip(pts, c_all)}
+        c_fine = np.asarray([ci.get(c, c_base) for c in cand])
     order = [i for i in np.argsort(c_fine) if np.isfinite(c_fine[i])] or [0]
     out = [dict(base, Fc=float(cand[i][0]), Fs=float(cand[i][1])) for i in order[:max(n_keep, 1)]]
     info = {"cost_start": c_base, "d": ds, "cost_d": c_d, "Fc": fcs, "cost_Fc": c_f, "cost_best": float(c_d2[k2]),
             "candidates": cand, "cost_fine": c_fine,
-            "n_sim": len(pts_d) + len(fcs) + len(fcs2) + len(ds2) + 1 + len(cand)}
+            "n_sim": len(pts_d) + len(fcs) + len(fcs2) + len(ds2) + 1 + (len(cand) if rerank else 0)}
     return out, info
 
 
@@ -310,7 +316,8 @@ class GlobalRange:
        stick-slip staircase) and Fc (vs, sigma0 at the grid point's);
     3. vs over `n_vs_scan` and sigma0 over `n_sigma0_scan` levels of their
        range at each refined (Fc, Fs);
-    4. the refined points ranked on the fit's own model.
+    4. the refined points, and those of `scan_starts`'s line scans around
+       the loop-geometry guess, ranked on the fit's own model.
     """
 
     Fc: tuple = (0.02, 0.5)
@@ -433,6 +440,17 @@ def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalR
     dt = STEP_POLICY.fit_dt_max_s if search.dt_s is None else float(search.dt_s)
     dlogs = [decimate_log(lg, search.fs_max_hz) for lg in logs]
     cands, n_sim = [], int(len(pts))
+    # the line scans around the loop-geometry guess itself (as without the global phase), as candidates too:
+    # on a 15 s, 500 Hz log the grid's best cell (Fc 0.073) led to a valley 38 % off in Fc that the
+    # ranking on the fit's model preferred to the grid's other cells, not to the guess's own scan
+    if "Fc" in base and "Fs" in base:
+        fixed = {n: v for n, v in base.items() if n not in ("Fc", "Fs")}
+        line = make_problem(set_params(valve, fixed) if fixed else valve, dlogs, ("Fc", "Fs"), offsets=offsets,
+                            current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
+        pts_g, info_g = scan_starts(valve, dlogs, names, base, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
+                                    n_keep=2, prob=line, dt_max_s=dt, rerank=False)
+        cands += pts_g
+        n_sim += info_g.get("n_sim", 0)
     for cell in cells:
         fixed = {n: v for n, v in cell.items() if n not in ("Fc", "Fs")}
         line = make_problem(set_params(valve, fixed), dlogs, ("Fc", "Fs"), offsets=offsets,
@@ -440,7 +458,7 @@ def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalR
         fc, d0 = cell["Fc"], max(cell["Fs"] - cell["Fc"], 0.05 * cell["Fc"])
         dfac = ((search.Fs_over_Fc[0] - 1) * fc / d0, (search.Fs_over_Fc[1] - 1) * fc / d0, search.n_d)
         pts_l, info_l = scan_starts(valve, dlogs, names, cell, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
-                                    n_keep=2, prob=line, dt_max_s=dt, d_factors=dfac)
+                                    n_keep=2, prob=line, dt_max_s=dt, d_factors=dfac, rerank=False)
         n_sim += info_l.get("n_sim", 0)
         best = pts_l[0]
         sub = tuple(n for n in ("vs", "sigma0") if n in names)

@@ -137,6 +137,7 @@ from ._data.synthetic import hidden_effect_log as hidden_effect_log, synthetic_l
 from ._fit.batch import fit_many as fit_many  # noqa: E402
 from ._fit.fit import FitResult as FitResult, fit as fit  # noqa: E402
 from ._fit.problem import model_output as model_output, residual_fn as residual_fn  # noqa: E402
+from ._fit.starts import DEFAULT_RANGE as DEFAULT_RANGE, GlobalRange as GlobalRange  # noqa: E402
 
 # diagnosis
 from ._diagnose.compare import Comparison as Comparison, compare as compare  # noqa: E402

@@ -62,12 +62,13 @@ from .. import _metrics as metrics
 from .._data.log import Log, as_logs
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
-from .lm import CONVERGED_CODES, code_message, lm_continued
 from .._solve.methods import FixedStep
+from .lm import CONVERGED_CODES, code_message, lm_continued
 from .problem import (make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
                       simulate_solutions)
+from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, global_starts, initial_guess, multistart_points,
+                     scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
-from .starts import N_RESTARTS, NOISE_RATIO_LIMIT, initial_guess, multistart_points, scan_starts
 from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
 
 
@@ -199,14 +200,20 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
         guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
         current_cutoff_hz="auto", min_fit_pct: float = 90.0,
         smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None,
-        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None) -> FitResult:
+        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None,
+        search=None) -> FitResult:
     """Fit `params` (flat names, effect parameters as "effect.param") of
     `valve` to one log or jointly to several logs of one valve (shared
     physics, a per-log output offset when `offsets`).
 
     The start comes from the loop geometry (`initial_guess`) when `guess`,
-    else from `valve`; scan: then Fc, Fs from two line scans of the cost
-    (`scan_starts`). staged: fit in the stages of `fit_stages` (Fc, Fs
+    else from `valve`; scan: then the line scans of Fc, Fs around the guess
+    (`scan_starts`), or with `search` a `GlobalRange` (e.g. `DEFAULT_RANGE`:
+    Fc 0.02-0.5 N, Fs/Fc 1.05-3, vs 1e-5-1e-3 m/s, sigma0 1e4-1e6 N/m) the
+    global phase over that range (a vmapped grid, line scans around its best
+    cells, vs and sigma0 levels; `global_starts`). The global phase is opt-in
+    and experimental: on the independent reference logs it has not yet met
+    its accuracy target and it is slower (experiments/results/identify_study.md). staged: fit in the stages of `fit_stages` (Fc, Fs
     and non-LuGre parameters; + vs, sigma0; all), each from the last.
     multistart: None = extra starts only when the first is not good (`_good`:
     not converged, fit below `min_fit_pct`, or cost above NOISE_RATIO_LIMIT
@@ -234,7 +241,12 @@ def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: i
     g0 = initial_guess(valve, logs, names) if guess else {}
     base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
     sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-    scanned = scan_starts(valve, logs, names, base, **sk)[0] if scan else [base]
+    if not scan:
+        scanned = [base]
+    elif search is not None:
+        scanned = global_starts(valve, logs, names, base, search, **sk)[0]
+    else:
+        scanned = scan_starts(valve, logs, names, base, **sk)[0]
     starts = scanned[:1]
     if isinstance(multistart, int) and multistart > 0:
         starts += multistart_points(names, starts[0], multistart)

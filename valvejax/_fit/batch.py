@@ -44,7 +44,7 @@ from .._model.params import LUGRE, get_param, set_params
 from .fit import FitResult, finish, fit_stages, is_good
 from .lm import lm_solve
 from .problem import make_problem, make_transform, residual
-from .starts import DEFAULT_RANGE, N_RESTARTS, global_starts_many, initial_guess, multistart_points, scan_starts
+from .starts import N_RESTARTS, global_starts_many, initial_guess, multistart_points, scan_starts
 
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 

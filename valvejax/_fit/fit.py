@@ -66,7 +66,7 @@ from .._solve.methods import FixedStep
 from .lm import CONVERGED_CODES, code_message, lm_continued
 from .problem import (make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
                       simulate_solutions)
-from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, global_starts, initial_guess, multistart_points,
+from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, global_starts, initial_guess, multistart_points,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd

@@ -95,7 +95,7 @@ def demo_step(out_dir, ctx):
     names = ("Fc", "Fs") if quick else ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
     base = refit(valve, lg, names, max_iter=15 if quick else 40)
     c, figs = compare_to(sub, base.valve, [lg], prefix="before_")
-    dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=1 if quick else 2, max_iter=15 if quick else 40,
+    dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=2, max_iter=15 if quick else 40,
                          continuation=() if quick else None)  # quick: flow_force needs no continuation run
     j = Journal()
     j.record("baseline (LuGre)", base, lg, heldout=ho)

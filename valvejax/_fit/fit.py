@@ -52,21 +52,24 @@ from __future__ import annotations
 
 import math
 import time as _time
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import scipy.special
+from jaxtyping import Float
 
 from .. import _metrics as metrics
 from .._data.log import Log, as_logs
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
+from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .lm import CONVERGED_CODES, code_message, lm_continued
 from .problem import (make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
                       simulate_solutions)
-from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, global_starts, initial_guess, multistart_points,
+from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
@@ -104,7 +107,7 @@ class FitResult(eqx.Module):
     names: tuple
     values: dict
     stderr: dict
-    corr: np.ndarray
+    corr: Float[np.ndarray, "p p"]
     fit_pct: list
     nrmse: list
     residuals: list
@@ -130,8 +133,8 @@ class FitResult(eqx.Module):
     time_s: float
     log_paths: list
     stderr_conditional: dict | None = None  # as if the non-identifiable parameters were known
-    theta: np.ndarray | None = None  # the solution in the fit coordinates (`Transform`), offsets last
-    jacobian: np.ndarray | None = None  # d(scaled residual)/d theta at `theta` (score tests)
+    theta: Float[np.ndarray, " m"] | None = None  # the solution in the fit coordinates (`Transform`), offsets last
+    jacobian: Float[np.ndarray, "n m"] | None = None  # d(scaled residual)/d theta at `theta` (score tests)
     spans: list | None = None  # output span per log (the residual's scale)
     status: str = "ok"  # "ok", "suspect" or "failed" (status.py); see status_reason
     status_reason: str = ""
@@ -196,41 +199,47 @@ def fit_stages(names) -> list[tuple]:
     return out
 
 
-def fit(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60, joint=None,
-        guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
-        current_cutoff_hz="auto", min_fit_pct: float = 90.0,
-        smoothing_s=(), staged: bool = True, se_tol: float = 0.05, method=None,
-        drive_noise: bool = True, scan: bool = True, dt_max_s: float | None = None,
-        search=None) -> FitResult:
-    """Fit `params` (flat names, effect parameters as "effect.param") of
-    `valve` to one log or jointly to several logs of one valve (shared
-    physics, a per-log output offset when `offsets`).
+def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
+        multistart: int | None = None, max_iter: int = 60, joint=None, guess: bool = True, ftol: float = 1e-6,
+        xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: float | str | None = "auto",
+        min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
+        method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,
+        dt_max_s: float | None = None, search: GlobalRange | None = None) -> FitResult:
+    """Fit parameters of `valve` to one log, or jointly to several logs of one
+    valve (shared physics, a per-log output offset), by output-error
+    Levenberg-Marquardt on the one least-squares problem (`problem.py`).
 
-    The start comes from the loop geometry (`initial_guess`) when `guess`,
-    else from `valve`; scan: then the line scans of Fc, Fs around the guess
-    (`scan_starts`), or with `search` a `GlobalRange` (e.g. `DEFAULT_RANGE`:
-    Fc 0.02-0.5 N, Fs/Fc 1.05-3, vs 1e-5-1e-3 m/s, sigma0 1e4-1e6 N/m) the
-    global phase over that range (a vmapped grid, line scans around its best
-    cells, vs and sigma0 levels; `global_starts`). The global phase is opt-in
-    and experimental: on the independent reference logs it has not yet met
-    its accuracy target and it is slower (experiments/results/identify_study.md). staged: fit in the stages of `fit_stages` (Fc, Fs
-    and non-LuGre parameters; + vs, sigma0; all), each from the last.
-    multistart: None = extra starts only when the first is not good (`_good`:
-    not converged, fit below `min_fit_pct`, or cost above NOISE_RATIO_LIMIT
-    times the noise floor estimated from the data, `noise_floor`): the scan's
-    other local minima, then seeded points; an int = that many extra seeded
-    starts always; 0 = never. The best start wins. `joint` is accepted for
-    symmetry with the CLI (a list of logs is always joint). A stage stops
-    when the relative cost reduction is below ftol, the step below xtol
-    (internal coordinates) or below `se_tol` standard errors (Gauss-Newton metric).
-    method: the solver of the model (default `STEP_POLICY.for_fit`, fixed-step RK4,
-    with `dt_max_s` as its largest step when given).
-    drive_noise: add the covariance caused by noise in the measured current
-    (`drive_noise_covariance`) to the standard errors.
+    **Arguments:**
 
-    smoothing_s (continuation, off by default; measured not to help the
-    6-parameter fit): first match model and data both averaged over these
-    windows (s, widest first), then the raw outputs.
+    - `valve`: the model to start from (e.g. `thesis()` or a valve file).
+    - `logs`: a `Log` or a list of logs of one valve.
+    - `params`: flat parameter names (`param_names(valve)`; effect ones as
+      "effect.param"); default the LuGre friction.
+    - `offsets`: fit one output offset per log (a nuisance term, output unit).
+    - `multistart`: None = extra starts only when the first is not good (not
+      converged, fit below `min_fit_pct`, or cost above NOISE_RATIO_LIMIT
+      times the noise floor): the scan's other minima, then seeded points; an
+      int = that many extra seeded starts always; 0 = never. The best start wins.
+    - `max_iter`, `ftol`, `xtol`, `gtol`, `se_tol`: per stage, the LM stops on a
+      relative cost reduction below ftol, a step below xtol (internal
+      coordinates), a gradient below gtol, or a step below se_tol standard errors.
+    - `guess`: start from the loop geometry (`initial_guess`), else from `valve`.
+    - `scan`, `search`: refine the start by the line scans of Fc, Fs around it
+      (`scan_starts`), or with `search` a `GlobalRange` (e.g. `DEFAULT_RANGE`)
+      by the global phase over that range (`global_starts`; opt-in and
+      experimental: on the independent reference logs it has not yet met its
+      accuracy target and it is slower, experiments/results/identify_study.md).
+    - `staged`: fit in the stages of `fit_stages`, each from the last.
+    - `current_cutoff_hz`: the drive current's processing (`filter_current`).
+    - `method`, `dt_max_s`: the model's solver (default `STEP_POLICY.for_fit`).
+    - `drive_noise`: add the covariance caused by noise in the measured
+      current (`drive_noise_covariance`) to the standard errors.
+    - `smoothing_s`: continuation windows (s, widest first; off by default).
+    - `joint`: accepted for symmetry with the CLI (a list of logs is always joint).
+
+    **Returns:** a `FitResult`: values and standard errors (SI), the status
+    (`ok`, `suspect` or `failed` with its reason, `status.py`), which
+    parameters the logs do not determine and the advice, fit %, residuals.
     """
     t_start = _time.perf_counter()
     logs = as_logs(logs)

@@ -58,7 +58,7 @@ from .._model.effects import EFFECTS, effect_params
 from .._model.library import LIBRARY, typical_effect
 from .._model.params import LUGRE, get_param, set_params
 from .._results import LM_RESULTS, RESULTS
-from .._fit.fit import FitResult, finish
+from .._fit.fit import FitResult, finish, fit_stages
 from .._fit.lm import lm_continued
 from .._fit.problem import FitProblem, make_problem, make_transform, residual, simulate_outputs
 from .._fit.starts import scan_starts
@@ -295,6 +295,7 @@ def effect_names_of(name: str):
 
 
 CONFIRM_STARTS = (0.3, 1.0, 3.0)  # times the effect's typical strength (multi-start of a confirmation)
+DAMPING = ("sigma1", "sigma2")  # freed with the effect in stage 1 of the from-null confirmation
 STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
 CONTINUATION_S = (0.1, 0.03)  # residual-averaging windows (s) of the continuation run of a confirmation
 
@@ -311,6 +312,25 @@ def scanned_valve(fit: Refit, logs, names):
     return set_params(fit.valve, {n: best[n] for n in ("Fc", "Fs") if n in best})
 
 
+def confirm_stages(names, en):
+    """The stages of the from-null confirmation after its stage 1:
+    `fit_stages` (identification's order) from the first stage that holds
+    the effect's parameters `en`: Fc, Fs (and non-LuGre parameters) with
+    the effect; + vs, sigma0; all. With all of LuGre free at once from the
+    baseline, vs, sigma0 and sigma1 absorb the effect (measured on
+    hidden_flow_force.csv, seed 3, full LuGre: NRMSE 2.22 %, floor 1.19 %)."""
+    return [st for st in fit_stages(names) if set(en) <= set(st)] or [tuple(names)]
+
+
+def _staged_refit(valve, logs, names, en, offsets0, max_iter):
+    """`refit` in the stages of `confirm_stages`, each from the last."""
+    rf, offs = None, offsets0
+    for st in confirm_stages(names, en):
+        rf = refit(valve if rf is None else rf.valve, logs, st, offsets0=offs, max_iter=max_iter)
+        offs = rf.offsets
+    return rf
+
+
 def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40,
                   first: Refit | None = None, continuation=None) -> Refit:
     """The refit of `base` with `effect` added, the best (least cost) of
@@ -319,7 +339,16 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
 
     - from null: stage 1 the effect (and offsets) alone, the rest at the
       baseline (its start picked by cost among START_FACTORS x guess);
-      stage 2 everything, Fc and Fs from the start scan (`scanned_valve`);
+      stage 2 the effect with the damping DAMPING (sigma1, sigma2, where
+      fitted): the damping, which identification frees last
+      (`fit_stages`), is what absorbed the missing effect in the baseline
+      (measured on hidden_flow_force.csv, seed 3, full LuGre: sigma2 365
+      for 0.2, sigma1 108 for 470) while the loop width pins Fc, Fs; then
+      Fc and Fs from the start scan (`scanned_valve`) and the stages of
+      `confirm_stages` (with the effect: Fc, Fs; + vs, sigma0; all), each
+      from the last. Measured there: everything at once after stage 1
+      2.22 % (floor 1.19 %), the stages without stage 2 2.56 %, stage 2
+      from null (without stage 1) 2.48 %, all as here 1.18 %;
     - for each f in `starts` (default CONFIRM_STARTS) times the effect's
       typical strength (effects with `typical` values): stage 1 the
       effect with Fc, Fs (the friction that absorbed the effect in the
@@ -342,7 +371,11 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
     if first is None:
         vl = base.valve.with_effect(cls.null())
         rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
-        first = refit(scanned_valve(rf, logs, names + en), logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+        damp = tuple(n for n in names if n in DAMPING)
+        if damp:
+            rf = refit(rf.valve, logs, damp + en, offsets0=rf.offsets, max_iter=max_iter)
+        rf = _staged_refit(scanned_valve(rf, logs, names + en), logs, names + en, en, rf.offsets, max_iter)
+        first = rf
     best = first
     starts = CONFIRM_STARTS if starts is None else tuple(starts)
     if not cls.typical:

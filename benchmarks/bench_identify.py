@@ -19,7 +19,6 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import least_squares
 
 import valvejax as vj
-import valvejax as vj
 from valvejax._data.preprocess import current_spline
 from valvejax._data import preprocess as _dprep
 from valvejax._fit import starts as _fstarts
@@ -121,10 +120,9 @@ class Timer:
 
 def sse_valvejax(lg, vals):
     """Sum of squared output errors of valvejax's model (the fit's solver) at `vals`."""
-    from valvejax import STEP_POLICY
 
     v = vj.set_params(vj.thesis(), vals)
-    q = np.asarray(vj.simulate_log(v, lg, method=fit_method(lg)).q)
+    q = np.asarray(vj.simulate_log(v, lg, method=vj.STEP_POLICY.for_fit(lg.fs, lg.dither_hz)).q)
     return float(np.sum((q - np.asarray(lg.y)) ** 2))
 
 

@@ -7,12 +7,9 @@ same drive kind and solver, same fitted names) are solved together: their
 problems are stacked along a batch axis and the whole LM solve
 (`lm_solve`: residual, forward-mode Jacobian, damping loop) is
 `jax.vmap`ped inside one `eqx.filter_jit`. On a CPU this amortises the
-per-step overhead of the fixed-step solver's loop over the batch: measured
-(benchmarks/bench_identify.py, 20 logs of 6 s at 1 kHz, Fc and Fs, one
-core of the shared 2-core CPU) 27 CPU s batched vs 54 one by one, 150 with
-`fit` per log, which recompiles for every log (see `dynamic`);
-compilation of the batched solve costs ~30 CPU s once per structure and
-batch size. The batch runs until its slowest element stops (finished
+per-step overhead of the fixed-step solver's loop over the batch
+(benchmarks/results/bench_identify.md); the batched solve compiles once per
+structure and batch size. The batch runs until its slowest element stops (finished
 elements idle along), so batches are best of similar logs. Simulations run
 with `throw=False`; each element keeps its own LM status code, so one
 failing log does not stop the others: it comes back as not converged (or,
@@ -73,8 +70,7 @@ def _numeric(x) -> bool:
 def dynamic(prob):
     """The problem with its numeric Python-scalar leaves (e.g. each log's
     output span) as arrays: `eqx.filter_jit` treats Python scalars as static,
-    so `lm_solve` would recompile for every new log (measured:
-    16 s per log on this CPU); with arrays one compilation serves every log
+    so `lm_solve` would recompile for every new log; with arrays one compilation serves every log
     of the same structure."""
     return jax.tree.map(lambda x: jnp.asarray(x) if _numeric(x) and not eqx.is_array(x) else x, prob)
 

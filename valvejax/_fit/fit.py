@@ -1,53 +1,33 @@
 """Output-error identification of friction (and any other) parameters from
-ramp logs, with Gauss-Newton uncertainty and identifiability advice.
+ramp logs, with uncertainty, an honest end state and identifiability advice.
 
-The model is simulated over the whole log (driven by the measured current,
-or by the voltage when the log has none, see `logs.log_drive`) and compared
-with the measured output. The current is referenced to the command
-(`logs.filter_current`: its fit to the command plus the rest low-passed at
-1 Hz): on synthetic thesis-exp logs the model at the true parameters then
-sits at the data's noise floor (cost / floor 0.98-1.01 on 6, 15 and 30 s
-logs), where the thesis's 20 Hz low-pass of the whole current left it at 79x
-(6 s) and 852x (30 s) and moved the best fit away from the truth.
-Residuals are scaled by each log's output span:
+The model is simulated over the whole log (driven by the measured current
+referenced to the command, or by the voltage when the log has none:
+`preprocess.log_drive`) and compared with the measured output; the problem
+(`problem.py`: residuals scaled by each log's span, per-log offsets, bounds
+by reparametrisation) is solved by the one Levenberg-Marquardt (`lm.py`) on
+fixed-step RK4 (`STEP_POLICY.for_fit`: forward-mode Jacobians through the
+adaptive solver are wrong where the spool sticks at rest, RK4's are exact
+for its discrete scheme). With more than Fc, Fs the fit is staged
+(`fit_stages`).
 
-    r_k(theta) = (y_model,k(theta) + o_k - y_k) / span_k
+Starts: the loop geometry (`starts.initial_guess`), then line scans of the
+cost over Fs - Fc and Fc (`starts.scan_starts`), or the global phase over a
+`GlobalRange` (`starts.global_starts`, opt-in): with stick-slip the cost is
+rough across Fs - Fc (the slip heights set the slip count) and its valleys
+are narrow. A fit is "good" when converged, fit % >= min_fit_pct and its cost
+below NOISE_RATIO_LIMIT times the noise floor estimated from the data
+(`problem.noise_floor`); otherwise `fit` restarts from the scan's other
+minima and seeded points.
 
-with o_k an optional per-log sensor offset (a nuisance term). Parameters are
-reparametrised onto R by their physical bounds (`params.BOUNDS`): log-scale
-sigmoid for positive bounds, `hi sigmoid(theta)` when the lower bound is 0,
-linear sigmoid otherwise. The solver is Levenberg-Marquardt (Nielsen's
-damping update, Marquardt scaling) written as one `lax.while_loop` under one
-`eqx.filter_jit`; each iteration takes the residual and its forward-mode
-Jacobian (`jax.jacfwd`) in one pass; it was measured against
-`optimistix.LevenbergMarquardt` and `GaussNewton` (benchmarks/lm_choice.py,
-results/lm_choice.md). The model runs on fixed-step RK4 (`STEP_POLICY.for_fit`, 5e-4 s):
-forward-mode Jacobians through diffrax's adaptive Tsit5 were measured wrong
-where the spool sticks at rest (entries 1e7 times the finite difference on
-the final hold of a ramp log), RK4's match finite differences. With more
-than Fc, Fs the fit is staged (`fit_stages`).
-
-Starts: the loop geometry (`initial_guess`), then line scans of the cost
-over Fs - Fc and Fc (`scan_starts`, vmapped RK4 at 1 ms): with stick-slip
-the cost is rough across Fs - Fc (the slip heights set the slip count), the
-basin of the true minimum is ~ +-3 % wide there and the geometry guesses it
-only within 10-35 % (and Fc up to 14 % low: a second line at the start's
-Fs). A fit is "good" when converged, fit % >= min_fit_pct
-and its cost is below NOISE_RATIO_LIMIT times the noise floor estimated
-from the data (`noise_floor`); otherwise `fit` restarts from the scan's
-other minima and seeded points.
-
-Uncertainty, in physical coordinates (a parameter at its bound keeps its
-Jacobian column): the Gauss-Newton covariance s^2 (J^T J)^-1, s^2 = cost/(n-p),
-and a Newey-West sandwich with Andrews' data-driven bandwidth (residuals of
-stick-slip fits are correlated in time); `stderr` is the larger of the two,
-plus the covariance caused by noise in the measured current that drives the
-model (`drive_noise_covariance`, errors in variables): measured on 12 seeded
-15 s logs, the sandwich alone covered the truth at 3 SE in 88 % of the
-estimates (errors 2x the SE in RMS), with the drive-noise term in 100 %
-(RMS error/SE 0.83).
+Uncertainty (`uncertainty.py`), in physical coordinates (a parameter at its
+bound keeps its Jacobian column): the larger of the Gauss-Newton covariance
+and a Newey-West sandwich with Andrews' bandwidth (stick-slip residuals are
+correlated in time), plus the covariance caused by noise in the measured
+current that drives the model (errors in variables). The end state
+(`status.py`): `ok`, `suspect` with the reason, or `failed`. Measurements
+behind these choices: benchmarks/README.md and benchmarks/results/.
 """
-
 from __future__ import annotations
 
 import math

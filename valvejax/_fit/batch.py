@@ -29,6 +29,7 @@ cost above the noise-floor limit), with the scan's other minima and then
 from __future__ import annotations
 
 import time as _time
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import equinox as eqx
@@ -38,10 +39,12 @@ import numpy as np
 
 from .._data.log import Log
 from .._model.params import LUGRE, get_param, set_params
+from .._model.valve import Valve
+from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good
 from .lm import lm_solve
 from .problem import make_problem, make_transform, residual
-from .starts import N_RESTARTS, global_starts_many, initial_guess, multistart_points, scan_starts
+from .starts import N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts
 
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 
@@ -224,22 +227,24 @@ def _cost(s):
     return c if np.isfinite(c) else np.inf
 
 
-def fit_many(valve, logs, params=LUGRE, *, offsets=True, multistart=None, max_iter: int = 60,
-             guess: bool = True, ftol: float = 1e-6, xtol: float = 1e-8, gtol: float = 1e-10,
-             current_cutoff_hz="auto", min_fit_pct: float = 90.0, smoothing_s=(), staged: bool = True,
-             se_tol: float = 0.05, method=None, batch: bool = True, max_batch: int | None = 64,
-             scan: bool = True, dt_max_s: float | None = None, search=None):
+def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
+             multistart: int | None = None, max_iter: int = 60, guess: bool = True, ftol: float = 1e-6,
+             xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: float | str | None = "auto",
+             min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True,
+             se_tol: float = 0.05, method: FixedStep | None = None, batch: bool = True,
+             max_batch: int | None = 64, scan: bool = True, dt_max_s: float | None = None,
+             search: GlobalRange | None = None) -> list[FitResult | Exception]:
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
-    Same arguments and defaults as `fit`; the global phase's grid
-    (`search`, see `GlobalRange`) runs batched across logs of equal
-    structure (`global_starts_many`); `batch=False` solves log
-    by log (for comparison), `max_batch` caps the batch size (memory).
-    Returns a list, one item per log in order: a `FitResult` (check
-    `.converged`), or the exception (ValueError, LogError, ...) that made
-    that log unusable. `FitResult.time_s` is the log's share of its
-    batches' wall time plus its own post-processing.
+    **Arguments:** as `fit`, plus `batch` (False: log by log, for comparison)
+    and `max_batch` (the largest batch, for memory); with `search`, the global
+    phase's grid runs batched across logs of equal structure (`global_starts_many`).
+
+    **Returns:** one item per log, in order: a `FitResult` (read `.status`), or
+    the exception (`LogError`, `ValueError`, ...) that made that log unusable.
+    `FitResult.time_s` is the log's share of its batches' wall time plus its
+    own post-processing.
     """
     if isinstance(logs, Log):
         logs = [logs]

@@ -52,11 +52,12 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from .._data.log import as_logs
+from .._data.log import Log, as_logs
 from .. import _metrics as metrics
 from .._model.effects import EFFECTS, effect_params
 from .._model.library import LIBRARY, typical_effect
 from .._model.params import LUGRE, get_param, set_params
+from .._model.valve import Valve
 from .._results import LM_RESULTS, RESULTS
 from .._fit.fit import FitResult, finish, fit_stages
 from .._fit.lm import lm_continued
@@ -89,22 +90,28 @@ def _cost(prob, theta) -> float:
     return c if np.isfinite(c) else np.inf
 
 
-def refit(valve, logs, names=LUGRE, *, offsets0=None, max_iter: int = 40, ftol: float = 1e-6,
-          xtol: float = 1e-9, smooth_s=()) -> Refit:
-    """Least-squares fit of `names` (flat names, effects as "effect.param")
-    and one output offset per log, starting from `valve` (an effect
-    parameter at its null value on a bound starts at the best of
-    START_FACTORS times the effect's `guess`, by cost). The problem is
-    `refit_problem`, the solver `lm_solve` (`lm_continued`), the result
-    `fit`'s (`finish`, without the drive-noise covariance).
+def refit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE, *, offsets0=None,
+          max_iter: int = 40, ftol: float = 1e-6, xtol: float = 1e-9, smooth_s: Sequence[float] = ()) -> Refit:
+    """The least-squares refit that diagnosis uses for its baseline and for
+    each confirmation: `fit`'s problem, LM and finish, without its starts,
+    scans, stages and drive-noise covariance.
 
-    smooth_s: continuation windows (s, widest first): the fit is first run
-    on model and data averaged over each window, then on the raw outputs (up
-    to `max_iter` iterations each). A stick-slip staircase makes the raw
-    output-error cost jump whenever a slip moves by a sample or a step
-    appears or vanishes; averaged over more than a step period the
-    staircase is a ramp and the cost is much smoother (used by
-    `confirm_refit`, see experiments/results/diagnose_study.md)."""
+    **Arguments:**
+
+    - `valve`: the start (an effect parameter at its null value on a bound
+      starts at the best of START_FACTORS times the effect's `guess`, by cost).
+    - `logs`: a `Log` or a list of logs of one valve.
+    - `names`: flat parameter names (effects as "effect.param").
+    - `offsets0`: the per-log output offsets to start from (output unit).
+    - `max_iter`, `ftol`, `xtol`: the LM's limits per continuation stage.
+    - `smooth_s`: continuation windows (s, widest first): the fit is first run
+      on model and data averaged over each window, then on the raw outputs.
+      A stick-slip staircase makes the raw cost jump whenever a slip moves by
+      a sample; averaged over more than a step period it is much smoother.
+
+    **Returns:** a `FitResult` (`Refit` is its name here). Raises `ValueError`
+    when the model fails at the start.
+    """
     t0 = _time.perf_counter()
     logs = as_logs(logs)
     names = tuple(names)

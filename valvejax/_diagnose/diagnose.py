@@ -45,6 +45,7 @@ The steps (issue 4):
 from __future__ import annotations
 
 import time as _time
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax

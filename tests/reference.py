@@ -237,9 +237,9 @@ def _make_rhs(p, eff, drive, dither, seg, layout, mode=0):
             # a wild trial stage (huge x or v): NaN makes the solver reject the step
             return [math.nan] * n
 
-    def _rhs(t, y):
-        dy = [0.0] * n
-        # drive: command + dither through an averaged PWM (clipped to [0, Vmax])
+    def _drive(t):
+        """The voltage (command + dither through an averaged PWM, clipped to
+        [0, Vmax]) and its time derivative."""
         ud = u0 + slope * (t - t0)
         dud = slope
         if dA:
@@ -252,6 +252,11 @@ def _make_rhs(p, eff, drive, dither, seg, layout, mode=0):
             u, dud = Vmax, 0.0
         else:
             u = ud
+        return u, dud
+
+    def _rhs(t, y):
+        dy = [0.0] * n
+        u, dud = _drive(t)
         x, v, z = y[kx], y[kx + 1], y[kx + 2]
         if voltage:
             i = y[ki]
@@ -323,18 +328,7 @@ def _make_rhs(p, eff, drive, dither, seg, layout, mode=0):
 
     def aux(t, y):
         """(i, di/dt) at (t, y), as in the field."""
-        ud = u0 + slope * (t - t0)
-        dud = slope
-        if dA:
-            ph = dw * t + dph
-            ud += dA * sin(ph)
-            dud += dA * dw * cos(ph)
-        if ud <= 0.0:
-            u, dud = 0.0, 0.0
-        elif ud >= Vmax:
-            u, dud = Vmax, 0.0
-        else:
-            u = ud
+        u, dud = _drive(t)
         if voltage:
             i = float(y[ki])
             Rt = R * (1.0 + drift * t) if drift else R

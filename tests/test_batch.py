@@ -41,9 +41,9 @@ def test_structure_key_groups_equal_length_logs(logs):
     lg = logs[0]
     short = vj.log_from_arrays(lg.t[:-20], lg.u[:-20], lg.y[:-20], i=lg.i[:-20], path="short.csv")
     other = _fproblem.make_problem(v, [short], NAMES)
-    assert _fbatch._structure_key(p[0]) == _fbatch._structure_key(p[1]) == _fbatch._structure_key(p[2])
-    assert _fbatch._structure_key(p[0]) != _fbatch._structure_key(other)
-    b, _ = _fbatch.stack_problems(p)
+    assert _fproblem.structure_key(p[0]) == _fproblem.structure_key(p[1]) == _fproblem.structure_key(p[2])
+    assert _fproblem.structure_key(p[0]) != _fproblem.structure_key(other)
+    b, _ = _fproblem.stack_problems(p)
     assert b.ys[0].shape == (3,) + p[0].ys[0].shape
     np.testing.assert_array_equal(np.asarray(b.ys[0][1]), np.asarray(p[1].ys[0]))
 
@@ -79,7 +79,7 @@ def test_bad_element_is_reported_and_the_others_finish(logs):
     sts = _fbatch._run_chunk(probs, th0, *LM[:4], (), LM[4])
     assert int(sts[1].code) == 6 and not np.isfinite(float(sts[1].cost))
     for k in (0, 2):
-        alone = _flm.lm_solve(_fbatch.dynamic(probs[k]), jnp.asarray(th0[k]), *LM)
+        alone = _flm.lm_solve(_fproblem.dynamic(probs[k]), jnp.asarray(th0[k]), *LM)
         assert int(sts[k].code) == int(alone.code) and np.isfinite(float(alone.cost))
         np.testing.assert_allclose(np.asarray(sts[k].theta), np.asarray(alone.theta), rtol=1e-8)
 

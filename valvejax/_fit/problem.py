@@ -308,3 +308,54 @@ def residual_and_jacobian_phys(prob: FitProblem, p, offs):
     return r, Jp
 
 
+# ------------------------------------------- stacking problems for batched solves
+
+
+def structure_key(prob):
+    """Problems with equal keys can be stacked: same tree (static fields
+    included) and the same shapes of the array leaves."""
+    leaves, treedef = jax.tree.flatten(prob)
+    shapes = tuple((np.shape(x), str(np.asarray(x).dtype)) if eqx.is_array(x) else type(x).__name__
+                   for x in leaves)
+    return treedef, shapes
+
+
+def _same(a, b) -> bool:
+    if a is b:
+        return True
+    if eqx.is_array(a) and eqx.is_array(b):
+        return np.shape(a) == np.shape(b) and bool(np.array_equal(np.asarray(a), np.asarray(b)))
+    return type(a) is type(b) and a == b
+
+
+def _numeric(x) -> bool:
+    return eqx.is_array(x) or (isinstance(x, (int, float)) and not isinstance(x, bool))
+
+
+def dynamic(prob):
+    """The problem with its numeric Python-scalar leaves (e.g. each log's
+    output span) as arrays: `eqx.filter_jit` treats Python scalars as static,
+    so `lm_solve` would recompile for every new log; with arrays one compilation serves every log
+    of the same structure."""
+    return jax.tree.map(lambda x: jnp.asarray(x) if _numeric(x) and not eqx.is_array(x) else x, prob)
+
+
+def stack_problems(probs):
+    """Stack problems of one structure along a leading batch axis: every
+    numeric leaf is stacked (also those equal in all problems, so that one
+    compilation serves every batch of that structure and size), other
+    leaves must be identical and stay shared. Returns (batched, shared):
+    `eqx.combine` of one element of `batched` with `shared` is its problem."""
+    cols = list(zip(*[jax.tree.leaves(p) for p in probs]))
+    treedef = jax.tree.structure(probs[0])
+    b_leaves, s_leaves = [], []
+    for col in cols:
+        if all(_numeric(c) for c in col):
+            b_leaves.append(jnp.stack([jnp.asarray(c) for c in col]))
+            s_leaves.append(None)
+        elif all(_same(col[0], c) for c in col[1:]):
+            b_leaves.append(None)
+            s_leaves.append(col[0])
+        else:
+            raise ValueError(f"cannot batch problems that differ in a non-numeric leaf ({type(col[0]).__name__})")
+    return treedef.unflatten(b_leaves), treedef.unflatten(s_leaves)

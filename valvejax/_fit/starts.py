@@ -15,7 +15,7 @@ from .._data.log import Log
 from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
-from .problem import FitProblem, make_problem, model_outputs, noise_floor
+from .problem import FitProblem, make_problem, model_outputs, noise_floor, stack_problems, structure_key
 
 JUMP_GAP_SHARE = 0.25  # share of Fs - Fc in the loop's half-width (initial_guess)
 
@@ -512,8 +512,6 @@ def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_
     runs batched across logs of equal structure (one vmapped call per
     SCAN_BATCH points for all of them); the refinement runs per log.
     bases: one dict per log. Returns a list of (starts, info) or exceptions."""
-    from .batch import _structure_key, stack_problems  # (batch imports this module)
-
     out = [None] * len(logs)
     if "Fc" not in names or "Fs" not in names:
         return [([dict(b)], {}) for b in bases]
@@ -522,7 +520,7 @@ def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_
         try:
             gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, [lg], names, b, search, offsets, current_cutoff_hz)
             setups[k] = (gn, prob, pts)
-            groups.setdefault((_structure_key(prob), pts.shape), []).append(k)
+            groups.setdefault((structure_key(prob), pts.shape), []).append(k)
         except Exception as exc:
             out[k] = exc
     costs = {}

@@ -433,7 +433,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     status, reason = classify(converged=converged, finite=finite, at_bound=[nm for k, nm in enumerate(names) if at_bound[k]],
                               noise_ratio=ratio, white=white,
                               start_costs=list(start_costs) if start_costs is not None else [cost_scaled],
-                              reproducible=repro)
+                              reproducible=repro, values={**{n: float(get_param(prob.valve, n)) for n in ("Fc", "Fs")
+                                                             if n in param_names(prob.valve)}, **values})
     if status != "ok":
         advice.insert(0, f"the fit is {status}: {reason}; its standard errors are those of a {status} fit and "
                          "understate the real uncertainty")

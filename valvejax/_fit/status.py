@@ -66,7 +66,8 @@ def advice_for(name: str, *, dither: bool, v_max: float | None, vs: float | None
 
 
 def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: float, white: bool,
-             start_costs: list, reproducible: tuple[float, float] | None) -> tuple[str, str]:
+             start_costs: list, reproducible: tuple[float, float] | None,
+             values: dict | None = None) -> tuple[str, str]:
     """(status, reason) of a fit from its evidence (see the module docstring).
 
     **Arguments:**
@@ -77,6 +78,8 @@ def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: floa
     - `noise_ratio`: the cost over the noise floor estimated from the data.
     - `white`: every log's residual passes the whiteness test.
     - `start_costs`: the final costs of every start tried.
+    - `values`: the fitted values (a static level Fs below the Coulomb level Fc
+      is not a physical LuGre law: the log cannot tell them apart there).
     - `reproducible`: (RMS change in noise stds, largest change as a fraction of
       the span) of the model output between the fit's step and a four times
       finer one (None: not checked).
@@ -90,6 +93,9 @@ def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: floa
         reasons.append(f"ill-conditioned: the model output moves by {reproducible[0]:.2g} noise stds RMS "
                        f"({100 * reproducible[1]:.2g} % of the span at worst) when the solver step is refined "
                        "(a marginal stick-slip event), so the log cannot be reproduced at the solver's accuracy")
+    if values and "Fc" in values and "Fs" in values and values["Fs"] < values["Fc"] * (1.0 - 1e-6):
+        reasons.append(f"Fs = {values['Fs']:.4g} N below Fc = {values['Fc']:.4g} N (a static friction level below "
+                       "the sliding one): the log does not tell them apart here")
     if not converged:
         reasons.append("the optimiser did not stop by its rules (see message)")
     at_floor = noise_ratio <= OK_NOISE_RATIO or white

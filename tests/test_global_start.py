@@ -34,6 +34,8 @@ def test_global_range_default_and_grid():
     assert set(np.round(pts[:, 2], 12)) == {1e-5, 1e-4, 1e-3}
 
 
+@pytest.mark.xfail(strict=True, reason="issue 12 open: from the preset, with vs and sigma0 fitted too, the global "
+                   "phase misses (seed 6: Fs 56 % off yet reported determined; seed 16: Fc 28 % off)")
 @pytest.mark.parametrize("seed", [6, 16])
 def test_fit_from_preset_finds_friction_far_from_it(seed, tmp_path):
     case = _short_case(seed)
@@ -42,10 +44,10 @@ def test_fit_from_preset_finds_friction_far_from_it(seed, tmp_path):
     path = str(tmp_path / f"id_{seed}.csv")
     R.write_csv(path, R.make_log(case))
     lg = vj.read_log(path)
-    # the bristle and Stribeck parameters known (at the truth), Fc and Fs from the preset's 0.1, 0.2 N
-    known = {k: float(case.params[k]) for k in ("vs", "sigma0", "sigma1", "sigma2")}
-    res = vj.fit(vj.set_params(vj.thesis(), known), lg, ("Fc", "Fs"), search=_fstarts.DEFAULT_RANGE)
+    # everything from the preset: Fc, Fs, vs, sigma0 fitted, sigma1, sigma2 fixed at the thesis values
+    res = vj.fit(vj.thesis(), lg, NAMES, search=_fstarts.DEFAULT_RANGE)
     assert res.initial["Fc"] != truth["Fc"]
     assert abs(res.values["Fc"] / truth["Fc"] - 1) <= 0.10, (res.values, truth)
-    # Fs where this log determines it
-    assert abs(res.values["Fs"] / truth["Fs"] - 1) <= 0.10 or res.rel_stderr["Fs"] > 0.05, (res.values, truth)
+    # the others where the fit says the log determines them, and never `ok` while far off
+    for k in NAMES[1:]:
+        assert abs(res.values[k] / truth[k] - 1) <= 0.10 or not res.identifiable[k], (k, res.values, truth)

@@ -9,6 +9,7 @@ file and an interrupted run leaves the previous version intact.
 import csv
 import io
 import json
+import math
 import os
 import tempfile
 
@@ -39,9 +40,22 @@ def write_text_atomic(path, text: str) -> None:
         raise
 
 
+def _strict(obj):
+    """`obj` with non-finite floats as None (JSON has no inf or NaN) and NumPy scalars as Python ones."""
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):
+        return _strict(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def write_json_atomic(path, obj) -> None:
-    """Write JSON to `path` atomically."""
-    write_text_atomic(path, json.dumps(obj, indent=2, default=float) + "\n")
+    """Write JSON to `path` atomically (strict JSON: a non-finite number is written as null)."""
+    write_text_atomic(path, json.dumps(_strict(obj), indent=2, default=float, allow_nan=False) + "\n")
 
 
 def write_csv_atomic(path, header, rows) -> None:

@@ -42,7 +42,7 @@ from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good
-from .lm import lm_solve
+from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem
 from .problem import dynamic, make_problem, make_transform, residual, stack_problems, structure_key
 from .starts import N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts
 
@@ -106,6 +106,13 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
             n_it[k] += int(st.it)
             if np.isfinite(float(st.cost)):
                 th[k] = st.theta
+    # a broken forward-mode Jacobian (`lm.jacobian_broken`): that log's runs again with the secant one, as `fit`
+    for k, p in enumerate(probs):
+        if p.jac_rel_step == 0 and jacobian_broken(p, sts[k]):
+            st = lm_continued(secant_problem(dynamic(p)), th[k], smoothing_s, max_iter=int(max_iter),
+                              ftol=float(ftol), xtol=float(xtol), gtol=float(gtol), se_tol=float(se_tol))
+            n_it[k] += int(st.it)
+            sts[k] = st
     return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)]
 
 

@@ -52,7 +52,8 @@ from .problem import (make_problem, make_transform, noise_floor, residual_and_ja
 from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
-from .uncertainty import drive_noise_covariance, hac_covariance, inv_psd
+from .uncertainty import (Probe, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
+                          likelihood_probe)
 
 
 
@@ -68,6 +69,9 @@ ADVICE = {
     "Kp": "a log whose output spans the full range",
     "p0": "a log that starts from zero current",
 }
+EQUIVALENT_CHI2 = 4.0
+"""Two minima whose costs differ by at most this many noise variances are equally supported (their
+interval spans both)."""
 REL_SE_LIMIT = DETERMINED_REL_SE  # relative standard error above which a parameter is not determined by the logs
 
 
@@ -121,6 +125,7 @@ class FitResult(eqx.Module):
     noise_ratio: float = float("nan")  # cost / the noise floor estimated from the data
     white: bool = False  # every log's residual passes the whiteness test
     reproducibility: tuple | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
+    se_widening: dict | None = None  # name -> factor the likelihood probe widened its linearised error by
 
     def summary(self) -> str:
         """A few lines for humans."""
@@ -155,6 +160,8 @@ class FitResult(eqx.Module):
             "status": self.status, "status_reason": self.status_reason, "noise_ratio": self.noise_ratio,
             "white_residual": self.white, "stderr_valid": self.status == "ok",
             "reproducibility": None if self.reproducibility is None else list(self.reproducibility),
+            "se_widening": None if self.se_widening is None else
+            {k: (v if np.isfinite(v) else None) for k, v in self.se_widening.items()},
         }
 
 
@@ -276,9 +283,33 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             best = min(results, key=cost_of)
             if is_good(best, prob, min_fit_pct):
                 break
+    # the likelihood probe (uncertainty.likelihood_probe): a probed point below the fit's cost is a start
+    pr = probe_state(prob, best)
+    if pr is not None and pr.better_theta is not None:
+        ph = prob.transform.to_phys(pr.better_theta)
+        results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
+        old, best = best, min(results, key=cost_of)
+        first, pr = pr, probe_state(prob, best)
+        if pr is not None:  # the cost is rough at the scale of one standard error: the wider of the two
+            sc = np.maximum(pr.scale, first.scale)
+            r = np.asarray(best.r)
+            s2 = float(r @ r) / max(r.shape[0] - np.asarray(best.theta).shape[0], 1)
+            if cost_of(old) - cost_of(best) <= EQUIVALENT_CHI2 * s2:  # both minima equally supported
+                sc = np.maximum(sc, covering_scale(old.theta, best.theta, best.J, s2, len(names)))
+            pr = eqx.tree_at(lambda q: q.scale, pr, sc)
     return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
-                  start_costs=[cost_of(st) for st in results])
+                  start_costs=[cost_of(st) for st in results], probe=pr)
 
+
+
+def probe_state(prob, s) -> Probe | None:
+    """`likelihood_probe` at an LM state (None when its cost is not finite)."""
+    r = np.asarray(s.r)
+    if not np.all(np.isfinite(r)) or not np.all(np.isfinite(np.asarray(s.J))):
+        return None
+    m = np.asarray(s.theta).shape[0]
+    s2 = float(np.sum(r * r)) / max(r.shape[0] - m, 1)
+    return likelihood_probe(prob, np.asarray(s.theta), np.asarray(s.J), s2)
 
 
 def fit_pct_of_state(s, prob):
@@ -304,7 +335,7 @@ def is_good(s, prob, min_fit_pct, noise_ratio: float | None = None):
 
 
 def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True,
-           start_costs=None, assess: bool = True) -> FitResult:
+           start_costs=None, assess: bool = True, probe: Probe | None = None) -> FitResult:
     p = len(names)
     theta = np.asarray(s.theta)
     J = np.asarray(s.J)
@@ -343,9 +374,19 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     se_iid = np.sqrt(np.maximum(np.diag(cov_iid_p), 0))
     se_hac = np.sqrt(np.maximum(np.diag(cov_hac_p), 0))
     se = np.maximum(se_iid, se_hac)
+    # the likelihood probe widens the errors where the cost is not quadratic over +-1 SE (stick-slip)
+    if assess and ok and probe is None:
+        probe = probe_state(prob, s)
+    widen = np.ones(m)
+    if probe is not None:
+        widen[:p] = probe.scale
+        if probe.better_cost is not None and start_costs is not None:
+            start_costs = list(start_costs) + [float(probe.better_cost)]
+    se = se * widen
     # the larger of the two, as a covariance: HAC correlations with the larger variances
     c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
-    cov = c_hac * np.outer(se, se)
+    se_f = np.where(np.isfinite(se), se, 1e300)
+    cov = c_hac * np.outer(se_f, se_f)
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = (cov / np.outer(sd, sd))[:p, :p]
     values = {nm: float(phys[k]) for k, nm in enumerate(names)}
@@ -362,6 +403,10 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
         ident[nm] = bool(okk)
         if not okk:
             why = "it sits at its bound" if at_bound[k] else f"relative standard error {rel[nm]:.2g}"
+            if not at_bound[k] and not np.isfinite(widen[k]):
+                why = "the cost stays within one noise variance of its minimum over +-30 linearised standard errors"
+            elif not at_bound[k] and widen[k] > 1.5:
+                why += f", widened x{widen[k]:.2g} by the likelihood probe (the cost is not quadratic there)"
             what = advice_for(nm, dither=dithered, v_max=v_max, vs=vs_now,
                               base=ADVICE.get(nm, "a test that excites it"))
             advice.append(f"{nm} is not determined by these logs ({why}); to determine it, record {what}")
@@ -448,7 +493,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
                      log_paths=[lg.path for lg in logs], stderr_conditional=se_cond, theta=theta, jacobian=J,
                      spans=[float(sp) for sp in prob.spans], status=status, status_reason=reason,
                      noise_ratio=float(ratio), white=bool(white),
-                     reproducibility=None if repro is None else tuple(float(x) for x in repro))
+                     reproducibility=None if repro is None else tuple(float(x) for x in repro),
+                     se_widening={nm: float(widen[k]) for k, nm in enumerate(names)})
 
 
 

@@ -8,6 +8,8 @@ benchmarks/results/lm_choice.md)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -116,12 +118,57 @@ def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, 
 
 
 
+JAC_REL_STEP = 0.03
+"""The secant Jacobian's step (a fraction of each parameter, `residual_and_jacobian`) of the fallback."""
+
+JAC_BROKEN_SE = 1e-6
+"""A forward-mode Jacobian is broken when it gives a parameter a Gauss-Newton standard error below
+this in the fit coordinates (a relative error of a few ppm, which no log supports)."""
+
+
+def jacobian_broken(prob: FitProblem, st: LMState) -> bool:
+    """Whether the state's Jacobian is useless for the search: not finite, or
+    so large (forward-mode tangents grown through many slips) that it
+    gives some parameter a standard error below JAC_BROKEN_SE in the fit
+    coordinates. Then the LM cannot move (its steps shrink to nothing) and
+    a covariance from it is meaningless."""
+    J, r = np.asarray(st.J), np.asarray(st.r)
+    p = len(prob.names)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(r))):
+        return True
+    n, m = J.shape
+    s2 = float(r @ r) / max(n - m, 1)
+    H = J.T @ J
+    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    w, V = np.linalg.eigh(H / np.outer(d, d))
+    w = np.maximum(w, 1e-13 * max(float(w.max()), 1e-300))
+    var = np.diag((V / w) @ V.T) / d ** 2 * s2
+    return bool(np.min(np.sqrt(np.maximum(var[:p], 0.0))) < JAC_BROKEN_SE)
+
+
+def secant_problem(prob: FitProblem) -> FitProblem:
+    """`prob` with the secant Jacobian (steps of JAC_REL_STEP of each parameter)."""
+    return dataclasses.replace(prob, jac_rel_step=JAC_REL_STEP)
+
+
 def lm_continued(prob: FitProblem, theta0, smoothing_s=(), *, max_iter: int, ftol: float, xtol: float,
                  gtol: float, se_tol: float = 0.0) -> LMState:
     """`lm_solve` first on model and data averaged over each window of
     `smoothing_s` (s, widest first; the continuation), each run from the
     last, then on the raw outputs. Returns the last run's state with `it` the
-    iterations of all runs."""
+    iterations of all runs. When the forward-mode Jacobian is broken at the
+    end (`jacobian_broken`), the runs are redone from the last finite point
+    with the secant Jacobian (`secant_problem`), and their state is returned."""
+    st = _continued(prob, theta0, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, se_tol=se_tol)
+    if prob.jac_rel_step == 0 and jacobian_broken(prob, st):
+        th = st.theta if np.all(np.isfinite(np.asarray(st.theta))) and np.isfinite(float(st.cost)) else theta0
+        st2 = _continued(secant_problem(prob), th, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol,
+                         se_tol=se_tol)
+        st = eqx.tree_at(lambda x: x.it, st2, jnp.asarray(int(st.it) + int(st2.it)))
+    return st
+
+
+def _continued(prob, theta0, smoothing_s, *, max_iter, ftol, xtol, gtol, se_tol):
     theta, n_it, st = jnp.asarray(theta0), 0, None
     for w in tuple(float(w) for w in smoothing_s if w > 0) + (0.0,):
         pw = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(w))

@@ -91,6 +91,15 @@ class Transform(eqx.Module):
         return np.where(self.kind == 0, self.to_phys(th) * span_log * ds,
                         np.where(self.kind == 1, hi * ds, (hi - lo) * ds))
 
+    def rel_step(self, th, rel):
+        """The step in theta that changes each parameter by about the fraction
+        `rel` of its value (log kinds) or of its range (linear kind), at most 1."""
+        s = jax.nn.sigmoid(th)
+        lo, hi = jnp.asarray(self.lo, dtype=float), jnp.asarray(self.hi, dtype=float)
+        span_log = jnp.log(jnp.maximum(hi, 1e-300)) - jnp.log(jnp.maximum(lo, 1e-300))
+        g = jnp.where(self.kind == 0, span_log * s * (1.0 - s), jnp.where(self.kind == 1, 1.0 - s, s * (1.0 - s)))
+        return jnp.minimum(1.0, rel / jnp.maximum(g, 1e-12))
+
     def to_theta(self, p):
         p = np.asarray(p, dtype=float)
         lo, hi, kind = np.asarray(self.lo), np.asarray(self.hi), np.asarray(self.kind)
@@ -135,6 +144,8 @@ class FitProblem(eqx.Module):
     transform: Transform
     sigmas: tuple = ()  # the measurement noise std of each log (output unit, `filters.noise_std`)
     smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
+    jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward-mode Jacobian; > 0: secant (see
+    # `residual_and_jacobian`)
 
 
 def simulate_solutions(prob: FitProblem, values: dict, methods=None) -> list:
@@ -189,6 +200,30 @@ def residual(prob: FitProblem, theta):
     return jnp.where(bad, jnp.nan, r)
 
 
+def profiled_cost(prob: FitProblem, th):
+    """The cost (sum of squared scaled residuals, the problem's `smooth_s`
+    window applied) at the fit coordinates `th` of `prob.names`, with each
+    log's offset profiled out (set to its least-squares value, the residual's
+    mean) when the problem fits offsets; +inf where the simulation fails."""
+    p = len(prob.names)
+    outs, bad = model_outputs(prob, th[:p])
+    w = jnp.asarray(prob.smooth_s)
+    c = 0.0
+    for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans):
+        r = (o - y) / s
+        r = jnp.where(w > 0, metrics.period_average(t, r, jnp.where(w > 0, w, 1.0)), r)
+        if prob.n_off:
+            r = r - jnp.mean(r)
+        c = c + jnp.sum(r * r)
+    return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
+
+
+@eqx.filter_jit
+def profiled_costs(prob: FitProblem, thetas):
+    """`profiled_cost` vmapped over the rows of `thetas` (points x parameters)."""
+    return jax.vmap(lambda th: profiled_cost(prob, th))(thetas)
+
+
 def residual_and_jacobian(prob: FitProblem, theta):
     """Scaled residual vector (model + offset - measured)/span and its Jacobian
     in the fit coordinates (offsets last)."""
@@ -200,7 +235,18 @@ def residual_and_jacobian(prob: FitProblem, theta):
         q = jnp.concatenate([sm(t, o) / s for t, o, s in zip(prob.ts, outs, prob.spans)])
         return q, (q, bad)
 
-    Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(theta[:p])
+    if prob.jac_rel_step > 0:
+        # secant Jacobian: central differences over +-jac_rel_step of each parameter. Through stick-slip
+        # the forward-mode tangents can grow without bound (each slip amplifies them and sticking does not
+        # reset them), so the exact derivative of the discrete model says nothing about the cost a few %
+        # away; the secant one does
+        h = prob.transform.rel_step(theta[:p], prob.jac_rel_step)
+        E = jnp.diag(h)
+        Q = jax.vmap(lambda th: f(th)[0])(jnp.concatenate([theta[:p] + E, theta[:p] - E]))
+        Jp = ((Q[:p] - Q[p:]) / (2.0 * h[:, None])).T
+        q, bad = f(theta[:p])[1]
+    else:
+        Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(theta[:p])
     r = q - jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)])
     J = Jp
     if prob.n_off:

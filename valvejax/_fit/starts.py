@@ -15,7 +15,8 @@ from .._data.log import Log
 from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
-from .problem import FitProblem, make_problem, model_outputs, noise_floor, stack_problems, structure_key
+from .problem import (FitProblem, make_problem, model_outputs, noise_floor, profiled_cost, profiled_costs,
+                      stack_problems, structure_key)
 
 JUMP_GAP_SHARE = 0.25  # share of Fs - Fc in the loop's half-width (initial_guess)
 
@@ -169,24 +170,7 @@ NOISE_RATIO_LIMIT = 3.0
 N_RESTARTS = 2  # seeded restarts (after the scan's other minima) when the first start is not good
 
 
-@eqx.filter_jit
-def scan_costs(prob: FitProblem, thetas):
-    """Sum of squared scaled residuals at each row of `thetas` (vmapped, primal
-    only), each log's offset profiled out (the residual's mean removed) when
-    the problem has offsets; inf where the model fails."""
-    p = len(prob.names)
-
-    def one(th):
-        outs, bad = model_outputs(prob, th[:p])
-        c = 0.0
-        for o, y, s in zip(outs, prob.ys, prob.spans):
-            r = (o - y) / s
-            if prob.n_off:
-                r = r - jnp.mean(r)
-            c = c + jnp.sum(r * r)
-        return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
-
-    return jax.vmap(one)(thetas)
+scan_costs = profiled_costs  # the line scans' costs (`problem.profiled_costs`; smooth_s is 0 there)
 
 
 def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz="auto", n_keep: int = 4,
@@ -364,31 +348,14 @@ def decimate_log(lg: Log, fs_max_hz: float) -> Log:
                        is_leaf=lambda x: x is None)
 
 
-def _cost_impl(prob: FitProblem, th):
-    p = len(prob.names)
-    outs, bad = model_outputs(prob, th[:p])
-    w = jnp.asarray(prob.smooth_s)
-    c = 0.0
-    for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans):
-        r = (o - y) / s
-        r = jnp.where(w > 0, metrics.period_average(t, r, jnp.where(w > 0, w, 1.0)), r)
-        if prob.n_off:
-            r = r - jnp.mean(r)
-        c = c + jnp.sum(r * r)
-    return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
-
-
-@eqx.filter_jit
-def grid_costs(prob: FitProblem, thetas):
-    """`scan_costs` with the problem's `smooth_s` window on the residual."""
-    return jax.vmap(lambda th: _cost_impl(prob, th))(thetas)
+grid_costs = profiled_costs  # the grid's costs: the problem's profiled cost (`problem.profiled_costs`)
 
 
 @eqx.filter_jit
 def grid_costs_batch(batched, shared, thetas):
     """`grid_costs` vmapped over problems stacked by `batch.stack_problems`
     (thetas: logs x points x parameters)."""
-    return jax.vmap(lambda b, th: jax.vmap(lambda t: _cost_impl(eqx.combine(b, shared), t))(th))(batched, thetas)
+    return jax.vmap(lambda b, th: jax.vmap(lambda t: profiled_cost(eqx.combine(b, shared), t))(th))(batched, thetas)
 
 
 def _pad(th, batch=SCAN_BATCH):

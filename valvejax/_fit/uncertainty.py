@@ -1,7 +1,8 @@
 """Uncertainty of the estimates: the Gauss-Newton covariance, a Newey-West
 sandwich with Andrews' data-driven bandwidth (residuals of stick-slip fits are
-correlated in time), and the covariance caused by noise in the measured
-current that drives the model (errors in variables)."""
+correlated in time), the covariance caused by noise in the measured
+current that drives the model (errors in variables), and the likelihood
+probe that checks the linearisation behind all of them (`likelihood_probe`)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from .._data.preprocess import current_noise_std, current_spline
 from .._model.params import set_params
 from .._solve.methods import FixedStep
 from .._solve.simulate import integrate
-from .problem import FitProblem
+from .problem import FitProblem, profiled_costs
 
 
 def andrews_bandwidth(G) -> float:
@@ -144,3 +145,119 @@ def drive_noise_covariance(prob: FitProblem, logs, p, Jph, *, n_draws: int = 16,
     return cov
 
 
+
+
+PROBE_LEVELS = (1.0, 3.0, 10.0, 30.0)
+"""Steps (in linearised standard errors) at which `likelihood_probe` evaluates the cost."""
+
+PROBE_BATCH = 16
+
+
+class Probe(eqx.Module):
+    """The result of `likelihood_probe`.
+
+    **Arguments:**
+
+    - `scale`: per fitted parameter, the factor (>= 1, or inf) by which its
+      linearised standard error must be widened so that the cost rises by one
+      noise variance at +-1 standard error along its profile direction.
+    - `delta_chi2`: per parameter, (minus side, plus side) rise of the cost in
+      noise variances at 1 linearised standard error (1 for an exactly
+      quadratic cost).
+    - `better_theta`: the fit coordinates of the parameters (offsets
+      profiled out) of a probed point whose cost is below the fit's by more
+      than one noise variance, or None.
+    - `better_cost`: that point's cost (scaled units), or None.
+    - `n_sim`: simulations spent.
+    """
+
+    scale: np.ndarray
+    delta_chi2: np.ndarray
+    better_theta: np.ndarray | None
+    better_cost: float | None
+    n_sim: int
+
+
+def likelihood_probe(prob: FitProblem, theta, J, s2: float, levels=PROBE_LEVELS) -> Probe:
+    """Check the linearisation behind the standard errors where the cost is
+    rough (stick-slip): for each fitted parameter k, move along its profile
+    direction d_k = C[:, k] / sqrt(C_kk) (C = s2 (J^T J)^-1, the Gauss-Newton
+    covariance in the fit coordinates: the direction in which the other
+    parameters compensate a change of k, one linearised standard error long)
+    and evaluate the cost, the offsets profiled out (`profiled_costs`), at
+    +-lambda d_k for lambda in `levels`. For a quadratic cost it rises by
+    lambda^2 s2. The parameter's interval is where the rise first reaches s2
+    (interpolated as if quadratic between the fit and the first level that
+    reaches it); `scale` is its half-width over the linearised one, never
+    below 1. A level that never reaches it gives inf: the cost is flat over
+    +-max(levels) standard errors, so the log does not determine the
+    parameter, however small its linearised error.
+
+    **Arguments:**
+
+    - `prob`: the fit's problem.
+    - `theta`: the solution in the fit coordinates (parameters, then offsets).
+    - `J`: the Jacobian of the scaled residual at `theta` (the LM's).
+    - `s2`: the residual variance per sample (scaled units).
+    - `levels`: the steps in linearised standard errors, increasing.
+
+    **Returns:** a `Probe`.
+    """
+    p = len(prob.names)
+    theta = np.asarray(theta, float)
+    J = np.asarray(J, float)
+    C = s2 * inv_psd(J.T @ J)
+    th = theta[:p]
+    sd = np.sqrt(np.maximum(np.diag(C)[:p], 1e-300))
+    D = (C[:p, :p] / sd[None, :]).T  # row k: the profile direction of parameter k, one SE long
+
+    def costs(rows):
+        rows = np.asarray(rows, float)
+        n = rows.shape[0]
+        m = -(-n // PROBE_BATCH) * PROBE_BATCH
+        rows = np.concatenate([rows, np.repeat(rows[-1:], m - n, axis=0)])
+        return np.concatenate([np.asarray(profiled_costs(prob, jnp.asarray(rows[k:k + PROBE_BATCH])))
+                               for k in range(0, m, PROBE_BATCH)])[:n]
+
+    c0 = float(costs(th[None, :])[0])
+    n_sim = 1
+    scale = np.full(p, np.inf)
+    d1 = np.full((p, 2), np.nan)
+    lam_side = np.full((p, 2), np.inf)
+    best_c, best_th = c0 - s2, None
+    active = [(k, j) for k in range(p) for j in range(2)]
+    for lam in levels:
+        if not active:
+            break
+        rows = [th + (2 * j - 1) * lam * D[k] for k, j in active]
+        c = costs(rows)
+        n_sim += len(rows)
+        still = []
+        lam_prev = 0.0 if lam == levels[0] else levels[list(levels).index(lam) - 1]
+        for (k, j), ck, row in zip(active, c, rows):
+            dchi = (ck - c0) / s2 if np.isfinite(ck) else np.inf
+            if lam == levels[0]:
+                d1[k, j] = dchi
+            if np.isfinite(ck) and ck < best_c:
+                best_c, best_th = float(ck), np.asarray(row)
+            if dchi >= 1.0:
+                lam_side[k, j] = max(lam_prev, lam / np.sqrt(dchi)) if np.isfinite(dchi) else lam  # a wall: at most lam
+            else:
+                still.append((k, j))
+        active = still
+    for k in range(p):
+        scale[k] = max(1.0, float(np.max(lam_side[k])))
+    return Probe(scale=scale, delta_chi2=d1, better_theta=best_th,
+                 better_cost=None if best_th is None else best_c, n_sim=n_sim)
+
+
+def covering_scale(theta_a, theta_b, J, s2: float, p: int) -> np.ndarray:
+    """Per parameter, the factor (>= 1) by which the linearised standard
+    errors at `theta_b` (Gauss-Newton from `J`, residual variance `s2`)
+    must be widened to reach `theta_a`: two minima whose costs differ by a
+    few noise variances are equally supported by the data, so the interval
+    spans both (fit coordinates, the first `p` entries)."""
+    C = s2 * inv_psd(np.asarray(J).T @ np.asarray(J))
+    se = np.sqrt(np.maximum(np.diag(C)[:p], 1e-300))
+    d = np.abs(np.asarray(theta_a)[:p] - np.asarray(theta_b)[:p])
+    return np.maximum(1.0, d / se)

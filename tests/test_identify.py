@@ -155,7 +155,7 @@ def test_unknown_parameter_is_a_clear_error():
 def test_wrong_output_kind_is_a_clear_error():
     lg = _log(scale=0.2, fs=500.0)
     with pytest.raises(ValueError, match="output"):
-        vj.fit(vj.thesis("pressure"), lg, ("Fc",))
+        vj.fit(vj.thesis(vj.PressureOutput()), lg, ("Fc",))
 
 
 def test_transform_roundtrip_respects_bounds():

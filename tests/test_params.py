@@ -53,7 +53,31 @@ def test_bad_valve_files_name_the_file_and_the_problem(tmp_path, text, match):
 
 
 def test_pressure_output_preset():
-    vl = vj.thesis(output="pressure")
+    vl = vj.thesis(output=vj.PressureOutput())
     assert vl.output.name == "p" and vl.output.unit == "bar"
     x12 = 20 * 0.12 / 17000
     assert float(vl.output(x12)) == pytest.approx(350.0)
+
+
+def test_string_options_are_deprecated_spellings():
+    import warnings
+
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        vl = vj.thesis("pressure")
+    assert isinstance(vl.output, vj.PressureOutput)
+    assert any(issubclass(x.category, DeprecationWarning) and x.filename == __file__ for x in w)
+    assert float(vl.output.Kp) == float(vj.thesis(vj.PressureOutput()).output.Kp)
+    with pytest.raises(ValueError, match="FlowOutput"):
+        vj.thesis("volume")
+    lg = vj.shipped_log()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        d_old = vj.log_drive(lg, cutoff_hz="auto")
+    assert any(issubclass(x.category, DeprecationWarning) and x.filename == __file__ for x in w)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d_new = vj.log_drive(lg, cutoff_hz=vj.AutoCutoff())
+    assert type(d_old) is type(d_new)
+    with pytest.raises(ValueError, match="AutoCutoff"):
+        vj.log_drive(lg, cutoff_hz="fast")

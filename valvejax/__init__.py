@@ -128,6 +128,7 @@ from ._data.io import (  # noqa: E402
 from ._data.log import Log as Log, log_from_arrays as log_from_arrays, log_from_dataframe as log_from_dataframe  # noqa: E402
 from ._data.filters import detect_segments as detect_segments  # noqa: E402
 from ._data.preprocess import (  # noqa: E402
+    AutoCutoff as AutoCutoff,
     log_drive as log_drive,
     simulate_log as simulate_log,
 )

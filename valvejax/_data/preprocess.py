@@ -8,17 +8,58 @@
 
 from __future__ import annotations
 
+import warnings
+
+import equinox as eqx
 import numpy as np
 
-from .._drives import CurrentDrive, VoltageDrive
+from .._custom_types import ArrayLike, Float
+from .._drives import AbstractDrive, CurrentDrive, VoltageDrive
+from .._model.valve import Valve
 from .._signals import LogSignal, Spline
 from .._solve.methods import STEP_POLICY
-from .._solve.simulate import simulate
+from .._solve.simulate import Solution, simulate
 from .filters import lowpass
 from .log import Log
 
 THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
 REF_RESIDUAL_HZ = 1.0  # low-pass (Hz) of the current's deviation from the command-referenced fit, no dither
+
+
+class AutoCutoff(eqx.Module):
+    """The current's low-pass cut-off chosen from the log (the default of every
+    `current_cutoff_hz` / `cutoff_hz` option): without dither the default
+    cut-off (1 Hz for the rest after the command reference, 20 Hz for the
+    whole current, the thesis's Appendix), with dither 3x the dither
+    frequency; no filtering at or above 0.45 fs (see `filter_current`).
+
+    **Arguments:** none (a marker; `AutoCutoff()`).
+    """
+
+
+Cutoff = float | AutoCutoff | None
+"""A current low-pass option: a cut-off (Hz), `AutoCutoff()`, or None (unfiltered)."""
+
+
+def as_cutoff(cutoff_hz: float | AutoCutoff | str | None, stacklevel: int = 3) -> float | AutoCutoff | None:
+    """The typed cut-off option: the string `"auto"` (release 0.1's spelling,
+    kept for one release) becomes `AutoCutoff()` with a DeprecationWarning;
+    `AutoCutoff()`, None and numbers pass unchanged.
+
+    **Arguments:**
+
+    - `cutoff_hz`: a cut-off (Hz), `AutoCutoff()`, None, or the deprecated `"auto"`.
+    - `stacklevel`: the warning's stack level (the caller of the public function).
+
+    **Returns:** `AutoCutoff()`, None or the cut-off (Hz).
+    """
+    if isinstance(cutoff_hz, str):
+        if cutoff_hz != "auto":
+            raise ValueError(f"cutoff must be a frequency (Hz), AutoCutoff() or None, not {cutoff_hz!r}")
+        warnings.warn('the cut-off "auto" is deprecated; use valvejax.AutoCutoff()', DeprecationWarning,
+                      stacklevel=stacklevel)
+        return AutoCutoff()
+    return cutoff_hz
 
 
 def command_reference(log: Log, i):
@@ -31,16 +72,17 @@ def command_reference(log: Log, i):
     return A @ b
 
 
-def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", reference: bool = True):
+def filter_current(log: Log, i: Float[ArrayLike, " n *columns"], cutoff_hz: Cutoff = AutoCutoff(),
+                   reference: bool = True) -> Float[np.ndarray, " n *columns"]:
     """A current series i (A) at log.t as the model's drive (linear in i; a
     2-D i is filtered column by column).
 
     reference=True (default): the fit to the command (`command_reference`)
     plus the rest (i minus that fit: measurement noise, dither, amplifier
     lag) zero-phase low-passed (5th-order Butterworth, filtfilt) at the
-    cutoff; "auto": REF_RESIDUAL_HZ (1 Hz) without dither, 3x the dither
+    cutoff; `AutoCutoff()`: REF_RESIDUAL_HZ (1 Hz) without dither, 3x the dither
     frequency with dither (capped below Nyquist). The command's ramp corners
-    stay sharp. reference=False: the whole current low-passed ("auto": 20 Hz,
+    stay sharp. reference=False: the whole current low-passed (`AutoCutoff()`: 20 Hz,
     the thesis's Appendix, or 3x the dither frequency). cutoff None: unfiltered.
 
     Why: the thesis's 20 Hz low-pass of the whole current rounds the ramp
@@ -49,7 +91,19 @@ def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", referenc
     small vibrating forces) and the staircase after it; with the command
     reference and its rest at 1 Hz the model at the true parameters sits at
     the data's noise floor (benchmarks/README.md, "Measurements behind the
-    code's choices")."""
+    code's choices").
+
+    **Arguments:**
+
+    - `log`: the log (its `t`, `u`, `fs` and detected dither frequency).
+    - `i`: the current series (A) at `log.t`, or columns of series.
+    - `cutoff_hz`: the low-pass cut-off (Hz), `AutoCutoff()` (default) or None
+      (unfiltered); the string `"auto"` is deprecated.
+    - `reference`: filter only the rest after the command reference (default True).
+
+    **Returns:** the filtered current (A), the shape of `i`.
+    """
+    cutoff_hz = as_cutoff(cutoff_hz)
     i = np.asarray(i, float)
     if reference and log.u is not None:
         fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)
@@ -62,28 +116,31 @@ def filter_current(log: Log, i, cutoff_hz: float | str | None = "auto", referenc
     return i if fc is None else lowpass(i, log.fs, fc)
 
 
-def current_for_drive(log: Log, cutoff_hz: float | str | None = "auto", reference: bool = True):
+def current_for_drive(log: Log, cutoff_hz: Cutoff = AutoCutoff(), reference: bool = True) -> Float[np.ndarray, " n"]:
     """The measured current (A) as used to drive the model (`filter_current`)."""
     if log.i is None:
         raise ValueError(f"{log.path}: the log has no current column")
     return filter_current(log, log.i, cutoff_hz, reference)
 
 
-def current_cutoff_hz(log: Log, cutoff_hz="auto", default_hz: float = THESIS_CUTOFF_HZ):
-    """The low-pass cutoff (Hz) for "auto" (default_hz without dither, 3x the
+def current_cutoff_hz(log: Log, cutoff_hz: Cutoff = AutoCutoff(), default_hz: float = THESIS_CUTOFF_HZ) -> float | None:
+    """The low-pass cutoff (Hz) for `AutoCutoff()` (default_hz without dither, 3x the
     dither frequency with it; None at or above 0.45 fs) or the given one."""
+    cutoff_hz = as_cutoff(cutoff_hz)
     if cutoff_hz is None:
         return None
-    if cutoff_hz == "auto":
+    if isinstance(cutoff_hz, AutoCutoff):
         fc = default_hz if log.dither_hz is None else 3.0 * log.dither_hz
         return fc if fc < 0.45 * log.fs else None
     return float(cutoff_hz)
 
 
-def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: float | str | None = "auto"):
+def log_drive(log: Log, dither_frequency_hz: float | None = None,
+              cutoff_hz: Cutoff = AutoCutoff()) -> CurrentDrive | VoltageDrive:
     """The drive of a log: `CurrentDrive` from the (filtered) measured current
     when the log has one, else `VoltageDrive(Sampled(t, u))` through the coil
     equation. dither_frequency_hz defaults to the detected one."""
+    cutoff_hz = as_cutoff(cutoff_hz)
     fd = log.dither_hz if dither_frequency_hz is None else dither_frequency_hz
     t = np.asarray(log.t)
     if log.i is not None:
@@ -92,7 +149,7 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None, cutoff_hz: flo
     return VoltageDrive(LogSignal.of(t, np.asarray(log.u)))
 
 
-def current_spline(log: Log, i, cutoff_hz="auto"):
+def current_spline(log: Log, i: Float[ArrayLike, " n *columns"], cutoff_hz: Cutoff = AutoCutoff()) -> Spline:
     """A current series i (A) at log.t as the model's drive: `filter_current`,
     then a C2 cubic spline through every sample, so that the adaptive solver
     does not stop at every sample's kink (the command reference's sharp ramp
@@ -117,8 +174,10 @@ def current_noise_std(log: Log) -> float:
     return float(np.std(hp[10:-10]) / np.sqrt(1.0 - 2.0 * f_hp / log.fs))
 
 
-def simulate_log(valve, log: Log, *, drive=None, current_cutoff_hz="auto", **simulate_kw):
+def simulate_log(valve: Valve, log: Log, *, drive: AbstractDrive | None = None,
+                 current_cutoff_hz: Cutoff = AutoCutoff(), **simulate_kw) -> Solution:
     """Simulate `valve` driven as in `log` (see `log_drive`), sampled at log.t."""
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     drive = log_drive(log, cutoff_hz=current_cutoff_hz) if drive is None else drive
     simulate_kw.setdefault("method", STEP_POLICY.for_log(log.fs, log.dither_hz))
     return simulate(valve, drive, ts=np.asarray(log.t), **simulate_kw)

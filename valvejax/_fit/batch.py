@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._data.log import Log
+from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
@@ -179,7 +180,7 @@ def _cost(s):
 
 def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
              multistart: int | None = None, max_iter: int = 60, guess: bool = True, ftol: float = 1e-6,
-             xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: float | str | None = "auto",
+             xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
              min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True,
              se_tol: float = 0.05, method: FixedStep | None = None, batch: bool = True,
              max_batch: int | None = 64, scan: bool = True, dt_max_s: float | None = None,
@@ -196,6 +197,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     `FitResult.time_s` is the log's share of its batches' wall time plus its
     own post-processing.
     """
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     if isinstance(logs, Log):
         logs = [logs]
     logs = list(logs)

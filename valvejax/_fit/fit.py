@@ -42,6 +42,7 @@ from jaxtyping import Float
 
 from .. import _metrics as metrics
 from .._data.log import Log, as_logs
+from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .._model.valve import Valve
@@ -181,7 +182,7 @@ def fit_stages(names) -> list[tuple]:
 
 def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
         multistart: int | None = None, max_iter: int = 60, joint=None, guess: bool = True, ftol: float = 1e-6,
-        xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: float | str | None = "auto",
+        xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
         min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
         method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,
         dt_max_s: float | None = None, search: GlobalRange | None = None) -> FitResult:
@@ -210,7 +211,8 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
       experimental: on the independent reference logs it has not yet met its
       accuracy target and it is slower, experiments/results/identify_study.md).
     - `staged`: fit in the stages of `fit_stages`, each from the last.
-    - `current_cutoff_hz`: the drive current's processing (`filter_current`).
+    - `current_cutoff_hz`: the drive current's low-pass (`filter_current`): a
+      cut-off (Hz), `AutoCutoff()` (default) or None.
     - `method`, `dt_max_s`: the model's solver (default `STEP_POLICY.for_fit`).
     - `drive_noise`: add the covariance caused by noise in the measured
       current (`drive_noise_covariance`) to the standard errors.
@@ -222,6 +224,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     parameters the logs do not determine and the advice, fit %, residuals.
     """
     t_start = _time.perf_counter()
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     logs = as_logs(logs)
     names = tuple(params)
     pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
@@ -303,7 +306,7 @@ def is_good(s, prob, min_fit_pct, noise_ratio: float | None = None):
 
 
 
-def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True,
+def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz: Cutoff = AutoCutoff(), drive_noise=True,
            start_costs=None, assess: bool = True) -> FitResult:
     p = len(names)
     theta = np.asarray(s.theta)

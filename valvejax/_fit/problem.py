@@ -15,6 +15,7 @@ the joint fit all solve this problem with `lm.lm_solve`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -23,10 +24,12 @@ import numpy as np
 import scipy.special
 
 from .. import _metrics as metrics
+from .._custom_types import Array, Float
 from .._data.filters import noise_std
 from .._data.log import Log, as_logs
-from .._data.preprocess import log_drive, simulate_log
+from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff, log_drive, simulate_log
 from .._model.params import BOUNDS, get_param, param_names, set_params
+from .._model.valve import Valve
 from .._solve.methods import STEP_POLICY
 from .._solve.simulate import integrate
 
@@ -220,11 +223,12 @@ def check_names(valve, names):
         raise ValueError(f"parameter names repeat: {list(names)}")
 
 
-def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", method=None,
+def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), method=None,
                  dt_max_s: float | None = None) -> FitProblem:
     """The least-squares problem of `fit` (for `residual_fn` and batching).
     method: the model's solver for every log (default `STEP_POLICY.for_fit` per
     log, with `dt_max_s` as its largest RK4 step when given)."""
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     logs = as_logs(logs)
     names = tuple(names)
     check_names(valve, names)
@@ -250,10 +254,28 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz="auto", 
                     n_off=len(logs) if offsets else 0, transform=tr, sigmas=tuple(sigmas))
 
 
-def residual_fn(valve, logs, names, *, offsets=False, current_cutoff_hz="auto"):
-    """theta -> stacked scaled residuals (model + offsets - measured)/span, theta
-    in the fit's internal coordinates (see `Transform`; offsets appended in
-    the output's unit). Returns (fn, theta_at_valve)."""
+def residual_fn(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str], *, offsets: bool = False,
+                current_cutoff_hz: Cutoff = AutoCutoff()) -> tuple[
+                    Callable[[Float[Array, " p"]], Float[Array, " m"]], Float[np.ndarray, " p"]]:
+    """The residual function of `fit`'s least-squares problem, for one's own
+    solver or checks: theta -> stacked scaled residuals
+    (model + offsets - measured) / span, theta in the fit's internal
+    coordinates (see `Transform`; offsets appended in the output's unit).
+
+    **Arguments:**
+
+    - `valve`: the model (its parameters give the returned theta).
+    - `logs`: a `Log` or a list of logs of one valve.
+    - `names`: the flat parameter names in theta (`param_names`).
+    - `offsets`: append one output offset per log to theta (default False).
+    - `current_cutoff_hz`: the drive current's low-pass (`filter_current`): a
+      cut-off (Hz), `AutoCutoff()` (default) or None.
+
+    **Returns:** `(fn, theta_at_valve)`: the jitted residual function
+    (dimensionless residuals, all logs' samples stacked) and the internal
+    coordinates of `valve`'s parameters (zero offsets appended).
+    """
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     prob = make_problem(valve, logs, names, offsets=offsets, current_cutoff_hz=current_cutoff_hz)
     th0 = np.concatenate([prob.transform.to_theta([float(get_param(valve, n)) for n in names]),
                           np.zeros(prob.n_off)])
@@ -265,8 +287,19 @@ def residual_fn(valve, logs, names, *, offsets=False, current_cutoff_hz="auto"):
     return fn, th0
 
 
-def model_output(valve, log: Log, current_cutoff_hz="auto"):
-    """The simulated output of `valve` driven as in `log`, at log.t (numpy)."""
+def model_output(valve: Valve, log: Log, current_cutoff_hz: Cutoff = AutoCutoff()) -> Float[np.ndarray, " n"]:
+    """The simulated output of `valve` driven as in `log` (`simulate_log`), at `log.t`.
+
+    **Arguments:**
+
+    - `valve`: the model.
+    - `log`: the log whose drive (measured current or voltage) drives it.
+    - `current_cutoff_hz`: the drive current's low-pass (`filter_current`): a
+      cut-off (Hz), `AutoCutoff()` (default) or None.
+
+    **Returns:** the model output at `log.t`, in the output's unit (e.g. L/min).
+    """
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     return np.asarray(simulate_log(valve, log, current_cutoff_hz=current_cutoff_hz).q)
 
 

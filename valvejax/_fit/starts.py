@@ -12,6 +12,7 @@ import numpy as np
 
 from .. import _metrics as metrics
 from .._data.log import Log
+from .._data.preprocess import AutoCutoff, Cutoff
 from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
@@ -189,7 +190,7 @@ def scan_costs(prob: FitProblem, thetas):
     return jax.vmap(one)(thetas)
 
 
-def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz="auto", n_keep: int = 4,
+def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), n_keep: int = 4,
                 prob=None, method=None, dt_max_s=None, d_factors=None, rerank: bool = True):
     """Better starts for Fc, Fs by two cheap line scans of the cost (one
     vmapped batch of simulations each, RK4 at SCAN_DT_S, the other
@@ -420,7 +421,7 @@ def _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz):
 
 
 def grid_search(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                current_cutoff_hz="auto"):
+                current_cutoff_hz: Cutoff = AutoCutoff()):
     """Step 1 of the global phase (see `GlobalRange`): the grid's costs.
     Returns (names of the grid, points (physical), costs, noise floor of the grid's problem)."""
     gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz)
@@ -429,7 +430,7 @@ def grid_search(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RA
 
 
 def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalRange = DEFAULT_RANGE, *,
-                 offsets=True, current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+                 offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
     """Steps 2-4 of the global phase (see `GlobalRange`) from the grid's
     costs. Returns (starts, info): dicts of every name in `names` (others at
     `base`), best first on the fit's model."""
@@ -489,7 +490,7 @@ def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalR
 
 
 def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                  current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+                  current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
     """The global start phase over `search`'s physical range (see
     `GlobalRange`): grid, line scans around its best cells, vs and sigma0
     levels, ranking on the fit's model. `base`: the loop-geometry guess
@@ -507,7 +508,7 @@ def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_
 
 
 def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                       current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+                       current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
     """`global_starts` for many logs fitted separately (`fit_many`): the grid
     runs batched across logs of equal structure (one vmapped call per
     SCAN_BATCH points for all of them); the refinement runs per log.

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._data.preprocess import current_noise_std, current_spline
+from .._data.preprocess import AutoCutoff, Cutoff, current_noise_std, current_spline
 from .._model.params import set_params
 from .._solve.methods import FixedStep
 from .._solve.simulate import integrate
@@ -106,7 +106,7 @@ def _drive_vjps(prob: FitProblem, k: int, p, cotangents):
 
 
 def drive_noise_covariance(prob: FitProblem, logs, p, Jph, *, n_draws: int = 16, seed: int = 0,
-                           current_cutoff_hz="auto"):
+                           current_cutoff_hz: Cutoff = AutoCutoff()):
     """Covariance of the estimates caused by noise in the measured current
     that drives the model (errors in variables), by linearised Monte Carlo:
     white noise of the std found in the logged current (`current_noise_std`)

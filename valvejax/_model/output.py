@@ -11,6 +11,8 @@
   range); identification fits Kp and p0 from a log.
 """
 
+import warnings
+
 import equinox as eqx
 
 
@@ -45,3 +47,28 @@ class PressureOutput(AbstractOutput):
 
     def __call__(self, x):
         return self.p0 + self.Kp * x
+
+
+def as_output(output: "AbstractOutput | str", stacklevel: int = 3) -> AbstractOutput:
+    """The typed output option: the strings `"flow"` / `"pressure"` (release
+    0.1's spelling, kept for one release) become `FlowOutput()` /
+    `PressureOutput()` with a DeprecationWarning; an `AbstractOutput` passes.
+
+    **Arguments:**
+
+    - `output`: an `AbstractOutput`, or the deprecated `"flow"` / `"pressure"`.
+    - `stacklevel`: the warning's stack level (the caller of the public function).
+
+    **Returns:** the `AbstractOutput`.
+    """
+    if isinstance(output, str):
+        outputs = {"flow": FlowOutput, "pressure": PressureOutput}
+        if output not in outputs:
+            raise ValueError(f"output must be FlowOutput() or PressureOutput(), not {output!r}")
+        new = outputs[output]
+        warnings.warn(f"the output {output!r} is deprecated; use valvejax.{new.__name__}()", DeprecationWarning,
+                      stacklevel=stacklevel)
+        return new()
+    if not isinstance(output, AbstractOutput):
+        raise TypeError(f"output must be an AbstractOutput (FlowOutput(), PressureOutput()), not {output!r}")
+    return output

@@ -9,13 +9,14 @@ effects' as `<effect>.<param>` (e.g. `sensor_lag.tau`).
 import dataclasses
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from .._custom_types import ArrayLike, Float, RealScalarLike
 from .effects import EFFECTS, effect_params, make_effect
 from . import library  # noqa: F401  (registers the contract effects in EFFECTS)
 from .friction import FRICTION_MODELS, LuGre
-from .output import FlowOutput, PressureOutput
+from .output import AbstractOutput, FlowOutput, PressureOutput, as_output
 from .valve import Valve
 
 CORE = ("m", "R", "L", "alpha", "k", "C", "Vmax")
@@ -47,14 +48,17 @@ def _f(x):
     return jnp.asarray(x, dtype=float)
 
 
-def thesis(output: str = "flow") -> Valve:
+def thesis(output: AbstractOutput = FlowOutput()) -> Valve:
     """The `thesis` preset (Table 1 / Appendix 1): LuGre friction (eq. 5-7) and
     flow output Q = Kq x (eq. 10), Kq = 1e5 (L/min)/m.
 
     **Arguments:**
 
-    - `output`: `"flow"`, or `"pressure"` for the AP04G2YR relief valve's set
-      pressure p = p0 + Kp x (bar).
+    - `output`: the output map, taken as given (its parameters become float
+      arrays): `FlowOutput()` (default, Kq = 1e5 (L/min)/m), or
+      `PressureOutput()` for the AP04G2YR relief valve's set pressure
+      p = p0 + Kp x (bar), Kp = 350 bar / x(12 V), p0 = 0 bar. The strings
+      `"flow"` / `"pressure"` are deprecated.
 
     **Returns:** the `Valve` (SI parameters: m 0.4 kg, R 100 Ohm, L 0.1 H, alpha
     20 N/A, k 17000 N/m, C 0.2 N s/m, Fc 0.1 N, Fs 0.2 N, vs 1e-4 m/s,
@@ -63,7 +67,7 @@ def thesis(output: str = "flow") -> Valve:
     p = THESIS
     fr = LuGre(Fc=_f(p["Fc"]), Fs=_f(p["Fs"]), vs=_f(p["vs"]), sigma0=_f(p["sigma0"]),
                sigma1=_f(p["sigma1"]), sigma2=_f(p["sigma2"]))
-    out = FlowOutput(Kq=_f(p["Kq"])) if output == "flow" else PressureOutput(Kp=_f(350.0 / (2.4 / 17000.0)), p0=_f(0.0))
+    out = jax.tree_util.tree_map(_f, as_output(output))
     return Valve(m=_f(p["m"]), R=_f(p["R"]), L=_f(p["L"]), alpha=_f(p["alpha"]),
                  k=_f(p["k"]), C=_f(p["C"]), friction=fr, output=out, Vmax=_f(p["Vmax"]))
 
@@ -187,7 +191,7 @@ def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
     if preset not in PRESETS:
         raise ValueError(f"{source}: unknown preset {preset!r}; known: {sorted(PRESETS)}")
     out = d.get("output", "q")
-    valve = PRESETS[preset]("pressure" if out == "p" or out == "pressure" else "flow")
+    valve = PRESETS[preset](PressureOutput() if out == "p" or out == "pressure" else FlowOutput())
     fname = d.get("friction", "lugre")
     if fname != "lugre":
         if fname not in FRICTION_MODELS:

@@ -101,3 +101,48 @@ def test_version_comes_from_the_package_metadata():
     import importlib.metadata
 
     assert vj.__version__ == importlib.metadata.version("valvejax")
+
+
+def _public_objects():
+    """The public functions and classes re-exported by valvejax/__init__.py
+    (deprecated aliases are reached through `__getattr__` and are not in it)."""
+    import inspect
+
+    tree = ast.parse(open(os.path.join(PKG, "__init__.py"), encoding="utf-8").read())
+    names = [a.asname for node in tree.body if isinstance(node, ast.ImportFrom) and node.level
+             for a in node.names if a.asname == a.name and not a.name.startswith("_")]
+    out = {}
+    for n in names:
+        o = getattr(vj, n)
+        if inspect.isfunction(o) or inspect.isclass(o):
+            out[n] = o
+    return out
+
+
+def test_public_names_document_their_arguments():
+    import inspect
+
+    missing = []
+    for n, o in _public_objects().items():
+        if inspect.isfunction(o) and not inspect.signature(o).parameters:
+            continue
+        if "**Arguments:**" not in (inspect.getdoc(o) or ""):
+            missing.append(n)
+    assert not missing, f"public names without an **Arguments:** docstring section: {sorted(missing)}"
+
+
+def test_public_functions_are_annotated():
+    import inspect
+
+    bad = []
+    for n, o in _public_objects().items():
+        if not inspect.isfunction(o):
+            continue
+        sig = inspect.signature(o)
+        params = [p.name for p in sig.parameters.values() if p.name != "self"
+                  and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD) and p.annotation is inspect.Parameter.empty]
+        if params:
+            bad.append(f"{n}({', '.join(params)})")
+        if sig.return_annotation is inspect.Signature.empty:
+            bad.append(f"{n} -> ?")
+    assert not bad, f"public functions with unannotated parameters or return: {bad}"

@@ -19,8 +19,14 @@ from ._signals import AbstractSignal
 class SineDither(eqx.Module):
     """Sinusoidal dither: (amplitude_pct / 100) Vmax sin(2 pi f t + phase) (V).
 
-    amplitude in % of the supply voltage Vmax (V), frequency in Hz, phase in
-    rad. Differentiable in all three.
+    Differentiable in amplitude, frequency and phase.
+
+    **Arguments:**
+
+    - `amplitude_pct`: the amplitude, % of `Vmax`.
+    - `frequency_hz`: the frequency f (Hz).
+    - `Vmax`: the supply voltage (V), default 12.
+    - `phase`: the phase (rad), default 0.
     """
 
     amplitude_pct: RealScalarLike
@@ -37,9 +43,18 @@ class SineDither(eqx.Module):
 
 
 class AbstractPWM(eqx.Module):
-    """Maps a demanded mean voltage (V) to the voltage across the coil (V)."""
+    """Maps a demanded mean voltage (V) to the voltage across the coil (V).
 
-    Vsupply: float = 12.0
+    A subclass provides `__call__(t, u_mean)` (the coil voltage, V, at time t
+    (s) for the demanded mean u_mean (V)) and, where the wave switches,
+    `corners(t1)` (its switching times in (0, t1), s).
+
+    **Arguments:**
+
+    - `Vsupply`: the supply voltage (V), default 12.
+    """
+
+    Vsupply: RealScalarLike = 12.0
 
     def __call__(self, t, u_mean):
         raise NotImplementedError
@@ -49,7 +64,12 @@ class AbstractPWM(eqx.Module):
 
 
 class AveragedPWM(AbstractPWM):
-    """High-frequency PWM, averaged: u = clip(u_mean, 0, Vsupply) (thesis eq. 9)."""
+    """High-frequency PWM, averaged: u = clip(u_mean, 0, Vsupply) (thesis eq. 9).
+
+    **Arguments:**
+
+    - `Vsupply`: the supply voltage (V), default 12.
+    """
 
     def __call__(self, t, u_mean):
         return jnp.clip(u_mean, 0.0, self.Vsupply)
@@ -66,9 +86,14 @@ class SwitchedPWM(AbstractPWM):
     Its current ripple through the coil acts as dither, with an amplitude that
     depends on D and the PWM frequency (Fig. 16-17). Exact switching is not
     differentiable in frequency_hz: use `FourierPWM` for gradients.
+
+    **Arguments:**
+
+    - `Vsupply`: the supply voltage (V), default 12.
+    - `frequency_hz`: the PWM frequency (Hz), default 200.
     """
 
-    frequency_hz: float = 200.0
+    frequency_hz: RealScalarLike = 200.0
 
     def __call__(self, t, u_mean):
         D = _duty(u_mean, self.Vsupply)
@@ -87,9 +112,15 @@ class FourierPWM(AbstractPWM):
     u = Vs [D + sum_n sigma_n/(n pi) (sin(2 pi n D) cos(n th) + (1 - cos(2 pi n D)) sin(n th))],
     th = 2 pi f t. The coil (R/L corner 159 Hz for the thesis valve) filters
     the harmonics, so a few suffice for the current ripple.
+
+    **Arguments:**
+
+    - `Vsupply`: the supply voltage Vs (V), default 12.
+    - `frequency_hz`: the PWM frequency f (Hz), default 200.
+    - `n_harmonics`: the harmonics kept (static), default 12.
     """
 
-    frequency_hz: float = 200.0
+    frequency_hz: RealScalarLike = 200.0
     n_harmonics: int = eqx.field(static=True, default=12)
 
     def __call__(self, t, u_mean):
@@ -127,7 +158,15 @@ def pwm_ripple_amplitude(duty: RealScalarLike, frequency_hz: RealScalarLike, R: 
 
 
 class AbstractDrive(eqx.Module):
-    """What drives the valve: a voltage or a prescribed current."""
+    """What drives the valve: a voltage or a prescribed current.
+
+    A subclass provides `voltage(t)` (V across the coil), `command(t)` (the
+    command voltage, V, that metrics are plotted against), `t1` (the end
+    time, s), and, when `current_driven` is True, `current(t)` (A); optionally
+    `corners` (times of kinks, s) and `dither_period` (s or None).
+
+    **Arguments:** none here; the fields are the subclass's.
+    """
 
     current_driven: ClassVar[bool] = False
 
@@ -154,7 +193,14 @@ class AbstractDrive(eqx.Module):
 
 
 class VoltageDrive(AbstractDrive):
-    """u(t) = pwm(command(t) + dither(t)) across the coil (eq. 8)."""
+    """u(t) = pwm(command(t) + dither(t)) across the coil (eq. 8).
+
+    **Arguments:**
+
+    - `cmd`: the command voltage signal (V).
+    - `dither`: a `SineDither`, or None (default).
+    - `pwm`: the amplifier (`AbstractPWM`), default `AveragedPWM()`.
+    """
 
     cmd: AbstractSignal
     dither: SineDither | None = None
@@ -189,7 +235,14 @@ class VoltageDrive(AbstractDrive):
 
 class CurrentDrive(AbstractDrive):
     """A prescribed coil current i(t) (A), bypassing the coil equation; `cmd`
-    is the command voltage (V) that the metrics are plotted against."""
+    is the command voltage (V) that the metrics are plotted against.
+
+    **Arguments:**
+
+    - `cur`: the current signal (A).
+    - `cmd`: the command voltage signal (V).
+    - `dither_frequency_hz`: the dither frequency in the current (Hz), or None (static).
+    """
 
     cur: AbstractSignal
     cmd: AbstractSignal

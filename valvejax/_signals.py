@@ -12,11 +12,20 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from ._custom_types import ArrayLike, Float
+from collections.abc import Sequence
+
+from ._custom_types import ArrayLike, Float, RealScalarLike
 
 
 class AbstractSignal(eqx.Module):
-    """u(t) with declared corner times and an end time t1 (s)."""
+    """u(t) with declared corner times and an end time t1 (s).
+
+    A subclass provides `__call__(t)` (the value at time t, s; traceable),
+    `t1` (the end time, s) and, where it has kinks or jumps, `corners` (their
+    times, s, declared to the step-size controller).
+
+    **Arguments:** none here; the fields are the subclass's.
+    """
 
     def __call__(self, t):
         raise NotImplementedError
@@ -33,10 +42,13 @@ class AbstractSignal(eqx.Module):
 class PiecewiseLinear(AbstractSignal):
     """Linear interpolation through (times, values); equal times make a jump.
 
-    times (s) are static (they are corners); values may be traced.
+    **Arguments:**
+
+    - `times`: the knot times (s), non-decreasing; static (they are corners).
+    - `values`: the values at the knots (V, or the signal's unit); may be traced.
     """
 
-    times: tuple = eqx.field(static=True)
+    times: tuple[float, ...] = eqx.field(static=True)
     values: Float[ArrayLike, " k"]
 
     def __call__(self, t):
@@ -61,7 +73,7 @@ class PiecewiseLinear(AbstractSignal):
         return float(self.times[-1])
 
 
-def ramp(levels_and_durations, t_start: float = 0.0) -> PiecewiseLinear:
+def ramp(levels_and_durations: Sequence[tuple[float, float]], t_start: float = 0.0) -> PiecewiseLinear:
     """A piecewise-linear command from 0 V through a list of segments.
 
     **Arguments:**
@@ -124,7 +136,7 @@ def step(level: float, t_step: float = 0.0, t_end: float = 0.1, v0: float = 0.0)
                            jnp.asarray([v0, v0, level, level], dtype=float))
 
 
-def staircase(levels, hold: float = 0.2) -> PiecewiseLinear:
+def staircase(levels: Sequence[float], hold: float = 0.2) -> PiecewiseLinear:
     """Steps through `levels`.
 
     **Arguments:**
@@ -146,13 +158,22 @@ def staircase(levels, hold: float = 0.2) -> PiecewiseLinear:
 
 
 class Sine(AbstractSignal):
-    """offset + amplitude sin(2 pi f t + phase) (V), for t in [0, duration]."""
+    """offset + amplitude sin(2 pi f t + phase) (V), for t in [0, duration].
 
-    offset: float
-    amplitude: float
-    frequency_hz: float
+    **Arguments:**
+
+    - `offset`: the mean (V).
+    - `amplitude`: the amplitude (V).
+    - `frequency_hz`: the frequency f (Hz).
+    - `duration`: the end time (s), static.
+    - `phase`: the phase (rad), default 0.
+    """
+
+    offset: RealScalarLike
+    amplitude: RealScalarLike
+    frequency_hz: RealScalarLike
     duration: float = eqx.field(static=True)
-    phase: float = 0.0
+    phase: RealScalarLike = 0.0
 
     def __call__(self, t):
         return self.offset + self.amplitude * jnp.sin(2 * jnp.pi * self.frequency_hz * t + self.phase)
@@ -163,12 +184,21 @@ class Sine(AbstractSignal):
 
 
 class Chirp(AbstractSignal):
-    """Linear chirp offset + amplitude sin(2 pi (f0 t + (f1-f0) t^2 / (2 T)))."""
+    """Linear chirp offset + amplitude sin(2 pi (f0 t + (f1-f0) t^2 / (2 T))) (V),
+    T the duration.
 
-    offset: float
-    amplitude: float
-    f0_hz: float
-    f1_hz: float
+    **Arguments:**
+
+    - `offset`: the mean (V).
+    - `amplitude`: the amplitude (V).
+    - `f0_hz`, `f1_hz`: the start and end frequencies (Hz).
+    - `duration`: the duration T (s), static.
+    """
+
+    offset: RealScalarLike
+    amplitude: RealScalarLike
+    f0_hz: RealScalarLike
+    f1_hz: RealScalarLike
     duration: float = eqx.field(static=True)
 
     def __call__(self, t):
@@ -220,13 +250,19 @@ def interp_linear(ts, ys, t, gridded: bool):
 
 class Sampled(AbstractSignal):
     """A measured signal, linearly interpolated between samples (for logs);
-    held at the end values outside them."""
+    held at the end values outside them.
 
-    ts: jnp.ndarray
-    ys: jnp.ndarray
+    **Arguments:**
+
+    - `ts`: the sample times (s), increasing.
+    - `ys`: the samples (the signal's unit, e.g. V or A).
+    """
+
+    ts: Float[jnp.ndarray, " n"]
+    ys: Float[jnp.ndarray, " n"]
     gridded: bool = eqx.field(static=True)
 
-    def __init__(self, ts, ys):
+    def __init__(self, ts: Float[ArrayLike, " n"], ys: Float[ArrayLike, " n"]):
         self.gridded = is_gridded(ts)
         self.ts = jnp.asarray(ts, dtype=float)
         self.ys = jnp.asarray(ys, dtype=float)
@@ -241,10 +277,19 @@ class Sampled(AbstractSignal):
 
 class LogSignal(AbstractSignal):
     """Samples of a log, linearly interpolated; like `Sampled` but with a
-    static end time, so that it can be traced (vmap/jit over drives)."""
+    static end time, so that it can be traced (vmap/jit over drives). Build it
+    with `LogSignal.of(ts, ys)`.
 
-    ts: jnp.ndarray
-    ys: jnp.ndarray
+    **Arguments:**
+
+    - `ts`: the sample times (s), increasing.
+    - `ys`: the samples (the signal's unit).
+    - `t_end`: the end time (s), static.
+    - `gridded`: whether `ts` is a uniform grid (`is_gridded`), static.
+    """
+
+    ts: Float[jnp.ndarray, " n"]
+    ys: Float[jnp.ndarray, " n *columns"]
     t_end: float = eqx.field(static=True, default=0.0)
     gridded: bool = eqx.field(static=True, default=False)
 
@@ -264,10 +309,19 @@ class LogSignal(AbstractSignal):
 class Spline(AbstractSignal):
     """A C2 cubic spline through samples (knots ts in s, static count);
     `coef` (4, n-1) are the per-interval polynomial coefficients in
-    (t - ts[k]), highest power first (scipy's CubicSpline, not-a-knot)."""
+    (t - ts[k]), highest power first (scipy's CubicSpline, not-a-knot). Build
+    it with `Spline.through(ts, ys)`.
 
-    ts: jnp.ndarray
-    coef: jnp.ndarray
+    **Arguments:**
+
+    - `ts`: the knots (s), increasing.
+    - `coef`: the coefficients, shape (4, n - 1) (or (4, n - 1, columns)).
+    - `t_end`: the end time (s), static.
+    - `gridded`: whether `ts` is a uniform grid (`is_gridded`), static.
+    """
+
+    ts: Float[jnp.ndarray, " n"]
+    coef: Float[jnp.ndarray, "4 n-1 *columns"]
     t_end: float = eqx.field(static=True, default=0.0)
     gridded: bool = eqx.field(static=True, default=False)
 

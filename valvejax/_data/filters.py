@@ -8,6 +8,7 @@ import functools
 from typing import NamedTuple
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 from scipy.signal import butter, sosfiltfilt
 
 from .._metrics import period_average
@@ -53,13 +54,25 @@ class Segment(NamedTuple):
     u1: float
 
 
-def detect_segments(t, u, *, min_duration_s: float = 0.05, slope_frac: float = 0.1) -> list[Segment]:
+def detect_segments(t: Float[ArrayLike, " n"], u: Float[ArrayLike, " n"], *, min_duration_s: float = 0.05,
+                    slope_frac: float = 0.1) -> list[Segment]:
     """Rising, falling and hold segments of the command u (V) over t (s).
 
     The command is first low-passed (zero-phase, 5 Hz, removing dither and
     noise); a sample is rising/falling where the slope exceeds `slope_frac`
     of the largest |slope|; runs shorter than `min_duration_s` are merged
     into their neighbours.
+
+    **Arguments:**
+
+    - `t`: sample times (s), uniform.
+    - `u`: the command voltage (V) at `t`.
+    - `min_duration_s`: the shortest run kept (s), default 0.05.
+    - `slope_frac`: the slope threshold, a fraction of the largest |du/dt|, default 0.1.
+
+    **Returns:** the segments in time order, each a `Segment(kind, start, stop,
+    u0, u1)`: kind "rising", "falling" or "hold", the samples [start, stop)
+    and the command (V) at both ends.
     """
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)

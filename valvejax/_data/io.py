@@ -13,6 +13,7 @@ import os
 import tempfile
 
 import numpy as np
+from jaxtyping import ArrayLike, Float  # noqa: F401
 
 from .._model.params import thesis, valve_from_dict, valve_to_dict
 from .._model.valve import Valve
@@ -62,10 +63,18 @@ def read_json(path):
         raise ValveFileError(f"{path}: not valid JSON ({exc})") from None
 
 
-def read_log(path, **kw) -> Log:
-    """Read and validate a ramp-log CSV (contract.md, "Measured log"); see
-    `parse_log_text` for the keywords. A missing file, a folder or an
-    unreadable file is a `LogError` naming the path."""
+def read_log(path: str | os.PathLike, **kw) -> Log:
+    """Read and validate a ramp-log CSV (contract.md, "Measured log"). A
+    missing file, a folder or an unreadable file is a `LogError` naming the path.
+
+    **Arguments:**
+
+    - `path`: the CSV file.
+    - `**kw`: the column options of `parse_log_text`: `time`, `voltage`,
+      `current`, `output` (column names), `output_kind` ("q" or "p"), `resample`.
+
+    **Returns:** the validated `Log` (SI; output in L/min or bar).
+    """
     path = os.fspath(path)
     if os.path.isdir(path):
         raise LogError(f"{path}: is a directory, not a log file")
@@ -79,8 +88,17 @@ def read_log(path, **kw) -> Log:
     return parse_log_text(raw, path, **kw)
 
 
-def write_log(path, log: Log, fmt: str = "%.7g") -> None:
-    """Write a log as the contract's CSV (metadata lines, then t,u[,i],q|p), atomically."""
+def write_log(path: str | os.PathLike, log: Log, fmt: str = "%.7g") -> None:
+    """Write a log as the contract's CSV (metadata lines, then t,u[,i],q|p), atomically.
+
+    **Arguments:**
+
+    - `path`: the CSV file to write (its folder is created).
+    - `log`: the log.
+    - `fmt`: the number format of the values (default `"%.7g"`).
+
+    **Returns:** None.
+    """
     cols = ["t", "u"] + (["i"] if log.i is not None else []) + [log.output]
     data = [np.asarray(log.t), np.asarray(log.u)] + ([np.asarray(log.i)] if log.i is not None else []) + \
         [np.asarray(log.y)]

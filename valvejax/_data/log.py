@@ -14,6 +14,7 @@ import os
 
 import equinox as eqx
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from .._results import LogError
 from .filters import describe_segments, detect_dither_hz, detect_segments, has_full_ramp
@@ -37,27 +38,35 @@ THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
 
 
 class Log(eqx.Module):
-    """A validated, uniformly sampled ramp log (SI; output in its unit).
+    """A validated, uniformly sampled ramp log (SI; output in its unit). Build
+    one with `read_log`, `log_from_arrays` or `log_from_dataframe`.
 
-    t: time (s); u: command voltage (V); i: coil current (A) or None; y: the
-    output; output: "q" (flow, L/min) or "p" (pressure, bar); path: where it
-    came from; meta: the `#` metadata lines; notes: what was done to it;
-    dither_hz: the dither frequency detected in the current or command (Hz),
-    or None.
+    **Arguments:**
+
+    - `t`: time (s), uniform and increasing.
+    - `u`: command voltage (V) at `t`.
+    - `i`: coil current (A) at `t`, or None.
+    - `y`: the output at `t` (L/min or bar).
+    - `output`: "q" (flow, L/min) or "p" (pressure, bar).
+    - `path`: where it came from (named in messages).
+    - `meta`: the CSV's `#` metadata lines.
+    - `notes`: what was done to it (e.g. resampling).
+    - `dither_hz`: the dither frequency detected in the current or command (Hz), or None.
     """
 
-    t: np.ndarray
-    u: np.ndarray
-    i: np.ndarray | None
-    y: np.ndarray
+    t: Float[np.ndarray, " n"]
+    u: Float[np.ndarray, " n"]
+    i: Float[np.ndarray, " n"] | None
+    y: Float[np.ndarray, " n"]
     output: str = eqx.field(static=True, default="q")
     path: str = eqx.field(static=True, default="<array>")
-    meta: tuple = eqx.field(static=True, default=())
-    notes: tuple = eqx.field(static=True, default=())
+    meta: tuple[str, ...] = eqx.field(static=True, default=())
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
     dither_hz: float | None = eqx.field(static=True, default=None)
 
     @property
     def n(self) -> int:
+        """Number of samples."""
         return int(np.shape(self.t)[0])
 
     @property
@@ -67,14 +76,17 @@ class Log(eqx.Module):
 
     @property
     def duration(self) -> float:
+        """Duration (s)."""
         return float(self.t[-1]) - float(self.t[0])
 
     @property
     def name(self) -> str:
+        """The file name of `path`."""
         return os.path.basename(self.path)
 
     @property
     def dither_period(self) -> float | None:
+        """The dither period (s), or None."""
         return None if self.dither_hz is None else 1.0 / self.dither_hz
 
     def metadata(self) -> dict:
@@ -178,9 +190,24 @@ def parse_log_text(raw: bytes, path: str = "<text>", *, time: str = "t", voltage
                       resample=resample)
 
 
-def log_from_arrays(t, u, y, i=None, output: str = "q", path: str = "<array>", meta=(),
-                    resample: bool = True) -> Log:
-    """A validated `Log` from arrays: t (s), u (V), y (output), i (A) or None."""
+def log_from_arrays(t: Float[ArrayLike, " n"], u: Float[ArrayLike, " n"], y: Float[ArrayLike, " n"],
+                    i: Float[ArrayLike, " n"] | None = None, output: str = "q", path: str = "<array>",
+                    meta: tuple[str, ...] | list[str] = (), resample: bool = True) -> Log:
+    """A validated `Log` from arrays (same checks as `read_log`).
+
+    **Arguments:**
+
+    - `t`: time (s), strictly increasing.
+    - `u`: command voltage (V).
+    - `y`: the output (L/min for "q", bar for "p").
+    - `i`: coil current (A), or None (default).
+    - `output`: "q" (flow, default) or "p" (pressure).
+    - `path`: the name used in messages (default "<array>").
+    - `meta`: `#` metadata lines (default none).
+    - `resample`: resample uneven sampling onto a uniform grid (default True), else a `LogError`.
+
+    **Returns:** the validated `Log`.
+    """
     def arr(x, name):
         a = np.asarray(x, dtype=float).reshape(-1)
         return a
@@ -199,10 +226,23 @@ def log_from_arrays(t, u, y, i=None, output: str = "q", path: str = "<array>", m
                       line_of=None, resample=resample)
 
 
-def log_from_dataframe(df, *, time: str = "t", voltage: str = "u", current: str | None = None,
-                       output: str | None = None, output_kind: str | None = None,
+def log_from_dataframe(df: "pandas.DataFrame", *, time: str = "t", voltage: str = "u",  # noqa: F821
+                       current: str | None = None, output: str | None = None, output_kind: str | None = None,
                        path: str = "<DataFrame>", resample: bool = True) -> Log:
-    """A validated `Log` from a pandas DataFrame (same column rules as `read_log`)."""
+    """A validated `Log` from a pandas DataFrame (same column rules as `read_log`).
+
+    **Arguments:**
+
+    - `df`: the DataFrame, one column per series.
+    - `time`, `voltage`: the time (s) and command voltage (V) columns (default "t", "u").
+    - `current`: the current column (A); default "i" when present, else none.
+    - `output`: the output column; default "q", else "p".
+    - `output_kind`: "q" (L/min) or "p" (bar); default from the output column's name.
+    - `path`: the name used in messages (default "<DataFrame>").
+    - `resample`: resample uneven sampling onto a uniform grid (default True).
+
+    **Returns:** the validated `Log`.
+    """
     cols = [str(c) for c in df.columns]
     if output is None:
         output = "q" if "q" in cols else "p" if "p" in cols else None

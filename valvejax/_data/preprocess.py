@@ -139,7 +139,18 @@ def log_drive(log: Log, dither_frequency_hz: float | None = None,
               cutoff_hz: Cutoff = AutoCutoff()) -> CurrentDrive | VoltageDrive:
     """The drive of a log: `CurrentDrive` from the (filtered) measured current
     when the log has one, else `VoltageDrive(Sampled(t, u))` through the coil
-    equation. dither_frequency_hz defaults to the detected one."""
+    equation.
+
+    **Arguments:**
+
+    - `log`: the log.
+    - `dither_frequency_hz`: the dither frequency (Hz) the drive reports;
+      default the one detected in the log.
+    - `cutoff_hz`: the current's low-pass (`filter_current`): a cut-off (Hz),
+      `AutoCutoff()` (default) or None.
+
+    **Returns:** the `CurrentDrive` (current in A) or `VoltageDrive` (V).
+    """
     cutoff_hz = as_cutoff(cutoff_hz)
     fd = log.dither_hz if dither_frequency_hz is None else dither_frequency_hz
     t = np.asarray(log.t)
@@ -176,7 +187,20 @@ def current_noise_std(log: Log) -> float:
 
 def simulate_log(valve: Valve, log: Log, *, drive: AbstractDrive | None = None,
                  current_cutoff_hz: Cutoff = AutoCutoff(), **simulate_kw) -> Solution:
-    """Simulate `valve` driven as in `log` (see `log_drive`), sampled at log.t."""
+    """Simulate `valve` driven as in `log` (see `log_drive`), sampled at log.t.
+
+    **Arguments:**
+
+    - `valve`: the model.
+    - `log`: the log.
+    - `drive`: the drive; default `log_drive(log, cutoff_hz=current_cutoff_hz)`.
+    - `current_cutoff_hz`: the current's low-pass (`filter_current`): a
+      cut-off (Hz), `AutoCutoff()` (default) or None.
+    - `**simulate_kw`: passed to `simulate` (default `method`:
+      `STEP_POLICY.for_log`).
+
+    **Returns:** the `Solution` at `log.t`.
+    """
     current_cutoff_hz = as_cutoff(current_cutoff_hz)
     drive = log_drive(log, cutoff_hz=current_cutoff_hz) if drive is None else drive
     simulate_kw.setdefault("method", STEP_POLICY.for_log(log.fs, log.dither_hz))

@@ -9,17 +9,20 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.signal import lfilter
 
-from .._drives import CurrentDrive, VoltageDrive
+from .._drives import CurrentDrive, SineDither, VoltageDrive
+from .._model.effects import AbstractEffect
 from .._model.library import typical_effect
 from .._model.params import set_params, thesis
-from .._signals import Sampled, thesis_exp
-from .._solve.methods import STEP_POLICY, FixedStep, output_times
+from .._model.valve import Valve
+from .._signals import AbstractSignal, Sampled, thesis_exp
+from .._solve.methods import STEP_POLICY, AbstractMethod, FixedStep, output_times
 from .._solve.simulate import simulate
 from .log import Log, log_from_arrays
 
-def synthetic_log(valve, cmd, *, fs: float = 1000.0, current: bool = True, noise_i_A: float = 1e-4,
-                  noise_y: float = 0.03, offset_y: float = 0.0, dither=None, seed: int = 0,
-                  path: str = "<synthetic>", meta=(), method=None) -> Log:
+def synthetic_log(valve: Valve, cmd: AbstractSignal, *, fs: float = 1000.0, current: bool = True,
+                  noise_i_A: float = 1e-4, noise_y: float = 0.03, offset_y: float = 0.0,
+                  dither: SineDither | None = None, seed: int = 0, path: str = "<synthetic>",
+                  meta: tuple[str, ...] = (), method: AbstractMethod | None = None) -> Log:
     """A ramp log simulated from known parameters, with measurement noise.
 
     current=True: a current-controlled amplifier, the coil current follows
@@ -28,6 +31,22 @@ def synthetic_log(valve, cmd, *, fs: float = 1000.0, current: bool = True, noise
     current column. The output gets Gaussian noise of std `noise_y` (its unit)
     and a sensor offset `offset_y`. `dither` is a `SineDither` or None. Put a
     `sensor_lag` effect on `valve` to model a filtering sensor.
+
+    **Arguments:**
+
+    - `valve`: the true model.
+    - `cmd`: the command voltage signal (V), e.g. `thesis_exp()`.
+    - `fs`: the sampling rate (Hz), default 1000.
+    - `current`: a current-controlled amplifier with a logged current (default True).
+    - `noise_i_A`: the current's noise std (A), default 1e-4.
+    - `noise_y`: the output's noise std (output unit), default 0.03.
+    - `offset_y`: the output's sensor offset (output unit), default 0.
+    - `dither`: a `SineDither`, or None (default).
+    - `seed`: the noise's random seed.
+    - `path`, `meta`: the log's name and `#` metadata lines.
+    - `method`: the solver (default `STEP_POLICY.for_synthetic`).
+
+    **Returns:** the `Log`.
     """
     ts = output_times(cmd.t1, fs)
     if current:
@@ -55,9 +74,10 @@ def jax_map(sig, ts):
     return jax.vmap(sig)(jnp.asarray(ts))
 
 
-def hidden_effect_log(effect=None, *, valve=None, cmd=None, fs: float = 500.0, noise_pct: float = 0.5,
-                      filter_hz: float | None = 50.0, offset: float = 0.0, friction=None, seed: int = 0,
-                      path: str = "<hidden>", method=FixedStep(5e-5)):
+def hidden_effect_log(effect: AbstractEffect | str | None = None, *, valve: Valve | None = None,
+                      cmd: AbstractSignal | None = None, fs: float = 500.0, noise_pct: float = 0.5,
+                      filter_hz: float | None = 50.0, offset: float = 0.0, friction: dict[str, float] | None = None,
+                      seed: int = 0, path: str = "<hidden>", method: AbstractMethod = FixedStep(5e-5)) -> Log:
     """A voltage-driven ramp log from a valve with a hidden `effect` (an
     effect instance, a name at its typical strength, or None), with noise.
 
@@ -67,6 +87,23 @@ def hidden_effect_log(effect=None, *, valve=None, cmd=None, fs: float = 500.0, n
     noise of std `noise_pct` % of the output span, then a first-order
     low-pass at `filter_hz` (the sensor's electronics; the noise std after
     the filter is `noise_pct`), and an `offset`.
+
+    **Arguments:**
+
+    - `effect`: the hidden effect: an `AbstractEffect`, a registered name
+      (`EFFECTS`) at its typical strength, or None (default).
+    - `valve`: the true model without the effect (default `thesis()`).
+    - `cmd`: the command voltage signal (V), default `thesis_exp(scale=0.2)`.
+    - `fs`: the sampling rate (Hz), default 500.
+    - `noise_pct`: the output noise std, % of the output span, default 0.5.
+    - `filter_hz`: the sensor's first-order low-pass (Hz), default 50; None: white noise.
+    - `offset`: the sensor offset (output unit), default 0.
+    - `friction`: flat parameter overrides of `valve` (e.g. `{"Fc": 0.08}`), or None.
+    - `seed`: the noise's random seed.
+    - `path`: the log's name.
+    - `method`: the solver (default RK4 at 5e-5 s).
+
+    **Returns:** the voltage-driven `Log` (no current column).
     """
 
     vl = thesis() if valve is None else valve

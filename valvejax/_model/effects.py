@@ -30,9 +30,16 @@ import jax.numpy as jnp
 class Ctx(NamedTuple):
     """What a hook sees at one instant (SI units).
 
-    t: time (s); u: applied voltage (V); i: coil current (A); x: spool position
-    (m); v: spool velocity (m/s); z: friction states; s: this effect's own
-    states; valve: the `Valve`.
+    **Arguments:**
+
+    - `t`: time (s).
+    - `u`: applied voltage (V).
+    - `i`: coil current (A).
+    - `x`: spool position (m).
+    - `v`: spool velocity (m/s).
+    - `z`: the friction states (LuGre: bristle deflection, m).
+    - `s`: this effect's own states.
+    - `valve`: the `Valve`.
     """
 
     t: Any
@@ -46,7 +53,19 @@ class Ctx(NamedTuple):
 
 
 class AbstractEffect(eqx.Module):
-    """Base class of the candidate effects (all hooks default to no change)."""
+    """Base class of the candidate effects (all hooks default to no change).
+
+    A subclass provides its parameters as (non-static) fields, a class
+    attribute `name` (its registry key), the classmethod `null()` (the
+    instance at which it is off), and overrides the hooks it changes:
+    `voltage`, `coil_resistance`, `current`, `solenoid_force`,
+    `friction_gain`, `spool_force`, `position`, `output` (each gets the
+    quantity in SI and a `Ctx`), and with `n_states` > 0 `state_rhs` and
+    `init_state`. Optional diagnosis metadata: `typical`, `bounds`,
+    `nonnegative`, `score`, `needs_voltage_drive`, `signature`.
+
+    **Arguments:** none here; the fields are the effect's parameters (SI).
+    """
 
     name: ClassVar[str] = "abstract"
     n_states: ClassVar[int] = 0
@@ -101,10 +120,17 @@ class AbstractEffect(eqx.Module):
 EFFECTS: dict[str, type] = {}
 
 
-def register_effect(cls):
+def register_effect(cls: type[AbstractEffect]) -> type[AbstractEffect]:
     """Class decorator: make an effect available by its `name`. An effect
     with `typical` values gets them as `guess` (where identify.fit starts a
-    parameter whose null value sits on its bound)."""
+    parameter whose null value sits on its bound).
+
+    **Arguments:**
+
+    - `cls`: the `AbstractEffect` subclass.
+
+    **Returns:** `cls`, now in `EFFECTS` under `cls.name`.
+    """
     if cls.typical and "guess" not in cls.__dict__:
         cls.guess = dict(cls.typical)
     EFFECTS[cls.name] = cls
@@ -145,5 +171,12 @@ def _param_fields(effect) -> list[str]:
 
 
 def effect_params(effect: AbstractEffect) -> dict[str, float]:
-    """The effect's (non-static) parameters as a dict of name -> float (SI)."""
+    """The effect's (non-static) parameters.
+
+    **Arguments:**
+
+    - `effect`: the effect.
+
+    **Returns:** a dict of name -> value (float, SI).
+    """
     return {f: float(getattr(effect, f)) for f in _param_fields(effect)}

@@ -17,11 +17,19 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
+from .._custom_types import RealScalarLike
 from .smooth import smooth_abs, smooth_sign
 
 
 class AbstractFriction(eqx.Module):
-    """A friction law F(v, z) with `n_states` internal states."""
+    """A friction law F(v, z) with `n_states` internal states.
+
+    A subclass provides `force(v, z, gain)` (the friction force, N, at spool
+    velocity v (m/s) and internal states z; `gain` scales Fc and Fs), and
+    when it has states (`n_states` > 0) `state_rhs(v, z, gain)` (dz/dt).
+
+    **Arguments:** none here; the fields are the friction parameters (SI) of the subclass.
+    """
 
     n_states: ClassVar[int] = 0
 
@@ -33,16 +41,25 @@ class AbstractFriction(eqx.Module):
 
 
 class NoFriction(AbstractFriction):
-    """No friction at all (F = 0)."""
+    """No friction at all (F = 0).
+
+    **Arguments:** none.
+    """
 
     def force(self, v, z, gain=1.0):
         return jnp.zeros_like(v)
 
 
 class Coulomb(AbstractFriction):
-    """F = Fc sign(v) (eq. 1), sign smoothed at scale eps_v (m/s)."""
+    """F = Fc sign(v) (eq. 1), sign smoothed at scale eps_v (m/s).
 
-    Fc: float
+    **Arguments:**
+
+    - `Fc`: the Coulomb friction level (N).
+    - `eps_v`: the smoothing scale of sign(v) (m/s, static), default 1e-6.
+    """
+
+    Fc: RealScalarLike
     eps_v: float = eqx.field(static=True, default=1e-6)
 
     def force(self, v, z, gain=1.0):
@@ -50,19 +67,31 @@ class Coulomb(AbstractFriction):
 
 
 class Viscous(AbstractFriction):
-    """F = sigma2 v (eq. 2); sigma2 in N s/m (the thesis's k_v)."""
+    """F = sigma2 v (eq. 2).
 
-    sigma2: float
+    **Arguments:**
+
+    - `sigma2`: the viscous coefficient (N s/m; the thesis's k_v).
+    """
+
+    sigma2: RealScalarLike
 
     def force(self, v, z, gain=1.0):
         return self.sigma2 * v
 
 
 class CoulombViscous(AbstractFriction):
-    """F = Fc sign(v) + sigma2 v (eq. 3)."""
+    """F = Fc sign(v) + sigma2 v (eq. 3).
 
-    Fc: float
-    sigma2: float
+    **Arguments:**
+
+    - `Fc`: the Coulomb friction level (N).
+    - `sigma2`: the viscous coefficient (N s/m).
+    - `eps_v`: the smoothing scale of sign(v) (m/s, static), default 1e-6.
+    """
+
+    Fc: RealScalarLike
+    sigma2: RealScalarLike
     eps_v: float = eqx.field(static=True, default=1e-6)
 
     def force(self, v, z, gain=1.0):
@@ -82,12 +111,22 @@ def stribeck_level(v, Fc, Fs, vs, exponent=2.0):
 
 
 class Stribeck(AbstractFriction):
-    """F = (Fc + (Fs-Fc) exp(-(|v|/vs)^2)) sign(v) + sigma2 v (eq. 4)."""
+    """F = (Fc + (Fs-Fc) exp(-(|v|/vs)^2)) sign(v) + sigma2 v (eq. 4).
 
-    Fc: float
-    Fs: float
-    vs: float
-    sigma2: float
+    **Arguments:**
+
+    - `Fc`: the Coulomb friction level (N).
+    - `Fs`: the static (stiction) friction level (N).
+    - `vs`: the Stribeck velocity (m/s).
+    - `sigma2`: the viscous coefficient (N s/m).
+    - `exponent`: the Stribeck exponent (static), default 2.
+    - `eps_v`: the smoothing scale of sign(v) (m/s, static), default 1e-6.
+    """
+
+    Fc: RealScalarLike
+    Fs: RealScalarLike
+    vs: RealScalarLike
+    sigma2: RealScalarLike
     exponent: float = eqx.field(static=True, default=2.0)
     eps_v: float = eqx.field(static=True, default=1e-6)
 
@@ -105,14 +144,25 @@ class LuGre(AbstractFriction):
     z is the mean bristle deflection (m); sigma0 in N/m, sigma1 and sigma2 in
     N s/m, Fc and Fs in N, vs in m/s. |v| is smoothed at scale eps_v (m/s);
     the default 1e-9 m/s is 1e-5 vs for the thesis valve.
+
+    **Arguments:**
+
+    - `Fc`: the Coulomb friction level (N).
+    - `Fs`: the static (stiction) friction level (N).
+    - `vs`: the Stribeck velocity (m/s).
+    - `sigma0`: the bristle stiffness (N/m).
+    - `sigma1`: the bristle damping (N s/m).
+    - `sigma2`: the viscous coefficient (N s/m).
+    - `exponent`: the Stribeck exponent (static), default 2.
+    - `eps_v`: the smoothing scale of |v| (m/s, static), default 1e-9.
     """
 
-    Fc: float
-    Fs: float
-    vs: float
-    sigma0: float
-    sigma1: float
-    sigma2: float
+    Fc: RealScalarLike
+    Fs: RealScalarLike
+    vs: RealScalarLike
+    sigma0: RealScalarLike
+    sigma1: RealScalarLike
+    sigma2: RealScalarLike
     exponent: float = eqx.field(static=True, default=2.0)
     eps_v: float = eqx.field(static=True, default=1e-9)
 

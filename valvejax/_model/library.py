@@ -12,6 +12,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
+from .._custom_types import RealScalarLike
 from .effects import EFFECTS, AbstractEffect, make_effect, register_effect
 from .smooth import dead_zone, tanh_ratio
 
@@ -46,7 +47,7 @@ class MagneticHysteresis(AbstractEffect):
     during holds. States: p, p0 (A).
     """
 
-    w: float
+    w: RealScalarLike
     tau_h: float = eqx.field(static=True, default=2e-3)
     eps_i: float = eqx.field(static=True, default=1e-6)
     name: ClassVar[str] = "magnetic_hysteresis"
@@ -84,7 +85,7 @@ class ForceSaturation(AbstractEffect):
     (-F0^3 / (3 F_ref^2)) is informative.
     """
 
-    s: float
+    s: RealScalarLike
     name: ClassVar[str] = "force_saturation"
     typical: ClassVar[dict] = {"s": 0.3}
     bounds: ClassVar[dict] = {"s": (0.0, 20.0)}
@@ -109,7 +110,7 @@ class StrokeForce(AbstractEffect):
     closes).
     """
 
-    kx: float
+    kx: RealScalarLike
     name: ClassVar[str] = "stroke_force"
     typical: ClassVar[dict] = {"kx": 1000.0}
     bounds: ClassVar[dict] = {"kx": (-5000.0, 5000.0)}
@@ -133,7 +134,7 @@ class FlowForce(AbstractEffect):
     100 bar. It lowers the gain and narrows the friction band in output units.
     """
 
-    Kf: float
+    Kf: RealScalarLike
     dp_bar: float = eqx.field(static=True, default=100.0)
     name: ClassVar[str] = "flow_force"
     typical: ClassVar[dict] = {"Kf": 17.0}
@@ -162,7 +163,7 @@ class Overlap(AbstractEffect):
     the typical overlap (`score = "secant"`).
     """
 
-    xd: float
+    xd: RealScalarLike
     eps_x: float = eqx.field(static=True, default=1e-8)
     name: ClassVar[str] = "overlap"
     typical: ClassVar[dict] = {"xd": 1.4e-5}
@@ -191,9 +192,14 @@ class SensorLag(AbstractEffect):
     tau = 0, and its derivative at tau = 0 (-dy/dt, filtered) is finite, so
     the score test is well defined and the vector field never gets stiffer
     than 1/tau0. States: s1, s0 (output unit), starting at the output at x0 = 0.
+
+    **Arguments:**
+
+    - `tau`: the sensor's time constant (s); 0 is off.
+    - `tau0`: the static reference lag (s), default 1e-3.
     """
 
-    tau: float
+    tau: RealScalarLike
     tau0: float = eqx.field(static=True, default=1e-3)
     name: ClassVar[str] = "sensor_lag"
     n_states: ClassVar[int] = 2
@@ -231,7 +237,7 @@ class CoilDrift(AbstractEffect):
     current-driven simulation bypasses the coil equation, so the score is 0.
     """
 
-    rate: float
+    rate: RealScalarLike
     name: ClassVar[str] = "coil_drift"
     typical: ClassVar[dict] = {"rate": 5e-3}
     bounds: ClassVar[dict] = {"rate": (-0.05, 0.05)}
@@ -255,7 +261,7 @@ class PositionFriction(AbstractEffect):
     valve's full stroke 1.4e-4 m.
     """
 
-    kx: float
+    kx: RealScalarLike
     name: ClassVar[str] = "position_friction"
     typical: ClassVar[dict] = {"kx": 3000.0}
     bounds: ClassVar[dict] = {"kx": (-20000.0, 20000.0)}
@@ -280,7 +286,7 @@ class PressureFriction(AbstractEffect):
     friction by 65 % at 100 bar.
     """
 
-    kp: float
+    kp: RealScalarLike
     p_full_bar: float = eqx.field(static=True, default=100.0)
     x_full: float = eqx.field(static=True, default=1.4e-4)
     name: ClassVar[str] = "pressure_friction"
@@ -310,7 +316,7 @@ class PWMRipple(AbstractEffect):
     of a fraction of 1/f.
     """
 
-    A: float
+    A: RealScalarLike
     frequency_hz: float = eqx.field(static=True, default=200.0)
     name: ClassVar[str] = "pwm_ripple"
     typical: ClassVar[dict] = {"A": 2e-3}

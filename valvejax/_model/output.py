@@ -15,9 +15,20 @@ import warnings
 
 import equinox as eqx
 
+from .._custom_types import RealScalarLike
+
 
 class AbstractOutput(eqx.Module):
-    """Maps the spool position x (m) to the output."""
+    """Maps the spool position x (m) to the output.
+
+    A subclass provides `__call__(x)` (the output, in `unit`, at spool
+    position x, m).
+
+    **Arguments:**
+
+    - `name`: the log's output column, "q" or "p" (static).
+    - `unit`: the output's unit (static).
+    """
 
     name: str = eqx.field(static=True, default="q")
     unit: str = eqx.field(static=True, default="")
@@ -27,9 +38,15 @@ class AbstractOutput(eqx.Module):
 
 
 class FlowOutput(AbstractOutput):
-    """Q = Kq x (eq. 10)."""
+    """Q = Kq x (eq. 10), flow in L/min.
 
-    Kq: float = 1e5
+    **Arguments:**
+
+    - `Kq`: the flow gain ((L/min)/m), default 1e5 (the thesis preset's).
+    - `name`, `unit`: "q", "L/min" (static).
+    """
+
+    Kq: RealScalarLike = 1e5
     name: str = eqx.field(static=True, default="q")
     unit: str = eqx.field(static=True, default="L/min")
 
@@ -38,10 +55,17 @@ class FlowOutput(AbstractOutput):
 
 
 class PressureOutput(AbstractOutput):
-    """p = p0 + Kp x (bar), a relief valve's set pressure."""
+    """p = p0 + Kp x (bar), a relief valve's set pressure.
 
-    Kp: float = 350.0 / (2.4 / 17000.0)
-    p0: float = 0.0
+    **Arguments:**
+
+    - `Kp`: the pressure gain (bar/m), default 350 bar / x(12 V).
+    - `p0`: the cracking pressure at zero current (bar), default 0.
+    - `name`, `unit`: "p", "bar" (static).
+    """
+
+    Kp: RealScalarLike = 350.0 / (2.4 / 17000.0)
+    p0: RealScalarLike = 0.0
     name: str = eqx.field(static=True, default="p")
     unit: str = eqx.field(static=True, default="bar")
 
@@ -49,7 +73,7 @@ class PressureOutput(AbstractOutput):
         return self.p0 + self.Kp * x
 
 
-def as_output(output: "AbstractOutput | str", stacklevel: int = 3) -> AbstractOutput:
+def as_output(output: AbstractOutput | str, stacklevel: int = 3) -> AbstractOutput:
     """The typed output option: the strings `"flow"` / `"pressure"` (release
     0.1's spelling, kept for one release) become `FlowOutput()` /
     `PressureOutput()` with a DeprecationWarning; an `AbstractOutput` passes.

@@ -115,14 +115,28 @@ def param_names(valve: Valve) -> list[str]:
 def get_param(valve: Valve, name: str) -> Float[ArrayLike, ""]:
     """One parameter of `valve` by its flat name (SI; see `UNITS`).
 
+    **Arguments:**
+
+    - `valve`: the valve.
+    - `name`: the flat name (`param_names(valve)`, e.g. "Fc" or "sensor_lag.tau").
+
+    **Returns:** the value (SI unit of `UNITS[name]`; a 0-d array or float).
+
     **Raises:** `KeyError` for a name the valve does not have.
     """
     return _where(valve, name)(valve)
 
 
 def get_params(valve: Valve, names: list[str] | None = None) -> dict[str, Float[ArrayLike, ""]]:
-    """The named parameters of `valve` (all of `param_names(valve)` by default)
-    as a dict of flat name -> value (SI)."""
+    """The named parameters of `valve` as a dict of flat name -> value.
+
+    **Arguments:**
+
+    - `valve`: the valve.
+    - `names`: flat names; default all of `param_names(valve)`.
+
+    **Returns:** a dict of flat name -> value (SI, see `UNITS`).
+    """
     names = param_names(valve) if names is None else names
     return {n: get_param(valve, n) for n in names}
 

@@ -10,6 +10,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._custom_types import Array, Float, RealScalarLike, State
+from .._drives import AbstractDrive
 from .effects import AbstractEffect, Ctx
 from .friction import AbstractFriction
 from .output import AbstractOutput
@@ -20,7 +21,7 @@ class Valve(eqx.Module):
     `L di/dt + R i = u - alpha dx/dt` (eq. 8), spool `m x'' = alpha i - k x - C x' - F`
     (eq. 7), a friction law `F` (eq. 1-7), an output map (eq. 10) and effects.
 
-    **Fields:**
+    **Arguments:**
 
     - `m`: spool mass (kg).
     - `R`: coil resistance (Ohm).
@@ -42,7 +43,7 @@ class Valve(eqx.Module):
     C: RealScalarLike
     friction: AbstractFriction
     output: AbstractOutput
-    effects: tuple = ()
+    effects: tuple[AbstractEffect, ...] = ()
     Vmax: RealScalarLike = 12.0
 
     @property
@@ -92,7 +93,7 @@ def _split(valve: Valve, y):
     return i, x, v, z, ss
 
 
-def evaluate(valve: Valve, drive, t: RealScalarLike, y: State) -> tuple[State, dict[str, Float[Array, ""]]]:
+def evaluate(valve: Valve, drive: AbstractDrive, t: RealScalarLike, y: State) -> tuple[State, dict[str, Float[Array, ""]]]:
     """The vector field (eq. 7, 8 and the friction and effect states) and the
     observed quantities at one instant, in physical units.
 

@@ -12,7 +12,11 @@ import equinox as eqx
 
 
 class RESULTS(eqx.Enumeration):
-    """Outcomes of a simulation or a fit (the message says what happened)."""
+    """Outcomes of a simulation or a fit (the message says what happened).
+
+    **Arguments:** none (an enumeration: `RESULTS.successful`, `RESULTS.ftol`, ...;
+    `RESULTS[item]` is the item's message).
+    """
 
     successful = ""
     max_steps_reached = "maximum number of solver steps reached"
@@ -47,18 +51,38 @@ def message(item) -> str:
 
 
 class ValvejaxError(ValueError):
-    """An expected failure: the message names the input and the problem."""
+    """An expected failure: the message names the input and the problem.
+
+    **Arguments:**
+
+    - `msg`: the message (names the input and the problem).
+    """
 
 
 class SimulationError(ValvejaxError, RuntimeError):
-    """The solver failed (the message says how)."""
+    """The solver failed (the message says how).
+
+    **Arguments:**
+
+    - `msg`: the message (names the input and the problem).
+    """
 
 
 class LogError(ValvejaxError):
     """A log that cannot be used; the message names the file, the column and
-    the first bad row (1-based data row, and the line of the file)."""
+    the first bad row (1-based data row, and the line of the file).
+
+    **Arguments:**
+
+    - `msg`: the message (names the input and the problem).
+    """
 
 
 class ValveFileError(ValvejaxError):
     """A valve file (or dictionary) that cannot be used; the message names
-    the file and the key."""
+    the file and the key.
+
+    **Arguments:**
+
+    - `msg`: the message (names the input and the problem).
+    """

@@ -209,7 +209,7 @@ def _loop_metrics(log, y):
 class Comparison(eqx.Module):
     """The result of `compare`.
 
-    **Fields:** `logs` (one json-able dict per log: fit %, NRMSE, offset, loop
+    **Arguments:** `logs` (one json-able dict per log: fit %, NRMSE, offset, loop
     metrics measured vs model, whiteness tests, regimes, spectrum peak),
     `residual_signature` (see `residual_signature`), `output`, `output_unit`,
     and `arrays` (per log: t, u, y, y_model, e, the spectrum and

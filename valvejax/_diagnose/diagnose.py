@@ -275,7 +275,7 @@ def _library_order():
 class Diagnosis(eqx.Module):
     """The result of `diagnose`.
 
-    **Fields:** `ranking` (best first: dicts with effect, statistic, p_value,
+    **Arguments:** `ranking` (best first: dicts with effect, statistic, p_value,
     nrmse_before, nrmse_after, lr, delta_bic, ...; contract.md), `verdict` (an
     effect name or None), `verdict_text` (why), `baseline` (the refit without
     a candidate), `refits` (effect name -> its confirming refit),

@@ -21,7 +21,11 @@ from .._signals import PiecewiseLinear
 
 
 class AbstractMethod(eqx.Module):
-    """How to integrate (a solver and its step control)."""
+    """How to integrate (a solver and its step control). The subclasses are
+    `Adaptive`, `FixedStep` and `LockedRK4`; `simulate` dispatches on them.
+
+    **Arguments:** none here; the fields (static) are the subclass's.
+    """
 
 
 class Adaptive(AbstractMethod):
@@ -49,7 +53,12 @@ class Adaptive(AbstractMethod):
 
 
 class FixedStep(AbstractMethod):
-    """Classical RK4 at a constant step `dt` (s), in `lax.scan`."""
+    """Classical RK4 at a constant step `dt` (s), in `lax.scan`.
+
+    **Arguments:**
+
+    - `dt`: the step (s, static), default 2.5e-4.
+    """
 
     dt: float = eqx.field(static=True, default=2.5e-4)
 
@@ -58,7 +67,13 @@ class LockedRK4(AbstractMethod):
     """RK4 on a time grid locked to a ripple frequency f (Hz): a sample every
     1 / (f `samples_per_period`) s and `substeps` RK4 steps between samples,
     so that every zero crossing of the spool velocity falls at the same place
-    in its step whatever f is (the dither loss is then smooth in f)."""
+    in its step whatever f is (the dither loss is then smooth in f).
+
+    **Arguments:**
+
+    - `samples_per_period`: samples per ripple period (static), default 16.
+    - `substeps`: RK4 steps between samples (static), default 4.
+    """
 
     samples_per_period: int = eqx.field(static=True, default=16)
     substeps: int = eqx.field(static=True, default=4)

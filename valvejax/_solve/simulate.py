@@ -46,7 +46,7 @@ from .tsit5 import solve_tsit5
 class Solution(eqx.Module):
     """Sampled trajectories (SI; q in the output's unit) and the solver's outcome.
 
-    **Fields:** `ts` (s), `u_cmd` (command, V), `u` (applied voltage, V), `i` (A),
+    **Arguments:** `ts` (s), `u_cmd` (command, V), `u` (applied voltage, V), `i` (A),
     `x` (m), `v` (m/s), `z` (LuGre bristle deflection, m), `q` (the output after
     all effects), `F` (friction force, N), `ys` (the whole state), `status` (an
     int code into `SOLVER_RESULTS`: 0 ok, 1 max steps, 2 non-finite, 3 other),

@@ -75,53 +75,73 @@ REL_SE_LIMIT = DETERMINED_REL_SE  # relative standard error above which a parame
 class FitResult(eqx.Module):
     """The result of `fit` (physical units; per-log lists in the order of the logs).
 
-    values, stderr: fitted parameters and standard errors; corr: their
-    correlation matrix (order of `names`); fit_pct = 100 (1 - NRMSE) per log
-    (MATLAB `compare`); residuals: measured minus model; sigma: noise std in
-    the output's unit (first log's span); cost: sum of squared residuals
-    (output units); bic = n log(cost/n) + p log n; identifiable: name -> bool;
-    advice: what test would determine the rest; hysteresis_measured/model: %
-    of span per log; offsets: per-log sensor offsets (output unit).
+    **Arguments:**
+
+    - `valve`: the fitted `Valve`.
+    - `names`: the fitted parameters' flat names.
+    - `values`, `stderr`: fitted values and standard errors (SI, `UNITS`).
+    - `corr`: their correlation matrix (order of `names`).
+    - `fit_pct`: 100 (1 - NRMSE) per log, % (MATLAB `compare`); `nrmse` the NRMSE per log.
+    - `residuals`: measured minus model per log (output unit); `y_model` the model output per log.
+    - `sigma`: the noise std (output unit, the first log's span).
+    - `n_data`: the number of samples; `cost`: the sum of squared residuals (output units^2).
+    - `converged`, `message`, `n_iter`: the optimiser's stop (`RESULTS` message) and iterations.
+    - `identifiable`: name -> whether the logs determine it; `advice`: what test would determine the rest.
+    - `hysteresis_measured`, `hysteresis_model`: the loop width per log, % of span.
+    - `bic`: n log(cost / n) + p log n.
+    - `offsets`, `offsets_stderr`: per-log sensor offsets and their standard errors (output unit).
+    - `stderr_iid`, `stderr_hac`, `rel_stderr`: standard errors for white and
+      for autocorrelated (Newey-West) residuals, and relative ones.
+    - `initial`: the start values; `n_starts`: the starts tried; `time_s`: wall time (s).
+    - `log_paths`: the logs' paths.
+    - `stderr_conditional`: standard errors as if the non-identifiable parameters were known, or None.
+    - `theta`, `jacobian`: the solution in the fit coordinates (`Transform`,
+      offsets last) and d(scaled residual)/d theta there, or None.
+    - `spans`: the output span per log (the residual's scale), or None.
+    - `status`, `status_reason`: "ok", "suspect" or "failed" and why (`status.py`).
+    - `noise_ratio`: cost / the noise floor estimated from the data.
+    - `white`: whether every log's residual passes the whiteness test.
+    - `reproducibility`: (RMS change / noise std, max change / span) at a 4x finer step, or None.
     """
 
-    valve: object
-    names: tuple
-    values: dict
-    stderr: dict
+    valve: Valve
+    names: tuple[str, ...]
+    values: dict[str, float]
+    stderr: dict[str, float]
     corr: Float[np.ndarray, "p p"]
-    fit_pct: list
-    nrmse: list
-    residuals: list
-    y_model: list
+    fit_pct: list[float]
+    nrmse: list[float]
+    residuals: list[Float[np.ndarray, " n"]]
+    y_model: list[Float[np.ndarray, " n"]]
     sigma: float
     n_data: int
     cost: float
     converged: bool
     message: str
     n_iter: int
-    identifiable: dict
-    advice: list
-    hysteresis_measured: list
-    hysteresis_model: list
+    identifiable: dict[str, bool]
+    advice: list[str]
+    hysteresis_measured: list[float]
+    hysteresis_model: list[float]
     bic: float
-    offsets: list
-    offsets_stderr: list
-    stderr_iid: dict
-    stderr_hac: dict
-    rel_stderr: dict
-    initial: dict
+    offsets: list[float]
+    offsets_stderr: list[float]
+    stderr_iid: dict[str, float]
+    stderr_hac: dict[str, float]
+    rel_stderr: dict[str, float]
+    initial: dict[str, float]
     n_starts: int
     time_s: float
-    log_paths: list
-    stderr_conditional: dict | None = None  # as if the non-identifiable parameters were known
+    log_paths: list[str]
+    stderr_conditional: dict[str, float] | None = None  # as if the non-identifiable parameters were known
     theta: Float[np.ndarray, " m"] | None = None  # the solution in the fit coordinates (`Transform`), offsets last
     jacobian: Float[np.ndarray, "n m"] | None = None  # d(scaled residual)/d theta at `theta` (score tests)
-    spans: list | None = None  # output span per log (the residual's scale)
+    spans: list[float] | None = None  # output span per log (the residual's scale)
     status: str = "ok"  # "ok", "suspect" or "failed" (status.py); see status_reason
     status_reason: str = ""
     noise_ratio: float = float("nan")  # cost / the noise floor estimated from the data
     white: bool = False  # every log's residual passes the whiteness test
-    reproducibility: tuple | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
+    reproducibility: tuple[float, float] | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
 
     def summary(self) -> str:
         """A few lines for humans."""
@@ -181,7 +201,7 @@ def fit_stages(names) -> list[tuple]:
 
 
 def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
-        multistart: int | None = None, max_iter: int = 60, joint=None, guess: bool = True, ftol: float = 1e-6,
+        multistart: int | None = None, max_iter: int = 60, joint: bool | None = None, guess: bool = True, ftol: float = 1e-6,
         xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
         min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
         method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,

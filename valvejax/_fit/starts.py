@@ -309,8 +309,9 @@ class GlobalRange:
        `n_sigma0` of sigma0; one vmapped batch of simulations per
        SCAN_BATCH points, on the logs decimated (block means) to at most
        `fs_max_hz` (logs with dither are not decimated) and RK4 at `dt_s`
-       (default `STEP_POLICY.fit_dt_max_s`; 1 ms ranked the truth of a
-       5 kHz reference log at 28x the noise floor, below a wrong point);
+       (default `STEP_POLICY.fit_dt_max_s`; a coarser step can rank the truth
+       below a wrong point, benchmarks/README.md, "Measurements behind the
+       code's choices");
     2. the `n_cells` best grid points refined by `scan_starts`'s line scans
        in Fs - Fc (`n_d` points over the whole Fs/Fc range at the point's
        Fc: the grid's coarse Fs/Fc levels miss the narrow valleys of the
@@ -319,12 +320,25 @@ class GlobalRange:
        range at each refined (Fc, Fs);
     4. the refined points, and those of `scan_starts`'s line scans around
        the loop-geometry guess, ranked on the fit's own model.
+
+    **Arguments:**
+
+    - `Fc`: the range of Fc (N), default (0.02, 0.5).
+    - `Fs_over_Fc`: the range of Fs / Fc, default (1.05, 3).
+    - `vs`: the range of vs (m/s), default (1e-5, 1e-3).
+    - `sigma0`: the range of sigma0 (N/m), default (1e4, 1e6).
+    - `n_Fc`, `n_ratio`, `n_vs`, `n_sigma0`: the grid's levels (step 1).
+    - `n_cells`: the grid points refined (step 2); `n_d`: the points of the Fs - Fc scan.
+    - `n_vs_scan`, `n_sigma0_scan`: the levels of step 3.
+    - `fs_max_hz`: the decimated logs' largest sampling rate (Hz).
+    - `dt_s`: the grid's RK4 step (s), default `STEP_POLICY.fit_dt_max_s`.
+    - `smooth_s`: a moving-average window (s) on the residual of the grid's costs, default 0 (none).
     """
 
-    Fc: tuple = (0.02, 0.5)
-    Fs_over_Fc: tuple = (1.05, 3.0)
-    vs: tuple = (1e-5, 1e-3)
-    sigma0: tuple = (1e4, 1e6)
+    Fc: tuple[float, float] = (0.02, 0.5)
+    Fs_over_Fc: tuple[float, float] = (1.05, 3.0)
+    vs: tuple[float, float] = (1e-5, 1e-3)
+    sigma0: tuple[float, float] = (1e4, 1e6)
     n_Fc: int = 6
     n_ratio: int = 4
     n_vs: int = 3

@@ -14,6 +14,7 @@ explained by time, position, velocity sign, current level or one frequency.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import equinox as eqx
 import numpy as np
@@ -21,9 +22,10 @@ import numpy as np
 from scipy.signal import welch
 
 from .. import _metrics as metrics
-from .._data.log import as_logs
+from .._data.log import Log, as_logs
 from .._data.filters import lowpass
 from .._data.preprocess import simulate_log
+from .._model.valve import Valve
 from .._solve.methods import STEP_POLICY
 
 DIAG_METHOD = STEP_POLICY.for_diagnosis()
@@ -209,19 +211,23 @@ def _loop_metrics(log, y):
 class Comparison(eqx.Module):
     """The result of `compare`.
 
-    **Arguments:** `logs` (one json-able dict per log: fit %, NRMSE, offset, loop
-    metrics measured vs model, whiteness tests, regimes, spectrum peak),
-    `residual_signature` (see `residual_signature`), `output`, `output_unit`,
-    and `arrays` (per log: t, u, y, y_model, e, the spectrum and
-    correlations, for the figures; not written to JSON). `c["logs"]` reads a
-    field as a dict would.
+    `c["logs"]` reads a field as a dict would.
+
+    **Arguments:**
+
+    - `logs`: one json-able dict per log: fit %, NRMSE, offset, loop metrics
+      measured vs model, whiteness tests, regimes, spectrum peak.
+    - `residual_signature`: what the residual correlates with (`residual_signature`).
+    - `output`, `output_unit`: the output's name ("q" or "p") and unit.
+    - `arrays`: per log, a dict of arrays (t, u, y, y_model, e, the spectrum
+      and correlations) for the figures; not written to JSON.
     """
 
-    logs: tuple
+    logs: tuple[dict, ...]
     residual_signature: dict
     output: str
     output_unit: str
-    arrays: tuple
+    arrays: tuple[dict[str, np.ndarray], ...]
 
     def to_dict(self) -> dict:
         """The json-able part (`comparison.json`)."""
@@ -232,7 +238,7 @@ class Comparison(eqx.Module):
         return self.to_dict()[key]
 
 
-def compare(valve, logs, *, offset: bool = True) -> Comparison:
+def compare(valve: Valve, logs: Log | Sequence[Log], *, offset: bool = True) -> Comparison:
     """Compare `valve` with measured logs (MATLAB `compare` and `resid`, and more).
 
     **Arguments:**

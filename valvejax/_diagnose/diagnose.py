@@ -91,8 +91,8 @@ def _cost(prob, theta) -> float:
     return c if np.isfinite(c) else np.inf
 
 
-def refit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE, *, offsets0=None,
-          max_iter: int = 40, ftol: float = 1e-6, xtol: float = 1e-9, smooth_s: Sequence[float] = ()) -> Refit:
+def refit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE, *,
+          offsets0: Sequence[float] | None = None, max_iter: int = 40, ftol: float = 1e-6, xtol: float = 1e-9, smooth_s: Sequence[float] = ()) -> Refit:
     """The least-squares refit that diagnosis uses for its baseline and for
     each confirmation: `fit`'s problem, LM and finish, without its starts,
     scans, stages and drive-noise covariance.
@@ -206,7 +206,8 @@ class ScoreTest(eqx.Module):
     note: str = ""
 
 
-def score_tests(fit: Refit, logs, candidates=None, *, whitener: Whitener | None = None):
+def score_tests(fit: Refit, logs: Log | Sequence[Log], candidates: Sequence[str] | None = None, *,
+                whitener: Whitener | None = None) -> tuple[list[ScoreTest], Whitener]:
     """The Lagrange-multiplier (score) test of each candidate effect at the
     fitted model, with no refit (module docstring, step 2).
 
@@ -275,22 +276,29 @@ def _library_order():
 class Diagnosis(eqx.Module):
     """The result of `diagnose`.
 
-    **Arguments:** `ranking` (best first: dicts with effect, statistic, p_value,
-    nrmse_before, nrmse_after, lr, delta_bic, ...; contract.md), `verdict` (an
-    effect name or None), `verdict_text` (why), `baseline` (the refit without
-    a candidate), `refits` (effect name -> its confirming refit),
-    `whitening_orders` (AR orders per log), `signature` (what the final
-    residual correlates with), `alpha`, `notes`."""
+    **Arguments:**
 
-    ranking: list
+    - `ranking`: best first, dicts with effect, statistic, p_value,
+      nrmse_before, nrmse_after, lr, delta_bic, ... (contract.md).
+    - `verdict`: the missing effect's name, or None.
+    - `verdict_text`: why.
+    - `baseline`: the refit without a candidate.
+    - `refits`: effect name -> its confirming refit.
+    - `whitening_orders`: the AR prewhitening order per log.
+    - `signature`: what the final residual correlates with (`residual_signature`).
+    - `alpha`: the family-wise significance level.
+    - `notes`: remarks (e.g. effects that could not be tested).
+    """
+
+    ranking: list[dict]
     verdict: str | None
     verdict_text: str
     baseline: Refit
-    refits: dict
-    whitening_orders: list
+    refits: dict[str, Refit]
+    whitening_orders: list[int]
     signature: dict
     alpha: float
-    notes: list
+    notes: list[str]
 
     def to_dict(self) -> dict:
         return {"ranking": self.ranking, "verdict": self.verdict, "verdict_text": self.verdict_text,
@@ -365,14 +373,12 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
       baseline (its start picked by cost among START_FACTORS x guess);
       stage 2 the effect with the damping DAMPING (sigma1, sigma2, where
       fitted): the damping, which identification frees last
-      (`fit_stages`), is what absorbed the missing effect in the baseline
-      (measured on hidden_flow_force.csv, seed 3, full LuGre: sigma2 365
-      for 0.2, sigma1 108 for 470) while the loop width pins Fc, Fs; then
-      Fc and Fs from the start scan (`scanned_valve`) and the stages of
-      `confirm_stages` (with the effect: Fc, Fs; + vs, sigma0; all), each
-      from the last. Measured there: everything at once after stage 1
-      2.22 % (floor 1.19 %), the stages without stage 2 2.56 %, stage 2
-      from null (without stage 1) 2.48 %, all as here 1.18 %;
+      (`fit_stages`), is what absorbs the missing effect in the baseline
+      while the loop width pins Fc, Fs; then Fc and Fs from the start scan
+      (`scanned_valve`) and the stages of `confirm_stages` (with the
+      effect: Fc, Fs; + vs, sigma0; all), each from the last (every stage
+      is needed: benchmarks/README.md, "Measurements behind the code's
+      choices");
     - for each f in `starts` (default CONFIRM_STARTS) times the effect's
       typical strength (effects with `typical` values): stage 1 the
       effect with Fc, Fs (the friction that absorbed the effect in the
@@ -382,9 +388,9 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
       strength, first on residuals averaged over the windows
       `continuation` (default CONTINUATION_S, s), then raw (`refit`'s
       smooth_s). On the stick-slip ramp logs the baseline's friction
-      compensates the missing effect (e.g. sigma0, sigma1 off by 2x) and
-      the raw-cost runs above stall next to it; the averaged cost lets
-      them move back (stroke_force: 2.19 % -> 1.15 %, floor 1.17 %).
+      compensates the missing effect and the raw-cost runs above stall next
+      to it; the averaged cost lets them move back (benchmarks/README.md,
+      "Measurements behind the code's choices").
 
     `first`: the from-null run if already done (it is then not repeated).
     """
@@ -426,9 +432,11 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
     return best
 
 
-def diagnose(valve, logs, *, names=LUGRE, candidates=None, n_confirm: int = 4, alpha: float = 0.01,
+def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = LUGRE,
+             candidates: Sequence[str] | None = None, n_confirm: int = 4, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
-             starts=None, n_multistart: int = 2, continuation=None) -> Diagnosis:
+             starts: Sequence[float] | None = None, n_multistart: int = 2,
+             continuation: Sequence[float] | None = None) -> Diagnosis:
     """Which candidate effect is missing from `valve` on `logs`?
 
     **Arguments:**

@@ -4,24 +4,45 @@ step by step (`plots.diagnose.plot_journal`)."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
 
 from .._data.io import write_json_atomic
 from .._metrics import nrmse_pooled
-from .._data.log import as_logs
+from .._data.log import Log, as_logs
+from .._fit.fit import FitResult
 from .._model.effects import effect_params
 from .diagnose import evaluate_fit
 
 
 class Journal:
-    """A list of model versions (dicts), in the order they were made."""
+    """A list of model versions (dicts), in the order they were made: add one
+    with `record`, write them with `save`.
 
-    def __init__(self):
+    **Arguments:** none (`Journal()` starts empty; `entries` holds the versions).
+    """
+
+    entries: list[dict]
+
+    def __init__(self) -> None:
         self.entries: list[dict] = []
 
-    def record(self, label: str, fit, logs, heldout=None, noise_floor: float | None = None, note: str = ""):
-        """Add a version. `fit`: a `FitResult` (from `fit` or `refit`);
-        `logs`: the logs it was fitted on; `heldout`: other logs of the same
-        valve, scored with the offset re-estimated (their mean residual)."""
+    def record(self, label: str, fit: FitResult, logs: Log | Sequence[Log], heldout: Log | Sequence[Log] | None = None,
+               noise_floor: float | None = None, note: str = "") -> dict:
+        """Add a version.
+
+        **Arguments:**
+
+        - `label`: the version's name.
+        - `fit`: a `FitResult` (from `fit` or `refit`).
+        - `logs`: the logs it was fitted on.
+        - `heldout`: other logs of the same valve, scored with the offset
+          re-estimated (their mean residual), or None.
+        - `noise_floor`: the NRMSE a perfect model would reach, or None.
+        - `note`: a remark.
+
+        **Returns:** the entry (label, effects, params, fit %, NRMSE, BIC, held-out NRMSE).
+        """
         logs = as_logs(logs)
         nr = nrmse_pooled([lg.y for lg in logs], fit.residuals)
         e = {"label": label, "effects": {ef.name: effect_params(ef) for ef in fit.valve.effects},
@@ -35,9 +56,10 @@ class Journal:
         return e
 
     def to_dict(self) -> dict:
+        """The json-able journal: `{"versions": [...]}`."""
         return {"versions": list(self.entries)}
 
-    def save(self, path) -> None:
+    def save(self, path: str | os.PathLike) -> None:
         write_json_atomic(path, self.to_dict())
 
     def table(self) -> str:

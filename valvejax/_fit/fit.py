@@ -185,9 +185,9 @@ def fit_stages(names) -> list[tuple]:
     friction levels Fc, Fs with the other model parameters (Kq, ...) first
     (the loop width and jumps determine them from any start), then effect
     parameters ("effect.param", from their start value), then vs and sigma0,
-    then all. Stages that add nothing are dropped. (Fitting a 3 ms sensor lag
-    together with Fc, Fs from the start was measured to end in a local minimum:
-    Fc 0.076 for 0.12, tau 61 ms, fit 96 %.)"""
+    then all. Stages that add nothing are dropped. (Fitting an effect together
+    with Fc, Fs from the start can end in a local minimum: benchmarks/README.md,
+    "Measurements behind the code's choices".)"""
     names = tuple(names)
     first = {n for n in names if n in ("Fc", "Fs") or (n not in LUGRE and "." not in n)}
     effects = first | {n for n in names if "." in n}

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, Float, RealScalarLike, Series, Times
+from ._solve.simulate import Solution
 
 NO_DITHER_WINDOW_S = 0.020
 HOLD_SETTLE_S = 0.100  # transients after a corner or step are not vibration
@@ -255,7 +256,7 @@ def threshold_pct(ts: Times, u_cmd: Series, y: Series, period: RealScalarLike | 
     return float(100.0 * (u[k0] - u[moved[0]]) / (u.max() - u.min()))
 
 
-def summarize(sol, period: float | None = None) -> dict[str, float]:
+def summarize(sol: Solution, period: float | None = None) -> dict[str, float]:
     """The reported metrics of a ramp simulation.
 
     **Arguments:**

@@ -31,7 +31,8 @@ import numpy as np
 
 from .._drives import VoltageDrive
 from .._model.friction import LuGre, Viscous
-from .._model.valve import evaluate
+from .._custom_types import ArrayLike, Float
+from .._model.valve import Valve, evaluate
 from .._signals import PiecewiseLinear, Sine
 from .._solve.methods import FixedStep
 from .._solve.simulate import simulate
@@ -72,10 +73,16 @@ class Linearisation(eqx.Module):
     regime: str = eqx.field(static=True)
 
 
-def linearise(valve, u0=6.0, regime="sliding") -> Linearisation:
+def linearise(valve: Valve, u0: float = 6.0, regime: str = "sliding") -> Linearisation:
     """The linearisation dy = A y + B du, dq = C y + D du (jax.jacfwd of the
-    vector field) about the equilibrium at `u0` (V), in `regime` "sliding"
-    (friction replaced by its viscous part) or "sticking" (the full friction at v = 0).
+    vector field) about the equilibrium at `u0` (V).
+
+    **Arguments:**
+
+    - `valve`: the model.
+    - `u0`: the operating command voltage (V), default 6.
+    - `regime`: "sliding" (friction replaced by its viscous part, default) or
+      "sticking" (the full friction at v = 0).
 
     **Returns:** a `Linearisation` (SI; state as in `Valve`).
     """
@@ -126,7 +133,8 @@ def _crossing(f, y, level):
     return float(np.exp(lf))
 
 
-def characteristics(valve, u0=6.0, f_min=0.1, f_max=5000.0, n=2000) -> dict:
+def characteristics(valve: Valve, u0: float = 6.0, f_min: float = 0.1, f_max: float = 5000.0,
+                    n: int = 2000) -> dict:
     """The valve's characteristics (thesis 6.1 after Wang 2016) from a JAX
     linearisation about the equilibrium at `u0`, in both regimes.
 
@@ -224,7 +232,8 @@ def sine_gain(valve, f_hz, u0=6.0, amplitude_V=0.5, regime="sliding", periods=12
     return float(np.hypot(c[0], c[1]) / amplitude_V)
 
 
-def sweep_check(valve, freqs_hz, u0=6.0, regime="sliding", amplitude_V=None) -> dict:
+def sweep_check(valve: Valve, freqs_hz: Float[ArrayLike, " k"], u0: float = 6.0, regime: str = "sliding",
+                amplitude_V: float | None = None) -> dict:
     """A simulated sine sweep against the linearisation.
 
     **Arguments:**

@@ -61,7 +61,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _metrics as metrics
+from .._custom_types import Array, Bool, Float, RealScalarLike
 from .._drives import AbstractPWM, FourierPWM, SineDither, VoltageDrive
+from .._model.valve import Valve
 from .._signals import PiecewiseLinear, thesis_sim
 from .._solve.methods import STEP_POLICY
 from .._solve.rk4 import simulate_locked
@@ -71,19 +73,23 @@ DEFAULT_VIBRATION_LIMIT_PCT = 0.1
 
 
 class LossConfig(eqx.Module):
-    """How the loss is computed (all static).
+    """How the loss is computed (all fields static).
 
-    weight: w (% hysteresis per % vibration); vibration_limit_pct: the
-    acceptability limit (% RMS); w_limit: weight of the barrier, which
-    starts at barrier_fraction * limit (a margin for the difference between
-    the loss protocol and the full evaluation protocol);
-    w_osc, w_res, res_width: see the module docstring; natural_hz: natural
-    frequencies (Hz) of lightly damped modes for the resonance term;
-    protocol_scale: `thesis_sim` scale of the loss protocol; n_phases: dither
-    phases averaged; tau: softmax temperature (points); samples_per_period,
-    substeps: the locked grid (RK4 steps per period = their product);
-    f_max_hz: the highest locked frequency (sizes the output buffer);
-    lock: "dither" (grid locked to the dither) or "pwm" (to the PWM carrier).
+    **Arguments:**
+
+    - `weight`: w (% hysteresis per % vibration).
+    - `vibration_limit_pct`: the acceptability limit (% RMS).
+    - `w_limit`: the weight of the barrier, which starts at
+      `barrier_fraction` * limit (a margin for the difference between the
+      loss protocol and the full evaluation protocol).
+    - `w_osc`, `w_res`, `res_width`: the oscillation and resonance terms (module docstring).
+    - `natural_hz`: natural frequencies (Hz) of lightly damped modes for the resonance term.
+    - `protocol_scale`: the `thesis_sim` scale of the loss protocol.
+    - `n_phases`: the dither phases averaged.
+    - `tau`: the softmax temperature (percentage points).
+    - `samples_per_period`, `substeps`: the locked grid (RK4 steps per period = their product).
+    - `f_max_hz`: the highest locked frequency (Hz; sizes the output buffer).
+    - `lock`: "dither" (grid locked to the dither) or "pwm" (to the PWM carrier).
     """
 
     weight: float = eqx.field(static=True, default=DEFAULT_WEIGHT)
@@ -93,7 +99,7 @@ class LossConfig(eqx.Module):
     w_osc: float = eqx.field(static=True, default=0.0)
     w_res: float = eqx.field(static=True, default=2.0)
     res_width: float = eqx.field(static=True, default=0.1)
-    natural_hz: tuple = eqx.field(static=True, default=())
+    natural_hz: tuple[float, ...] = eqx.field(static=True, default=())
     protocol_scale: float = eqx.field(static=True, default=0.4)
     n_phases: int = eqx.field(static=True, default=2)
     tau: float = eqx.field(static=True, default=0.25)
@@ -245,10 +251,25 @@ def resonance_penalty(frequency_hz, natural_hz, width=0.1):
     return out
 
 
-def loss_terms(valve, proto: Protocol, cfg: LossConfig, amplitude_pct, frequency_hz, pwm_frequency_hz=None):
-    """The loss and its terms (percentage points), averaged over the dither
-    phases: dict of loss, hysteresis, vibration, oscillation, resonance,
-    limit, ok (False if the state went non-finite)."""
+def loss_terms(valve: Valve, proto: Protocol, cfg: LossConfig, amplitude_pct: RealScalarLike,
+               frequency_hz: RealScalarLike, pwm_frequency_hz: RealScalarLike | None = None
+               ) -> dict[str, Float[Array, ""] | Bool[Array, ""]]:
+    """The dither loss and its terms, averaged over the dither phases
+    (differentiable in the amplitude and the frequencies).
+
+    **Arguments:**
+
+    - `valve`: the model.
+    - `proto`: the loss protocol (`Protocol`).
+    - `cfg`: the `LossConfig`.
+    - `amplitude_pct`: the dither amplitude (% of Vmax).
+    - `frequency_hz`: the dither frequency (Hz).
+    - `pwm_frequency_hz`: the low-frequency PWM carrier (Hz, `FourierPWM`), or None (averaged PWM).
+
+    **Returns:** a dict of `loss`, `hysteresis`, `vibration`, `oscillation`,
+    `resonance`, `limit` (percentage points, 0-d arrays) and `ok` (False if
+    the state went non-finite).
+    """
     phases = 2 * jnp.pi * jnp.arange(cfg.n_phases) / cfg.n_phases
     vals, ok = jax.vmap(lambda p: _one_phase(valve, proto, cfg, amplitude_pct, frequency_hz,
                                              pwm_frequency_hz, p))(phases)

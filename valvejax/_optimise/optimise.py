@@ -29,6 +29,7 @@ protocol (independently of the loss's locked integrator).
 
 import enum
 import time
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -37,6 +38,11 @@ import numpy as np
 import optax
 
 from .. import _metrics as metrics
+from .._custom_types import ArrayLike, Float
+from .._fit.fit import FitResult
+from .._model.valve import Valve
+from .._signals import AbstractSignal
+from .._solve.simulate import Solution
 from .._drives import FourierPWM, VoltageDrive, pwm_ripple_amplitude
 from .._model.params import set_params
 from .._signals import thesis_sim
@@ -53,11 +59,19 @@ PWM_N_PHASES = 4  # carrier phases of the PWM loss (1 or 2 leave it rough below 
 PWM_DT_MAX_S = 2e-4  # largest locked RK4 step of the PWM loss (it diverges above ~2.7e-4 s: measured)
 
 
-def pwm_config(pwm_range=PWM_RANGE, **kw) -> LossConfig:
+def pwm_config(pwm_range: tuple[float, float] = PWM_RANGE, **kw) -> LossConfig:
     """The default `LossConfig` of the PWM branch for PWM frequencies in
     `pwm_range` (Hz): lock="pwm", PWM_N_PHASES carrier phases, substeps so
     that the locked step stays <= PWM_DT_MAX_S at the lowest frequency,
-    f_max_hz 5 % above the highest. Keywords override."""
+    f_max_hz 5 % above the highest.
+
+    **Arguments:**
+
+    - `pwm_range`: the PWM frequencies (Hz), (low, high); default (50, 400).
+    - `**kw`: `LossConfig` fields that override these.
+
+    **Returns:** the `LossConfig`.
+    """
     lo, hi = (float(x) for x in pwm_range)
     spp = int(kw.get("samples_per_period", 16))
     d = dict(lock="pwm", n_phases=PWM_N_PHASES, f_max_hz=hi * 1.05,
@@ -77,7 +91,10 @@ def _check_pwm_cfg(cfg: LossConfig, lo, hi):
 
 class Robust(enum.Enum):
     """How a fleet's losses combine into one objective: their mean (the
-    expected loss) or their maximum (the worst case)."""
+    expected loss) or their maximum (the worst case).
+
+    **Arguments:** none (an enumeration: `Robust.MEAN`, `Robust.WORST`).
+    """
 
     MEAN = "mean"
     WORST = "worst"
@@ -91,12 +108,18 @@ def _robust(robust) -> Robust:
 
 
 class Bounds(eqx.Module):
-    """Amplifier bounds: amplitude (% of Vmax) and frequency (Hz) of the sine
-    dither, PWM frequency (Hz, the only setting with `pwm=True`)."""
+    """Amplifier bounds of the settings `optimise` searches.
 
-    amplitude: tuple = eqx.field(static=True, default=AMPLITUDE_RANGE)
-    frequency: tuple = eqx.field(static=True, default=FREQUENCY_RANGE)
-    pwm: tuple = eqx.field(static=True, default=PWM_RANGE)
+    **Arguments:**
+
+    - `amplitude`: the sine dither's amplitude range (% of Vmax), default (0, 10).
+    - `frequency`: the sine dither's frequency range (Hz), default (50, 350).
+    - `pwm`: the PWM frequency range (Hz, the only setting with `pwm=True`), default (50, 400).
+    """
+
+    amplitude: tuple[float, float] = eqx.field(static=True, default=AMPLITUDE_RANGE)
+    frequency: tuple[float, float] = eqx.field(static=True, default=FREQUENCY_RANGE)
+    pwm: tuple[float, float] = eqx.field(static=True, default=PWM_RANGE)
 
     def __check_init__(self):
         for name, (lo, hi) in (("amplitude", self.amplitude), ("frequency", self.frequency), ("pwm", self.pwm)):
@@ -141,8 +164,9 @@ def _row(valves, proto, cfg, amps, f, fp):
     return jax.vmap(lambda a: _terms_vec(valves, proto, cfg, a, f, fp))(amps)
 
 
-def dither_map(valve, amplitudes, frequencies, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
-               pwm_frequency_hz=None) -> dict:
+def dither_map(valve: Valve, amplitudes: Float[ArrayLike, " n_amp"], frequencies: Float[ArrayLike, " n_freq"], *,
+               cfg: LossConfig | None = None, proto: Protocol | None = None,
+               pwm_frequency_hz: float | None = None) -> dict:
     """The loss terms on a grid of dither settings.
 
     **Arguments:**
@@ -241,12 +265,24 @@ def pwm_value_and_grad(valves, pwm_frequency_hz, *, cfg: LossConfig | None = Non
     return {k: float(v[i]) for i, k in enumerate(keys)}, {k: float(g[i]) for i, k in enumerate(keys)}, bool(ok)
 
 
-def pwm_map(valves, pwm_frequencies, *, cfg: LossConfig | None = None, proto: Protocol | None = None,
-            robust: Robust = Robust.MEAN) -> dict:
-    """The PWM-branch loss terms on a 1-D grid of PWM frequencies (Hz): dict
-    of arrays [n] (TERMS, "objective", "worst", "gradient" = d objective /
-    d f_pwm in 1/Hz, ok), pwm_frequency_hz and the wall time (s). Each cell
-    is one forward-mode evaluation (value and slope)."""
+def pwm_map(valves: Valve | Sequence[Valve], pwm_frequencies: Float[ArrayLike, " n"], *,
+            cfg: LossConfig | None = None, proto: Protocol | None = None, robust: Robust = Robust.MEAN) -> dict:
+    """The PWM-branch loss terms on a 1-D grid of PWM frequencies. Each cell
+    is one forward-mode evaluation (value and slope).
+
+    **Arguments:**
+
+    - `valves`: a `Valve` or a fleet.
+    - `pwm_frequencies`: the PWM frequencies (Hz).
+    - `cfg`: the `LossConfig` (default `pwm_config` over the grid and PWM_RANGE).
+    - `proto`: the loss protocol (default `thesis_sim` at `cfg.protocol_scale`).
+    - `robust`: `Robust.MEAN` or `Robust.WORST` over the fleet.
+
+    **Returns:** a dict of arrays [n] (the terms, % points: loss,
+    hysteresis, vibration, oscillation, resonance, limit, worst; "objective";
+    "gradient" = d objective / d f_pwm in 1/Hz; ok), `pwm_frequency_hz` and
+    the wall time (s).
+    """
     robust = _robust(robust)
     fps = np.asarray(pwm_frequencies, dtype=float)
     cfg = cfg or pwm_config((min(fps.min(), PWM_RANGE[0]), max(fps.max(), PWM_RANGE[1])))
@@ -301,21 +337,32 @@ def _adam(theta, vg, to_s, lr, max_iter, rtol, patience):
 
 
 class OptimiseResult(eqx.Module):
-    """The optimum and the evidence: setting, loss terms there, every start's
-    path (list of [n_iter, n_dims] arrays of settings: (amplitude, frequency),
-    or (PWM frequency,) in mode "pwm") and losses, the map, counts of loss
-    evaluations (valves x evaluations) and times. In mode "pwm" amplitude_pct
-    is 0 (no sine dither) and frequency_hz = pwm_frequency_hz (the ripple
-    frequency)."""
+    """The optimum and the evidence. In mode "pwm" amplitude_pct is 0 (no
+    sine dither) and frequency_hz = pwm_frequency_hz (the ripple frequency).
+
+    **Arguments:**
+
+    - `amplitude_pct`: the best dither amplitude (% of Vmax).
+    - `frequency_hz`: the best dither (or ripple) frequency (Hz).
+    - `pwm_frequency_hz`: the best PWM frequency (Hz), or None in mode "dither".
+    - `loss`, `terms`: the loss and its terms there (percentage points).
+    - `paths`: every start's path, [n_iter, n_dims] arrays of settings
+      ((amplitude, frequency), or (PWM frequency,) in mode "pwm").
+    - `path_losses`: the losses along each path; `stop_reasons`: why each start stopped.
+    - `map`: the coarse map (`dither_map` / `pwm_map`).
+    - `n_map_evals`, `n_grad_evals`: loss evaluations (valves x evaluations).
+    - `seconds_map`, `seconds_refine`: wall times (s).
+    - `mode`: "dither" or "pwm".
+    """
 
     amplitude_pct: float
     frequency_hz: float
     pwm_frequency_hz: float | None
     loss: float
-    terms: dict
-    paths: list
-    path_losses: list
-    stop_reasons: list
+    terms: dict[str, float]
+    paths: list[Float[np.ndarray, "n_iter n_dims"]]
+    path_losses: list[Float[np.ndarray, " n_iter"]]
+    stop_reasons: list[str]
     map: dict
     n_map_evals: int
     n_grad_evals: int
@@ -342,9 +389,12 @@ def _refine(starts, vg, to_set, lr, max_iter, rtol, patience):
             best = (best_here, best_theta, best_aux)
     return paths, losses, reasons, n_grad, best
 
-def optimise(valves, *, bounds: Bounds | None = None, cfg: LossConfig | None = None, pwm=False,
-             map_amplitudes=None, map_frequencies=None, map_pwm_frequencies=None, n_starts=3, lr=0.25,
-             max_iter=25, rtol=2e-3, patience=4, robust: Robust = Robust.MEAN, proto=None) -> OptimiseResult:
+def optimise(valves: Valve | Sequence[Valve], *, bounds: Bounds | None = None, cfg: LossConfig | None = None,
+             pwm: bool = False, map_amplitudes: Float[ArrayLike, " n_amp"] | None = None,
+             map_frequencies: Float[ArrayLike, " n_freq"] | None = None,
+             map_pwm_frequencies: Float[ArrayLike, " n_pwm"] | None = None, n_starts: int = 3, lr: float = 0.25,
+             max_iter: int = 25, rtol: float = 2e-3, patience: int = 4, robust: Robust = Robust.MEAN,
+             proto: Protocol | None = None) -> OptimiseResult:
     """Minimise the dither loss (hysteresis + w vibration + penalties, `loss.py`)
     for one valve or a fleet: a coarse map, then Adam (optax) from its best cells.
 
@@ -467,7 +517,9 @@ def _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_it
         seconds_map=seconds_map, seconds_refine=seconds_refine, mode="pwm")
 
 
-def resimulate(valve, amplitude_pct, frequency_hz, pwm_frequency_hz=None, *, cmd=None, fs=4000.0, dt=None):
+def resimulate(valve: Valve, amplitude_pct: float, frequency_hz: float, pwm_frequency_hz: float | None = None, *,
+               cmd: AbstractSignal | None = None, fs: float = 4000.0,
+               dt: float | None = None) -> tuple[Solution, dict[str, float]]:
     """A dither setting simulated with the core `simulate` (fixed-step RK4).
 
     **Arguments:** `valve`; `amplitude_pct` (% of Vmax; 0 with no PWM: no dither,
@@ -509,13 +561,24 @@ def ramp_vibration_pct(ts, u_cmd, y, period, lo=0.05, hi=0.95):
     return float(100.0 * np.sqrt(np.mean((y - ya)[m] ** 2) + 1e-30) / np.ptp(ya))
 
 
-def resimulate_pwm(valve, pwm_frequency_hz, *, cmd=None, fs=4000.0, dt=None, n_harmonics=12):
+def resimulate_pwm(valve: Valve, pwm_frequency_hz: float, *, cmd: AbstractSignal | None = None, fs: float = 4000.0,
+                   dt: float | None = None, n_harmonics: int = 12) -> tuple[Solution, dict[str, float]]:
     """The PWM-branch setting simulated with the core `simulate`: no sine
-    dither, `FourierPWM` at pwm_frequency_hz (Hz), FixedStep RK4 (default dt
-    = min(1e-4, 1/(6 f n_harmonics)) s, the core's own choice), on `cmd`
-    (default the full `thesis_sim`). Returns (Solution, metrics dict as
-    `resimulate` with vibration_pct = `ramp_vibration_pct` and
-    hold_vibration_pct = `metrics.vibration_pct`)."""
+    dither, `FourierPWM` at pwm_frequency_hz, fixed-step RK4.
+
+    **Arguments:**
+
+    - `valve`: the model.
+    - `pwm_frequency_hz`: the PWM frequency f (Hz).
+    - `cmd`: the command (V), default the full `thesis_sim`.
+    - `fs`: the output rate (Hz), default 4000.
+    - `dt`: the RK4 step (s), default min(1e-4, 1/(6 f n_harmonics)).
+    - `n_harmonics`: the `FourierPWM` harmonics, default 12.
+
+    **Returns:** `(Solution, metrics)`: the metrics as `resimulate`'s (% of the
+    output span) with `vibration_pct` = `ramp_vibration_pct` (over the ramps)
+    and `hold_vibration_pct` = `vibration_pct` of the whole run.
+    """
     cmd = cmd if cmd is not None else thesis_sim(float(valve.Vmax))
     fp = float(pwm_frequency_hz)
     drive = VoltageDrive(cmd, None, FourierPWM(Vsupply=float(valve.Vmax), frequency_hz=fp, n_harmonics=n_harmonics))
@@ -528,7 +591,7 @@ def resimulate_pwm(valve, pwm_frequency_hz, *, cmd=None, fs=4000.0, dt=None, n_h
     return sol, m
 
 
-def valves_from_fit(fit, n=8, seed=0, scale=1.0):
+def valves_from_fit(fit: FitResult, n: int = 8, seed: int = 0, scale: float = 1.0) -> list[Valve]:
     """Valves drawn from a fit's parameter uncertainty, for robust settings.
 
     **Arguments:** `fit` (a `FitResult`); `n` draws; `seed`; `scale` (times the
@@ -573,8 +636,9 @@ def resonance_modes(chars) -> tuple:
     return tuple(out)
 
 
-def recommend(valve, *, bounds: Bounds | None = None, weight=None, pwm=False, vibration_limit_pct=None,
-              quick=False, cfg: LossConfig | None = None, valves=None, robust: Robust = Robust.MEAN, **opt_kw) -> tuple:
+def recommend(valve: Valve, *, bounds: Bounds | None = None, weight: float | None = None, pwm: bool = False,
+              vibration_limit_pct: float | None = None, quick: bool = False, cfg: LossConfig | None = None,
+              valves: Sequence[Valve] | None = None, robust: Robust = Robust.MEAN, **opt_kw) -> tuple:
     """The recommended amplifier setting for `valve`, with the evidence behind it
     (contract.md, `recommendation.json`).
 

@@ -42,6 +42,7 @@ from jaxtyping import Float
 
 from .. import _metrics as metrics
 from .._data.log import Log, as_logs
+from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .._model.valve import Valve
@@ -78,54 +79,74 @@ REL_SE_LIMIT = DETERMINED_REL_SE  # relative standard error above which a parame
 class FitResult(eqx.Module):
     """The result of `fit` (physical units; per-log lists in the order of the logs).
 
-    values, stderr: fitted parameters and standard errors; corr: their
-    correlation matrix (order of `names`); fit_pct = 100 (1 - NRMSE) per log
-    (MATLAB `compare`); residuals: measured minus model; sigma: noise std in
-    the output's unit (first log's span); cost: sum of squared residuals
-    (output units); bic = n log(cost/n) + p log n; identifiable: name -> bool;
-    advice: what test would determine the rest; hysteresis_measured/model: %
-    of span per log; offsets: per-log sensor offsets (output unit).
+    **Arguments:**
+
+    - `valve`: the fitted `Valve`.
+    - `names`: the fitted parameters' flat names.
+    - `values`, `stderr`: fitted values and standard errors (SI, `UNITS`).
+    - `corr`: their correlation matrix (order of `names`).
+    - `fit_pct`: 100 (1 - NRMSE) per log, % (MATLAB `compare`); `nrmse` the NRMSE per log.
+    - `residuals`: measured minus model per log (output unit); `y_model` the model output per log.
+    - `sigma`: the noise std (output unit, the first log's span).
+    - `n_data`: the number of samples; `cost`: the sum of squared residuals (output units^2).
+    - `converged`, `message`, `n_iter`: the optimiser's stop (`RESULTS` message) and iterations.
+    - `identifiable`: name -> whether the logs determine it; `advice`: what test would determine the rest.
+    - `hysteresis_measured`, `hysteresis_model`: the loop width per log, % of span.
+    - `bic`: n log(cost / n) + p log n.
+    - `offsets`, `offsets_stderr`: per-log sensor offsets and their standard errors (output unit).
+    - `stderr_iid`, `stderr_hac`, `rel_stderr`: standard errors for white and
+      for autocorrelated (Newey-West) residuals, and relative ones.
+    - `initial`: the start values; `n_starts`: the starts tried; `time_s`: wall time (s).
+    - `log_paths`: the logs' paths.
+    - `stderr_conditional`: standard errors as if the non-identifiable parameters were known, or None.
+    - `theta`, `jacobian`: the solution in the fit coordinates (`Transform`,
+      offsets last) and d(scaled residual)/d theta there, or None.
+    - `spans`: the output span per log (the residual's scale), or None.
+    - `status`, `status_reason`: "ok", "suspect" or "failed" and why (`status.py`).
+    - `noise_ratio`: cost / the noise floor estimated from the data.
+    - `white`: whether every log's residual passes the whiteness test.
+    - `reproducibility`: (RMS change / noise std, max change / span) at a 4x finer step, or None.
     """
 
-    valve: object
-    names: tuple
-    values: dict
-    stderr: dict
+    valve: Valve
+    names: tuple[str, ...]
+    values: dict[str, float]
+    stderr: dict[str, float]
     corr: Float[np.ndarray, "p p"]
-    fit_pct: list
-    nrmse: list
-    residuals: list
-    y_model: list
+    fit_pct: list[float]
+    nrmse: list[float]
+    residuals: list[Float[np.ndarray, " n"]]
+    y_model: list[Float[np.ndarray, " n"]]
     sigma: float
     n_data: int
     cost: float
     converged: bool
     message: str
     n_iter: int
-    identifiable: dict
-    advice: list
-    hysteresis_measured: list
-    hysteresis_model: list
+    identifiable: dict[str, bool]
+    advice: list[str]
+    hysteresis_measured: list[float]
+    hysteresis_model: list[float]
     bic: float
-    offsets: list
-    offsets_stderr: list
-    stderr_iid: dict
-    stderr_hac: dict
-    rel_stderr: dict
-    initial: dict
+    offsets: list[float]
+    offsets_stderr: list[float]
+    stderr_iid: dict[str, float]
+    stderr_hac: dict[str, float]
+    rel_stderr: dict[str, float]
+    initial: dict[str, float]
     n_starts: int
     time_s: float
-    log_paths: list
-    stderr_conditional: dict | None = None  # as if the non-identifiable parameters were known
+    log_paths: list[str]
+    stderr_conditional: dict[str, float] | None = None  # as if the non-identifiable parameters were known
     theta: Float[np.ndarray, " m"] | None = None  # the solution in the fit coordinates (`Transform`), offsets last
     jacobian: Float[np.ndarray, "n m"] | None = None  # d(scaled residual)/d theta at `theta` (score tests)
-    spans: list | None = None  # output span per log (the residual's scale)
+    spans: list[float] | None = None  # output span per log (the residual's scale)
     status: str = "ok"  # "ok", "suspect" or "failed" (status.py); see status_reason
     status_reason: str = ""
     noise_ratio: float = float("nan")  # cost / the noise floor estimated from the data
     white: bool = False  # every log's residual passes the whiteness test
-    reproducibility: tuple | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
-    se_widening: dict | None = None  # name -> factor the likelihood probe widened its linearised error by
+    reproducibility: tuple[float, float] | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
+    se_widening: dict[str, float] | None = None  # name -> factor the likelihood probe widened its linearised error by
 
     def summary(self) -> str:
         """A few lines for humans."""
@@ -171,9 +192,9 @@ def fit_stages(names) -> list[tuple]:
     friction levels Fc, Fs with the other model parameters (Kq, ...) first
     (the loop width and jumps determine them from any start), then effect
     parameters ("effect.param", from their start value), then vs and sigma0,
-    then all. Stages that add nothing are dropped. (Fitting a 3 ms sensor lag
-    together with Fc, Fs from the start was measured to end in a local minimum:
-    Fc 0.076 for 0.12, tau 61 ms, fit 96 %.)"""
+    then all. Stages that add nothing are dropped. (Fitting an effect together
+    with Fc, Fs from the start can end in a local minimum: benchmarks/README.md,
+    "Measurements behind the code's choices".)"""
     names = tuple(names)
     first = {n for n in names if n in ("Fc", "Fs") or (n not in LUGRE and "." not in n)}
     effects = first | {n for n in names if "." in n}
@@ -187,8 +208,8 @@ def fit_stages(names) -> list[tuple]:
 
 
 def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
-        multistart: int | None = None, max_iter: int = 60, joint=None, guess: bool = True, ftol: float = 1e-6,
-        xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: float | str | None = "auto",
+        multistart: int | None = None, max_iter: int = 60, joint: bool | None = None, guess: bool = True, ftol: float = 1e-6,
+        xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
         min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
         method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,
         dt_max_s: float | None = None, search: GlobalRange | None = None) -> FitResult:
@@ -217,7 +238,8 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
       experimental: on the independent reference logs it has not yet met its
       accuracy target and it is slower, experiments/results/identify_study.md).
     - `staged`: fit in the stages of `fit_stages`, each from the last.
-    - `current_cutoff_hz`: the drive current's processing (`filter_current`).
+    - `current_cutoff_hz`: the drive current's low-pass (`filter_current`): a
+      cut-off (Hz), `AutoCutoff()` (default) or None.
     - `method`, `dt_max_s`: the model's solver (default `STEP_POLICY.for_fit`).
     - `drive_noise`: add the covariance caused by noise in the measured
       current (`drive_noise_covariance`) to the standard errors.
@@ -229,6 +251,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     parameters the logs do not determine and the advice, fit %, residuals.
     """
     t_start = _time.perf_counter()
+    current_cutoff_hz = as_cutoff(current_cutoff_hz)
     logs = as_logs(logs)
     names = tuple(params)
     pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
@@ -334,8 +357,8 @@ def is_good(s, prob, min_fit_pct, noise_ratio: float | None = None):
 
 
 
-def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz="auto", drive_noise=True,
-           start_costs=None, assess: bool = True, probe: Probe | None = None) -> FitResult:
+def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz: Cutoff = AutoCutoff(),
+           drive_noise=True, start_costs=None, assess: bool = True, probe: Probe | None = None) -> FitResult:
     p = len(names)
     theta = np.asarray(s.theta)
     J = np.asarray(s.J)

@@ -12,6 +12,7 @@ import numpy as np
 
 from .. import _metrics as metrics
 from .._data.log import Log
+from .._data.preprocess import AutoCutoff, Cutoff
 from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
@@ -173,7 +174,7 @@ N_RESTARTS = 2  # seeded restarts (after the scan's other minima) when the first
 scan_costs = profiled_costs  # the line scans' costs (`problem.profiled_costs`; smooth_s is 0 there)
 
 
-def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz="auto", n_keep: int = 4,
+def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), n_keep: int = 4,
                 prob=None, method=None, dt_max_s=None, d_factors=None, rerank: bool = True):
     """Better starts for Fc, Fs by two cheap line scans of the cost (one
     vmapped batch of simulations each, RK4 at SCAN_DT_S, the other
@@ -292,8 +293,9 @@ class GlobalRange:
        `n_sigma0` of sigma0; one vmapped batch of simulations per
        SCAN_BATCH points, on the logs decimated (block means) to at most
        `fs_max_hz` (logs with dither are not decimated) and RK4 at `dt_s`
-       (default `STEP_POLICY.fit_dt_max_s`; 1 ms ranked the truth of a
-       5 kHz reference log at 28x the noise floor, below a wrong point);
+       (default `STEP_POLICY.fit_dt_max_s`; a coarser step can rank the truth
+       below a wrong point, benchmarks/README.md, "Measurements behind the
+       code's choices");
     2. the `n_cells` best grid points refined by `scan_starts`'s line scans
        in Fs - Fc (`n_d` points over the whole Fs/Fc range at the point's
        Fc: the grid's coarse Fs/Fc levels miss the narrow valleys of the
@@ -302,12 +304,25 @@ class GlobalRange:
        range at each refined (Fc, Fs);
     4. the refined points, and those of `scan_starts`'s line scans around
        the loop-geometry guess, ranked on the fit's own model.
+
+    **Arguments:**
+
+    - `Fc`: the range of Fc (N), default (0.02, 0.5).
+    - `Fs_over_Fc`: the range of Fs / Fc, default (1.05, 3).
+    - `vs`: the range of vs (m/s), default (1e-5, 1e-3).
+    - `sigma0`: the range of sigma0 (N/m), default (1e4, 1e6).
+    - `n_Fc`, `n_ratio`, `n_vs`, `n_sigma0`: the grid's levels (step 1).
+    - `n_cells`: the grid points refined (step 2); `n_d`: the points of the Fs - Fc scan.
+    - `n_vs_scan`, `n_sigma0_scan`: the levels of step 3.
+    - `fs_max_hz`: the decimated logs' largest sampling rate (Hz).
+    - `dt_s`: the grid's RK4 step (s), default `STEP_POLICY.fit_dt_max_s`.
+    - `smooth_s`: a moving-average window (s) on the residual of the grid's costs, default 0 (none).
     """
 
-    Fc: tuple = (0.02, 0.5)
-    Fs_over_Fc: tuple = (1.05, 3.0)
-    vs: tuple = (1e-5, 1e-3)
-    sigma0: tuple = (1e4, 1e6)
+    Fc: tuple[float, float] = (0.02, 0.5)
+    Fs_over_Fc: tuple[float, float] = (1.05, 3.0)
+    vs: tuple[float, float] = (1e-5, 1e-3)
+    sigma0: tuple[float, float] = (1e4, 1e6)
     n_Fc: int = 6
     n_ratio: int = 4
     n_vs: int = 3
@@ -387,7 +402,7 @@ def _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz):
 
 
 def grid_search(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                current_cutoff_hz="auto"):
+                current_cutoff_hz: Cutoff = AutoCutoff()):
     """Step 1 of the global phase (see `GlobalRange`): the grid's costs.
     Returns (names of the grid, points (physical), costs, noise floor of the grid's problem)."""
     gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz)
@@ -396,7 +411,7 @@ def grid_search(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RA
 
 
 def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalRange = DEFAULT_RANGE, *,
-                 offsets=True, current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+                 offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
     """Steps 2-4 of the global phase (see `GlobalRange`) from the grid's
     costs. Returns (starts, info): dicts of every name in `names` (others at
     `base`), best first on the fit's model."""
@@ -456,7 +471,7 @@ def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalR
 
 
 def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                  current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+                  current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
     """The global start phase over `search`'s physical range (see
     `GlobalRange`): grid, line scans around its best cells, vs and sigma0
     levels, ranking on the fit's model. `base`: the loop-geometry guess
@@ -474,7 +489,7 @@ def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_
 
 
 def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                       current_cutoff_hz="auto", method=None, dt_max_s=None, n_keep: int = 4):
+                       current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
     """`global_starts` for many logs fitted separately (`fit_many`): the grid
     runs batched across logs of equal structure (one vmapped call per
     SCAN_BATCH points for all of them); the refinement runs per log.

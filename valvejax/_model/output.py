@@ -11,11 +11,24 @@
   range); identification fits Kp and p0 from a log.
 """
 
+import warnings
+
 import equinox as eqx
+
+from .._custom_types import RealScalarLike
 
 
 class AbstractOutput(eqx.Module):
-    """Maps the spool position x (m) to the output."""
+    """Maps the spool position x (m) to the output.
+
+    A subclass provides `__call__(x)` (the output, in `unit`, at spool
+    position x, m).
+
+    **Arguments:**
+
+    - `name`: the log's output column, "q" or "p" (static).
+    - `unit`: the output's unit (static).
+    """
 
     name: str = eqx.field(static=True, default="q")
     unit: str = eqx.field(static=True, default="")
@@ -25,9 +38,15 @@ class AbstractOutput(eqx.Module):
 
 
 class FlowOutput(AbstractOutput):
-    """Q = Kq x (eq. 10)."""
+    """Q = Kq x (eq. 10), flow in L/min.
 
-    Kq: float = 1e5
+    **Arguments:**
+
+    - `Kq`: the flow gain ((L/min)/m), default 1e5 (the thesis preset's).
+    - `name`, `unit`: "q", "L/min" (static).
+    """
+
+    Kq: RealScalarLike = 1e5
     name: str = eqx.field(static=True, default="q")
     unit: str = eqx.field(static=True, default="L/min")
 
@@ -36,12 +55,44 @@ class FlowOutput(AbstractOutput):
 
 
 class PressureOutput(AbstractOutput):
-    """p = p0 + Kp x (bar), a relief valve's set pressure."""
+    """p = p0 + Kp x (bar), a relief valve's set pressure.
 
-    Kp: float = 350.0 / (2.4 / 17000.0)
-    p0: float = 0.0
+    **Arguments:**
+
+    - `Kp`: the pressure gain (bar/m), default 350 bar / x(12 V).
+    - `p0`: the cracking pressure at zero current (bar), default 0.
+    - `name`, `unit`: "p", "bar" (static).
+    """
+
+    Kp: RealScalarLike = 350.0 / (2.4 / 17000.0)
+    p0: RealScalarLike = 0.0
     name: str = eqx.field(static=True, default="p")
     unit: str = eqx.field(static=True, default="bar")
 
     def __call__(self, x):
         return self.p0 + self.Kp * x
+
+
+def as_output(output: AbstractOutput | str, stacklevel: int = 3) -> AbstractOutput:
+    """The typed output option: the strings `"flow"` / `"pressure"` (release
+    0.1's spelling, kept for one release) become `FlowOutput()` /
+    `PressureOutput()` with a DeprecationWarning; an `AbstractOutput` passes.
+
+    **Arguments:**
+
+    - `output`: an `AbstractOutput`, or the deprecated `"flow"` / `"pressure"`.
+    - `stacklevel`: the warning's stack level (the caller of the public function).
+
+    **Returns:** the `AbstractOutput`.
+    """
+    if isinstance(output, str):
+        outputs = {"flow": FlowOutput, "pressure": PressureOutput}
+        if output not in outputs:
+            raise ValueError(f"output must be FlowOutput() or PressureOutput(), not {output!r}")
+        new = outputs[output]
+        warnings.warn(f"the output {output!r} is deprecated; use valvejax.{new.__name__}()", DeprecationWarning,
+                      stacklevel=stacklevel)
+        return new()
+    if not isinstance(output, AbstractOutput):
+        raise TypeError(f"output must be an AbstractOutput (FlowOutput(), PressureOutput()), not {output!r}")
+    return output

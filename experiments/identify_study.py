@@ -108,7 +108,9 @@ def summarise(rows) -> str:
              f"| undetermined parameters flagged not identifiable | {undet_flagged} / {len(undet)} |",
              f"| status | {', '.join(f'{k}: {v}' for k, v in sorted(status.items()))} |",
              f"| fit time per log (s): median, max | {np.median([r['fit_s'] for r in rows]):.2f}, "
-             f"{max(r['fit_s'] for r in rows):.2f} |", ""]
+             f"{max(r['fit_s'] for r in rows):.2f} |",
+             f"| fit time per 30 s of log (s): median, max | {np.median([30 * r['fit_s'] / r['duration'] for r in rows]):.2f}, "
+             f"{max(30 * r['fit_s'] / r['duration'] for r in rows):.2f} |", ""]
     worst = sorted(det, key=lambda rk: -rel(*rk))[:8]
     lines += ["## Worst determined estimates", "", "| seed | param | truth | estimate | rel. error | SE | status | log |",
               "|---|---|---|---|---|---|---|---|"]
@@ -135,16 +137,26 @@ def main(argv=None):
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_study.md"))
     a = ap.parse_args(argv)
-    rows = []
+    rows, done = [], {}
+    jl = a.out + ".jsonl"  # one row per log, appended as each finishes: a re-run resumes
+    if os.path.exists(jl):
+        with open(jl) as fh:
+            for line in fh:
+                if line.strip():
+                    r = json.loads(line)
+                    done[r["seed"]] = r
     with tempfile.TemporaryDirectory() as tmp:
         for s in range(a.seed0, a.seed0 + a.n):
-            r = one(s, tmp)
+            if s in done:
+                rows.append(done[s])
+                continue
+            r = json.loads(json.dumps(one(s, tmp), default=str))
             rows.append(r)
+            with open(jl, "a") as fh:
+                fh.write(json.dumps(r) + "\n")
             print(f"seed {s}: {r['status']} det={r['determined']} fit {r['fit_s']:.1f} s "
                   + " ".join(f"{k} {r['truth'][k]:.3g}/{r.get('values', {}).get(k, float('nan')):.3g}" for k in ("Fc", "Fs")),
                   flush=True)
-    with open(a.out + ".json", "w") as fh:
-        json.dump(rows, fh, indent=1, default=str)
     vj._data.io.write_text_atomic(a.out, summarise(rows))
     print(summarise(rows))
 

@@ -56,3 +56,21 @@ def tree_allclose(a, b, rtol=1e-7, atol=0.0) -> bool:
     if ta != tb:
         return False
     return all(np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol) for x, y in zip(la, lb))
+
+
+def short_identification_case(reference, seed, duration=12.0, fs_max=2000.0):
+    """`reference.random_identification_case(seed)` with its command's knots
+    compressed in time to `duration` s (same shape, levels, dither, drive,
+    noise, friction) and its sampling rate capped at `fs_max` Hz, so that a
+    fit stays short in the default suite."""
+    import dataclasses
+
+    c = reference.random_identification_case(seed)
+    f = float(duration) / float(c.knots[-1][0])
+    return dataclasses.replace(c, knots=[(t * f, u) for t, u in c.knots], fs=min(c.fs, float(fs_max)))
+
+
+def reference_log(reference, case, path):
+    """Write the reference's log of `case` as a CSV at `path` and read it with `vj.read_log`."""
+    reference.write_csv(str(path), reference.make_log(case))
+    return vj.read_log(str(path))

@@ -138,11 +138,14 @@ def jacobian_broken(prob: FitProblem, st: LMState) -> bool:
         return True
     n, m = J.shape
     s2 = float(r @ r) / max(n - m, 1)
-    H = J.T @ J
-    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
-    w, V = np.linalg.eigh(H / np.outer(d, d))
-    w = np.maximum(w, 1e-13 * max(float(w.max()), 1e-300))
-    var = np.diag((V / w) @ V.T) / d ** 2 * s2
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        H = J.T @ J
+        d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+        if not np.all(np.isfinite(d)):
+            return True
+        w, V = np.linalg.eigh(H / np.outer(d, d))
+        w = np.maximum(w, 1e-13 * max(float(w.max()), 1e-300))
+        var = np.diag((V / w) @ V.T) / d ** 2 * s2
     return bool(np.min(np.sqrt(np.maximum(var[:p], 0.0))) < JAC_BROKEN_SE)
 
 

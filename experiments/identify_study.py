@@ -109,6 +109,9 @@ def summarise(rows) -> str:
              f"| status | {', '.join(f'{k}: {v}' for k, v in sorted(status.items()))} |",
              f"| fit time per log (s): median, max | {np.median([r['fit_s'] for r in rows]):.2f}, "
              f"{max(r['fit_s'] for r in rows):.2f} |",
+             "| cost / noise floor at the truth (fit from the truth): median, 5-95 % | "
+             + ", ".join(f"{v:.3f}" for v in np.nanpercentile([r.get("cost_over_floor_at_truth", np.nan) for r in rows],
+                                                                [50, 5, 95])) + " |",
              f"| fit time per 30 s of log (s): median, max | {np.median([30 * r['fit_s'] / r['duration'] for r in rows]):.2f}, "
              f"{max(30 * r['fit_s'] / r['duration'] for r in rows):.2f} |", ""]
     worst = sorted(det, key=lambda rk: -rel(*rk))[:8]

@@ -67,7 +67,7 @@ def short_identification_case(reference, seed, duration=12.0, fs_max=2000.0):
 
     c = reference.random_identification_case(seed)
     f = float(duration) / float(c.knots[-1][0])
-    return dataclasses.replace(c, knots=[(t * f, u) for t, u in c.knots], fs=min(c.fs, float(fs_max)))
+    return dataclasses.replace(c, knots=[(round(t * f, 9), u) for t, u in c.knots], fs=min(c.fs, float(fs_max)))
 
 
 def reference_log(reference, case, path):

@@ -429,7 +429,7 @@ def simulate_valve(params, knots, t_eval, *, drive="current", dither=None, effec
                 nfev += nf
             elif method == "odeint":
                 rhs, _ = _make_rhs(p, eff, drive, dither, seg, lay)
-                tt = np.concatenate([[a], te]) if te[0] > a else te
+                tt = np.concatenate([[a], te]) if te[0] > a + 1e-9 * max(1.0, abs(a)) else te  # (a sample within 1 ns of a corner: from there)
                 out, info = odeint(rhs, y, tt, tfirst=True, rtol=rtol, atol=atol, full_output=True,
                                    hmax=max_step or 0.0, mxstep=10 ** 7)
                 if info["message"] != "Integration successful.":

@@ -20,8 +20,9 @@ import math
 
 import numpy as np
 
-OK_NOISE_RATIO = 1.5
-"""A fit's cost may be at most this many times the noise floor to be `ok`."""
+OK_NOISE_RATIO = 1.1
+"""A fit's cost may be at most this many times the noise floor to be `ok` (the floor is estimated from the
+data; the study's fits at the truth measure how close it is: experiments/results/identify_study.md)."""
 
 SAME_COST_RTOL = 0.05
 """Starts whose final costs are within this relative spread "end at the same cost"."""

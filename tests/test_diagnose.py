@@ -97,19 +97,46 @@ def _row(effect, statistic, nrmse_after, lr=500.0, delta_bic=-400.0, nrmse_befor
 def test_verdict_is_the_best_refit_or_none():
     """A supported candidate that fits worse than an unsupported one is no verdict (the numbers of the
     position_friction study case: pressure_friction refits best, its score statistic is 4.8)."""
+    floor = 0.0120
     rows = [_row("pressure_friction", 4.8, 0.0128), _row("sensor_lag", 32.7, 0.0241)]
-    v, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1)
-    assert v is None
+    v, kind, part, _, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1, floor)
+    assert v is None and kind == "none" and part is None
     assert "pressure_friction fits best" in text and "score test adjusted p" in text and "sensor_lag" in text
     rows = [_row("sensor_lag", 32.7, 0.0128), _row("pressure_friction", 4.8, 0.0241)]
-    v, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1)
-    assert v == "sensor_lag" and text.startswith("sensor_lag is supported")
+    v, kind, part, _, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1, floor)
+    assert v == "sensor_lag" and kind == "supported" and text.startswith("sensor_lag is supported")
     rows = [_row("sensor_lag", 32.7, 0.0260)]  # significant, but less than 10 % better: weak only
-    v, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1)
-    assert v is None and "WEAK improvement only: sensor_lag" in text and "NRMSE falls by less than 10 %" in text
+    v, kind, part, _, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1, floor)
+    assert v is None and kind == "none" and "WEAK improvement only: sensor_lag" in text
+    assert "NRMSE falls by less than 10 %" in text
     rows = [_row("force_saturation", 4.1, 0.0118, nrmse_before=0.0170)]  # the magnetic_hysteresis study case
-    v, text = D._verdict(rows, 0.0170, 10, 0.01, 0.1)
+    v, kind, part, _, text = D._verdict(rows, 0.0170, 10, 0.01, 0.1, floor)
     assert v is None and "score test adjusted p" in text and "less than 10 %" not in text
+
+
+def test_a_significant_refit_above_the_floor_is_partial():
+    """Issue 13's rule: significance is not enough. The force_saturation case of the slow test (the
+    refit lowers the NRMSE from 7.58 % to 2.92 %, floor 1.17 %): `partial`, no verdict, with the share
+    of the excess error explained; at the floor, or with a white residual, `supported`."""
+    rows = [_row("force_saturation", 229.7, 0.0292, lr=1937.8, delta_bic=-1486.9, nrmse_before=0.0758),
+            _row("flow_force", 710.8, 0.0438, nrmse_before=0.0758)]
+    v, kind, part, expl, text = D._verdict(rows, 0.0758, 10, 0.01, 0.1, 0.0117)
+    assert v is None and kind == "partial" and part == "force_saturation"
+    assert expl == pytest.approx(100 * (0.0758 ** 2 - 0.0292 ** 2) / (0.0758 ** 2 - 0.0117 ** 2))
+    assert text.startswith("partial: force_saturation explains 87 %")
+    v, kind, *_ = D._verdict(rows, 0.0758, 10, 0.01, 0.1, 0.0117, {"force_saturation": True})
+    assert v == "force_saturation" and kind == "supported"  # a white residual suffices
+    v, kind, *_ = D._verdict(rows, 0.0758, 10, 0.01, 0.1, 0.0292 / 1.29)
+    assert v == "force_saturation" and kind == "supported"  # within FLOOR_FACTOR x the floor
+
+
+def test_noise_floor_nrmse_from_the_data():
+    """The floor from the holds' spread over the clean output's spread, against the known noise."""
+    lg = vj.hidden_effect_log(None, seed=4, noise_pct=0.5)
+    y = np.asarray(lg.y)
+    sig = 0.005 * float(np.ptp(y))  # hidden_effect_log: noise std noise_pct % of the span
+    clean_var = float(np.var(y)) - sig ** 2
+    assert D.noise_floor_nrmse(lg) == pytest.approx(sig / np.sqrt(clean_var), rel=0.1)
 
 
 def test_no_hidden_effect_gives_no_verdict():

@@ -46,7 +46,8 @@ def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=
     d["logs"] = [lg.path for lg in logs]
     write_json_atomic(os.path.join(out, "diagnosis.json"), d)
     save_valve(dg.best_fit.valve, os.path.join(out, "diagnosed.valve.json"),
-               extra={"diagnosis": {"verdict": dg.verdict, "fit": dg.best_fit.to_dict()}})
+               extra={"diagnosis": {"verdict": dg.verdict, "verdict_kind": dg.verdict_kind, "partial": dg.partial,
+                                "fit": dg.best_fit.to_dict()}})
     figs = [plot_ranking(dg, os.path.join(out, "ranking.png"))]
     return dg, figs
 
@@ -99,8 +100,8 @@ def demo_step(out_dir, ctx):
                          continuation=() if quick else None)  # quick: flow_force needs no continuation run
     j = Journal()
     j.record("baseline (LuGre)", base, lg, heldout=ho)
-    if dg.verdict:
-        j.record(f"+ {dg.verdict}", dg.best_fit, lg, heldout=ho)
+    if dg.verdict or dg.partial:
+        j.record(f"+ {dg.verdict or dg.partial}" + ("" if dg.verdict else " (partial)"), dg.best_fit, lg, heldout=ho)
     j.save(os.path.join(sub, "journal.json"))
     figs = figs + f2 + [plot_journal(j, os.path.join(sub, "journal.png"))]
     rel = [os.path.relpath(f, out_dir) for f in figs]
@@ -111,7 +112,7 @@ def demo_step(out_dir, ctx):
               for e in j.entries]
     ctx["diagnosed_valve"] = dg.best_fit.valve
     return {"summary": lines, "figures": rel,
-            "results": {"verdict": dg.verdict, "ranking": [{k: r[k] for k in ("effect", "statistic", "p_value",
+            "results": {"verdict": dg.verdict, "verdict_kind": dg.verdict_kind, "ranking": [{k: r[k] for k in ("effect", "statistic", "p_value",
                                                                                "nrmse_before", "nrmse_after")}
                                                             for r in dg.ranking],
                         "journal": j.to_dict()}}

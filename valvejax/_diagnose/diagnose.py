@@ -31,11 +31,16 @@ The steps (issue 4):
    alone, then with the fitted parameters; likelihood ratio on the
    prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
    evidence: refitted candidates first, by their error after, then the
-   others by LM statistic. The verdict: the best refitted candidate
-   when its score test and its likelihood ratio are significant at `alpha`
-   after a Bonferroni correction over the candidates, BIC falls by more than
-   10 and the NRMSE falls by at least `min_gain` (relative); otherwise None,
-   with what the residual correlates with (`compare.residual_signature`).
+   others by LM statistic. The verdict (`verdict_kind`): `supported` when
+   the best refitted candidate (it beats every other refitted one) is
+   significant (its score test and its likelihood ratio at `alpha` after a
+   Bonferroni correction over the candidates, BIC falls by more than 10,
+   the NRMSE by at least `min_gain`) AND its refit brings the error close
+   to the noise floor estimated from the data (NRMSE within FLOOR_FACTOR of
+   `noise_floor_nrmse`) or leaves a white residual; `partial` when it is
+   significant but the error stays above that: it explains a share of the
+   excess error and something remains (`remaining`: the signature of the
+   residual left, `compare.residual_signature`); otherwise `none`.
    A supported candidate that fits worse than an unsupported one is no
    verdict either (the text names both): e.g. position_friction hidden,
    pressure_friction refits best but its score statistic is small, and
@@ -53,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
+from .._data.filters import noise_std
 from .._data.log import Log, as_logs
 from .. import _metrics as metrics
 from .._model.effects import EFFECTS, effect_params
@@ -60,7 +66,8 @@ from .._model.library import LIBRARY, typical_effect
 from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
 from .._results import LM_RESULTS, RESULTS
-from .._fit.fit import FitResult, finish, fit_stages
+from .._fit.fit import FitResult, finish, fit, fit_stages
+from .._fit.status import whiteness
 from .._fit.lm import lm_continued
 from .._fit.problem import FitProblem, make_problem, make_transform, residual, simulate_outputs
 from .._fit.starts import scan_starts
@@ -280,8 +287,14 @@ class Diagnosis(eqx.Module):
 
     - `ranking`: best first, dicts with effect, statistic, p_value,
       nrmse_before, nrmse_after, lr, delta_bic, ... (contract.md).
-    - `verdict`: the missing effect's name, or None.
+    - `verdict`: the missing effect's name when `supported`, else None.
     - `verdict_text`: why.
+    - `verdict_kind`: `supported`, `partial` or `none` (module docstring, step 3).
+    - `partial`, `explained_pct`: the effect of a partial verdict and the share
+      (%) of the excess error over the noise floor it explains; else None.
+    - `noise_floor_nrmse`: the NRMSE of the noise alone, estimated from the data
+      (`noise_floor_nrmse`).
+    - `remaining`: the signature of what is left unexplained (`residual_signature`).
     - `baseline`: the refit without a candidate.
     - `refits`: effect name -> its confirming refit.
     - `whitening_orders`: the AR prewhitening order per log.
@@ -293,6 +306,11 @@ class Diagnosis(eqx.Module):
     ranking: list[dict]
     verdict: str | None
     verdict_text: str
+    verdict_kind: str  # "supported", "partial" or "none"
+    partial: str | None  # the effect of a partial verdict (it explains `explained_pct` % of the excess error)
+    explained_pct: float | None
+    noise_floor_nrmse: float  # the NRMSE the noise alone gives (estimated from the data)
+    remaining: dict  # the signature of the residual left after the verdict's (or the partial's) refit
     baseline: Refit
     refits: dict[str, Refit]
     whitening_orders: list[int]
@@ -301,7 +319,10 @@ class Diagnosis(eqx.Module):
     notes: list[str]
 
     def to_dict(self) -> dict:
-        return {"ranking": self.ranking, "verdict": self.verdict, "verdict_text": self.verdict_text,
+        return {"ranking": self.ranking, "verdict": self.verdict, "verdict_kind": self.verdict_kind,
+                "partial": self.partial, "explained_pct": self.explained_pct,
+                "noise_floor_nrmse": self.noise_floor_nrmse, "remaining": self.remaining,
+                "verdict_text": self.verdict_text,
                 "alpha": self.alpha, "baseline": _fit_dict(self.baseline),
                 "refits": {k: _fit_dict(v) for k, v in self.refits.items()},
                 "whitening_ar_orders": self.whitening_orders, "residual_signature": self.signature,
@@ -309,8 +330,9 @@ class Diagnosis(eqx.Module):
 
     @property
     def best_fit(self) -> Refit:
-        """The refit with the verdict's effect on (the baseline if none)."""
-        return self.refits[self.verdict] if self.verdict else self.baseline
+        """The refit with the verdict's effect on, or the partial one's (the baseline if none)."""
+        e = self.verdict or self.partial
+        return self.refits[e] if e else self.baseline
 
 
 def _fit_dict(fit: Refit) -> dict:
@@ -324,6 +346,33 @@ def _total_nrmse(fit: Refit, logs):
 
 def effect_names_of(name: str):
     return [f"{name}.{p}" for p in effect_params(EFFECTS[name].null())]
+
+
+def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE, *,
+                 max_iter: int = 40) -> Refit:
+    """The baseline of a diagnosis: the better (lower cost) of `refit` from
+    `valve` and `refit` from the identification's fit (`fit`: its start from
+    the loop geometry, scans, stages and restarts) of `names` from `valve`,
+    so that a missing effect is not looked for next to a friction that the
+    plain refit left in a wrong minimum.
+
+    **Arguments:**
+
+    - `valve`: the model (a preset or a fitted valve).
+    - `logs`: a `Log` or a list of logs of one valve.
+    - `names`: the parameters fitted.
+    - `max_iter`: Levenberg-Marquardt iterations per refit.
+
+    **Returns:** the baseline `Refit`.
+    """
+    logs = as_logs(logs)
+    cands = [refit(valve, logs, names, max_iter=max_iter)]
+    try:
+        f = fit(valve, logs, names)
+        cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
+    except ValueError:
+        pass
+    return min(cands, key=lambda r: r.cost if np.isfinite(r.cost) else np.inf)
 
 
 CONFIRM_STARTS = (0.3, 1.0, 3.0)  # times the effect's typical strength (multi-start of a confirmation)
@@ -449,7 +498,7 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     - `n_confirm`: how many leaders of the score tests are refitted with their effect.
     - `alpha`: the significance level (Bonferroni-corrected over the candidates).
     - `min_gain`: the relative NRMSE drop a verdict needs.
-    - `baseline`: the baseline refit if already done (default: refitted from `valve`).
+    - `baseline`: the baseline refit if already done (default: `baseline_fit`).
     - `max_iter`: Levenberg-Marquardt iterations per refit.
     - `starts`, `n_multistart`, `continuation`: the `n_multistart` confirmations
       of least cost are redone by `confirm_refit` from `starts` (x typical
@@ -461,7 +510,7 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     logs = as_logs(logs)
     names = tuple(names) + tuple(n for e in valve.effects for n in effect_names_of(e.name)
                                  if n not in names and e.name in EFFECTS)
-    base = baseline if baseline is not None else refit(valve, logs, names, max_iter=max_iter)
+    base = baseline if baseline is not None else baseline_fit(valve, logs, names, max_iter=max_iter)
     tests, wh = score_tests(base, logs, candidates)
     m = max(len(tests), 1)
     nr0 = _total_nrmse(base, logs)
@@ -508,31 +557,69 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     # best first by the evidence: the refitted candidates by their error after, then the rest by score
     ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
                                 else -r["statistic"]))
-    verdict, text = _verdict(ranking, nr0, m, alpha, min_gain)
+    floor_nr = noise_floor_nrmse(logs)
+    white = {e: all(whiteness(r)[0] for r in rf.residuals) for e, rf in refits.items()}
+    verdict, kind, partial, explained, text = _verdict(ranking, nr0, m, alpha, min_gain, floor_nr, white)
     notes = []
-    final = refits[verdict] if verdict else base
+    final = refits[verdict or partial] if (verdict or partial) else base
     sig = residual_signature(final.valve, final.residuals, logs)
     if verdict is None:
         text += f". The residual correlates most with {sig['strongest']} ({sig['strongest_text']})"
     if not all(lg.i is None for lg in logs):
         notes.append("coil_drift is not testable on current-driven logs (the coil equation is bypassed)")
-    return Diagnosis(ranking=ranking, verdict=verdict, verdict_text=text, baseline=base, refits=refits,
+    return Diagnosis(ranking=ranking, verdict=verdict, verdict_text=text, verdict_kind=kind, partial=partial,
+                     explained_pct=explained, noise_floor_nrmse=floor_nr, remaining=sig, baseline=base, refits=refits,
                      whitening_orders=wh.orders, signature=sig, alpha=alpha, notes=notes)
 
 
-def _verdict(ranking, nr0, m, alpha, min_gain):
-    """(verdict, text) from the ranking (best refit first, see `diagnose`):
-    the best refitted candidate if `_supported`, else None, the text saying
-    why (a supported candidate that fits worse; a weak improvement)."""
-    verdict, text = None, ""
+FLOOR_FACTOR = 1.3
+"""A supported verdict's refit has its NRMSE within this factor of the noise floor's (or a white residual)."""
+
+
+def noise_floor_nrmse(logs) -> float:
+    """The NRMSE the measurement noise alone gives on `logs`: sqrt(sum n_k
+    sigma_k^2 / sum |y_k - mean y_k|^2), sigma_k the noise std estimated
+    from the data (`filters.noise_std`: the spread on the command's holds).
+    The denominator is the clean output's spread (the noise's share removed),
+    not the noisy one's."""
+    num = den = 0.0
+    for lg in as_logs(logs):
+        y = np.asarray(lg.y, float)
+        sg = float(noise_std(lg.t, lg.u, y, lg.dither_hz))
+        num += y.size * sg * sg
+        den += max(float(np.sum((y - y.mean()) ** 2)) - y.size * sg * sg, 1e-300)
+    return float(np.sqrt(num / max(den, 1e-300)))
+
+
+def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
+    """(verdict, kind, partial, explained_pct, text) from the ranking (best
+    refit first, see `diagnose`): `supported` (verdict = the leader) when the
+    best refitted candidate is significant (`_supported`) and its NRMSE is
+    within FLOOR_FACTOR of `floor_nr` or its residual is white (`white`:
+    effect -> bool); `partial` (partial = the leader, explained_pct its
+    share of the excess error nr0^2 - floor_nr^2) when it is significant only;
+    else `none`, the text saying why (a supported candidate that fits worse;
+    a weak improvement)."""
+    white = white or {}
+    verdict, partial, explained, kind, text = None, None, None, "none", ""
     supported = [r for r in ranking if _supported(r, m, alpha, min_gain)]
     leader = ranking[0] if ranking and ranking[0]["nrmse_after"] is not None else None  # the best refit
     if leader is not None and _supported(leader, m, alpha, min_gain):
         best = leader
-        verdict = best["effect"]
-        text = (f"{verdict} is supported: score statistic {best['statistic']:.1f} (p = {best['p_value']:.2g}), "
-                f"likelihood ratio {best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}; NRMSE "
-                f"{100 * nr0:.2f} % -> {100 * best['nrmse_after']:.2f} %")
+        near = best["nrmse_after"] <= FLOOR_FACTOR * floor_nr or bool(white.get(best["effect"], False))
+        ev = (f"score statistic {best['statistic']:.1f} (p = {best['p_value']:.2g}), likelihood ratio "
+              f"{best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}; NRMSE {100 * nr0:.2f} % -> "
+              f"{100 * best['nrmse_after']:.2f} % (noise floor {100 * floor_nr:.2f} %)")
+        if near:
+            verdict, kind = best["effect"], "supported"
+            text = f"{verdict} is supported: {ev}"
+        else:
+            partial, kind = best["effect"], "partial"
+            excess = max(nr0 ** 2 - floor_nr ** 2, 1e-300)
+            explained = float(np.clip((nr0 ** 2 - best["nrmse_after"] ** 2) / excess, 0.0, 1.0) * 100.0)
+            text = (f"partial: {partial} explains {explained:.0f} % of the excess error over the noise floor ({ev}), "
+                    f"but its refit stays above {FLOOR_FACTOR:g} x the floor with a non-white residual: something "
+                    "remains (another effect, or a refit that did not reach the optimum)")
     else:
         weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
                 and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]
@@ -547,7 +634,7 @@ def _verdict(ranking, nr0, m, alpha, min_gain):
             text += (f"; WEAK improvement only: {w['effect']} lowers the NRMSE from {100 * nr0:.2f} % to "
                      f"{100 * w['nrmse_after']:.2f} % with a significant likelihood ratio, but "
                      f"{_why_not(w, m, alpha, min_gain)}: not enough to name it")
-    return verdict, text
+    return verdict, kind, partial, explained, text
 
 
 def _why_not(r, m, alpha, min_gain):

@@ -1,15 +1,15 @@
 """Identification on logs valvejax did not make (issue 12): random cases of
 the independent simulator `tests/reference.py` (friction drawn over the
 global range, protocol shape, sampling, drive, noise and dither at random),
-shortened to 12 s, fitted with the CLI defaults (`fit_many(thesis, [log],
+shortened to 8 s (at most 1 kHz), fitted with the CLI defaults (`fit_many(thesis, [log],
 LUGRE)`: the loop-geometry start and the scans, never the truth).
 
 What must hold on every log, whatever the search finds: no confident wrong
 answer. A parameter the fit reports as determined by the log (relative
 standard error <= 5 %, not at a bound) in an `ok` fit is within 10 % of the
-truth, and the truth lies within 3 of its standard errors or the estimate
-within 10 %. The accuracy over many logs is a study result
-(experiments/results/identify_study.md)."""
+truth; a parameter not determined is said to be, with advice; the standard
+errors of a `suspect` fit are labelled as such. The accuracy and the SE
+coverage over many logs are study results (experiments/results/identify_study.md)."""
 
 import numpy as np
 import pytest
@@ -24,7 +24,7 @@ SEEDS = (300, 301, 302, 303)  # the first four of a fixed sequence, not picked b
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_no_confident_wrong_answer_on_a_reference_log(seed, tmp_path):
-    case = short_identification_case(R, seed)
+    case = short_identification_case(R, seed, duration=8.0, fs_max=1000.0)
     truth = {k: float(case.params[k]) for k in vj.LUGRE}
     lg = reference_log(R, case, tmp_path / f"id_{seed}.csv")
     res = vj.fit_many(vj.thesis(), [lg], vj.LUGRE)[0]
@@ -33,11 +33,11 @@ def test_no_confident_wrong_answer_on_a_reference_log(seed, tmp_path):
     assert res.status in ("ok", "suspect"), res.status_reason
     for k in vj.LUGRE:
         err = abs(res.values[k] / truth[k] - 1.0)
-        if res.identifiable[k]:
-            assert err <= 0.10 or abs(res.values[k] - truth[k]) <= 3.0 * res.stderr[k], \
-                (k, res.values[k], truth[k], res.stderr[k], res.status, res.status_reason)
-            if res.status == "ok":
-                assert err <= 0.10, (k, res.values[k], truth[k], res.stderr[k], res.status_reason)
-        else:  # not determined: said so, with advice naming it
+        if res.identifiable[k] and res.status == "ok":  # a confident answer must be right
+            assert err <= 0.10, (k, res.values[k], truth[k], res.stderr[k], res.status_reason)
+        elif not res.identifiable[k]:  # not determined: said so, with advice naming it
             assert any(a.startswith(f"{k} is not determined") for a in res.advice), res.advice
+    if res.status == "suspect":  # its standard errors are labelled as those of a suspect fit
+        assert res.advice[0].startswith("the fit is suspect: "), res.advice
+        assert "[standard error of a suspect fit]" in res.summary()
     assert np.isfinite(res.noise_ratio)

@@ -70,6 +70,9 @@ ADVICE = {
     "Kp": "a log whose output spans the full range",
     "p0": "a log that starts from zero current",
 }
+AT_BOUND_SHARE = 0.005
+"""A positive parameter within this share of its log-range counts as at its bound (e.g. within a factor
+1.08 of Fc's 1e-5 N); a parameter on a linear range only at the bound itself."""
 EQUIVALENT_CHI2 = 4.0
 """Two minima whose costs differ by at most this many noise variances are equally supported (their
 interval spans both)."""
@@ -370,7 +373,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     tr = prob.transform
     phys, dpd = tr.to_phys(theta[:p]), tr.dphys_dtheta(theta[:p])
     sig = scipy.special.expit(theta[:p])
-    at_bound = (sig < 1e-6) | (sig > 1 - 1e-6)
+    share = np.where(np.asarray(tr.kind) == 0, AT_BOUND_SHARE, 1e-6)  # (linear kinds: the bound itself)
+    at_bound = (sig < share) | (sig > 1 - share)
     # Jacobian in physical units (parameters, then offsets in output units): a parameter at
     # its bound keeps its column, so its correlation with the others inflates their errors
     offs_span = theta[p:]

@@ -77,7 +77,7 @@ def one(seed: int, tmp: str) -> dict:
     return row
 
 
-def summarise(rows) -> str:
+def summarise(rows, note: str = "") -> str:
     def rel(r, k):
         return abs(r["values"][k] / r["truth"][k] - 1.0) if k in r.get("values", {}) else np.inf
 
@@ -97,7 +97,7 @@ def summarise(rows) -> str:
              f"`python experiments/identify_study.py --n {len(rows)}` (CLI defaults: `fit_many(thesis, [log], LUGRE)`, "
              "started from the thesis preset, never from the truth). Logs from `tests/reference.py`; a parameter is "
              f"*determined* by a log when valvejax's relative standard error, fitting from the truth, is at most "
-             f"{100 * DETERMINED_REL_SE:.0f} %.", "",
+             f"{100 * DETERMINED_REL_SE:.0f} %.", "", *([note, ""] if note else []),
              "| measure | value |", "|---|---|",
              f"| logs | {len(rows)} ({sum(r['dither'] is not None for r in rows)} with dither) |",
              f"| determined parameters | {len(det)} |",
@@ -139,6 +139,7 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_study.md"))
+    ap.add_argument("--note", default="", help="a paragraph for the results file (machine, commit, load)")
     a = ap.parse_args(argv)
     rows, done = [], {}
     jl = a.out + ".jsonl"  # one row per log, appended as each finishes: a re-run resumes
@@ -160,8 +161,8 @@ def main(argv=None):
             print(f"seed {s}: {r['status']} det={r['determined']} fit {r['fit_s']:.1f} s "
                   + " ".join(f"{k} {r['truth'][k]:.3g}/{r.get('values', {}).get(k, float('nan')):.3g}" for k in ("Fc", "Fs")),
                   flush=True)
-    vj._data.io.write_text_atomic(a.out, summarise(rows))
-    print(summarise(rows))
+    vj._data.io.write_text_atomic(a.out, summarise(rows, a.note))
+    print(summarise(rows, a.note))
 
 
 if __name__ == "__main__":

@@ -33,14 +33,15 @@ def add_parser(sub):
 
 
 def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=0.01, max_iter=40,
-                continuation=None):
+                continuation=None, baseline=None):
     """Run `diagnose`, write diagnosis.json, diagnosed.valve.json and figures
-    (`continuation`: `diagnose`'s continuation windows, None = its default)."""
+    (`continuation`: `diagnose`'s continuation windows, None = its default;
+    `baseline`: a baseline refit already done, None = `baseline_fit`)."""
     from .._diagnose.diagnose import diagnose
     from ..plots.diagnose import plot_ranking
 
     dg = diagnose(valve, logs, names=names, candidates=candidates, n_confirm=n_confirm, alpha=alpha,
-                  max_iter=max_iter, continuation=continuation)
+                  max_iter=max_iter, continuation=continuation, baseline=baseline)
     os.makedirs(out, exist_ok=True)
     d = dg.to_dict()
     d["logs"] = [lg.path for lg in logs]
@@ -97,7 +98,7 @@ def demo_step(out_dir, ctx):
     base = refit(valve, lg, names, max_iter=15 if quick else 40)
     c, figs = compare_to(sub, base.valve, [lg], prefix="before_")
     dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=2, max_iter=15 if quick else 40,
-                         continuation=() if quick else None)  # quick: flow_force needs no continuation run
+                         continuation=() if quick else None, baseline=base)  # quick: flow_force needs no continuation run
     j = Journal()
     j.record("baseline (LuGre)", base, lg, heldout=ho)
     if dg.verdict or dg.partial:

@@ -179,11 +179,13 @@ class FlowMeterCyclicError(AbstractEffect):
 def test_effect_outside_the_library_gives_none_or_weak_and_its_signature():
     lg, dg = _case(FlowMeterCyclicError(a=jnp.asarray(0.4)), seed=7)
     top = dg.ranking[0]
-    if dg.verdict is not None:  # allowed only as a weak improvement: far from the noise floor
+    assert dg.verdict is None and dg.verdict_kind in ("none", "partial"), dg.verdict_text  # never "supported"
+    if dg.verdict_kind == "partial":  # a library effect soaks up part of it, far from the noise floor
         assert dg.ranking[0]["nrmse_after"] > 2 * _dsyn.hidden_noise_floor(lg, 0.5)
-    else:  # "none", and the text names what the residual correlates with
+        assert dg.verdict_text.startswith("partial: ") and "something remains" in dg.verdict_text
+    else:  # "none"
         assert "no candidate" in dg.verdict_text
-        assert dg.signature["strongest"] in dg.verdict_text
+    assert dg.signature["strongest"] in dg.verdict_text  # the text names what the residual correlates with
     assert dg.signature["strongest"] in ("position", "current level"), dg.signature
     assert top["nrmse_before"] > 3 * _dsyn.hidden_noise_floor(lg, 0.5)
 
@@ -229,7 +231,10 @@ def test_two_effects_in_turn():
     lg = vj.hidden_effect_log(typical_effect("coil_drift"), valve=vl, seed=9)
     base = D.refit(vj.thesis(), lg, FAST, max_iter=30)
     d1 = D.diagnose(base.valve, lg, names=FAST, baseline=base, n_confirm=2, max_iter=30)
-    assert d1.verdict in ("flow_force", "coil_drift")
+    # with two effects one alone rarely reaches the floor: `partial` (issue 13); the greedy loop adds it
+    first = d1.verdict or d1.partial
+    assert first in ("flow_force", "coil_drift"), d1.verdict_text
     d2 = D.diagnose(d1.best_fit.valve, lg, names=FAST, n_confirm=2, max_iter=30)
-    assert {d1.verdict, d2.verdict} == {"flow_force", "coil_drift"}
+    assert d2.verdict_kind == "supported", d2.verdict_text
+    assert {first, d2.verdict} == {"flow_force", "coil_drift"}
     assert D._total_nrmse(d2.best_fit, [lg]) < 1.2 * _dsyn.hidden_noise_floor(lg, 0.5)

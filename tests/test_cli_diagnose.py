@@ -39,7 +39,8 @@ def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
     out = capsys.readouterr().out
     assert rc == 1 and "skipped" in out and "bad.csv" in out
     d = json.load(open(tmp_path / "diagnosis.json"))
-    assert d["verdict"] == "flow_force"
+    assert d["verdict"] == "flow_force" and d["verdict_kind"] == "supported" and d["partial"] is None
+    assert d["noise_floor_nrmse"] > 0 and "strongest" in d["remaining"]
     assert [r["effect"] for r in d["ranking"]][0] == "flow_force"
     for r in d["ranking"]:
         assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)

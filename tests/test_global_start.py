@@ -34,6 +34,7 @@ def test_global_range_default_and_grid():
     assert set(np.round(pts[:, 2], 12)) == {1e-5, 1e-4, 1e-3}
 
 
+@pytest.mark.slow  # (a documented limit; the default suite's reference-log fits: test_identify_reference.py)
 @pytest.mark.xfail(strict=True, reason="issue 12 open: from the preset, with vs and sigma0 fitted too, the global "
                    "phase misses (seed 6: Fs 56 % off yet reported determined; seed 16: Fc 28 % off)")
 @pytest.mark.parametrize("seed", [6, 16])

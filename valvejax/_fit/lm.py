@@ -1,7 +1,8 @@
 """The one Levenberg-Marquardt solver (Nielsen's damping update, Marquardt
 scaling), written as one `lax.while_loop` under one `eqx.filter_jit`: each
 iteration takes the residual and its forward-mode Jacobian (`jax.jacfwd`) in
-one pass; rejected steps cost a primal residual only. Its stop reasons are
+one pass (or the secant one, `FitProblem.jac_rel_step`, when the forward-mode
+one is broken: `jacobian_broken`); rejected steps cost a primal residual only. Its stop reasons are
 `RESULTS` items (`LM_RESULTS`, `CONVERGED`). It was measured against
 `optimistix.LevenbergMarquardt` and `GaussNewton` (benchmarks/lm_choice.py,
 benchmarks/results/lm_choice.md)."""

@@ -229,7 +229,8 @@ def profiled_costs(prob: FitProblem, thetas):
 
 def residual_and_jacobian(prob: FitProblem, theta):
     """Scaled residual vector (model + offset - measured)/span and its Jacobian
-    in the fit coordinates (offsets last)."""
+    in the fit coordinates (offsets last): forward mode, or central
+    differences over +-`prob.jac_rel_step` of each parameter when that is > 0."""
     p = len(prob.names)
     sm = smoother(prob)
 

@@ -42,7 +42,7 @@ from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
-from .fit import FitResult, finish, fit_stages, is_good
+from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem
 from .problem import dynamic, make_problem, make_transform, residual, stack_problems, structure_key
 from .starts import N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts
@@ -180,11 +180,6 @@ def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch):
     return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)], list(wall)
 
 
-def _cost(s):
-    c = float(s.cost)
-    return c if np.isfinite(c) else np.inf
-
-
 def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, *, offsets: bool = True,
              multistart: int | None = None, max_iter: int = 60, guess: bool = True, ftol: float = 1e-6,
              xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
@@ -260,7 +255,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     for it, st, w in zip(items, states, wall):
         tried[it.k].append(st)
         spent[it.k] += w
-    best = {k: min(v, key=_cost) for k, v in tried.items()}
+    best = {k: min(v, key=state_cost) for k, v in tried.items()}
     if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
         sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
         pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
@@ -273,12 +268,17 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             for k, st, w in zip(todo, sts, ws):
                 tried[k].append(st)
                 spent[k] += w
-                best[k] = min(tried[k], key=_cost)
+                best[k] = min(tried[k], key=state_cost)
     for k in subs:
         t0 = _time.perf_counter()
         try:
+            def run_one(d, k=k):
+                return _run_starts([_Start(k, d)], **run)[0][0]
+
+            best[k], pr = probe_and_restart(subs[k][names], names, best[k], tried[k], run_one)
             res = finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
-                         max_iter, cutoff_hz=current_cutoff_hz, start_costs=[_cost(st) for st in tried[k]])
+                         max_iter, cutoff_hz=current_cutoff_hz, start_costs=[state_cost(st) for st in tried[k]],
+                         probe=pr)
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:
             out[k] = exc

@@ -297,35 +297,51 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
 
-    def cost_of(s):
-        return float(s.cost) if np.isfinite(float(s.cost)) else np.inf
-
     results = [run(d) for d in starts]
-    best = min(results, key=cost_of)
+    best = min(results, key=state_cost)
     if multistart is None and not is_good(best, prob, min_fit_pct):
         others = scanned[1:] if scan else scan_starts(valve, logs, names, base, **sk)[0]
         for d in others + multistart_points(names, starts[0], N_RESTARTS):
             results.append(run(d))
-            best = min(results, key=cost_of)
+            best = min(results, key=state_cost)
             if is_good(best, prob, min_fit_pct):
                 break
-    # the likelihood probe (uncertainty.likelihood_probe): a probed point below the fit's cost is a start
-    pr = probe_state(prob, best)
-    if pr is not None and pr.better_theta is not None:
-        ph = prob.transform.to_phys(pr.better_theta)
-        results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
-        old, best = best, min(results, key=cost_of)
-        first, pr = pr, probe_state(prob, best)
-        if pr is not None:  # the cost is rough at the scale of one standard error: the wider of the two
-            sc = np.maximum(pr.scale, first.scale)
-            r = np.asarray(best.r)
-            s2 = float(r @ r) / max(r.shape[0] - np.asarray(best.theta).shape[0], 1)
-            if cost_of(old) - cost_of(best) <= EQUIVALENT_CHI2 * s2:  # both minima equally supported
-                sc = np.maximum(sc, covering_scale(old.theta, best.theta, best.J, s2, len(names)))
-            pr = eqx.tree_at(lambda q: q.scale, pr, sc)
+    best, pr = probe_and_restart(prob, names, best, results, run)
     return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
-                  start_costs=[cost_of(st) for st in results], probe=pr)
+                  start_costs=[state_cost(st) for st in results], probe=pr)
 
+
+
+def state_cost(s) -> float:
+    """An LM state's cost, inf when it is not finite (for picking the best start)."""
+    c = float(s.cost)
+    return c if np.isfinite(c) else np.inf
+
+
+def probe_and_restart(prob, names, best, results: list, run) -> tuple:
+    """The likelihood probe at the best LM state (`probe_state`); a probed
+    point below its cost is one more start (`run`: physical values -> final
+    state, appended to `results`). After a restart that wins, the errors are
+    the wider of the two probes', and span both minima when their costs
+    differ by at most EQUIVALENT_CHI2 noise variances (`covering_scale`).
+    Used by `fit` and `fit_many`. Returns (best state, probe)."""
+    pr = probe_state(prob, best)
+    if pr is None or pr.better_theta is None:
+        return best, pr
+    ph = prob.transform.to_phys(pr.better_theta)
+    results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
+    old, best = best, min(results, key=state_cost)
+    if best is old:
+        return best, pr
+    first, pr = pr, probe_state(prob, best)
+    if pr is not None:  # the cost is rough at the scale of one standard error: the wider of the two
+        sc = np.maximum(pr.scale, first.scale)
+        r = np.asarray(best.r)
+        s2 = float(r @ r) / max(r.shape[0] - np.asarray(best.theta).shape[0], 1)
+        if state_cost(old) - state_cost(best) <= EQUIVALENT_CHI2 * s2:  # both equally supported
+            sc = np.maximum(sc, covering_scale(old.theta, best.theta, best.J, s2, len(names)))
+        pr = eqx.tree_at(lambda q: q.scale, pr, sc)
+    return best, pr
 
 
 def probe_state(prob, s) -> Probe | None:

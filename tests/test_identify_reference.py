@@ -19,10 +19,9 @@ from helpers import reference_log, short_identification_case
 
 R = pytest.importorskip("reference")
 
-SEEDS = (300, 301, 302, pytest.param(303, marks=pytest.mark.xfail(strict=True, reason=(
-    "issue 12 open: a confident wrong answer, Fs 0.659 for 1.014 N (35 % off) reported `ok` at 1.02x the "
-    "noise floor with a relative SE of 3.6 % (an equally good minimum far from the truth; the study's "
-    "seeds 17, 28 and 30 are the same failure)"))))  # the first four of a fixed sequence, not picked by outcome
+# the first four of a fixed sequence, not picked by outcome (303 was a confident wrong answer, Fs 0.659 for
+# 1.014 N reported `ok`, before the second-opinion start and Fc = Fs / ratio; now `suspect`, Fs flagged)
+SEEDS = (300, 301, 302, 303)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

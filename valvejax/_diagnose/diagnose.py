@@ -79,7 +79,9 @@ Refit = FitResult
 fit's own finish path (`_fit.fit.finish`, without the drive-noise
 covariance), with `theta` and `jacobian` in the fit coordinates."""
 
-START_FACTORS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)
+START_FACTORS = (0.0, 0.03, 0.1, 0.25, 0.8, 2.5)
+"""Times an effect's `guess`: the sizes a from-null refit picks its start from, by cost (a log grid, 1 not
+among them: a hidden effect in a test or a study may sit at its typical size)."""
 LM_TOL = dict(ftol=1e-6, xtol=1e-9, gtol=0.0, se_tol=0.0)  # refit's stopping rules (no se_tol / gtol stop)
 
 
@@ -375,7 +377,9 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     return min(cands, key=lambda r: r.cost if np.isfinite(r.cost) else np.inf)
 
 
-CONFIRM_STARTS = (0.3, 1.0, 3.0)  # times the effect's typical strength (multi-start of a confirmation)
+CONFIRM_STARTS = (0.25, 0.8, 2.5)
+"""Times the effect's typical strength: the multi-start of a confirmation, a log grid over the plausible
+strengths (0.3-3 x typical); 1 is not among them, and the continuation run starts from the grid's best."""
 DAMPING = ("sigma1", "sigma2")  # freed with the effect in stage 1 of the from-null confirmation
 STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
 CONTINUATION_S = (0.1, 0.03)  # residual-averaging windows (s) of the continuation run of a confirmation
@@ -433,8 +437,8 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
       effect with Fc, Fs (the friction that absorbed the effect in the
       baseline); stage 2 everything;
     - continuation (effects with `typical` values, unless `continuation`
-      is empty): everything at once from the effect at its typical
-      strength, first on residuals averaged over the windows
+      is empty): everything at once from the effect at the grid's size
+      whose stage 1 fitted best, first on residuals averaged over the windows
       `continuation` (default CONTINUATION_S, s), then raw (`refit`'s
       smooth_s). On the stick-slip ramp logs the baseline's friction
       compensates the missing effect and the raw-cost runs above stall next
@@ -460,10 +464,13 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
     if not cls.typical:
         return best
     s1 = tuple(n for n in STAGE1 if n in names) + en
+    f_best, c_best = (starts[len(starts) // 2] if starts else CONFIRM_STARTS[1]), np.inf
     for f in starts:
         try:
             v0 = base.valve.with_effect(typical_effect(effect, f))
             rf = refit(v0, logs, s1, offsets0=base.offsets, max_iter=max_iter)
+            if rf.cost < c_best:
+                f_best, c_best = f, rf.cost
             rf = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
         except ValueError:
             continue
@@ -471,8 +478,8 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_ite
             best = rf
     windows = CONTINUATION_S if continuation is None else tuple(continuation)
     if windows:
-        try:
-            v0 = base.valve.with_effect(typical_effect(effect, 1.0))
+        try:  # from the grid's size whose stage 1 fitted best (the middle one when there is no grid)
+            v0 = base.valve.with_effect(typical_effect(effect, f_best))
             rf = refit(v0, logs, names + en, offsets0=base.offsets, max_iter=max_iter, smooth_s=windows)
             if rf.cost < best.cost:
                 best = rf

@@ -45,7 +45,8 @@ from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem
 from .problem import dynamic, make_problem, make_transform, residual, stack_problems, structure_key
-from .starts import N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts
+from .starts import (N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
+                     second_opinion)
 
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 
@@ -255,6 +256,12 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     for it, st, w in zip(items, states, wall):
         tried[it.k].append(st)
         spent[it.k] += w
+    if multistart is None and subs:  # as `fit`: the second opinion, a round of its own (the same batch sizes as
+        # the first round's, so the same compiled programs)
+        sts, ws = _run_starts([_Start(k, second_opinion(names, bases[k])) for k in subs], **run)
+        for k, st, w in zip(subs, sts, ws):
+            tried[k].append(st)
+            spent[k] += w
     best = {k: min(v, key=state_cost) for k, v in tried.items()}
     if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
         sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)

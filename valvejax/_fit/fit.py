@@ -51,6 +51,7 @@ from .lm import CONVERGED_CODES, code_message, lm_continued
 from .problem import (make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
                       simulate_solutions)
 from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
+                     second_opinion,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .uncertainty import (Probe, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
@@ -297,6 +298,8 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
 
+    if multistart is None:
+        starts = starts + [second_opinion(names, starts[0])]
     results = [run(d) for d in starts]
     best = min(results, key=state_cost)
     if multistart is None and not is_good(best, prob, min_fit_pct):
@@ -326,22 +329,24 @@ def probe_and_restart(prob, names, best, results: list, run) -> tuple:
     differ by at most EQUIVALENT_CHI2 noise variances (`covering_scale`).
     Used by `fit` and `fit_many`. Returns (best state, probe)."""
     pr = probe_state(prob, best)
-    if pr is None or pr.better_theta is None:
+    first = None
+    if pr is not None and pr.better_theta is not None:
+        ph = prob.transform.to_phys(pr.better_theta)
+        results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
+        old, best = best, min(results, key=state_cost)
+        if best is not old:
+            first, pr = pr, probe_state(prob, best)
+    if pr is None:
         return best, pr
-    ph = prob.transform.to_phys(pr.better_theta)
-    results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
-    old, best = best, min(results, key=state_cost)
-    if best is old:
-        return best, pr
-    first, pr = pr, probe_state(prob, best)
-    if pr is not None:  # the cost is rough at the scale of one standard error: the wider of the two
-        sc = np.maximum(pr.scale, first.scale)
-        r = np.asarray(best.r)
-        s2 = float(r @ r) / max(r.shape[0] - np.asarray(best.theta).shape[0], 1)
-        if state_cost(old) - state_cost(best) <= EQUIVALENT_CHI2 * s2:  # both equally supported
-            sc = np.maximum(sc, covering_scale(old.theta, best.theta, best.J, s2, len(names)))
-        pr = eqx.tree_at(lambda q: q.scale, pr, sc)
-    return best, pr
+    # the cost is rough at the scale of one standard error: the wider of the two probes, and intervals that
+    # span every start that ended within EQUIVALENT_CHI2 noise variances of the best (equally supported)
+    sc = pr.scale if first is None else np.maximum(pr.scale, first.scale)
+    r = np.asarray(best.r)
+    s2 = float(r @ r) / max(r.shape[0] - np.asarray(best.theta).shape[0], 1)
+    for other in results:
+        if other is not best and state_cost(other) - state_cost(best) <= EQUIVALENT_CHI2 * s2:
+            sc = np.maximum(sc, covering_scale(other.theta, best.theta, best.J, s2, len(names)))
+    return best, eqx.tree_at(lambda q: q.scale, pr, sc)
 
 
 def probe_state(prob, s) -> Probe | None:
@@ -387,9 +392,10 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     code = int(s.code)
     converged = code in CONVERGED_CODES
     tr = prob.transform
-    phys, dpd = tr.to_phys(theta[:p]), tr.dphys_dtheta(theta[:p])
+    phys = tr.to_phys(theta[:p])
     sig = scipy.special.expit(theta[:p])
-    share = np.where(np.asarray(tr.kind) == 0, AT_BOUND_SHARE, 1e-6)  # (linear kinds: the bound itself)
+    kind = np.asarray(tr.kind)
+    share = np.where((kind == 0) | (kind == 3), AT_BOUND_SHARE, 1e-6)  # (linear kinds: the bound itself)
     at_bound = (sig < share) | (sig > 1 - share)
     # Jacobian in physical units (parameters, then offsets in output units): a parameter at
     # its bound keeps its column, so its correlation with the others inflates their errors
@@ -397,8 +403,10 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     if np.any(at_bound) and np.all(np.isfinite(r)):
         _, Jph = residual_and_jacobian_phys(prob, jnp.asarray(phys), jnp.asarray(offs_span))
         Jph = np.asarray(Jph)
+    elif tr.coupled:  # Fc = Fs / ratio: J_theta = J_phys dphys/dtheta, a full matrix (offsets: output units)
+        Jph = np.concatenate([np.linalg.solve(tr.dphys_dtheta(theta[:p]).T, J[:, :p].T).T, J[:, p:]], axis=1)
     else:
-        D = np.concatenate([dpd, np.ones(prob.n_off)])  # offsets are in output units already
+        D = np.concatenate([tr.dphys_dtheta(theta[:p]), np.ones(prob.n_off)])  # offsets: output units already
         Jph = J / np.where(D == 0, 1e-300, D)
     cost_scaled = float(np.sum(r * r)) if np.all(np.isfinite(r)) else float("nan")
     s2 = cost_scaled / max(n - m, 1)
@@ -449,7 +457,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
             if not at_bound[k] and not np.isfinite(widen[k]):
                 why = "the cost stays within one noise variance of its minimum over +-30 linearised standard errors"
             elif not at_bound[k] and widen[k] > 1.5:
-                why += f", widened x{widen[k]:.2g} by the likelihood probe (the cost is not quadratic there)"
+                why += (f", widened x{widen[k]:.2g} by the likelihood probe (the cost is not quadratic there) or to "
+                        "span another start's equally good fit")
             what = advice_for(nm, dither=dithered, v_max=v_max, vs=vs_now,
                               base=ADVICE.get(nm, "a test that excites it"))
             advice.append(f"{nm} is not determined by these logs ({why}); to determine it, record {what}")
@@ -518,7 +527,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
             d_max = max(d_max, float(np.max(np.abs(dq)) / float(sp)))
         repro = (d_rms, d_max)
     finite = np.isfinite(cost_scaled) and all(np.isfinite(f) for f in fitp)
-    status, reason = classify(converged=converged, finite=finite, at_bound=[nm for k, nm in enumerate(names) if at_bound[k]],
+    status, reason = classify(converged=converged, finite=finite, at_bound=[tr.bound_text(k, names) for k in range(p) if at_bound[k]],
                               noise_ratio=ratio, white=white,
                               start_costs=list(start_costs) if start_costs is not None else [cost_scaled],
                               reproducible=repro, values={**{n: float(get_param(prob.valve, n)) for n in ("Fc", "Fs")

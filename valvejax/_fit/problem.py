@@ -66,13 +66,31 @@ def bounds_of(valve, name: str):
                      f"ClassVar or fix it")
 
 
+# Fs / Fc: when a fit names both, Fc is fitted as Fs / ratio with the ratio on
+# this log-range (a static-friction level at or above the sliding one, eq. 6;
+# wider than the global phase's 1.05-3, `GlobalRange.Fs_over_Fc`). Without it
+# a log that determines Fs but not Fc lets Fc run to its bound, 1e-5 N or 100 N
+# (experiments/results/identify_study.md, before this change).
+FS_OVER_FC_BOUNDS = (1.0, 10.0)
+
+
 class Transform(eqx.Module):
     """theta (R^p) <-> physical values, per parameter: kind 0 log-sigmoid on
-    [lo, hi] (lo > 0), 1 hi*sigmoid (lo == 0), 2 linear sigmoid on [lo, hi]."""
+    [lo, hi] (lo > 0), 1 hi*sigmoid (lo == 0), 2 linear sigmoid on [lo, hi],
+    3 a ratio: the value of parameter `ref` divided by a log-sigmoid on
+    [lo, hi] (Fc = Fs / (Fs/Fc), `FS_OVER_FC_BOUNDS`). `ref` is -1 except for
+    kind 3; the referenced parameter is not itself of kind 3. `ratios`: the
+    (kind-3 index, referenced index) pairs (static)."""
 
     kind: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+    ratios: tuple = eqx.field(static=True, default=())
+
+    @property
+    def coupled(self) -> bool:
+        """Whether a value depends on another parameter's coordinate (kind 3)."""
+        return bool(self.ratios)
 
     def to_phys(self, th):
         """Physical values at theta (NumPy in, NumPy out; jnp for JAX arrays and tracers)."""
@@ -82,52 +100,92 @@ class Transform(eqx.Module):
         lo, hi = xp.asarray(self.lo, dtype=float), xp.asarray(self.hi, dtype=float)
         llo, lhi = xp.log(xp.maximum(lo, 1e-300)), xp.log(xp.maximum(hi, 1e-300))
         p_log = xp.exp(llo + (lhi - llo) * s)
-        return xp.where(self.kind == 0, p_log, xp.where(self.kind == 1, hi * s, lo + (hi - lo) * s))
+        kind = self.kind
+        base = xp.where((kind == 0) | (kind == 3), p_log, xp.where(kind == 1, hi * s, lo + (hi - lo) * s))
+        for i, j in self.ratios:
+            v = base[..., j] / base[..., i]
+            base = base.at[..., i].set(v) if xp is jnp else np.concatenate(
+                [base[..., :i], v[..., None], base[..., i + 1:]], axis=-1)
+        return base
 
     def dphys_dtheta(self, th):
-        """d phys / d theta, elementwise (NumPy)."""
+        """d phys / d theta (NumPy): elementwise for kinds 0-2, a (p, p) matrix
+        (row: value, column: coordinate) when the transform is `coupled`."""
         th = np.asarray(th, dtype=float)
         s = scipy.special.expit(th)
         lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        kind = np.asarray(self.kind)
         ds = s * (1.0 - s)
         span_log = np.log(np.maximum(hi, 1e-300)) - np.log(np.maximum(lo, 1e-300))
-        return np.where(self.kind == 0, self.to_phys(th) * span_log * ds,
-                        np.where(self.kind == 1, hi * ds, (hi - lo) * ds))
+        phys = self.to_phys(th)
+        d = np.where((kind == 0), phys * span_log * ds,
+                     np.where(kind == 1, hi * ds, np.where(kind == 3, -phys * span_log * ds, (hi - lo) * ds)))
+        if not self.coupled:
+            return d
+        D = np.diag(d)
+        for i, j in self.ratios:
+            D[i, j] = phys[i] / phys[j] * d[j]
+        return D
 
     def rel_step(self, th, rel):
         """The step in theta that changes each parameter by about the fraction
-        `rel` of its value (log kinds) or of its range (linear kind), at most 1."""
+        `rel` of its value (log kinds and ratios) or of its range (linear kind), at most 1."""
         s = jax.nn.sigmoid(th)
         lo, hi = jnp.asarray(self.lo, dtype=float), jnp.asarray(self.hi, dtype=float)
+        kind = self.kind  # (traced under jit)
         span_log = jnp.log(jnp.maximum(hi, 1e-300)) - jnp.log(jnp.maximum(lo, 1e-300))
-        g = jnp.where(self.kind == 0, span_log * s * (1.0 - s), jnp.where(self.kind == 1, 1.0 - s, s * (1.0 - s)))
+        g = jnp.where((kind == 0) | (kind == 3), span_log * s * (1.0 - s),
+                      jnp.where(kind == 1, 1.0 - s, s * (1.0 - s)))
         return jnp.minimum(1.0, rel / jnp.maximum(g, 1e-12))
 
     def to_theta(self, p):
+        """Theta at physical values `p` (NumPy; values outside the bounds are clipped onto them)."""
         p = np.asarray(p, dtype=float)
         lo, hi, kind = np.asarray(self.lo), np.asarray(self.hi), np.asarray(self.kind)
+        if self.ratios:  # the ratio's own value: ref / value
+            p = p.copy()
+            for i, j in self.ratios:
+                p[..., i] = p[..., j] / np.maximum(p[..., i], 1e-300)
         eps = 1e-9
         with np.errstate(divide="ignore", invalid="ignore"):
             s_log = (np.log(np.clip(p, lo * (1 + eps), hi * (1 - eps))) - np.log(np.maximum(lo, 1e-300))) / \
                 (np.log(hi) - np.log(np.maximum(lo, 1e-300)))
             s_zero = np.clip(p, hi * 1e-12, hi * (1 - eps)) / hi
             s_lin = (np.clip(p, lo + eps * (hi - lo), hi - eps * (hi - lo)) - lo) / (hi - lo)
-        s = np.where(kind == 0, s_log, np.where(kind == 1, s_zero, s_lin))
+        s = np.where((kind == 0) | (kind == 3), s_log, np.where(kind == 1, s_zero, s_lin))
         s = np.clip(s, 1e-12, 1 - 1e-12)
         return np.log(s) - np.log1p(-s)
 
+    def bound_text(self, k: int, names) -> str:
+        """How parameter k sits at its bound, in words (for the status)."""
+        for i, j in self.ratios:
+            if i != k:
+                continue
+            return f"{names[k]} (at {names[j]}/{names[k]} = {float(self.lo[k]):g} or {float(self.hi[k]):g})"
+        return names[k]
+
 
 def make_transform(valve, names) -> tuple[Transform, dict]:
-    kinds, los, his, starts = [], [], [], {}
+    """The transform of `names` (their `bounds_of`; Fc as Fs / ratio when both
+    Fc and Fs are named) and the start values of parameters whose value in
+    `valve` is outside their bounds (an effect at its null value)."""
+    names = tuple(names)
+    kinds, los, his, ratios, starts = [], [], [], [], {}
     for n in names:
         lo, hi, start = bounds_of(valve, n)
-        kinds.append(0 if lo > 0 else 1 if lo == 0 else 2)
+        ratio = n == "Fc" and "Fs" in names
+        if ratio:
+            lo, hi = FS_OVER_FC_BOUNDS
+        kinds.append(3 if ratio else 0 if lo > 0 else 1 if lo == 0 else 2)
         los.append(lo)
         his.append(hi)
+        if ratio:
+            ratios.append((names.index(n), names.index("Fs")))
         v = float(get_param(valve, n))
         if start is not None and not (lo < v < hi):
             starts[n] = float(start)
-    return Transform(np.asarray(kinds), np.asarray(los, float), np.asarray(his, float)), starts
+    return Transform(np.asarray(kinds), np.asarray(los, float), np.asarray(his, float),
+                     tuple(ratios)), starts
 
 
 
@@ -369,6 +427,7 @@ def noise_floor(prob: FitProblem) -> float:
                      for y, s, sig in zip(prob.ys, prob.spans, prob.sigmas)))
 
 
+@eqx.filter_jit
 @eqx.filter_jit
 def residual_and_jacobian_phys(prob: FitProblem, p, offs):
     """Scaled residuals and their Jacobian in physical coordinates: d r / d p

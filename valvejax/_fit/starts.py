@@ -154,6 +154,20 @@ def multistart_points(names, base: dict, n: int, seed: int = 0):
     return pts
 
 
+SECOND_OPINION = {"vs": 3.0, "sigma0": 1 / 3, "sigma1": 2.0}
+"""Factors on the start's values for the second-opinion start (`second_opinion`)."""
+
+
+def second_opinion(names, base: dict) -> dict:
+    """The start that `fit` and `fit_many` always run besides the first:
+    `base` with vs, sigma0 and sigma1 (those the scans do not search) moved
+    by the SECOND_OPINION factors. Where both end at equally good costs in
+    different places, the standard errors span both (`covering_scale`):
+    on the independent simulator's logs the later stages could stop at their
+    start values and report them with errors of a few % while the truth was
+    10 and more errors away at the same cost (experiments/results/identify_study.md)."""
+    return {n: (v * SECOND_OPINION[n] if n in SECOND_OPINION and n in names else v) for n, v in base.items()}
+
 
 # ------------------------------------------------------ start scan, noise floor
 

@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 
+import jax
 import numpy as np
 
 import valvejax as vj
@@ -155,6 +156,7 @@ def main(argv=None):
                 rows.append(done[s])
                 continue
             r = json.loads(json.dumps(one(s, tmp), default=str))
+            jax.clear_caches()  # each log has its own shapes: its compiled programs are not reused (memory)
             rows.append(r)
             with open(jl, "a") as fh:
                 fh.write(json.dumps(r) + "\n")

@@ -69,10 +69,11 @@ def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, ma
 
 
 def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
-    # one extra start here (default: 3) and no continuation run (the slow tests use both) to keep it short;
-    # two confirmations: at the least-squares baseline (its friction absorbs the flow force, Fc 0.137 for 0.1)
-    # pwm_ripple's score statistic (83) is above flow_force's (45)
-    lg, dg = _case("flow_force", seed=5, n_confirm=2, starts=(1.0,), continuation=())
+    # one extra start here, 4x below the hidden strength (default: the grid CONFIRM_STARTS), and no
+    # continuation run (the slow tests use both) to keep it short; two confirmations: at the least-squares
+    # baseline (its friction absorbs the flow force, Fc 0.137 for 0.1) pwm_ripple's score statistic (83) is
+    # above flow_force's (45)
+    lg, dg = _case("flow_force", seed=5, n_confirm=2, starts=(0.25,), continuation=())
     floor = _dsyn.hidden_noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"
@@ -82,7 +83,8 @@ def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
     assert dg.ranking[0]["nrmse_before"] > 3 * floor
     assert dg.ranking[0]["nrmse_after"] < 1.2 * floor
     kf = dg.refits["flow_force"].values["flow_force.Kf"]
-    assert kf == pytest.approx(17.0, rel=0.15)
+    hidden = vj.EFFECTS["flow_force"].typical["Kf"]  # the hidden log's strength (typical), never a start here
+    assert kf == pytest.approx(hidden, rel=0.15)
     d = dg.to_dict()
     for r in d["ranking"]:
         assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)

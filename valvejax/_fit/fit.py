@@ -15,10 +15,15 @@ Starts: the loop geometry (`starts.initial_guess`), then line scans of the
 cost over Fs - Fc and Fc (`starts.scan_starts`), or the global phase over a
 `GlobalRange` (`starts.global_starts`, opt-in): with stick-slip the cost is
 rough across Fs - Fc (the slip heights set the slip count) and its valleys
-are narrow. A fit is "good" when converged, fit % >= min_fit_pct and its cost
-below NOISE_RATIO_LIMIT times the noise floor estimated from the data
-(`problem.noise_floor`); otherwise `fit` restarts from the scan's other
-minima and seeded points.
+are narrow. Besides the first start, a second opinion (`starts.second_opinion`: vs,
+sigma0, sigma1 moved) always runs. A fit is "good" when converged, fit % >=
+min_fit_pct and its cost below NOISE_RATIO_LIMIT times the noise floor
+estimated from the data (`problem.noise_floor`); otherwise `fit` restarts
+from the scan's other minima and seeded points. Every start that ends within
+EQUIVALENT_CHI2 noise variances of the best widens the errors to span it
+(`probe_and_restart`). When both Fc and Fs are fitted, Fc is fitted as
+Fs / (Fs/Fc) with the ratio on `problem.FS_OVER_FC_BOUNDS` (eq. 6: a static
+level at or above the sliding one).
 
 Uncertainty (`uncertainty.py`), in physical coordinates (a parameter at its
 bound keeps its Jacobian column): the larger of the Gauss-Newton covariance
@@ -325,9 +330,10 @@ def probe_and_restart(prob, names, best, results: list, run) -> tuple:
     """The likelihood probe at the best LM state (`probe_state`); a probed
     point below its cost is one more start (`run`: physical values -> final
     state, appended to `results`). After a restart that wins, the errors are
-    the wider of the two probes', and span both minima when their costs
-    differ by at most EQUIVALENT_CHI2 noise variances (`covering_scale`).
-    Used by `fit` and `fit_many`. Returns (best state, probe)."""
+    the wider of the two probes'. They span every start in `results` whose
+    cost is at most EQUIVALENT_CHI2 noise variances above the best's
+    (`covering_scale`: equally supported minima). Used by `fit` and
+    `fit_many`. Returns (best state, probe)."""
     pr = probe_state(prob, best)
     first = None
     if pr is not None and pr.better_theta is not None:
@@ -527,7 +533,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
             d_max = max(d_max, float(np.max(np.abs(dq)) / float(sp)))
         repro = (d_rms, d_max)
     finite = np.isfinite(cost_scaled) and all(np.isfinite(f) for f in fitp)
-    status, reason = classify(converged=converged, finite=finite, at_bound=[tr.bound_text(k, names) for k in range(p) if at_bound[k]],
+    status, reason = classify(converged=converged, finite=finite, at_bound=[tr.bound_text(k, names, sig[k] < 0.5) for k in range(p) if at_bound[k]],
                               noise_ratio=ratio, white=white,
                               start_costs=list(start_costs) if start_costs is not None else [cost_scaled],
                               reproducible=repro, values={**{n: float(get_param(prob.valve, n)) for n in ("Fc", "Fs")

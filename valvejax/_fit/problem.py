@@ -156,12 +156,12 @@ class Transform(eqx.Module):
         s = np.clip(s, 1e-12, 1 - 1e-12)
         return np.log(s) - np.log1p(-s)
 
-    def bound_text(self, k: int, names) -> str:
-        """How parameter k sits at its bound, in words (for the status)."""
+    def bound_text(self, k: int, names, low: bool = True) -> str:
+        """How parameter k sits at its bound (`low`: the lower one), in words (for the status)."""
         for i, j in self.ratios:
-            if i != k:
-                continue
-            return f"{names[k]} (at {names[j]}/{names[k]} = {float(self.lo[k]):g} or {float(self.hi[k]):g})"
+            if i == k:  # Fc = Fs / ratio: its lower ratio bound is the upper bound of Fc
+                r = float(self.lo[k] if low else self.hi[k])
+                return f"{names[k]} (at {names[j]}/{names[k]} = {r:g})"
         return names[k]
 
 

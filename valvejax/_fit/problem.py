@@ -77,10 +77,10 @@ FS_OVER_FC_BOUNDS = (1.0, 10.0)
 class Transform(eqx.Module):
     """theta (R^p) <-> physical values, per parameter: kind 0 log-sigmoid on
     [lo, hi] (lo > 0), 1 hi*sigmoid (lo == 0), 2 linear sigmoid on [lo, hi],
-    3 a ratio: the value of parameter `ref` divided by a log-sigmoid on
-    [lo, hi] (Fc = Fs / (Fs/Fc), `FS_OVER_FC_BOUNDS`). `ref` is -1 except for
-    kind 3; the referenced parameter is not itself of kind 3. `ratios`: the
-    (kind-3 index, referenced index) pairs (static)."""
+    3 a ratio: the value of another parameter divided by a log-sigmoid on
+    [lo, hi] (Fc = Fs / (Fs/Fc), `FS_OVER_FC_BOUNDS`). `ratios`: the (kind-3
+    index, referenced index) pairs (static); a referenced parameter is not
+    itself of kind 3."""
 
     kind: np.ndarray
     lo: np.ndarray
@@ -427,7 +427,6 @@ def noise_floor(prob: FitProblem) -> float:
                      for y, s, sig in zip(prob.ys, prob.spans, prob.sigmas)))
 
 
-@eqx.filter_jit
 @eqx.filter_jit
 def residual_and_jacobian_phys(prob: FitProblem, p, offs):
     """Scaled residuals and their Jacobian in physical coordinates: d r / d p

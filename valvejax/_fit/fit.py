@@ -444,8 +444,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
     se_f = np.where(np.isfinite(se), se, 1e300)
     cov = c_hac * np.outer(se_f, se_f)
-    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    corr = (cov / np.outer(sd, sd))[:p, :p]
+    dc = np.sqrt(np.maximum(np.diag(c_hac), 1e-300))  # corr = cov / (sd sd^T), without overflow at an inf error
+    corr = (c_hac / np.outer(dc, dc))[:p, :p]
     values = {nm: float(phys[k]) for k, nm in enumerate(names)}
     stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
     rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}

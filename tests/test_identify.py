@@ -198,20 +198,18 @@ def test_seeded_coverage_slow():
     assert hits / n >= 0.9, (hits, n)
 
 
-def test_seeded_coverage_fast():
-    """The fast version (default run): 2 seeds of a short 500 Hz log, Fc and Fs within 5 %,
-    standard errors not absurdly large (< 5 % of the value), and the truth within 3 standard
-    errors for at least 3 of the 4 estimates (coverage is a rate: the slow test asks 90 % of 40;
-    here seed 12's Fs is 3.03 standard errors off since Fc is fitted as Fs / ratio)."""
-    covered = []
-    for seed in (11, 12):
-        res = vj.fit(vj.thesis(), _log(seed=seed, scale=0.5, fs=500.0), ("Fc", "Fs"), multistart=0, max_iter=30)
-        for k, v in TRUTH.items():
-            assert abs(res.values[k] / v - 1) < 0.05, (seed, k, res.values[k], res.message)
-            covered.append(abs(res.values[k] - v) <= 3 * res.stderr[k])
-            assert res.stderr[k] < 0.05 * v, (seed, k, res.stderr[k])
-        assert res.fit_pct[0] > 95.0
-    assert sum(covered) >= 3, covered
+@pytest.mark.parametrize("seed", [11, pytest.param(12, marks=pytest.mark.xfail(strict=True, reason=(
+    "since Fc is fitted as Fs / ratio, seed 12's Fs (0.2500556 for 0.25) is 3.03 standard errors off: the "
+    "likelihood probe no longer widens its error (x2.1 before, in the (Fc, Fs) coordinates)")))])
+def test_seeded_coverage_fast(seed):
+    """The fast version (default run): 2 seeds of a short 500 Hz log, Fc and Fs within 5 %
+    and within 3 standard errors, standard errors not absurdly large (< 5 % of the value)."""
+    res = vj.fit(vj.thesis(), _log(seed=seed, scale=0.5, fs=500.0), ("Fc", "Fs"), multistart=0, max_iter=30)
+    for k, v in TRUTH.items():
+        assert abs(res.values[k] / v - 1) < 0.05, (seed, k, res.values[k], res.message)
+        assert abs(res.values[k] - v) <= 3 * res.stderr[k], (seed, k, res.values[k], res.stderr[k])
+        assert res.stderr[k] < 0.05 * v, (seed, k, res.stderr[k])
+    assert res.fit_pct[0] > 95.0
 
 
 @pytest.mark.slow

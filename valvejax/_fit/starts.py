@@ -162,10 +162,9 @@ def second_opinion(names, base: dict) -> dict:
     """The start that `fit` and `fit_many` always run besides the first:
     `base` with vs, sigma0 and sigma1 (those the scans do not search) moved
     by the SECOND_OPINION factors. Where both end at equally good costs in
-    different places, the standard errors span both (`covering_scale`):
-    on the independent simulator's logs the later stages could stop at their
-    start values and report them with errors of a few % while the truth was
-    10 and more errors away at the same cost (experiments/results/identify_study.md)."""
+    different places, the standard errors span both (`covering_scale`): the
+    later stages can stop at their start values with small linearised errors
+    while an equally good fit lies far away (experiments/results/identify_study.md)."""
     return {n: (v * SECOND_OPINION[n] if n in SECOND_OPINION and n in names else v) for n, v in base.items()}
 
 

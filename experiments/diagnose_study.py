@@ -2,11 +2,11 @@
 null case), generate a voltage-driven thesis-exp log (scale 0.2, 500 Hz,
 0.5 % noise through a 50 Hz first-order filter) from the thesis valve with
 the effect at its typical strength (or --strength x it), fit the baseline
-(LuGre + offset) from the thesis values, diagnose, and print the rank of the hidden effect, the
+(`baseline_fit`, LuGre + offset) from the thesis preset, diagnose with the CLI defaults, and print the rank of the hidden effect, the
 verdict and the NRMSE before / after against the noise floor.
 
     python experiments/diagnose_study.py [--effects a,b,...] [--seeds 0,1] [--null-seeds N] [--out F.json]
-        [--names Fc,Fs] [--n-confirm 4] [--n-multistart 2] [--null-seed0 1000] [--md F.md]
+        [--names Fc,Fs] [--n-confirm 3] [--null-seed0 1000] [--md F.md]
     python experiments/diagnose_study.py --from-json F.json [F2.json ...] --md F.md
 
 --md writes the per-effect markdown table of the rows (this run's, or those of --from-json files).
@@ -19,18 +19,15 @@ import time
 
 import valvejax as vj
 from valvejax._diagnose import diagnose as D
-from valvejax import LIBRARY
+from valvejax import LIBRARY, typical_effect
 from valvejax._data import synthetic as _dsyn
 
 
-def one(effect, seed, n_confirm=4, names=vj.LUGRE, n_multistart=2, strength=1.0):
-    from valvejax import typical_effect
-
+def one(effect, seed, n_confirm=3, names=vj.LUGRE, strength=1.0):
     t0 = time.perf_counter()
     hidden = typical_effect(effect, strength) if effect and strength != 1.0 else effect
     lg = vj.hidden_effect_log(hidden, seed=seed)
-    base = D.refit(vj.thesis(), lg, names, max_iter=60)
-    dg = D.diagnose(base.valve, lg, names=names, baseline=base, n_confirm=n_confirm, n_multistart=n_multistart)
+    dg = D.diagnose(vj.thesis(), lg, names=names, n_confirm=n_confirm)
     names = [r["effect"] for r in dg.ranking]
     rank = names.index(effect) + 1 if effect in names else None
     top = dg.ranking[0]
@@ -50,8 +47,7 @@ def main():
     ap.add_argument("--null-seeds", type=int, default=0)
     ap.add_argument("--out", default=None)
     ap.add_argument("--names", default=",".join(vj.LUGRE), help="fitted parameters (default all of LuGre)")
-    ap.add_argument("--n-confirm", type=int, default=4)
-    ap.add_argument("--n-multistart", type=int, default=2)
+    ap.add_argument("--n-confirm", type=int, default=3)
     ap.add_argument("--null-seed0", type=int, default=1000)
     ap.add_argument("--strength", type=float, default=1.0, help="hidden effect at this x its typical strength")
     ap.add_argument("--md", default=None, help="write the per-effect markdown table here")
@@ -65,14 +61,14 @@ def main():
     names = tuple(n for n in a.names.split(",") if n)
     for seed in [int(s) for s in a.seeds.split(",")]:
         for eff in [e for e in a.effects.split(",") if e]:
-            r = one(eff, seed, a.n_confirm, names, a.n_multistart, a.strength)
+            r = one(eff, seed, a.n_confirm, names, a.strength)
             rows.append(r)
             print(f"{eff:20s} seed {seed}: rank {r['rank']}, verdict {r['verdict']}, NRMSE "
                   f"{100 * r['nrmse_before']:.2f} % -> {100 * r['nrmse_after']:.2f} % (floor "
                   f"{100 * r['noise_floor']:.2f} %), {r['time_s']:.0f} s; top {r['ranking']}", flush=True)
     fp = 0
     for s in range(a.null_seeds):
-        r = one(None, a.null_seed0 + s, a.n_confirm, names, a.n_multistart)
+        r = one(None, a.null_seed0 + s, a.n_confirm, names)
         rows.append(r)
         fp += r["verdict"] is not None
         print(f"null seed {a.null_seed0 + s}: verdict {r['verdict']}, leader {r['leader']} ({r['statistic']:.1f}), "

@@ -44,7 +44,7 @@ def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
     assert [r["effect"] for r in d["ranking"]][0] == "flow_force"
     for r in d["ranking"]:
         assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)
-    assert sum(r["nrmse_after"] is not None for r in d["ranking"]) == 1
+    assert 1 <= sum(r["nrmse_after"] is not None for r in d["ranking"]) <= 2  # the leader by statistic and by share
     vl = vj.load_valve(tmp_path / "diagnosed.valve.json")
     assert [e.name for e in vl.effects] == ["flow_force"]
 

@@ -24,7 +24,9 @@ def add_parser(sub):
     p.add_argument("--fit", default="Fc,Fs,vs,sigma0,sigma1,sigma2",
                    help="parameters refitted with each candidate (default: LuGre)")
     p.add_argument("--candidates", default="", help="comma-separated effects to test (default: all registered)")
-    p.add_argument("--confirm", type=int, default=3, help="how many leaders to refit (default 3)")
+    p.add_argument("--confirm", type=int, default=3,
+                   help="refit the N candidates with the largest score statistics and the N with the largest share "
+                   "of the residual along their secant (default 3)")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise significance level (default 0.01)")
     p.add_argument("--max-iter", type=int, default=40, help="Levenberg-Marquardt iterations per refit")
     add_out(p)
@@ -33,15 +35,15 @@ def add_parser(sub):
 
 
 def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=0.01, max_iter=40,
-                continuation=None, baseline=None):
+                full_fit=True, baseline=None):
     """Run `diagnose`, write diagnosis.json, diagnosed.valve.json and figures
-    (`continuation`: `diagnose`'s continuation windows, None = its default;
+    (`full_fit`: `diagnose`'s identification run of the leaders;
     `baseline`: a baseline refit already done, None = `baseline_fit`)."""
     from .._diagnose.diagnose import diagnose
     from ..plots.diagnose import plot_ranking
 
     dg = diagnose(valve, logs, names=names, candidates=candidates, n_confirm=n_confirm, alpha=alpha,
-                  max_iter=max_iter, continuation=continuation, baseline=baseline)
+                  max_iter=max_iter, full_fit=full_fit, baseline=baseline)
     os.makedirs(out, exist_ok=True)
     d = dg.to_dict()
     d["logs"] = [lg.path for lg in logs]
@@ -55,7 +57,7 @@ def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=
 
 def run(args):
     valve = load_valve(args.valve)
-    if args.confirm < 0 or not 0 < args.alpha < 1:
+    if (args.confirm is not None and args.confirm < 0) or not 0 < args.alpha < 1:
         raise ValueError("--confirm must be >= 0 and --alpha in (0, 1)")
     logs, errors = read_logs(args.logs, args)
     for e in errors:
@@ -98,7 +100,7 @@ def demo_step(out_dir, ctx):
     base = refit(valve, lg, names, max_iter=15 if quick else 40)
     c, figs = compare_to(sub, base.valve, [lg], prefix="before_")
     dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=2, max_iter=15 if quick else 40,
-                         continuation=() if quick else None, baseline=base)  # quick: flow_force needs no continuation run
+                         full_fit=not quick, baseline=base)  # quick: flow_force needs no identification run
     j = Journal()
     j.record("baseline (LuGre)", base, lg, heldout=ho)
     if dg.verdict or dg.partial:

@@ -26,25 +26,28 @@ The steps (issue 4):
    Effects whose derivative at null carries no information (`score =
    "secant"`, e.g. pwm_ripple) use the secant direction to their typical
    strength instead: a directional LM test, still chi^2 under H0.
-3. `diagnose(valve, logs)`: shortlists the candidates by LM statistic,
-   refits the `n_confirm` leaders with the effect on (first the effect
-   alone, then with the fitted parameters; likelihood ratio on the
+3. `diagnose(valve, logs)`: refits a shortlist (the `n_confirm` largest
+   score statistics and the `n_confirm` largest shares of the residual
+   along the effect's secant, `ScoreTest.share`: the baseline's friction
+   absorbs part of a missing effect's signature, and the score statistic
+   sees only the rest; or every testable candidate), each with its effect on,
+   from null and by the identification engine (`confirm_refit`: `fit` from
+   `valve` with the effect started at the screen's size; likelihood ratio on the
    prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
    evidence: refitted candidates first, by their error after, then the
-   others by LM statistic. The verdict (`verdict_kind`): `supported` when
-   the best refitted candidate (it beats every other refitted one) is
-   significant (its score test and its likelihood ratio at `alpha` after a
-   Bonferroni correction over the candidates, BIC falls by more than 10,
-   the NRMSE by at least `min_gain`) AND its refit brings the error close
-   to the noise floor estimated from the data (NRMSE within FLOOR_FACTOR of
-   `noise_floor_nrmse`) or leaves a white residual; `partial` when it is
-   significant but the error stays above that: it explains a share of the
-   excess error and something remains (`remaining`: the signature of the
-   residual left, `compare.residual_signature`); otherwise `none`.
-   A supported candidate that fits worse than an unsupported one is no
-   verdict either (the text names both): e.g. position_friction hidden,
-   pressure_friction refits best but its score statistic is small, and
-   the supported sensor_lag fits far worse.
+   others by score statistic. The verdict (`verdict_kind`, `_verdict`):
+   `supported` when the best refitted candidate is significant (its
+   likelihood ratio against the baseline at `alpha` after a Bonferroni
+   correction over the candidates, BIC down by more than 10, the NRMSE by
+   at least `min_gain`), fits clearly better than the runner-up (the
+   runner-up's whitened excess cost above the chi^2(1) critical value), AND
+   brings the error close to the noise floor estimated from the data (NRMSE
+   within FLOOR_FACTOR of `noise_floor_nrmse`) or leaves a white residual;
+   `partial` when it is significant and ahead only: it explains a share of
+   the excess error and something remains (`remaining`: the signature of
+   the residual left, `compare.residual_signature`); otherwise `none`, with
+   the reason (two candidates the logs cannot tell apart, and the
+   experiment that would: SEPARATING_EXPERIMENT).
 """
 
 from __future__ import annotations
@@ -194,6 +197,7 @@ def _eta_outputs(prob, full, scales, a):
 
 _eta_jac = eqx.filter_jit(jax.jacfwd(_eta_outputs, argnums=3))
 _eta_out = eqx.filter_jit(_eta_outputs)
+_eta_out_many = eqx.filter_jit(jax.vmap(_eta_outputs, in_axes=(None, None, None, 0)))
 
 
 def _with_null(valve, candidates):
@@ -213,6 +217,45 @@ class ScoreTest(eqx.Module):
     mode: str
     testable: bool
     note: str = ""
+    share: float = 0.0  # the share of the residual's variance along the effect's secant (`_screen`)
+    size: float = 0.0  # the effect's size (x typical) that secant suggests: the identification run's start
+
+
+SCREEN_SIZES = (0.25, 0.8, 2.5)
+"""Times the typical strength (both signs where the effect's bounds allow): the secants of the screen."""
+
+
+def _centred(x, sizes):
+    parts, k0 = [], 0
+    for n in sizes:
+        parts.append(x[k0:k0 + n] - np.mean(x[k0:k0 + n], axis=0))
+        k0 += n
+    return np.concatenate(parts)
+
+
+def _screen(r, secants, sizes):
+    """(share, size) of the best of an effect's `secants` ((s, z): the model
+    output's change per span when the effect goes from null to s x typical):
+    the share of the variance of the residual `r` (stacked logs of `sizes`,
+    each centred) along z, with no projection on the fitted parameters'
+    Jacobian, and the size s c (c the least-squares coefficient of r on z,
+    kept in 1/3..3) it suggests. A screen for a missing effect that the
+    baseline's friction has partly absorbed, or whose effect is not linear
+    in its size (stick-slip moves slips by whole steps): the score
+    statistic, from the derivative at null and with the friction's
+    directions projected out, is then small (stroke_force: below 6)."""
+    rc = _centred(r, sizes)
+    best = (0.0, 0.0)
+    for s, z in secants:
+        zc = _centred(z, sizes)
+        zz = float(zc @ zc)
+        if not np.all(np.isfinite(zc)) or zz <= 0:
+            continue
+        c = float(zc @ rc) / zz
+        share = c * c * zz / max(float(rc @ rc), 1e-300)
+        if c > 0 and share > best[0]:
+            best = (float(min(share, 1.0)), s * float(np.clip(c, 1.0 / 3.0, 3.0)))
+    return best
 
 
 def score_tests(fit: Refit, logs: Log | Sequence[Log], candidates: Sequence[str] | None = None, *,
@@ -248,18 +291,21 @@ def score_tests(fit: Refit, logs: Log | Sequence[Log], candidates: Sequence[str]
     prob = refit_problem(_with_null(fit.valve, candidates), logs, (), offsets=False)  # the refit's drives and model
     a0 = jnp.zeros(len(full))
     Jeta = np.asarray(_eta_jac(prob, full, scales, a0))  # d(model/span)/d(a)
-    f0 = None
     voltage_driven = all(lg.i is None for lg in logs)
     sizes = [lg.n for lg in logs]
     Xr = fit.jacobian  # d(model + offset)/d theta per span, fit coordinates (offsets last)
+    grid = [(name, f) for name in candidates for f in _grid(name, SCREEN_SIZES)]
+    avec = np.zeros((len(grid), len(full)))
+    for g, (name, f) in enumerate(grid):
+        avec[g, [k for k, (e, _) in enumerate(pairs) if e == name]] = f
+    f0 = np.asarray(_eta_out(prob, full, scales, a0))
+    outs = np.asarray(_eta_out_many(prob, full, scales, jnp.asarray(avec))) - f0[None, :]
     out = []
     for name in candidates:
         cols = [k for k, (e, _) in enumerate(pairs) if e == name]
         cls = EFFECTS[name]
         mode = getattr(cls, "score", "derivative")
         if mode == "secant":
-            if f0 is None:
-                f0 = np.asarray(_eta_out(prob, full, scales, a0))
             Z = np.column_stack([np.asarray(_eta_out(prob, full, scales, a0.at[k].set(1.0))) - f0 for k in cols])
         else:
             Z = Jeta[:, cols]
@@ -270,7 +316,9 @@ def score_tests(fit: Refit, logs: Log | Sequence[Log], candidates: Sequence[str]
             out.append(ScoreTest(name, 0.0, len(cols), 1.0, mode, False, note or "no effect on the output here"))
             continue
         lm = lm_statistic(r_scaled, Xr, Z, sizes)
-        out.append(ScoreTest(name, lm, len(cols), float(stats.chi2.sf(lm, len(cols))), mode, not note, note))
+        share, size = _screen(r_scaled, [(f, outs[g]) for g, (nm, f) in enumerate(grid) if nm == name], sizes)
+        out.append(ScoreTest(name, lm, len(cols), float(stats.chi2.sf(lm, len(cols))), mode, not note, note,
+                             share, size))
     return out, whitener
 
 
@@ -377,12 +425,15 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     return min(cands, key=lambda r: r.cost if np.isfinite(r.cost) else np.inf)
 
 
+CONFIRM_START = 0.8
+"""Times the typical strength: the identification run's start of an effect the screen gives no size for
+(`ScoreTest.size` 0); not 1, where a hidden effect in a test or a study may sit."""
 CONFIRM_STARTS = (0.25, 0.8, 2.5)
-"""Times the effect's typical strength: the multi-start of a confirmation, a log grid over the plausible
-strengths (0.3-3 x typical); 1 is not among them, and the continuation run starts from the grid's best."""
-DAMPING = ("sigma1", "sigma2")  # freed with the effect in stage 1 of the from-null confirmation
-STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of a multi-start
+"""Times the typical strength: the multi-start of a confirmation (a log grid over 0.3-3 x typical, 1 not among
+them); the continuation run starts from the size whose stage 1 fitted best."""
+STAGE1 = ("Fc", "Fs")  # refitted with the effect in stage 1 of the multi-start
 CONTINUATION_S = (0.1, 0.03)  # residual-averaging windows (s) of the continuation run of a confirmation
+DAMPING = ("sigma1", "sigma2")  # freed with the effect in stage 1 of the from-null confirmation
 
 
 def scanned_valve(fit: Refit, logs, names):
@@ -416,83 +467,105 @@ def _staged_refit(valve, logs, names, en, offsets0, max_iter):
     return rf
 
 
-def confirm_refit(base: Refit, logs, names, effect: str, *, starts=None, max_iter: int = 40,
-                  first: Refit | None = None, continuation=None) -> Refit:
-    """The refit of `base` with `effect` added, the best (least cost) of
-    several Levenberg-Marquardt runs, because stick-slip makes the
-    output-error cost rough and one run stops short of the optimum:
+def _grid(effect, starts):
+    """`starts` (times the typical strength), mirrored to negative sizes for an
+    effect whose parameters may be negative (its `bounds`)."""
+    cls = EFFECTS[effect]
+    signed = any(lo < 0 for lo, _ in getattr(cls, "bounds", {}).values())
+    return tuple(-f for f in starts[::-1]) + tuple(starts) if signed else tuple(starts)
 
-    - from null: stage 1 the effect (and offsets) alone, the rest at the
-      baseline (its start picked by cost among START_FACTORS x guess);
-      stage 2 the effect with the damping DAMPING (sigma1, sigma2, where
-      fitted): the damping, which identification frees last
+
+def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None = None,
+                  max_iter: int = 40, full_fit: bool = True, size: float | None = None) -> Refit:
+    """The refit of `base` with `effect` added: the best (least cost) of
+    the from-null run and, when `full_fit`, the multi-start, the continuation
+    run and the identification run (stick-slip makes the output-error cost
+    rough: each of them reaches the floor on some log where the others stop
+    short, benchmarks/README.md).
+
+    - `full_fit`, multi-start (effects with `typical` values): for each f in
+      CONFIRM_STARTS x the typical strength, stage 1 the effect with Fc, Fs
+      (the friction that absorbed the effect in the baseline); stage 2
+      everything.
+    - `full_fit`, continuation: everything at once from the grid's size whose
+      stage 1 fitted best, first on residuals averaged over CONTINUATION_S
+      (s), then raw (`refit`'s smooth_s).
+    - `full_fit`, identification run: the identification engine
+      with the effect on, because stick-slip makes the output-error cost
+      rough and the baseline's friction has absorbed the missing effect, so
+      a refit next to it stops short of the optimum. The effect's start is
+      `size` x its typical strength (the screen's estimate from the
+      baseline's residual, `ScoreTest.size`) when given, else CONFIRM_START x
+      typical (never the truth; picking among a grid by the cost of a
+      refit of the effect with Fc, Fs from the baseline chose the wrong sign
+      of flow_force: those costs differ by 3 % where the baseline's friction
+      absorbed it); then `fit`
+      (identification's loop-geometry guess, scans, stages, second opinion
+      and restarts) of `names` and the effect from `valve` (the model the
+      diagnosis started from; default the baseline's valve) with the effect
+      at that start, and a `refit` from its result with diagnosis's solver,
+      so that its cost compares with the baseline's.
+    - the from-null run: stage 1 the effect (and offsets) alone,
+      the rest at the baseline (its start picked by cost among START_FACTORS
+      x guess); stage 2 the effect with the damping DAMPING (sigma1, sigma2,
+      where fitted): the damping, which identification frees last
       (`fit_stages`), is what absorbs the missing effect in the baseline
       while the loop width pins Fc, Fs; then Fc and Fs from the start scan
       (`scanned_valve`) and the stages of `confirm_stages` (with the
-      effect: Fc, Fs; + vs, sigma0; all), each from the last (every stage
-      is needed: benchmarks/README.md, "Measurements behind the code's
-      choices");
-    - for each f in `starts` (default CONFIRM_STARTS) times the effect's
-      typical strength (effects with `typical` values): stage 1 the
-      effect with Fc, Fs (the friction that absorbed the effect in the
-      baseline); stage 2 everything;
-    - continuation (effects with `typical` values, unless `continuation`
-      is empty): everything at once from the effect at the grid's size
-      whose stage 1 fitted best, first on residuals averaged over the windows
-      `continuation` (default CONTINUATION_S, s), then raw (`refit`'s
-      smooth_s). On the stick-slip ramp logs the baseline's friction
-      compensates the missing effect and the raw-cost runs above stall next
-      to it; the averaged cost lets them move back (benchmarks/README.md,
-      "Measurements behind the code's choices").
+      effect: Fc, Fs; + vs, sigma0; all), each from the last.
 
-    `first`: the from-null run if already done (it is then not repeated).
+    Returns the `Refit`. Raises `ValueError` when the from-null run cannot start.
+    (On hidden_flow_force.csv with Fc, Fs fitted the from-null run reaches the floor where the identification run
+    stops at 2.2x it; on the full-LuGre stroke_force log of the slow test the other way round: benchmarks/README.md.)
     """
     logs = as_logs(logs)
     names = tuple(names)
     cls = EFFECTS[effect]
     en = tuple(effect_names_of(effect))
-    if first is None:
-        vl = base.valve.with_effect(cls.null())
-        rf = refit(vl, logs, en, offsets0=base.offsets, max_iter=max_iter)
-        damp = tuple(n for n in names if n in DAMPING)
-        if damp:
-            rf = refit(rf.valve, logs, damp + en, offsets0=rf.offsets, max_iter=max_iter)
-        rf = _staged_refit(scanned_valve(rf, logs, names + en), logs, names + en, en, rf.offsets, max_iter)
-        first = rf
-    best = first
-    starts = CONFIRM_STARTS if starts is None else tuple(starts)
-    if not cls.typical:
-        return best
-    s1 = tuple(n for n in STAGE1 if n in names) + en
-    f_best, c_best = (starts[len(starts) // 2] if starts else CONFIRM_STARTS[1]), np.inf
-    for f in starts:
-        try:
-            v0 = base.valve.with_effect(typical_effect(effect, f))
-            rf = refit(v0, logs, s1, offsets0=base.offsets, max_iter=max_iter)
-            if rf.cost < c_best:
-                f_best, c_best = f, rf.cost
-            rf = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
-        except ValueError:
-            continue
-        if rf.cost < best.cost:
-            best = rf
-    windows = CONTINUATION_S if continuation is None else tuple(continuation)
-    if windows:
-        try:  # from the grid's size whose stage 1 fitted best (the middle one when there is no grid)
-            v0 = base.valve.with_effect(typical_effect(effect, f_best))
-            rf = refit(v0, logs, names + en, offsets0=base.offsets, max_iter=max_iter, smooth_s=windows)
+    null = base.valve.with_effect(cls.null())
+    rf = refit(null, logs, en, offsets0=base.offsets, max_iter=max_iter)
+    damp = tuple(n for n in names if n in DAMPING)
+    if damp:
+        rf = refit(rf.valve, logs, damp + en, offsets0=rf.offsets, max_iter=max_iter)
+    best = _staged_refit(scanned_valve(rf, logs, names + en), logs, names + en, en, rf.offsets, max_iter)
+    if full_fit and cls.typical:  # the multi-start: stage 1 the effect with Fc, Fs from each grid size, then all
+        s1 = tuple(n for n in STAGE1 if n in names) + en
+        f_best, c_best = CONFIRM_START, np.inf
+        for f in CONFIRM_STARTS:
+            try:
+                rf = refit(base.valve.with_effect(typical_effect(effect, f)), logs, s1, offsets0=base.offsets,
+                           max_iter=max_iter)
+                if rf.cost < c_best:
+                    f_best, c_best = f, rf.cost
+                rf = refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
+            except ValueError:
+                continue
+            if rf.cost < best.cost:
+                best = rf
+        try:  # the continuation run: everything at once on averaged residuals, from the grid's best size
+            rf = refit(base.valve.with_effect(typical_effect(effect, f_best)), logs, names + en,
+                       offsets0=base.offsets, max_iter=max_iter, smooth_s=CONTINUATION_S)
             if rf.cost < best.cost:
                 best = rf
         except ValueError:
             pass
+        f0 = size if size else CONFIRM_START
+        pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
+        v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
+        try:
+            f = fit(v0, logs, names + en, drive_noise=False)
+            rf = refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
+        except ValueError:
+            rf = best
+        if rf.cost < best.cost:
+            best = rf
     return best
 
 
 def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = LUGRE,
-             candidates: Sequence[str] | None = None, n_confirm: int = 4, alpha: float = 0.01,
+             candidates: Sequence[str] | None = None, n_confirm: int | None = 3, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
-             starts: Sequence[float] | None = None, n_multistart: int = 2,
-             continuation: Sequence[float] | None = None) -> Diagnosis:
+             full_fit: bool = True) -> Diagnosis:
     """Which candidate effect is missing from `valve` on `logs`?
 
     **Arguments:**
@@ -502,15 +575,19 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     - `names`: the parameters refitted with each candidate (plus those of
       effects already on the valve).
     - `candidates`: effect names (default: the library).
-    - `n_confirm`: how many leaders of the score tests are refitted with their effect.
+    - `n_confirm`: how many leaders are refitted with their effect (None:
+      every testable candidate, for logs where the baseline's friction
+      absorbed the missing effect so far that neither screen sees it): the
+      `n_confirm` largest score statistics and the `n_confirm` largest shares
+      of the residual along the effect's direction (`ScoreTest.share`: the
+      baseline's friction absorbs part of a missing effect's signature, and
+      the score statistic sees only the rest).
     - `alpha`: the significance level (Bonferroni-corrected over the candidates).
     - `min_gain`: the relative NRMSE drop a verdict needs.
     - `baseline`: the baseline refit if already done (default: `baseline_fit`).
     - `max_iter`: Levenberg-Marquardt iterations per refit.
-    - `starts`, `n_multistart`, `continuation`: the `n_multistart` confirmations
-      of least cost are redone by `confirm_refit` from `starts` (x typical
-      strength; default CONFIRM_STARTS) and the continuation windows (s,
-      default CONTINUATION_S; () for none), and the best run is kept.
+    - `full_fit`: `confirm_refit`'s identification run (`fit` from `valve`);
+      False: the cheaper from-null refit only.
 
     **Returns:** a `Diagnosis` (the verdict rule: module docstring, step 3).
     """
@@ -525,11 +602,18 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     refits, conf = {}, {}
     r0 = np.concatenate([r / s for r, s in zip(base.residuals, base.spans)])
     sizes = [lg.n for lg in logs]
-    for t in order[:n_confirm]:
-        if not t.testable:
+    testable = [t for t in order if t.testable]
+    if n_confirm is None:
+        lead = {t.effect for t in testable}
+    else:
+        lead = {t.effect for t in testable[:n_confirm]}
+        lead |= {t.effect for t in sorted(testable, key=lambda t: -t.share)[:n_confirm]}
+    for t in testable:
+        if t.effect not in lead:
             continue
         try:
-            rf = confirm_refit(base, logs, names, t.effect, max_iter=max_iter, starts=(), continuation=())
+            rf = confirm_refit(base, logs, names, t.effect, valve=valve, max_iter=max_iter, full_fit=full_fit,
+                               size=t.size or None)
         except ValueError as exc:
             conf[t.effect] = {"error": str(exc)}
             continue
@@ -540,30 +624,23 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
                           "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
                                                                             effect_names_of(t.effect)}}
         refits[t.effect] = rf
-    # multi-start (confirm_refit) for the `n_multistart` best single-start confirmations
-    lead = sorted(refits, key=lambda e: refits[e].cost)[:max(int(n_multistart), 0)]
-    for e in lead:
-        rf = confirm_refit(base, logs, names, e, max_iter=max_iter, starts=starts, first=refits[e],
-                           continuation=continuation)
-        if rf is not refits[e]:
-            r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
-            d = conf[e]["dof"]
-            lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
-            conf[e] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
-                       "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
-                                                                         effect_names_of(e)}}
-            refits[e] = rf
     ranking = []
     for t in order:
         c = conf.get(t.effect, {})
         ranking.append({"effect": t.effect, "statistic": t.statistic, "p_value": t.p_value,
                         "p_value_adjusted": min(1.0, t.p_value * m), "dof": t.dof, "score": t.mode,
-                        "testable": t.testable, "nrmse_before": nr0, "nrmse_after": c.get("nrmse_after"),
+                        "testable": t.testable, "share": t.share, "size": t.size, "nrmse_before": nr0, "nrmse_after": c.get("nrmse_after"),
                         "lr": c.get("lr"), "lr_p_value": c.get("lr_p_value"), "delta_bic": c.get("delta_bic"),
                         "params_after": c.get("params"), "note": t.note})
     # best first by the evidence: the refitted candidates by their error after, then the rest by score
     ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
                                 else -r["statistic"]))
+    if len(ranking) > 1 and ranking[0]["nrmse_after"] is not None:  # the runner-ups against the leader
+        lead_r = np.concatenate([r / s for r, s in zip(refits[ranking[0]["effect"]].residuals, base.spans)])
+        for row in ranking[1:]:
+            if row["nrmse_after"] is not None:
+                other = np.concatenate([r / s for r, s in zip(refits[row["effect"]].residuals, base.spans)])
+                row["lr_vs_leader"] = lr_statistic(other, lead_r, sizes, 0)[0]
     floor_nr = noise_floor_nrmse(logs)
     white = {e: all(whiteness(r)[0] for r in rf.residuals) for e, rf in refits.items()}
     verdict, kind, partial, explained, text = _verdict(ranking, nr0, m, alpha, min_gain, floor_nr, white)
@@ -598,25 +675,40 @@ def noise_floor_nrmse(logs) -> float:
     return float(np.sqrt(num / max(den, 1e-300)))
 
 
+SEPARATING_EXPERIMENT = ("ramps at two or more rates, reversals at several amplitudes, and holds at several "
+                         "levels (effects that act alike on one ramp differ in how they scale with rate, "
+                         "amplitude and level)")
+"""The advice when two candidates fit a log equally well."""
+
+
 def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
     """(verdict, kind, partial, explained_pct, text) from the ranking (best
-    refit first, see `diagnose`): `supported` (verdict = the leader) when the
-    best refitted candidate is significant (`_supported`) and its NRMSE is
-    within FLOOR_FACTOR of `floor_nr` or its residual is white (`white`:
-    effect -> bool); `partial` (partial = the leader, explained_pct its
-    share of the excess error nr0^2 - floor_nr^2) when it is significant only;
-    else `none`, the text saying why (a supported candidate that fits worse;
-    a weak improvement)."""
+    refit first, see `diagnose`). The leader (the best refitted candidate)
+    is named only when it is significant (`_supported`: likelihood ratio
+    against the baseline at `alpha` after a Bonferroni correction, Delta BIC
+    below -10, the NRMSE down by `min_gain`), it beats the runner-up (the
+    runner-up's `lr_vs_leader`, its whitened excess cost over the leader's,
+    above the chi^2(1) critical value at alpha / m; None when there is no
+    runner-up), and its NRMSE is within FLOOR_FACTOR of `floor_nr` or its
+    residual is white (`white`: effect -> bool): `supported`. Significant and
+    ahead but above the floor: `partial` (explained_pct its share of the
+    excess error nr0^2 - floor_nr^2). Otherwise `none`, the text saying why
+    (two candidates the log cannot tell apart, with the experiment that
+    would; a weak improvement)."""
     white = white or {}
     verdict, partial, explained, kind, text = None, None, None, "none", ""
-    supported = [r for r in ranking if _supported(r, m, alpha, min_gain)]
     leader = ranking[0] if ranking and ranking[0]["nrmse_after"] is not None else None  # the best refit
-    if leader is not None and _supported(leader, m, alpha, min_gain):
+    runner = ranking[1] if len(ranking) > 1 and ranking[1]["nrmse_after"] is not None else None
+    crit = float(stats.chi2.isf(alpha / max(m, 1), 1))
+    ahead = runner is None or runner.get("lr_vs_leader") is None or runner["lr_vs_leader"] > crit
+    if leader is not None and _supported(leader, m, alpha, min_gain) and ahead:
         best = leader
         near = best["nrmse_after"] <= FLOOR_FACTOR * floor_nr or bool(white.get(best["effect"], False))
-        ev = (f"score statistic {best['statistic']:.1f} (p = {best['p_value']:.2g}), likelihood ratio "
-              f"{best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}; NRMSE {100 * nr0:.2f} % -> "
+        ev = (f"likelihood ratio {best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}, score statistic "
+              f"{best['statistic']:.1f} (p = {best['p_value']:.2g}); NRMSE {100 * nr0:.2f} % -> "
               f"{100 * best['nrmse_after']:.2f} % (noise floor {100 * floor_nr:.2f} %)")
+        if runner is not None:
+            ev += f"; next best {runner['effect']} at {100 * runner['nrmse_after']:.2f} %"
         if near:
             verdict, kind = best["effect"], "supported"
             text = f"{verdict} is supported: {ev}"
@@ -627,16 +719,16 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
             text = (f"partial: {partial} explains {explained:.0f} % of the excess error over the noise floor ({ev}), "
                     f"but its refit stays above {FLOOR_FACTOR:g} x the floor with a non-white residual: something "
                     "remains (another effect, or a refit that did not reach the optimum)")
+    elif leader is not None and _supported(leader, m, alpha, min_gain):
+        text = (f"no candidate effect is supported by the data: {leader['effect']} and {runner['effect']} fit these "
+                f"logs equally well (NRMSE {100 * leader['nrmse_after']:.2f} % and {100 * runner['nrmse_after']:.2f} "
+                f"%, whitened cost difference {runner['lr_vs_leader']:.1f} against {crit:.1f} needed): the logs cannot "
+                f"tell them apart; to separate them, record {SEPARATING_EXPERIMENT}")
     else:
         weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
                 and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]
         text = "no candidate effect is supported by the data"
-        if supported:  # a supported candidate, but one that is not supported fits better: no verdict
-            sup = min(supported, key=lambda r: r["nrmse_after"])
-            text += (f": {leader['effect']} fits best (NRMSE {100 * nr0:.2f} % -> {100 * leader['nrmse_after']:.2f} "
-                     f"%) but is not supported ({_why_not(leader, m, alpha, min_gain)}), and {sup['effect']}, "
-                     f"supported, fits worse ({100 * sup['nrmse_after']:.2f} %)")
-        elif weak:
+        if weak:
             w = min(weak, key=lambda r: r["nrmse_after"])
             text += (f"; WEAK improvement only: {w['effect']} lowers the NRMSE from {100 * nr0:.2f} % to "
                      f"{100 * w['nrmse_after']:.2f} % with a significant likelihood ratio, but "
@@ -647,8 +739,6 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
 def _why_not(r, m, alpha, min_gain):
     """Why the refitted candidate `r` is not supported (`_supported`), in words."""
     why = []
-    if r["p_value"] * m >= alpha:
-        why.append(f"score test adjusted p = {min(1.0, r['p_value'] * m):.2g}")
     if r["lr_p_value"] is None or r["lr_p_value"] * m >= alpha:
         why.append("likelihood ratio not significant")
     if r["delta_bic"] is None or r["delta_bic"] >= -10:
@@ -661,7 +751,7 @@ def _why_not(r, m, alpha, min_gain):
 def _supported(r, m, alpha, min_gain):
     if r["nrmse_after"] is None or r["lr_p_value"] is None:
         return False
-    return (r["p_value"] * m < alpha and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10
+    return (r["lr_p_value"] * m < alpha and r["delta_bic"] < -10
             and r["nrmse_after"] <= (1.0 - min_gain) * r["nrmse_before"])
 
 

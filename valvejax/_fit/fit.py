@@ -440,10 +440,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
         if probe.better_cost is not None and start_costs is not None:
             start_costs = list(start_costs) + [float(probe.better_cost)]
     se = se * widen
-    # the larger of the two, as a covariance: HAC correlations with the larger variances
+    # the correlations: the HAC ones
     c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
-    se_f = np.where(np.isfinite(se), se, 1e300)
-    cov = c_hac * np.outer(se_f, se_f)
     dc = np.sqrt(np.maximum(np.diag(c_hac), 1e-300))  # corr = cov / (sd sd^T), without overflow at an inf error
     corr = (c_hac / np.outer(dc, dc))[:p, :p]
     values = {nm: float(phys[k]) for k, nm in enumerate(names)}

@@ -10,13 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _metrics as metrics
 from .._data.log import Log
 from .._data.preprocess import AutoCutoff, Cutoff
 from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
-from .problem import (FitProblem, make_problem, model_outputs, noise_floor, profiled_cost, profiled_costs,
+from .problem import (make_problem, noise_floor, profiled_cost, profiled_costs,
                       stack_problems, structure_key)
 
 JUMP_GAP_SHARE = 0.25  # share of Fs - Fc in the loop's half-width (initial_guess)

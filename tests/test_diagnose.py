@@ -226,11 +226,11 @@ def _short(reason):
     pytest.param("flow_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: the identification baseline already absorbs it (NRMSE 2.78 %, floor 1.17 %), its "
         "refits stop at 2.5x the floor and magnetic_hysteresis leads as partial (2.40 %); passed with the plain "
-        "refit as baseline and 1 x typical among the starts"))),
+        "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
     "coil_drift", "force_saturation",
     pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
-        "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %)"))),
+        "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),
     "overlap", "pwm_ripple",
     pytest.param("magnetic_hysteresis", marks=_short("before the identification run of the leaders: ranks 2nd, "
                                                      "force_saturation's refit reaches 1.18 % (floor 1.19 %)")),

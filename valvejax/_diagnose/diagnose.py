@@ -30,9 +30,10 @@ The steps (issue 4):
    score statistics and the `n_confirm` largest shares of the residual
    along the effect's secant, `ScoreTest.share`: the baseline's friction
    absorbs part of a missing effect's signature, and the score statistic
-   sees only the rest; or every testable candidate), each with its effect on,
-   from null and by the identification engine (`confirm_refit`: `fit` from
-   `valve` with the effect started at the screen's size; likelihood ratio on the
+   sees only the rest; or every testable candidate), each with its effect on
+   (`confirm_refit`: the best of a from-null run, a grid multi-start, a
+   continuation run and the identification engine, `fit` from `valve` with
+   the effect started at the screen's size; likelihood ratio on the
    prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
    evidence: refitted candidates first, by their error after, then the
    others by score statistic. The verdict (`verdict_kind`, `_verdict`):

@@ -126,12 +126,19 @@ def hidden_effect_log(effect: AbstractEffect | str | None = None, *, valve: Valv
         w = w / math.sqrt((1 - c) ** 2 / (1 - c * c))
     y = q + offset + noise_pct / 100.0 * span * w
     meta = (f"# hidden effect: {effect.name if effect is not None else 'none'}",
-            f"# noise: {noise_pct} % of span, first-order filter {filter_hz} Hz, seed {seed}")
+            f"# noise: {noise_pct} % of span, first-order filter {filter_hz} Hz, seed {seed}",
+            f"# clean span: {span:.12g}")
     return log_from_arrays(ts, np.asarray(sol.u_cmd), y, output=vl.output.name, path=path, meta=meta)
 
 
 def hidden_noise_floor(log, noise_pct: float) -> float:
-    """The NRMSE a perfect model would reach on a `hidden_effect_log`."""
+    """The NRMSE a perfect model would reach on a `hidden_effect_log` made
+    with `noise_pct`: the noise std (`noise_pct` % of the clean output's
+    peak-to-peak, recorded as the log's `clean span` metadata) over the
+    measured output's std. A log without that line (written before it was
+    recorded) falls back to the noisy peak-to-peak, which overstates the
+    floor by the noise's share of the extremes (3-6 % at 0.5 % noise)."""
     y = np.asarray(log.y)
-    span = float(np.ptp(y))
+    md = log.metadata()
+    span = float(md["clean span"]) if "clean span" in md else float(np.ptp(y))
     return noise_pct / 100.0 * span / float(np.std(y))

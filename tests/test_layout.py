@@ -61,9 +61,7 @@ def test_no_import_cycles():
 
 def test_no_intra_package_imports_inside_functions():
     hidden = []
-    for m, p in _modules().items():
-        if ".\u005fcli" in m or ".plots" in m:
-            continue
+    for m, p in _modules().items():  # the command line and the figures included
         tree = ast.parse(open(p, encoding="utf-8").read())
         for fn in ast.walk(tree):
             if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):

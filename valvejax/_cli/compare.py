@@ -4,6 +4,9 @@ errors by regime; figures and comparison.json in --out."""
 import os
 
 from .._data.io import load_valve, write_json_atomic
+from .._data.io import read_log
+from .._diagnose.compare import compare
+from ..plots.diagnose import plot_compare, plot_regimes
 from .common import add_out, add_valve
 
 
@@ -16,8 +19,6 @@ def add_log_columns(p):
 
 def read_logs(paths, args):
     """Read every log; return (logs, errors) where errors are messages of the bad ones."""
-    from .._data.io import read_log
-
     logs, errors = [], []
     for p in paths:
         try:
@@ -44,9 +45,6 @@ def add_parser(sub):
 
 def compare_to(out, valve, logs, prefix="", offset=True):
     """Run `compare`, write comparison.json and figures; return (result, figures)."""
-    from .._diagnose.compare import compare
-    from ..plots.diagnose import plot_compare, plot_regimes
-
     c = compare(valve, logs, offset=offset)
     os.makedirs(out, exist_ok=True)
     write_json_atomic(os.path.join(out, f"{prefix}comparison.json"), c.to_dict())

@@ -8,8 +8,13 @@ import os
 import time
 
 from .._data.io import load_valve, save_valve, write_json_atomic
+from .._data.io import read_log
+from .._diagnose.diagnose import diagnose, refit
+from .._diagnose.journal import Journal
+from .._model.params import thesis
+from ..plots.diagnose import plot_journal, plot_ranking
 from .common import add_out, add_valve
-from .compare import add_log_columns, read_logs
+from .compare import add_log_columns, compare_to, read_logs
 
 
 def add_parser(sub):
@@ -39,9 +44,6 @@ def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=
     """Run `diagnose`, write diagnosis.json, diagnosed.valve.json and figures
     (`full_fit`: `diagnose`'s identification run of the leaders;
     `baseline`: a baseline refit already done, None = `baseline_fit`)."""
-    from .._diagnose.diagnose import diagnose
-    from ..plots.diagnose import plot_ranking
-
     dg = diagnose(valve, logs, names=names, candidates=candidates, n_confirm=n_confirm, alpha=alpha,
                   max_iter=max_iter, full_fit=full_fit, baseline=baseline)
     os.makedirs(out, exist_ok=True)
@@ -83,13 +85,6 @@ DEMO_EFFECT = "flow_force"
 def demo_step(out_dir, ctx):
     """Compare the thesis valve with a shipped log that has a hidden effect,
     diagnose, add the effect, refit, and show the error falling."""
-    from .._diagnose.diagnose import refit
-    from .._diagnose.journal import Journal
-    from .._data.io import read_log
-    from .._model.params import thesis
-    from ..plots.diagnose import plot_journal
-    from .compare import compare_to
-
     quick = bool(ctx.get("quick"))
     sub = os.path.join(out_dir, "diagnose")
     here = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data")

@@ -8,16 +8,22 @@ Results are written atomically; a re-run skips logs already done unless
 --redo.
 """
 
+import csv
+import json
 import os
 import sys
 
 import numpy as np
+from tqdm import tqdm
 
+from .._fit.batch import fit_many
 from .._fit.fit import fit
-from .._model.params import LUGRE
-from .._data.io import read_log
+from .._model.effects import make_effect
+from .._model.params import LUGRE, param_names, thesis
+from .._data.io import read_log, shipped_log
 from .._results import LogError
 from .._data.io import load_valve, save_valve
+from ..plots.identify import plot_fit
 from .common import add_out, add_valve, write_csv_atomic
 
 
@@ -52,20 +58,16 @@ BATCH_CHUNK = 64  # logs per batch.fit_many call (results are saved after each)
 
 
 def _valve_for(args):
-    import valvejax as vj
-
     valve = load_valve(args.valve)
     for name in [e.strip() for e in args.effects.split(",") if e.strip()]:
-        valve = valve.with_effect(vj.make_effect(name))
+        valve = valve.with_effect(make_effect(name))
     return valve
 
 
 def _names(args, valve):
-    import valvejax as vj
-
     names = [n.strip() for n in args.fit.split(",") if n.strip()]
     for e in [e.strip() for e in args.effects.split(",") if e.strip()]:
-        names += [n for n in vj.param_names(valve) if n.startswith(e + ".") and n not in names]
+        names += [n for n in param_names(valve) if n.startswith(e + ".") and n not in names]
     return names
 
 
@@ -103,8 +105,6 @@ def _read(args, path):
 
 
 def _read_summary(path):
-    import csv
-
     if not os.path.exists(path):
         return {}
     with open(path, newline="", encoding="utf-8") as fh:
@@ -119,7 +119,6 @@ def run(args):
     summary_path = os.path.join(args.out, "summary.csv")
     if args.joint:
         return _run_joint(args, valve, names, summary_path)
-    from tqdm import tqdm
 
     old = _read_summary(summary_path)
     rows, n_bad, n_done, todo = [], 0, 0, []
@@ -140,7 +139,6 @@ def run(args):
             bar.write(f"{path}: skipped: {exc}", file=sys.stderr)
     # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured
     # faster than one by one, benchmarks/bench_identify.py); a bad log comes back as its exception
-    from .._fit.batch import fit_many
 
     for c0 in range(0, len(todo), BATCH_CHUNK):
         chunk = todo[c0:c0 + BATCH_CHUNK]
@@ -172,8 +170,6 @@ def run(args):
 
 
 def _row_from_file(path, rp, names):
-    import json
-
     with open(rp, encoding="utf-8") as fh:
         d = json.load(fh)
     idn = d.get("identification", {})
@@ -218,11 +214,6 @@ def demo_step(out_dir, ctx):
     iterations, ~17 s CPU (mostly compilation); full ~28 s CPU. Puts
     ctx["identified_valve"], ctx["fit"] (FitResult), ctx["log"] for the
     diagnose and optimise steps."""
-    from .._data.io import shipped_log
-    from ..plots.identify import plot_fit
-
-    from .. import thesis
-
     lg = shipped_log("ramp_valve_A.csv")
     quick = bool(ctx.get("quick"))
     names = ("Fc", "Fs") if quick else ("Fc", "Fs", "vs", "sigma0")

@@ -14,6 +14,9 @@ import os
 
 
 from .._optimise.loss import DEFAULT_VIBRATION_LIMIT_PCT, DEFAULT_WEIGHT
+from .._optimise.optimise import Bounds, recommend
+from .._model.params import thesis
+from ..plots.optimise import plot_loops, plot_map, plot_pwm_map
 from .._data.io import load_valve, write_json_atomic
 from .common import add_out, add_valve, parse_range, write_csv_atomic
 
@@ -65,8 +68,6 @@ def add_parser(sub):
 
 
 def _bounds(args):
-    from .._optimise.optimise import Bounds
-
     a = parse_range(args.amplitude_range, "--amplitude-range")
     f = parse_range(args.frequency_range, "--frequency-range")
     pw = parse_range(args.pwm_range, "--pwm-range")
@@ -76,8 +77,6 @@ def _bounds(args):
 def write_outputs(out, rec, res, extras):
     """recommendation.json, map.csv, summary.txt and the figures; returns
     (summary lines, figure paths relative to out)."""
-    from ..plots.optimise import plot_loops, plot_map
-
     if rec.get("mode") == "pwm":
         return _write_pwm_outputs(out, rec, res, extras)
     os.makedirs(out, exist_ok=True)
@@ -112,8 +111,6 @@ def write_outputs(out, rec, res, extras):
 def _write_pwm_outputs(out, rec, res, extras):
     """The --pwm outputs: map.csv (one row per PWM frequency), map.png (1-D),
     loops.png, recommendation.json, summary.txt."""
-    from ..plots.optimise import plot_loops, plot_pwm_map
-
     os.makedirs(out, exist_ok=True)
     mp = res.map
     lim = rec["vibration_limit_pct"]
@@ -142,8 +139,6 @@ def _write_pwm_outputs(out, rec, res, extras):
 
 
 def run(args):
-    from .._optimise.optimise import recommend
-
     if args.weight < 0:
         raise ValueError("--weight must be >= 0")
     if args.vibration_limit <= 0:
@@ -160,9 +155,6 @@ def run(args):
 
 def demo_step(out_dir, ctx):
     """Optimise dither for ctx["identified_valve"] (else the thesis valve)."""
-    from .. import thesis
-    from .._optimise.optimise import recommend
-
     valve = ctx.get("identified_valve")
     which = "identified valve"
     if valve is None:

@@ -6,10 +6,11 @@ import os
 import numpy as np
 
 from .. import _metrics as metrics
-from .. import load_valve, simulate
+from .. import load_valve, simulate, thesis
 from .._data.io import write_json_atomic
 from .._drives import FourierPWM, SineDither, VoltageDrive
 from .._signals import protocol
+from ..plots.simulate import plot_hysteresis
 from .common import add_out, add_valve, write_csv_atomic
 
 
@@ -75,9 +76,6 @@ def run(args):
 
 def demo_step(out_dir, ctx):
     """Simulate the thesis valve without and with 2 % 100 Hz dither."""
-    from .. import thesis
-    from ..plots.simulate import plot_hysteresis
-
     valve = thesis()
     res = {}
     sols = {}

@@ -60,6 +60,25 @@ def test_prewhitened_score_test_is_calibrated_and_naive_one_is_not():
     assert rej_naive / trials > 4 * alpha
 
 
+def test_score_statistic_ignores_column_scale_and_survives_an_overflowed_jacobian():
+    """The LM statistic does not depend on the scale of the nuisance columns; a column of 1e200 (a
+    forward-mode Jacobian grown through many slips, seen on a reference log's baseline) gives the
+    same statistic instead of 'SVD did not converge', and a non-finite column is left out."""
+    rng = np.random.default_rng(3)
+    n = 800
+    t = np.linspace(0, 1, n)
+    X = np.column_stack([np.ones(n), t, t ** 2])
+    Z = np.sin(2 * np.pi * 3 * t)[:, None]
+    y = _ar1(rng, n, 0.5) + 0.5 * Z[:, 0]
+    r = y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
+    a = _dstat.lm_statistic(r, X, Z, [n])
+    Xb = X * np.array([1.0, 1e200, 1e-30])
+    assert a > 5.0
+    np.testing.assert_allclose(_dstat.lm_statistic(r, Xb, Z, [n]), a, rtol=1e-8)
+    Xn = np.column_stack([X[:, :2], np.full(n, np.inf)])
+    np.testing.assert_allclose(_dstat.lm_statistic(r, Xn, Z, [n]), _dstat.lm_statistic(r, X[:, :2], Z, [n]), rtol=1e-10)
+
+
 def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, max_iter=30, **kw):
     """The settings of experiments/diagnose_study.py are base_iter=60, max_iter=40."""
     lg = vj.hidden_effect_log(effect, seed=seed, noise_pct=noise_pct)

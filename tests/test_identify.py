@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-import valvejax as vj
 from valvejax._data import preprocess as _dprep
 from valvejax._fit import fit as _ffit
 from valvejax._fit import lm as _flm
@@ -283,6 +282,21 @@ def test_hac_covariance_of_correlated_noise():
     true_sd = np.std(est)
     assert 0.7 < np.mean(hac) / true_sd < 1.3, (np.mean(hac), true_sd)
     assert np.mean(iid) < 0.5 * true_sd
+
+
+def test_inv_psd_of_an_overflowed_jacobian():
+    """A Jacobian column that overflows in J^T J (tangents of 1e200, seen on a reference log's refit
+    in `diagnose`) gives that parameter an infinite variance and no covariance, instead of NumPy's
+    'Eigenvalues did not converge'; the other block is the plain inverse of its own sub-matrix."""
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(50, 3))
+    J[:, 0] *= 1e200
+    with np.errstate(over="ignore"):
+        H = J.T @ J
+    C = _func.inv_psd(H)
+    assert np.isinf(C[0, 0]) and np.all(C[0, 1:] == 0) and np.all(C[1:, 0] == 0)
+    np.testing.assert_allclose(C[1:, 1:], np.linalg.inv(J[:, 1:].T @ J[:, 1:]), rtol=1e-9)
+    np.testing.assert_allclose(_func.inv_psd(J[:, 1:].T @ J[:, 1:]), C[1:, 1:], rtol=1e-12)
 
 
 def test_drive_noise_reverse_pass_equals_forward_tangents():

@@ -64,12 +64,25 @@ class Whitener:
 
 
 
+def _equilibrated(X):
+    """The finite columns of X, each divided by its largest absolute entry."""
+    X = np.asarray(X, dtype=float)
+    X = X[:, np.all(np.isfinite(X), axis=0)]
+    s = np.max(np.abs(X), axis=0) if X.shape[1] else np.ones(0)
+    return X / np.where(s > 0, s, 1.0)
+
+
 def lm_statistic(r, X, Z, sizes, p_max: int = 30):
     """The prewhitened LM statistic of adding columns Z to a fit with
     Jacobian X and residual r (stacked logs of `sizes`). The AR(p) noise
     model is fitted, per log, to the residual left after regressing r on
     [X, Z], so that the effect's own signature is not whitened away; under
-    H0 this is a consistent estimate of the noise process."""
+    H0 this is a consistent estimate of the noise process. The columns
+    are scaled to unit maximum first (the statistic does not depend on their
+    scale) and nuisance columns that are not finite are left out: a
+    forward-mode Jacobian grown through many slips can reach 1e200, whose
+    squares overflow."""
+    X, Z = _equilibrated(X), _equilibrated(Z)
     A = np.column_stack([X, Z])
     full = r - A @ np.linalg.lstsq(A, r, rcond=None)[0]
     parts, k0 = [], 0

@@ -49,9 +49,23 @@ def long_run_scores(G, bw: float):
 
 def inv_psd(H, rcond=1e-13):
     """Inverse of a symmetric PSD matrix on column-equilibrated scale; directions
-    with eigenvalues below rcond * max get a huge (not a zero) variance."""
+    with eigenvalues below rcond * max get a huge (not a zero) variance. Rows
+    that are not finite (a Jacobian column that overflowed: the linearisation
+    is broken there) get an infinite variance and no covariance, and the rest
+    is inverted without them."""
+    H = np.asarray(H, dtype=float)
+    good = np.all(np.isfinite(H), axis=1) & np.isfinite(np.diag(H))
+    if not good.all():
+        out = np.zeros_like(H)
+        out[np.diag_indices_from(out)] = np.inf
+        if good.any():
+            g = np.flatnonzero(good)
+            out[np.ix_(g, g)] = inv_psd(H[np.ix_(g, g)], rcond)
+        return out
     d = np.sqrt(np.maximum(np.diag(H), 1e-300))
     Hn = H / np.outer(d, d)
+    if not np.all(np.isfinite(Hn)):  # an overflowed product of finite entries
+        return inv_psd(np.where(np.isfinite(Hn), H, np.inf), rcond)
     w, V = np.linalg.eigh(Hn)
     w = np.maximum(w, rcond * max(float(w.max()), 1e-300))
     return (V / w) @ V.T / np.outer(d, d)

@@ -315,3 +315,28 @@ def test_drive_noise_reverse_pass_equals_forward_tangents():
     G_fwd, G_rev = J.T @ dq.T, np.tensordot(W, C, axes=((1, 2), (0, 1)))
     assert np.max(np.abs(G_fwd)) > 0
     np.testing.assert_allclose(G_rev, G_fwd, rtol=1e-7, atol=1e-9 * np.max(np.abs(G_fwd)))
+
+
+def test_hac_covariance_is_scale_equivariant_and_survives_huge_columns():
+    """Scaling a Jacobian column by c scales its HAC standard error by 1/c (the same covariance,
+    computed without overflow at c = 1e200, where `andrews_bandwidth` raised OverflowError on a
+    reference log's refit in `diagnose`); a non-finite column gets an infinite variance."""
+    rng = np.random.default_rng(2)
+    n = 3000
+    t = np.linspace(0, 1, n)
+    J = np.stack([np.ones(n), t, np.sin(7 * t)], 1)
+    e = np.zeros(n)
+    w = rng.normal(size=n)
+    for k in range(1, n):
+        e[k] = 0.7 * e[k - 1] + w[k]
+    r = e - J @ np.linalg.lstsq(J, e, rcond=None)[0]
+    C = _func.hac_covariance(J, r)
+    c = np.array([1.0, 1e100, 1e-5])
+    Cb = _func.hac_covariance(J * c, r)
+    np.testing.assert_allclose(np.sqrt(np.diag(Cb)) * c, np.sqrt(np.diag(C)), rtol=1e-8)
+    Ch = _func.hac_covariance(J * np.array([1.0, 1e200, 1.0]), r)  # its variance underflows to 0; no error
+    np.testing.assert_allclose(np.diag(Ch)[[0, 2]], np.diag(C)[[0, 2]], rtol=1e-8)
+    Jn = J.copy()
+    Jn[5, 2] = np.nan
+    Cn = _func.hac_covariance(Jn, r)
+    assert np.isinf(Cn[2, 2]) and np.isfinite(Cn[:2, :2]).all()

@@ -21,7 +21,10 @@ from .problem import FitProblem, profiled_costs
 def andrews_bandwidth(G) -> float:
     """Andrews (1991) data-driven Bartlett bandwidth (lags) from the scores G
     (n x m): an AR(1) fitted to each score column, bw = 1.1447 (alpha n)^(1/3)."""
-    G = np.asarray(G)
+    G = np.asarray(G, dtype=float)
+    G = G[:, np.all(np.isfinite(G), axis=0)]
+    scale = float(np.max(np.abs(G))) if G.size else 0.0
+    G = G / scale if scale > 0 else G  # one global factor: alpha does not change, nothing overflows
     n = G.shape[0]
     num = den = 0.0
     for a in range(G.shape[1]):
@@ -76,17 +79,34 @@ def hac_covariance(J, r, lags=None, segments=None):
     with H = J^T J and S the long-run covariance of the scores J_t r_t
     (Bartlett kernel). lags: an int, or None for Andrews' data-driven
     bandwidth; segments: (start, stop) rows of independent logs, whose long-run
-    covariances add (default: one)."""
-    J = np.asarray(J)
-    r = np.asarray(r)
-    G = J * r[:, None]
+    covariances add (default: one). Computed on columns scaled to unit
+    maximum and scaled back (the same covariance, without overflow where a
+    forward-mode Jacobian grew to 1e200); a column that is not finite gets an
+    infinite variance and no covariance; NaN throughout when r is not finite."""
+    J = np.asarray(J, dtype=float)
+    r = np.asarray(r, dtype=float)
+    m = J.shape[1]
+    ok = np.all(np.isfinite(J), axis=0)
+    if not np.all(np.isfinite(r)) or not ok.any():
+        return np.full((m, m), np.nan)
+    if not ok.all():
+        out = np.zeros((m, m))
+        out[np.diag_indices(m)] = np.inf
+        g = np.flatnonzero(ok)
+        out[np.ix_(g, g)] = hac_covariance(J[:, g], r, lags, segments)
+        return out
+    D = np.max(np.abs(J), axis=0)
+    D = np.where(D > 0, D, 1.0)
+    Jn = J / D
+    G = Jn * r[:, None]
     segments = segments or [(0, G.shape[0])]
     S = 0.0
     for a, b in segments:
         bw = andrews_bandwidth(G[a:b]) if lags is None else float(lags)
         S = S + long_run_scores(G[a:b], bw)
-    Hi = inv_psd(J.T @ J)
-    return Hi @ S @ Hi
+    Hi = inv_psd(Jn.T @ Jn)
+    with np.errstate(over="ignore", under="ignore"):  # a variance below 1e-308 is 0
+        return Hi @ S @ Hi / np.outer(D, D)
 
 
 

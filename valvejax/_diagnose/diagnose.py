@@ -62,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
+from .._jit_cache import release_if_needed
 from .._data.filters import noise_std
 from .._data.log import Log, as_logs
 from .. import _metrics as metrics
@@ -126,6 +127,7 @@ def refit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE,
     **Returns:** a `FitResult` (`Refit` is its name here). Raises `ValueError`
     when the model fails at the start.
     """
+    release_if_needed()  # a long run of many compilations stays below the memory-map limit
     t0 = _time.perf_counter()
     logs = as_logs(logs)
     names = tuple(names)
@@ -519,6 +521,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
     (On hidden_flow_force.csv with Fc, Fs fitted the from-null run reaches the floor where the identification run
     stops at 2.2x it; on the full-LuGre stroke_force log of the slow test the other way round: benchmarks/README.md.)
     """
+    release_if_needed()  # a long run of many compilations stays below the memory-map limit
     logs = as_logs(logs)
     names = tuple(names)
     cls = EFFECTS[effect]

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._jit_cache import release_if_needed
 from .._data.log import Log
 from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._model.params import LUGRE, get_param, set_params
@@ -200,6 +201,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     `FitResult.time_s` is the log's share of its batches' wall time plus its
     own post-processing.
     """
+    release_if_needed()  # a long run of many compilations stays below the memory-map limit
     current_cutoff_hz = as_cutoff(current_cutoff_hz)
     if isinstance(logs, Log):
         logs = [logs]

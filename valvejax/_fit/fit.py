@@ -45,6 +45,7 @@ import numpy as np
 import scipy.special
 from jaxtyping import Float
 
+from .._jit_cache import release_if_needed
 from .. import _metrics as metrics
 from .._data.log import Log, as_logs
 from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
@@ -259,6 +260,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     (`ok`, `suspect` or `failed` with its reason, `status.py`), which
     parameters the logs do not determine and the advice, fit %, residuals.
     """
+    release_if_needed()  # a long run of many compilations stays below the memory-map limit
     t_start = _time.perf_counter()
     current_cutoff_hz = as_cutoff(current_cutoff_hz)
     logs = as_logs(logs)

@@ -252,7 +252,9 @@ def _short(reason):
         "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),
     "overlap", "pwm_ripple",
     pytest.param("magnetic_hysteresis", marks=_short("before the identification run of the leaders: ranks 2nd, "
-                                                     "force_saturation's refit reaches 1.18 % (floor 1.19 %)")),
+                                                     "force_saturation's refit reaches 1.18 % (floor 1.19 %); with "
+                                                     "it (commit f6f8962, a plain script): first at 0.98x the floor "
+                                                     "but verdict none; still fails on commit 2ef46a8")),
     pytest.param("sensor_lag", marks=_short("ranks 2nd: pwm_ripple wins wrongly (before the identification run "
                                             "of the leaders: 1.30 % against 1.42 %, floor 1.19 %); still fails "
                                             "with it")),

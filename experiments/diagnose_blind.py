@@ -48,7 +48,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 import reference as R  # noqa: E402
 
 EFFECTS = tuple(R.LIBRARY) + tuple(R.OUTSIDE) + ("none",)
-BANDS = ((0.3, 1.0), (1.0, 3.0001))
+BANDS = ((0.3, 1.0), (1.0, 3.0))  # strength / typical; the last band includes 3
 
 
 def _rms(a):
@@ -91,20 +91,17 @@ def one(effect: str, seed: int, tmp: str) -> dict:
     return row
 
 
-def _band(s):
-    for lo, hi in BANDS:
-        if lo <= s < hi:
-            return f"{lo:g}-{min(hi, 3):g}x"
-    return "-"
-
-
 def _pct(k, n):
     return f"{k}/{n} = {100.0 * k / n:.0f} %" if n else "-"
 
 
 def summarise(rows, out, header):
+    failed = [r for r in rows if "error" in r]
     rows = [r for r in rows if "error" not in r]
     lines = [header, ""]
+    if failed:
+        lines += [f"Diagnoses that raised instead of answering: {len(failed)} ("
+                  + "; ".join(f"{r['effect']} seed {r['seed']}: {r['error'][:80]}" for r in failed) + ").", ""]
     lines.append("| effect | strength | logs | rank 1 | right verdict | wrong verdict | partial | "
                  "hidden refit / floor (median, max) | time s (median) |")
     lines.append("|---|---|---|---|---|---|---|---|---|")
@@ -112,7 +109,8 @@ def summarise(rows, out, header):
     for eff in EFFECTS:
         er = [r for r in rows if r["effect"] == eff]
         groups = [("all", er)] if eff in ("none",) + tuple(R.OUTSIDE) else \
-            [(_band(lo * 1.0001), [r for r in er if lo <= r["strength"] < hi]) for lo, hi in BANDS]
+            [(f"{lo:g}-{hi:g}x", [r for r in er if lo <= r["strength"] < hi or (hi == BANDS[-1][1] and r["strength"] == hi)])
+             for lo, hi in BANDS]
         for band, g in groups:
             if not g:
                 continue

@@ -285,7 +285,7 @@ def score_tests(fit: Refit, logs: Log | Sequence[Log], candidates: Sequence[str]
     if unknown:
         raise ValueError(f"unknown candidate effect(s) {unknown}; known: {sorted(EFFECTS)}")
     spans = fit.spans
-    r_scaled = np.concatenate([res / s for res, s in zip(fit.residuals, spans)])  # measured - model
+    r_scaled = _scaled_residual(fit)  # measured - model
     if whitener is None:
         whitener = Whitener([res / s for res, s in zip(fit.residuals, spans)])
     pairs = _eta_names(fit.valve, candidates)
@@ -391,6 +391,11 @@ class Diagnosis(eqx.Module):
 def _fit_dict(fit: Refit) -> dict:
     """A refit as JSON: `FitResult.to_dict` with the fitted values."""
     return {"values": dict(fit.values), **fit.to_dict()}
+
+
+def _scaled_residual(fit: Refit):
+    """The fit's residuals (measured - model) over each log's span, stacked."""
+    return np.concatenate([np.asarray(r) / s for r, s in zip(fit.residuals, fit.spans)])
 
 
 def _total_nrmse(fit: Refit, logs):
@@ -521,7 +526,6 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
     (On hidden_flow_force.csv with Fc, Fs fitted the from-null run reaches the floor where the identification run
     stops at 2.2x it; on the full-LuGre stroke_force log of the slow test the other way round: benchmarks/README.md.)
     """
-    release_if_needed()  # a long run of many compilations stays below the memory-map limit
     logs = as_logs(logs)
     names = tuple(names)
     cls = EFFECTS[effect]
@@ -604,7 +608,7 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     nr0 = _total_nrmse(base, logs)
     order = sorted(tests, key=lambda t: (not t.testable, -t.statistic))
     refits, conf = {}, {}
-    r0 = np.concatenate([r / s for r, s in zip(base.residuals, base.spans)])
+    r0 = _scaled_residual(base)
     sizes = [lg.n for lg in logs]
     testable = [t for t in order if t.testable]
     if n_confirm is None:
@@ -621,7 +625,7 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
         except ValueError as exc:
             conf[t.effect] = {"error": str(exc)}
             continue
-        r1 = np.concatenate([r / s for r, s in zip(rf.residuals, rf.spans)])
+        r1 = _scaled_residual(rf)
         d = t.dof
         lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
         conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
@@ -640,11 +644,10 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
                                 else -r["statistic"]))
     if len(ranking) > 1 and ranking[0]["nrmse_after"] is not None:  # the runner-ups against the leader
-        lead_r = np.concatenate([r / s for r, s in zip(refits[ranking[0]["effect"]].residuals, base.spans)])
+        lead_r = _scaled_residual(refits[ranking[0]["effect"]])
         for row in ranking[1:]:
             if row["nrmse_after"] is not None:
-                other = np.concatenate([r / s for r, s in zip(refits[row["effect"]].residuals, base.spans)])
-                row["lr_vs_leader"] = lr_statistic(other, lead_r, sizes, 0)[0]
+                row["lr_vs_leader"] = lr_statistic(_scaled_residual(refits[row["effect"]]), lead_r, sizes, 0)[0]
     floor_nr = noise_floor_nrmse(logs)
     white = {e: all(whiteness(r)[0] for r in rf.residuals) for e, rf in refits.items()}
     verdict, kind, partial, explained, text = _verdict(ranking, nr0, m, alpha, min_gain, floor_nr, white)

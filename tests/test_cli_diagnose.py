@@ -36,8 +36,8 @@ def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
     bad.write_text("t,u,q\n0,0,0\n0.1,1,nan\n")
     rc = main(["diagnose", LOG, str(bad), "--valve", valve_file, "--fit", "Fc,Fs", "--confirm", "1",
                "--candidates", "flow_force,overlap,sensor_lag", "--max-iter", "25", "--out", str(tmp_path)])
-    out = capsys.readouterr().out
-    assert rc == 1 and "skipped" in out and "bad.csv" in out
+    err = capsys.readouterr().err
+    assert rc == 1 and "skipped" in err and "bad.csv" in err
     d = json.load(open(tmp_path / "diagnosis.json"))
     assert d["verdict"] == "flow_force" and d["verdict_kind"] == "supported" and d["partial"] is None
     assert d["noise_floor_nrmse"] > 0 and "strongest" in d["remaining"]
@@ -50,7 +50,7 @@ def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
 
 
 def test_diagnose_cli_usage_errors(tmp_path, valve_file):
-    assert main(["diagnose", LOG, "--valve", valve_file, "--alpha", "2", "--out", str(tmp_path)]) == 1
+    assert main(["diagnose", LOG, "--valve", valve_file, "--alpha", "2", "--out", str(tmp_path)]) == 2
     with pytest.raises(SystemExit) as e:
         main(["diagnose", "--valve", valve_file])
     assert e.value.code == 2

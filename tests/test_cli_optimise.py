@@ -40,15 +40,15 @@ def test_cli_ranges_are_parsed_into_bounds():
     assert args.pwm
 
 
-@pytest.mark.parametrize("argv, msg", [
-    (["--amplitude-range", "5,1"], "LOW < HIGH"),
-    (["--frequency-range", "abc"], "LOW,HIGH"),
-    (["--weight", "-1"], "--weight"),
-    (["--valve", "does-not-exist.json"], "does-not-exist"),
+@pytest.mark.parametrize("argv, msg, code", [
+    (["--amplitude-range", "5,1"], "LOW < HIGH", 2),  # a bad option: a usage error (contract)
+    (["--frequency-range", "abc"], "LOW,HIGH", 2),
+    (["--weight", "-1"], "--weight", 2),
+    (["--valve", "does-not-exist.json"], "does-not-exist", 1),  # a missing input file: the input failed
 ])
-def test_cli_optimise_bad_input_exits_1(tmp_path, capsys, argv, msg):
+def test_cli_optimise_bad_input_exits_2_or_1(tmp_path, capsys, argv, msg, code):
     rc = cli.main(["optimise", "--quick", "--out", str(tmp_path)] + argv)
-    assert rc == 1
+    assert rc == code
     assert msg in capsys.readouterr().err
 
 

@@ -31,11 +31,12 @@ def test_simulate_writes_contract_files(tmp_path):
     assert "hysteresis_pct" in s and "vibration_pct" in s and s["vibration_pct"] > 0
 
 
-def test_usage_error_exit_2_and_bad_value_exit_1(tmp_path):
+def test_usage_errors_exit_2_and_a_bad_valve_file_exits_1(tmp_path):
     r = subprocess.run([sys.executable, "-m", "valvejax", "simulate", "--fs", "abc"],
                        capture_output=True, text=True)
     assert r.returncode == 2
-    assert main(["simulate", "--protocol", "ramp", "--out", str(tmp_path)]) == 1
+    assert main(["simulate", "--protocol", "ramp", "--out", str(tmp_path)]) == 2  # a bad option value
+    assert main(["simulate", "--valve", str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 1
 
 
 def test_compile_cache_dir_from_the_environment():

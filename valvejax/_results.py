@@ -86,3 +86,18 @@ class ValveFileError(ValvejaxError):
 
     - `msg`: the message (names the input and the problem).
     """
+
+
+class UsageError(ValvejaxError):
+    """A command-line option or setting that cannot be used (exit status 2);
+    the message names the option.
+
+    **Arguments:**
+
+    - `msg`: the message (names the option and the problem).
+    """
+
+
+class ValvejaxWarning(UserWarning):
+    """Something allowed but probably not meant (e.g. Fs < Fc in a valve
+    file); the command line prints it as one line."""

@@ -2,10 +2,12 @@
 errors by regime; figures and comparison.json in --out."""
 
 import os
+import sys
 
 from .._data.io import load_valve, write_json_atomic
 from .._data.io import read_log
 from .._diagnose.compare import compare
+from .._results import LogError
 from ..plots.diagnose import plot_compare, plot_regimes
 from .common import add_out, add_valve
 
@@ -23,9 +25,17 @@ def read_logs(paths, args):
     for p in paths:
         try:
             logs.append(read_log(p, time=args.time, voltage=args.voltage, current=args.current, output=args.output))
-        except (ValueError, FileNotFoundError) as exc:
+        except (ValueError, OSError) as exc:
             errors.append(str(exc))
+            continue
+        for note in logs[-1].notes:
+            print(f"{p}: {note}", file=sys.stderr)
     return logs, errors
+
+
+def preprocessing(logs):
+    """What was done to each log on reading (resampling, gaps bridged; `Log.notes`), by path."""
+    return {lg.path: list(lg.notes) for lg in logs}
 
 
 def add_parser(sub):
@@ -47,7 +57,7 @@ def compare_to(out, valve, logs, prefix="", offset=True):
     """Run `compare`, write comparison.json and figures; return (result, figures)."""
     c = compare(valve, logs, offset=offset)
     os.makedirs(out, exist_ok=True)
-    write_json_atomic(os.path.join(out, f"{prefix}comparison.json"), c.to_dict())
+    write_json_atomic(os.path.join(out, f"{prefix}comparison.json"), dict(c.to_dict(), preprocessing=preprocessing(logs)))
     figs = []
     for k, lg in enumerate(logs):
         tag = f"{prefix}{os.path.splitext(os.path.basename(lg.path))[0]}"
@@ -60,7 +70,7 @@ def run(args):
     valve = load_valve(args.valve)
     logs, errors = read_logs([args.log], args)
     if errors:
-        raise ValueError(errors[0])
+        raise LogError(errors[0])
     c, figs = compare_to(args.out, valve, logs, offset=not args.no_offset)
     r = c["logs"][0]
     s = c["residual_signature"]

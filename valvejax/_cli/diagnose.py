@@ -5,6 +5,7 @@ nrmse_before, nrmse_after}, best first, and `verdict`), the valve with the
 verdict's effect added (diagnosed.valve.json) and figures into --out."""
 
 import os
+import sys
 import time
 
 from .._data.io import load_valve, save_valve, write_json_atomic
@@ -13,8 +14,9 @@ from .._diagnose.diagnose import diagnose, refit
 from .._diagnose.journal import Journal
 from .._model.params import thesis
 from ..plots.diagnose import plot_journal, plot_ranking
-from .common import add_out, add_valve
-from .compare import add_log_columns, compare_to, read_logs
+from .._results import LogError
+from .common import add_out, add_valve, check_number
+from .compare import add_log_columns, compare_to, preprocessing, read_logs
 
 
 def add_parser(sub):
@@ -49,6 +51,7 @@ def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=
     os.makedirs(out, exist_ok=True)
     d = dg.to_dict()
     d["logs"] = [lg.path for lg in logs]
+    d["preprocessing"] = preprocessing(logs)
     write_json_atomic(os.path.join(out, "diagnosis.json"), d)
     save_valve(dg.best_fit.valve, os.path.join(out, "diagnosed.valve.json"),
                extra={"diagnosis": {"verdict": dg.verdict, "verdict_kind": dg.verdict_kind, "partial": dg.partial,
@@ -58,14 +61,15 @@ def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=
 
 
 def run(args):
+    check_number(args.confirm, "--confirm", low=0)
+    check_number(args.alpha, "--alpha", low=0.0, low_open=True, high=0.5)
+    check_number(args.max_iter, "--max-iter", low=1)
     valve = load_valve(args.valve)
-    if (args.confirm is not None and args.confirm < 0) or not 0 < args.alpha < 1:
-        raise ValueError("--confirm must be >= 0 and --alpha in (0, 1)")
     logs, errors = read_logs(args.logs, args)
     for e in errors:
-        print(f"skipped: {e}")
+        print(f"skipped: {e}", file=sys.stderr)
     if not logs:
-        raise ValueError("no readable log")
+        raise LogError("no readable log" + (f": {errors[0]}" if len(errors) == 1 else ""))
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
     cands = [c.strip() for c in args.candidates.split(",") if c.strip()] or None
     t0 = time.perf_counter()

@@ -9,6 +9,7 @@ Results are written atomically; a re-run skips logs already done unless
 """
 
 import csv
+import hashlib
 import json
 import os
 import sys
@@ -16,15 +17,17 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
+from .. import __version__
 from .._fit.batch import fit_many
 from .._fit.fit import fit
+from .._fit.lm import progress_to
 from .._model.effects import make_effect
 from .._model.params import LUGRE, param_names, thesis
 from .._data.io import read_log, shipped_log
-from .._results import LogError
+from .._results import LogError, UsageError
 from .._data.io import load_valve, save_valve
 from ..plots.identify import plot_fit
-from .common import add_out, add_valve, write_csv_atomic
+from .common import add_out, add_valve, check_number, write_csv_atomic
 
 
 def add_parser(sub):
@@ -54,7 +57,7 @@ def add_parser(sub):
 
 
 SUMMARY_PARAMS_MAX = 12
-BATCH_CHUNK = 64  # logs per batch.fit_many call (results are saved after each)
+BATCH_CHUNK = 64  # logs per batch.fit_many call (of one length; each result is saved as soon as it is final)
 
 
 def _valve_for(args):
@@ -72,11 +75,94 @@ def _names(args, valve):
 
 
 def result_path(out, log_path):
+    """The result file of a log when no other log claims its name: `<log>.valve.json` (see `_Results`)."""
     return os.path.join(out, os.path.basename(log_path) + ".valve.json")
 
 
-def save_result(path, res, preset="thesis"):
-    save_valve(res.valve, path, preset=preset, extra={"identification": res.to_dict()})
+def save_result(path, res, preset="thesis", job=None, log=None):
+    ident = res.to_dict()
+    if job is not None:
+        ident["job"] = job
+    if log is not None:
+        ident["preprocessing"] = list(log.notes)
+    save_valve(res.valve, path, preset=preset, extra={"identification": ident})
+
+
+def _sha256_file(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _settings(args):
+    """What, besides the log's content, decides a fit's result (a re-run skips a log only when all are equal)."""
+    valve = "thesis preset" if args.valve is None else _sha256_file(args.valve)
+    d = {"valve": valve, "fit": args.fit, "effects": args.effects, "joint": bool(args.joint),
+         "offsets": not args.no_offsets, "multistart": args.multistart, "max_iter": args.max_iter,
+         "columns": [args.time, args.voltage, args.current, args.output], "valvejax": __version__}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+class _Results:
+    """The identity of each log's result in --out: the log's absolute path,
+    its content's SHA-256 and the fit settings' (`job`, stored in the result
+    file). A log's result is `<log>.valve.json` unless that name belongs to
+    another path (two `log.csv` in different folders), then
+    `<log>.<8 hex of its path>.valve.json`. A re-run skips a log only when its
+    result holds the very same job.
+
+    summary.csv accumulates: one row per result file ever written into --out,
+    keyed by the `result` column, the latest fit winning; columns of earlier
+    calls (other --fit names) are kept. It is rewritten atomically after every log."""
+
+    def __init__(self, out, header):
+        self.out = out
+        self.path = os.path.join(out, "summary.csv")
+        self.rows, self.fields = {}, list(header)
+        self.claimed = {}
+        if os.path.exists(self.path):
+            with open(self.path, newline="", encoding="utf-8") as fh:
+                rd = csv.DictReader(fh)
+                self.fields += [f for f in (rd.fieldnames or []) if f not in self.fields]
+                for r in rd:
+                    key = r.get("result") or os.path.basename(r.get("log", "")) + ".valve.json"
+                    self.rows[key] = r
+
+    def name_for(self, log_path):
+        ap = os.path.abspath(log_path)
+        base = os.path.basename(log_path)
+        tag = hashlib.sha256(ap.encode()).hexdigest()[:8]
+        for name in (base + ".valve.json", f"{base}.{tag}.valve.json"):
+            if self.claimed.get(name, ap) != ap:
+                continue
+            owner = self.job_in(name).get("log")
+            if owner not in (None, ap):
+                continue
+            self.claimed[name] = ap
+            return name
+        raise UsageError(f"{log_path}: two logs in this call have the same path")
+
+    def job_in(self, name):
+        try:
+            with open(os.path.join(self.out, name), encoding="utf-8") as fh:
+                return json.load(fh).get("identification", {}).get("job", {}) or {}
+        except (OSError, ValueError, AttributeError):
+            return {}
+
+    def put(self, name, row):
+        self.rows[name] = dict(zip(self.fields, row[:1] + [name] + row[1:]))
+        write_csv_atomic(self.path, self.fields, ([r.get(f, "") for f in self.fields] for r in self.rows.values()))
+
+    def reserve(self, name, path):
+        """Keep the log's place in the call's order (a new row is `pending` until its fit is written)."""
+        if name not in self.rows:
+            self.rows[name] = {"log": path, "result": name, "status": "pending", "status_reason": "not fitted yet"}
+
+    def get(self, name):
+        r = self.rows.get(name)
+        return None if r is None else [r.get("log", "")] + [r.get(f, "") for f in self.fields[2:]]
 
 
 def _row(log_path, names, res=None, err=None):
@@ -93,7 +179,7 @@ def _row(log_path, names, res=None, err=None):
 
 
 def _header(names):
-    h = ["log", "status", "status_reason"]
+    h = ["log", "result", "status", "status_reason"]
     for n in names:
         h += [n, f"{n}_stderr"]
     return h + ["fit_pct", "hysteresis_measured_pct", "hysteresis_model_pct", "sigma", "noise_ratio", "n_iter",
@@ -104,68 +190,82 @@ def _read(args, path):
     return read_log(path, time=args.time, voltage=args.voltage, current=args.current, output=args.output)
 
 
-def _read_summary(path):
-    if not os.path.exists(path):
-        return {}
-    with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.reader(fh))
-    return {r[0]: r for r in rows[1:] if r}
+def _check_options(args):
+    check_number(args.max_iter, "--max-iter", low=1)
+    if args.multistart is not None:
+        check_number(args.multistart, "--multistart", low=0)
 
 
 def run(args):
+    _check_options(args)
     valve = _valve_for(args)
     names = _names(args, valve)
     os.makedirs(args.out, exist_ok=True)
-    summary_path = os.path.join(args.out, "summary.csv")
     if args.joint:
-        return _run_joint(args, valve, names, summary_path)
-
-    old = _read_summary(summary_path)
-    rows, n_bad, n_done, todo = [], 0, 0, []
+        return _run_joint(args, valve, names)
+    book = _Results(args.out, _header(names))
+    settings = _settings(args)
+    n_bad, n_done, n_new, todo = 0, 0, 0, []
     bar = tqdm(args.logs, desc="identify: read", unit="log", file=sys.stderr, disable=args.quiet)
     for path in bar:
-        rp = result_path(args.out, path)
-        if os.path.exists(rp) and not args.redo:
-            n_done += 1
-            prev = old.get(path)
-            rows.append(prev if prev is not None and len(prev) == len(_header(names)) else _row_from_file(path, rp, names))
-            continue
+        name = book.name_for(path)
         try:
-            todo.append((len(rows), path, _read(args, path)))
-            rows.append(_row(path, names, err="not fitted yet"))
-        except (LogError, ValueError, FileNotFoundError, RuntimeError) as exc:
+            lg = _read(args, path)
+            job = {"log": os.path.abspath(path), "sha256": _sha256_file(path), "settings_sha256": settings}
+        except (LogError, ValueError, OSError) as exc:
             n_bad += 1
-            rows.append(_row(path, names, err=str(exc)))
+            book.put(name, _row(path, names, err=str(exc)))
             bar.write(f"{path}: skipped: {exc}", file=sys.stderr)
-    # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured
-    # faster than one by one, benchmarks/bench_identify.py); a bad log comes back as its exception
-
-    for c0 in range(0, len(todo), BATCH_CHUNK):
-        chunk = todo[c0:c0 + BATCH_CHUNK]
+            continue
+        if not args.redo and book.job_in(name) == job:
+            n_done += 1
+            prev = book.get(name)
+            if prev is None or not prev[1]:
+                book.put(name, _row_from_file(path, os.path.join(args.out, name), names))
+            continue
+        for note in lg.notes:
+            bar.write(f"{path}: {note}", file=sys.stderr)
+        book.reserve(name, path)
+        todo.append((path, name, job, lg))
+    # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured faster than
+    # one by one, benchmarks/bench_identify.py); chunks hold logs of one length, and every log's result is
+    # written as soon as it is final (fit_many's on_result), so an interruption keeps each finished one
+    groups = {}
+    for item in todo:
+        groups.setdefault((item[3].n, round(item[3].fs, 6)), []).append(item)
+    chunks = [g[c0:c0 + BATCH_CHUNK] for g in groups.values() for c0 in range(0, len(g), BATCH_CHUNK)]
+    for chunk in chunks:
         if not args.quiet:
-            print(f"identify: fitting logs {c0 + 1}-{c0 + len(chunk)} of {len(todo)}", file=sys.stderr)
-        results = fit_many(valve, [lg for _, _, lg in chunk], names, offsets=not args.no_offsets,
-                           multistart=args.multistart, max_iter=args.max_iter)
-        for (k, path, _), res in zip(chunk, results):
-            try:
-                if isinstance(res, Exception):
-                    raise res
-                save_result(result_path(args.out, path), res)
-                rows[k] = _row(path, names, res)
-                print(f"{path}: {res.status}, fit {res.fit_pct[0]:.2f} %, " + ", ".join(
-                    f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.status == "ok" else
-                                                                      f" [{res.status_reason}]"), file=sys.stderr)
-                if res.status == "failed":
-                    n_bad += 1
-            except (LogError, ValueError, FileNotFoundError, RuntimeError, TypeError) as exc:
+            print(f"identify: fitting {len(chunk)} log(s) of {chunk[0][3].n} samples", file=sys.stderr)
+
+        def done(k, res, chunk=chunk):
+            nonlocal n_bad, n_new
+            path, name, job, lg = chunk[k]
+            if isinstance(res, Exception) or res.status == "failed":
                 n_bad += 1
-                rows[k] = _row(path, names, err=str(exc))
-                print(f"{path}: skipped: {exc}", file=sys.stderr)
-        write_csv_atomic(summary_path, _header(names), rows)  # progress is saved after every batch
-    write_csv_atomic(summary_path, _header(names), rows)
-    counts = {st: sum(1 for r in rows if len(r) > 1 and r[1] == st) for st in ("ok", "suspect", "failed")}
-    print(f"identified {len(args.logs) - n_bad} of {len(args.logs)} log(s): {counts['ok']} ok, {counts['suspect']} "
-          f"suspect, {counts['failed']} failed ({n_done} already done, skipped; --redo to refit) -> {summary_path}")
+                why = str(res) if isinstance(res, Exception) else res.status_reason
+                book.put(name, _row(path, names, err=why))
+                tqdm.write(f"{path}: failed: {why} (no valve file written)", file=sys.stderr)
+                return
+            save_result(os.path.join(args.out, name), res, job=job, log=lg)
+            book.put(name, _row(path, names, res))
+            n_new += 1
+            tqdm.write(f"{path}: {res.status}, fit {res.fit_pct[0]:.2f} %, " + ", ".join(
+                f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.status == "ok" else
+                                                                  f" [{res.status_reason}]"), file=sys.stderr)
+
+        with tqdm(desc="identify: LM iterations", unit="it", file=sys.stderr, disable=args.quiet) as lm_bar:
+            def tick(it, cost):
+                lm_bar.update(int(np.size(it)))
+                lm_bar.set_postfix_str(f"cost {float(np.min(cost)):.4g}", refresh=False)
+
+            with progress_to(tick):
+                fit_many(valve, [lg for *_, lg in chunk], names, offsets=not args.no_offsets,
+                         multistart=args.multistart, max_iter=args.max_iter, on_result=done)
+    counts = {st: sum(1 for r in book.rows.values() if r.get("status") == st) for st in ("ok", "suspect", "failed")}
+    print(f"identified {n_new} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit; "
+          f"{n_bad} failed); {book.path} now holds {counts['ok']} ok, {counts['suspect']} suspect, "
+          f"{counts['failed']} failed")
     return 1 if n_bad else 0
 
 
@@ -183,27 +283,33 @@ def _row_from_file(path, rp, names):
     return row
 
 
-def _run_joint(args, valve, names, summary_path):
-    logs, rows, n_bad = [], [], 0
+def _run_joint(args, valve, names):
+    book = _Results(args.out, _header(names))
+    logs, n_bad = [], 0
     for path in args.logs:
         try:
             logs.append(_read(args, path))
-        except (LogError, ValueError, FileNotFoundError) as exc:
+            for note in logs[-1].notes:
+                print(f"{path}: {note}", file=sys.stderr)
+        except (LogError, ValueError, OSError) as exc:
             n_bad += 1
-            rows.append(_row(path, names, err=str(exc)))
+            book.put(book.name_for(path), _row(path, names, err=str(exc)))
             print(f"{path}: skipped: {exc}", file=sys.stderr)
     if not logs:
-        write_csv_atomic(summary_path, _header(names), rows)
         print("no readable log", file=sys.stderr)
         return 1
-    rp = os.path.join(args.out, "joint.valve.json")
     res = fit(valve, logs, names, offsets=not args.no_offsets, multistart=args.multistart, max_iter=args.max_iter)
-    save_result(rp, res)
-    rows.insert(0, _row("joint:" + "+".join(lg.path for lg in logs), names, res))
-    write_csv_atomic(summary_path, _header(names), rows)
+    label = "joint:" + "+".join(lg.path for lg in logs)
+    if res.status == "failed":
+        book.put("joint.valve.json", _row(label, names, err=res.status_reason))
+        print(f"joint fit failed: {res.status_reason} (no valve file written)", file=sys.stderr)
+        return 1
+    rp = os.path.join(args.out, "joint.valve.json")
+    save_result(rp, res, job={"logs": [os.path.abspath(lg.path) for lg in logs], "settings_sha256": _settings(args)})
+    book.put("joint.valve.json", _row(label, names, res))
     print(res.summary())
-    print(f"-> {rp}, {summary_path}")
-    return 1 if (n_bad or res.status == "failed") else 0
+    print(f"-> {rp}, {book.path}")
+    return 1 if n_bad else 0
 
 
 def demo_step(out_dir, ctx):

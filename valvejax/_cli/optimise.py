@@ -18,7 +18,8 @@ from .._optimise.optimise import Bounds, recommend
 from .._model.params import thesis
 from ..plots.optimise import plot_loops, plot_map, plot_pwm_map
 from .._data.io import load_valve, write_json_atomic
-from .common import add_out, add_valve, parse_range, write_csv_atomic
+from .._results import UsageError
+from .common import add_out, add_valve, check_number, parse_range, write_csv_atomic
 
 
 def _characteristics_lines(rec):
@@ -71,7 +72,10 @@ def _bounds(args):
     a = parse_range(args.amplitude_range, "--amplitude-range")
     f = parse_range(args.frequency_range, "--frequency-range")
     pw = parse_range(args.pwm_range, "--pwm-range")
-    return Bounds(amplitude=a, frequency=f, pwm=pw)
+    try:
+        return Bounds(amplitude=a, frequency=f, pwm=pw)
+    except ValueError as exc:
+        raise UsageError(f"--amplitude-range / --frequency-range / --pwm-range: {exc}") from None
 
 
 def write_outputs(out, rec, res, extras):
@@ -139,12 +143,11 @@ def _write_pwm_outputs(out, rec, res, extras):
 
 
 def run(args):
-    if args.weight < 0:
-        raise ValueError("--weight must be >= 0")
-    if args.vibration_limit <= 0:
-        raise ValueError("--vibration-limit must be > 0")
+    check_number(args.weight, "--weight", low=0.0)
+    check_number(args.vibration_limit, "--vibration-limit", low=0.0, low_open=True)
+    bounds = _bounds(args)
     valve = load_valve(args.valve)
-    rec, res, extras = recommend(valve, bounds=_bounds(args), weight=args.weight, pwm=args.pwm,
+    rec, res, extras = recommend(valve, bounds=bounds, weight=args.weight, pwm=args.pwm,
                                  vibration_limit_pct=args.vibration_limit, quick=args.quick)
     lines, _ = write_outputs(args.out, rec, res, extras)
     for line in lines:

@@ -11,7 +11,9 @@ from .._data.io import write_json_atomic
 from .._drives import FourierPWM, SineDither, VoltageDrive
 from .._signals import protocol
 from ..plots.simulate import plot_hysteresis
-from .common import add_out, add_valve, write_csv_atomic
+from .._results import UsageError
+from .common import (MAX_OUTPUT_RATE_HZ, add_out, add_valve, check_amplitude_pct, check_command, check_number,
+                     check_solver_budget, write_csv_atomic)
 
 
 def add_parser(sub):
@@ -32,17 +34,24 @@ def add_parser(sub):
 
 
 def build_drive(valve, args):
-    cmd = protocol(args.protocol, Vmax=float(valve.Vmax))
-    if args.dither_amplitude < 0 or args.dither_frequency <= 0:
-        raise ValueError("dither amplitude must be >= 0 % and frequency > 0 Hz")
+    try:
+        cmd = protocol(args.protocol, Vmax=float(valve.Vmax))
+    except ValueError as exc:
+        raise UsageError(f"--protocol: {exc}") from None
+    check_command(cmd, valve.Vmax)
+    check_amplitude_pct(args.dither_amplitude, "--dither-amplitude")
+    check_number(args.dither_frequency, "--dither-frequency", low=0.0, low_open=True)
     dither = SineDither(float(args.dither_amplitude), float(args.dither_frequency), float(valve.Vmax)) \
         if args.dither_amplitude > 0 else None
     kw = {}
     if args.pwm_frequency is not None:
-        if args.pwm_frequency <= 0:
-            raise ValueError("--pwm-frequency must be > 0 Hz")
+        check_number(args.pwm_frequency, "--pwm-frequency", low=0.0, low_open=True)
         kw["pwm"] = FourierPWM(Vsupply=float(valve.Vmax), frequency_hz=float(args.pwm_frequency))
-    return VoltageDrive(cmd, dither, **kw)
+    drive = VoltageDrive(cmd, dither, **kw)
+    check_solver_budget(drive, "--pwm-frequency" if args.pwm_frequency is not None and dither is None
+                        else "--dither-frequency" if dither is not None and args.pwm_frequency is None
+                        else "--dither-frequency / --pwm-frequency")
+    return drive
 
 
 def simulate_to(out, valve, drive, fs, protocol_name):
@@ -64,6 +73,7 @@ def simulate_to(out, valve, drive, fs, protocol_name):
 
 
 def run(args):
+    check_number(args.fs, "--fs", low=0.0, low_open=True, high=MAX_OUTPUT_RATE_HZ)
     valve = load_valve(args.valve)
     drive = build_drive(valve, args)
     _, s = simulate_to(args.out, valve, drive, args.fs, args.protocol)

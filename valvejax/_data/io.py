@@ -70,11 +70,17 @@ def write_csv_atomic(path, header, rows) -> None:
 
 def read_json(path):
     """Read a JSON file; a syntax error names the file."""
+    if os.path.isdir(path):
+        raise ValveFileError(f"{path}: is a directory, not a JSON file")
+    if not os.path.exists(path):
+        raise ValveFileError(f"{path}: no such file")
     try:
         with open(path, encoding="utf-8") as fh:
             return json.load(fh)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValveFileError(f"{path}: not valid JSON ({exc})") from None
+    except OSError as exc:
+        raise ValveFileError(f"{path}: cannot be read ({exc.strerror})") from None
 
 
 def read_log(path: str | os.PathLike, **kw) -> Log:

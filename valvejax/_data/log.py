@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from .._results import LogError
-from .filters import describe_segments, detect_dither_hz, detect_segments, has_full_ramp
+from .filters import describe_segments, detect_dither_hz, detect_segments, has_full_ramp, noise_std
 
 # Plausible physical ranges (edges of the contract's units). Values beyond
 # them are almost always a unit mistake (mA for A, Pa for bar, ms for s).
@@ -34,6 +34,18 @@ UNIT_HINTS = {
     "p": "bar (is it in Pa or psi? 1 bar = 1e5 Pa = 14.5 psi)",
 }
 UNEVEN_REL_TOL = 0.01  # a time step further than 1 % from the median is uneven
+MAX_STEP_S = 0.05
+"""The largest median sampling step (s) of a valve log (20 Hz): slower sampling cannot show a slip, and a
+larger step is almost always time in ms or us."""
+MAX_DURATION_S = 3600.0
+"""The longest log (s) accepted: a longer one is almost always time in ms."""
+GAP_FACTOR = 3.0
+"""A time step longer than this many median steps is a gap (reported; interpolated up to `MAX_GAP_S`)."""
+MAX_GAP_S = 0.1
+"""The longest gap (s) bridged by linear interpolation; a longer one is an error naming its rows (split the
+log there: an interpolated straight line over a longer gap would hide slips)."""
+MIN_SPAN_NOISE = 10.0
+"""`output_moves`: the output must span more than this many noise stds (pure noise spans about 5)."""
 THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
 
 
@@ -300,10 +312,23 @@ def _validated(path, t, u, i, y, kind, meta, *, colnames, line_of, resample) -> 
             raise LogError(f"{path}: column {cname!r}, {_where(r, line_of)}: value {a[r]:g} is outside the "
                            f"physical range [{lo:g}, {hi:g}] {UNIT_HINTS[role]}")
     dur = t[-1] - t[0]
-    if dur > 1e5:
-        raise LogError(f"{path}: column {tn!r}: the log lasts {dur:g} s; is time in ms? (it must be in s)")
-    notes = []
     med = float(np.median(dt))
+    if med > MAX_STEP_S or dur > MAX_DURATION_S:
+        scale = "ms" if med < 50.0 else "us"
+        raise LogError(f"{path}: column {tn!r}: a median sampling step of {med:g} s ({1 / med:.3g} Hz) over "
+                       f"{dur:g} s is implausible for a valve log (step at most {MAX_STEP_S:g} s, duration at "
+                       f"most {MAX_DURATION_S:g} s); is time in {scale}? It must be in s")
+    notes = []
+    gaps = np.flatnonzero(dt > GAP_FACTOR * med)
+    if gaps.size:
+        g = int(gaps[np.argmax(dt[gaps])])
+        if dt[g] > MAX_GAP_S:
+            raise LogError(f"{path}: column {tn!r}, {_where(g + 1, line_of)}: a gap of {dt[g]:.4g} s in the time "
+                           f"(from t = {t[g]:.6g} s to {t[g + 1]:.6g} s; median step {med:.3g} s); gaps longer "
+                           f"than {MAX_GAP_S:g} s are not interpolated: split the log there")
+        if resample:
+            notes.append(f"{gaps.size} gap(s) in the time (longer than {GAP_FACTOR:g} median steps), the longest "
+                         f"{dt[g]:.3g} s at t = {t[g]:.6g} s, bridged by linear interpolation")
     if np.max(np.abs(dt - med)) > UNEVEN_REL_TOL * med:
         if not resample:
             r = int(np.flatnonzero(np.abs(dt - med) > UNEVEN_REL_TOL * med)[0]) + 1
@@ -329,6 +354,35 @@ def _validated(path, t, u, i, y, kind, meta, *, colnames, line_of, resample) -> 
         notes.append(f"dither detected at {f_d:.4g} Hz in the {'current' if i is not None else 'command'}")
     return Log(t=t, u=u, i=i, y=y, output=kind, path=str(path), meta=tuple(meta), notes=tuple(notes),
                dither_hz=f_d)
+
+
+def output_moves(log: Log) -> tuple[bool, float, float]:
+    """Whether the log's output moves: its span (0.5-99.5 percentiles) is more
+    than `MIN_SPAN_NOISE` noise stds (`filters.noise_std`). An output that does
+    not move (a stuck spool: the command never overcomes the friction, or a
+    dead sensor) determines no friction parameter.
+
+    **Arguments:**
+
+    - `log`: the log.
+
+    **Returns:** (moves, span, noise std), both in the output's unit.
+    """
+    y = np.asarray(log.y, dtype=float)
+    rng = float(np.percentile(y, 99.5) - np.percentile(y, 0.5))
+    sig = float(noise_std(log.t, log.u, y, log.dither_hz))
+    tiny = 1e-12 * max(1.0, float(np.max(np.abs(y))))
+    return bool(rng > max(MIN_SPAN_NOISE * sig, tiny)), rng, sig
+
+
+def check_output_moves(log: Log, what: str = "identify") -> None:
+    """Raise a `LogError` naming the file and the output column when the
+    output does not move (`output_moves`): there is nothing to `what`."""
+    moves, rng, sig = output_moves(log)
+    if not moves:
+        raise LogError(f"{log.path}: column {log.output!r}: the output does not move (span {rng:.3g} against a "
+                       f"noise std of {sig:.3g}, {MIN_SPAN_NOISE:g} x needed): nothing to {what}. Does the command "
+                       "cross the friction (the spool never moved)? Is the output column the right one?")
 
 
 def as_logs(logs) -> list[Log]:

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.signal import welch
 
 from .. import _metrics as metrics
-from .._data.log import Log, as_logs
+from .._data.log import Log, as_logs, check_output_moves
 from .._data.filters import lowpass
 from .._data.preprocess import simulate_log
 from .._model.valve import Valve
@@ -256,6 +256,7 @@ def compare(valve: Valve, logs: Log | Sequence[Log], *, offset: bool = True) -> 
     logs = as_logs(logs)
     res_out, arrays, resids = [], [], []
     for lg in logs:
+        check_output_moves(lg, "compare with")
         sol = simulate_log(valve, lg, method=DIAG_METHOD)
         y = np.asarray(lg.y, float)
         ym = np.asarray(sol.q)

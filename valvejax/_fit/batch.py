@@ -29,7 +29,7 @@ cost above the noise-floor limit), with the scan's other minima and then
 from __future__ import annotations
 
 import time as _time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import equinox as eqx
@@ -188,13 +188,17 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
              min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True,
              se_tol: float = 0.05, method: FixedStep | None = None, batch: bool = True,
              max_batch: int | None = 64, scan: bool = True, dt_max_s: float | None = None,
-             search: GlobalRange | None = None) -> list[FitResult | Exception]:
+             search: GlobalRange | None = None,
+             on_result: Callable[[int, FitResult | Exception], None] | None = None) -> list[FitResult | Exception]:
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
     **Arguments:** as `fit`, plus `batch` (False: log by log, for comparison)
     and `max_batch` (the largest batch, for memory); with `search`, the global
-    phase's grid runs batched across logs of equal structure (`global_starts_many`).
+    phase's grid runs batched across logs of equal structure (`global_starts_many`);
+    `on_result(k, result)` is called as soon as log k's result is final (its
+    exception when the log is found unusable, else after its finish), so that a
+    caller can write each result at once (the command line does, atomically).
 
     **Returns:** one item per log, in order: a `FitResult` (read `.status`), or
     the exception (`LogError`, `ValueError`, ...) that made that log unusable.
@@ -232,6 +236,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             subs[k], geom[k] = sub, base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
+            if on_result is not None:
+                on_result(k, exc)
     if scan and search is not None and subs:  # the global phase, its grid batched across logs
         ks = list(subs)
         sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
@@ -240,6 +246,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             if isinstance(g, Exception):
                 out[k] = g
                 del subs[k]
+                if on_result is not None:
+                    on_result(k, g)
             else:
                 scanned[k] = g[0]
                 bases[k] = scanned[k][0]
@@ -291,6 +299,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:
             out[k] = exc
+        if on_result is not None:
+            on_result(k, out[k])
     return out
 
 

@@ -9,7 +9,9 @@ benchmarks/results/lm_choice.md)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -30,6 +32,32 @@ class LMState(eqx.Module):
     it: jnp.ndarray
     code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start, 7 step < se_tol SE
     n_small: jnp.ndarray = 0  # accepted steps in a row that met the ftol or se_tol test
+
+
+_PROGRESS = []  # the active progress sinks (`progress_to`); the innermost gets every LM iteration
+
+
+def _tick(it, cost):
+    if _PROGRESS:
+        _PROGRESS[-1](np.asarray(it), np.asarray(cost))
+
+
+@contextlib.contextmanager
+def progress_to(sink: Callable[[np.ndarray, np.ndarray], None]):
+    """Within the block, `sink(iteration, cost)` is called after every LM
+    iteration of every fit (from inside the compiled loop, through
+    `jax.debug.callback`; batched fits pass arrays), so that a long fit shows
+    progress (the command line's bar).
+
+    **Arguments:**
+
+    - `sink`: called with the iteration number(s) and the cost(s) reached.
+    """
+    _PROGRESS.append(sink)
+    try:
+        yield
+    finally:
+        _PROGRESS.remove(sink)
 
 
 CONVERGED_CODES = tuple(LM_RESULTS.index(r) for r in CONVERGED)
@@ -112,6 +140,7 @@ def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, 
         gn_tiny = gn2 <= GN_REJECT_SE ** 2 * s.cost / dof
         code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
+        jax.debug.callback(_tick, it, cost)
         return LMState(theta, r, J, cost, lam, nu, it, code, n_small)
 
     return jax.lax.while_loop(cond, body, s0)

@@ -26,7 +26,7 @@ import scipy.special
 from .. import _metrics as metrics
 from .._custom_types import Array, Float
 from .._data.filters import noise_std
-from .._data.log import Log, as_logs
+from .._data.log import Log, as_logs, check_output_moves
 from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff, log_drive, simulate_log
 from .._model.params import BOUNDS, get_param, param_names, set_params
 from .._model.valve import Valve
@@ -343,6 +343,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz: Cutoff 
         if lg.output != valve.output.name:
             raise ValueError(f"{lg.path}: the log's output is {lg.output!r} but the valve's is {valve.output.name!r}; "
                              "use a valve file with the matching output")
+        check_output_moves(lg)
         d = log_drive(lg, cutoff_hz=current_cutoff_hz)
         drives.append(d)
         t = jnp.asarray(lg.t)

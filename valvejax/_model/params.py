@@ -12,7 +12,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+import math
+import warnings
+
 from .._custom_types import ArrayLike, Float, RealScalarLike
+from .._results import ValveFileError, ValvejaxWarning
 from .effects import EFFECTS, effect_params, make_effect
 from . import library  # noqa: F401  (registers the contract effects in EFFECTS)
 from .friction import FRICTION_MODELS, LuGre
@@ -38,6 +42,14 @@ BOUNDS = {
     "sigma2": (0.0, 1e3), "Kq": (1.0, 1e9), "Kp": (1.0, 1e10), "p0": (-1e3, 1e3),
     "Vmax": (1.0, 1e3),
 }
+
+POSITIVE = ("m", "R", "L", "alpha", "Vmax", "Fs", "vs", "sigma0", "Kq", "Kp")
+"""Valve-file parameters that must be > 0 (a mass, a resistance, ... of zero or below is not a valve)."""
+NON_NEGATIVE = ("k", "C", "Fc", "sigma1", "sigma2")
+"""Valve-file parameters that must be >= 0."""
+VALVE_FILE_KEYS = ("preset", "friction", "output", "params", "effects", "identification", "diagnosis")
+"""The top-level keys of a valve file (contract.md; `identification` and `diagnosis` are written by those
+commands and ignored on reading)."""
 
 # Thesis Table 1 / Appendix 1.
 THESIS = dict(m=0.4, R=100.0, L=0.1, alpha=20.0, k=17000.0, C=0.2, Kq=1e5,
@@ -198,36 +210,67 @@ def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
 
     **Returns:** the `Valve`.
 
-    **Raises:** `ValueError` naming `source` for an unknown preset, friction
-    model, effect or parameter, or a non-numeric or non-finite value.
+    **Raises:** `ValveFileError` (a `ValueError`) naming `source` and the key
+    for contents that are not an object, an unknown top-level key, preset,
+    friction model, effect or parameter, a non-numeric or non-finite value,
+    or a value of the wrong sign (`POSITIVE`, `NON_NEGATIVE`). Fs < Fc gives a
+    `ValvejaxWarning` (allowed, but usually a swapped pair).
     """
+    if not isinstance(d, dict):
+        raise ValveFileError(f"{source}: a valve file must be a JSON object {{\"preset\": ..., \"params\": {{...}}}}, "
+                             f"not a {type(d).__name__}")
+    unknown = [k for k in d if k not in VALVE_FILE_KEYS]
+    if unknown:
+        raise ValveFileError(f"{source}: unknown top-level key(s) {unknown}; known: {list(VALVE_FILE_KEYS)}")
+    for key in ("params", "effects"):
+        if d.get(key) is not None and not isinstance(d[key], dict):
+            raise ValveFileError(f"{source}: {key!r} must be an object of name: value, not a {type(d[key]).__name__}")
     preset = d.get("preset", "thesis")
     if preset not in PRESETS:
-        raise ValueError(f"{source}: unknown preset {preset!r}; known: {sorted(PRESETS)}")
+        raise ValveFileError(f"{source}: unknown preset {preset!r}; known: {sorted(PRESETS)}")
     out = d.get("output", "q")
+    if out not in ("q", "flow", "p", "pressure"):
+        raise ValveFileError(f"{source}: unknown output {out!r}; known: 'q' (flow) or 'p' (pressure)")
     valve = PRESETS[preset](PressureOutput() if out == "p" or out == "pressure" else FlowOutput())
-    fname = d.get("friction", "lugre")
-    if fname != "lugre":
-        if fname not in FRICTION_MODELS:
-            raise ValueError(f"{source}: unknown friction model {fname!r}; known: {sorted(FRICTION_MODELS)}")
-        cls = FRICTION_MODELS[fname]
-        fields = [f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)]
-        fr = cls(**{k: _f(d.get("params", {}).get(k, THESIS.get(k, 0.0))) for k in fields})
-        valve = eqx.tree_at(lambda a: a.friction, valve, fr)
-    for name, pars in (d.get("effects") or {}).items():
-        if name not in EFFECTS:
-            raise ValueError(f"{source}: unknown effect {name!r}; known: {sorted(EFFECTS)}")
-        valve = valve.with_effect(make_effect(name, **(pars or {})))
     params = d.get("params", {}) or {}
-    known = set(param_names(valve))
-    bad = [k for k in params if k not in known]
-    if bad:
-        raise ValueError(f"{source}: unknown parameter(s) {bad}; known: {sorted(known)}")
     for k, val in params.items():
         try:
             fv = float(val)
         except (TypeError, ValueError):
-            raise ValueError(f"{source}: parameter {k!r} is not a number: {val!r}") from None
-        if not jnp.isfinite(fv):
-            raise ValueError(f"{source}: parameter {k!r} is not finite: {val!r}")
+            raise ValveFileError(f"{source}: parameter {k!r} is not a number: {val!r}") from None
+        if not math.isfinite(fv):
+            raise ValveFileError(f"{source}: parameter {k!r} is not finite: {val!r}")
+        if k in POSITIVE and not fv > 0:
+            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be > 0 ({UNITS.get(k, '')})")
+        if k in NON_NEGATIVE and not fv >= 0:
+            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be >= 0 ({UNITS.get(k, '')})")
+    fname = d.get("friction", "lugre")
+    if fname != "lugre":
+        if fname not in FRICTION_MODELS:
+            raise ValveFileError(f"{source}: unknown friction model {fname!r}; known: {sorted(FRICTION_MODELS)}")
+        cls = FRICTION_MODELS[fname]
+        fields = [f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)]
+        fr = cls(**{k: _f(params.get(k, THESIS.get(k, 0.0))) for k in fields})
+        valve = eqx.tree_at(lambda a: a.friction, valve, fr)
+    for name, pars in (d.get("effects") or {}).items():
+        if name not in EFFECTS:
+            raise ValveFileError(f"{source}: unknown effect {name!r}; known: {sorted(EFFECTS)}")
+        if pars is not None and not isinstance(pars, dict):
+            raise ValveFileError(f"{source}: effect {name!r}: its parameters must be an object, not {pars!r}")
+        try:
+            valve = valve.with_effect(make_effect(name, **(pars or {})))
+        except (TypeError, ValueError) as exc:
+            raise ValveFileError(f"{source}: effect {name!r}: {exc}") from None
+    known = set(param_names(valve))
+    bad = [k for k in params if k not in known]
+    if bad:
+        raise ValveFileError(f"{source}: unknown parameter(s) {bad}; known: {sorted(known)}")
+    fc, fs = params.get("Fc"), params.get("Fs")
+    if fc is not None or fs is not None:
+        fc = float(fc) if fc is not None else float(get_param(valve, "Fc")) if "Fc" in known else None
+        fs = float(fs) if fs is not None else float(get_param(valve, "Fs")) if "Fs" in known else None
+        if fc is not None and fs is not None and fs < fc:
+            warnings.warn(f"{source}: Fs = {fs:g} N is below Fc = {fc:g} N: no stiction peak (a static level "
+                          "below the sliding one; meant only for a contact that slides more easily at rest, "
+                          "usually a swapped pair)", ValvejaxWarning, stacklevel=3)
     return set_params(valve, {k: float(v) for k, v in params.items()})

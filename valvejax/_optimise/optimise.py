@@ -107,6 +107,10 @@ def _robust(robust) -> Robust:
         raise ValueError(f"robust must be Robust.MEAN or Robust.WORST, not {robust!r}") from None
 
 
+MAX_FREQUENCY_HZ = 1000.0
+"""The highest dither or PWM frequency `Bounds` accepts (Hz)."""
+
+
 class Bounds(eqx.Module):
     """Amplifier bounds of the settings `optimise` searches.
 
@@ -125,10 +129,15 @@ class Bounds(eqx.Module):
         for name, (lo, hi) in (("amplitude", self.amplitude), ("frequency", self.frequency), ("pwm", self.pwm)):
             if not lo < hi:
                 raise ValueError(f"{name} range must have low < high, got {lo}, {hi}")
-        if self.amplitude[0] < 0:
-            raise ValueError("amplitude range must be >= 0 %")
+        if self.amplitude[0] < 0 or self.amplitude[1] > 100.0:
+            raise ValueError(f"amplitude range must lie within 0-100 % of Vmax (a larger dither exceeds the "
+                             f"supply), got {self.amplitude[0]:g}, {self.amplitude[1]:g}")
         if self.frequency[0] <= 0 or self.pwm[0] <= 0:
             raise ValueError("frequency ranges must be > 0 Hz")
+        if max(self.frequency[1], self.pwm[1]) > MAX_FREQUENCY_HZ:
+            raise ValueError(f"frequency ranges must lie below {MAX_FREQUENCY_HZ:g} Hz (the loss's dither-locked "
+                             "grid takes 64 RK4 steps per period: beyond it one evaluation takes minutes; "
+                             f"amplifier dither is 50-350 Hz), got up to {max(self.frequency[1], self.pwm[1]):g} Hz")
 
     def ranges(self, pwm=False):
         """The ranges of the settings: (amplitude, frequency), or (pwm,) with pwm=True."""

@@ -197,8 +197,11 @@ def test_an_unexpected_failure_is_one_line_and_the_traceback_needs_debug(tmp_pat
         main(["simulate", "--out", str(tmp_path / "s"), "--debug"])
 
 
-def test_results_are_keyed_by_path_content_and_settings_and_summary_accumulates(tmp_path, capsys):
-    t, u, i, q = _fast(step=4)  # 250 Hz: short to fit
+def test_results_are_keyed_by_path_content_and_settings_and_summary_accumulates(tmp_path, capsys, monkeypatch):
+    import valvejax._cli.identify as cli_identify
+
+    monkeypatch.setattr(cli_identify, "LONG_LOG_SAMPLES", 1000)  # these short logs count as long: a bar
+    t, u, i, q = _fast(step=8)  # 125 Hz: short to fit
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     pa = _write(tmp_path / "a" / "log.csv", t, u, i, q)
@@ -217,19 +220,21 @@ def test_results_are_keyed_by_path_content_and_settings_and_summary_accumulates(
     assert main(["identify", pa, pb, "--out", str(out), *QUICK]) == 0  # the very same jobs: skipped
     assert "(2 already done" in capsys.readouterr().out
     _write(tmp_path / "b" / "log.csv", t, u, i, q + 0.25)  # new content under the same path: refitted
-    assert main(["identify", pb, "--out", str(out), *QUICK]) == 0
-    assert "(0 already done" in capsys.readouterr().out
+    assert main(["identify", pb, "--out", str(out), *QUICK[:-1]]) == 0  # without --quiet: progress shown
+    cap = capsys.readouterr()
+    assert "(0 already done" in cap.out and "LM iterations" in cap.err  # a long fit is never silent
     rows = list(csv.DictReader(open(out / "summary.csv")))
     assert [r["log"] for r in rows] == [pa, pb]  # the earlier call's row is kept; the latest fit wins
     new_off = json.load(open(out / jobs[os.path.abspath(pb)]))["identification"]["offsets"][0]
     assert new_off - offs[pa] == pytest.approx(0.25, abs=0.05)
-    assert main(["identify", pa, "--out", str(out), *QUICK[:-1], "--max-iter", "2", "--quiet"]) == 0
-    assert "(0 already done" in capsys.readouterr().out  # other settings: not the same job
+    same_values = _valve(tmp_path, {"preset": "thesis", "params": {"m": 0.4}}, "other.json")
+    assert main(["identify", pa, "--out", str(out), "--valve", same_values, *QUICK]) == 0
+    assert "(0 already done" in capsys.readouterr().out  # another valve file: not the same job
 
 
 def test_sigint_stops_within_seconds_with_one_line_and_keeps_finished_results(tmp_path):
     paths = [_write(tmp_path / f"log{k}.csv", *(_fast(step)))
-             for k, step in enumerate((4, 3, 2))]  # three lengths: three chunks, one after another
+             for k, step in enumerate((8, 4, 2))]  # three lengths: three chunks, one after another
     out = tmp_path / "out"
     env = dict(os.environ, VALVEJAX_CACHE_DIR="off", PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-X", "faulthandler", "-m", "valvejax", "identify", *paths, "--out", str(out), *QUICK]

@@ -83,8 +83,10 @@ from ._results import (  # noqa: E402
     RESULTS as RESULTS,
     LogError as LogError,
     SimulationError as SimulationError,
+    UsageError as UsageError,
     ValveFileError as ValveFileError,
     ValvejaxError as ValvejaxError,
+    ValvejaxWarning as ValvejaxWarning,
 )
 from ._solve.methods import (  # noqa: E402
     STEP_POLICY as STEP_POLICY,
@@ -125,7 +127,12 @@ from ._data.io import (  # noqa: E402
     shipped_log as shipped_log,
     write_log as write_log,
 )
-from ._data.log import Log as Log, log_from_arrays as log_from_arrays, log_from_dataframe as log_from_dataframe  # noqa: E402
+from ._data.log import (  # noqa: E402
+    Log as Log,
+    log_from_arrays as log_from_arrays,
+    log_from_dataframe as log_from_dataframe,
+    output_moves as output_moves,
+)
 from ._data.filters import detect_segments as detect_segments  # noqa: E402
 from ._data.preprocess import (  # noqa: E402
     AutoCutoff as AutoCutoff,

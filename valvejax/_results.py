@@ -100,4 +100,9 @@ class UsageError(ValvejaxError):
 
 class ValvejaxWarning(UserWarning):
     """Something allowed but probably not meant (e.g. Fs < Fc in a valve
-    file); the command line prints it as one line."""
+    file); the command line prints it as one line.
+
+    **Arguments:**
+
+    - `msg`: the message (names the input and why it may not be meant).
+    """

@@ -57,6 +57,9 @@ def add_parser(sub):
 
 
 SUMMARY_PARAMS_MAX = 12
+LONG_LOG_SAMPLES = 100_000
+"""Logs of at least this many samples show a bar of LM iterations while they are fitted (their programs
+carry a host callback, so they stay out of the persistent compilation cache; the shorter ones' do not)."""
 BATCH_CHUNK = 64  # logs per batch.fit_many call (of one length; each result is saved as soon as it is final)
 
 
@@ -79,12 +82,12 @@ def result_path(out, log_path):
     return os.path.join(out, os.path.basename(log_path) + ".valve.json")
 
 
-def save_result(path, res, preset="thesis", job=None, log=None):
+def save_result(path, res, preset="thesis", job=None, logs=()):
     ident = res.to_dict()
     if job is not None:
         ident["job"] = job
-    if log is not None:
-        ident["preprocessing"] = list(log.notes)
+    if logs:  # what was done to the log(s) on reading (resampling, gaps bridged)
+        ident["preprocessing"] = list(logs[0].notes) if len(logs) == 1 else {lg.path: list(lg.notes) for lg in logs}
     save_valve(res.valve, path, preset=preset, extra={"identification": ident})
 
 
@@ -247,21 +250,22 @@ def run(args):
                 book.put(name, _row(path, names, err=why))
                 tqdm.write(f"{path}: failed: {why} (no valve file written)", file=sys.stderr)
                 return
-            save_result(os.path.join(args.out, name), res, job=job, log=lg)
+            save_result(os.path.join(args.out, name), res, job=job, logs=[lg])
             book.put(name, _row(path, names, res))
             n_new += 1
             tqdm.write(f"{path}: {res.status}, fit {res.fit_pct[0]:.2f} %, " + ", ".join(
                 f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.status == "ok" else
                                                                   f" [{res.status_reason}]"), file=sys.stderr)
 
-        with tqdm(desc="identify: LM iterations", unit="it", file=sys.stderr, disable=args.quiet) as lm_bar:
+        long = chunk[0][3].n >= LONG_LOG_SAMPLES and not args.quiet
+        with tqdm(desc="identify: LM iterations", unit="it", file=sys.stderr, disable=not long) as lm_bar:
             def tick(it, cost):
                 lm_bar.update(int(np.size(it)))
                 lm_bar.set_postfix_str(f"cost {float(np.min(cost)):.4g}", refresh=False)
 
             with progress_to(tick):
                 fit_many(valve, [lg for *_, lg in chunk], names, offsets=not args.no_offsets,
-                         multistart=args.multistart, max_iter=args.max_iter, on_result=done)
+                         multistart=args.multistart, max_iter=args.max_iter, on_result=done, progress=long)
     counts = {st: sum(1 for r in book.rows.values() if r.get("status") == st) for st in ("ok", "suspect", "failed")}
     print(f"identified {n_new} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit; "
           f"{n_bad} failed); {book.path} now holds {counts['ok']} ok, {counts['suspect']} suspect, "
@@ -305,7 +309,8 @@ def _run_joint(args, valve, names):
         print(f"joint fit failed: {res.status_reason} (no valve file written)", file=sys.stderr)
         return 1
     rp = os.path.join(args.out, "joint.valve.json")
-    save_result(rp, res, job={"logs": [os.path.abspath(lg.path) for lg in logs], "settings_sha256": _settings(args)})
+    save_result(rp, res, job={"logs": [os.path.abspath(lg.path) for lg in logs], "settings_sha256": _settings(args)},
+                logs=logs)
     book.put("joint.valve.json", _row(label, names, res))
     print(res.summary())
     print(f"-> {rp}, {book.path}")

@@ -189,7 +189,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
              se_tol: float = 0.05, method: FixedStep | None = None, batch: bool = True,
              max_batch: int | None = 64, scan: bool = True, dt_max_s: float | None = None,
              search: GlobalRange | None = None,
-             on_result: Callable[[int, FitResult | Exception], None] | None = None) -> list[FitResult | Exception]:
+             on_result: Callable[[int, FitResult | Exception], None] | None = None,
+             progress: bool = False) -> list[FitResult | Exception]:
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
@@ -198,7 +199,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     phase's grid runs batched across logs of equal structure (`global_starts_many`);
     `on_result(k, result)` is called as soon as log k's result is final (its
     exception when the log is found unusable, else after its finish), so that a
-    caller can write each result at once (the command line does, atomically).
+    caller can write each result at once (the command line does, atomically);
+    `progress=True` reports every LM iteration to `lm.progress_to`'s sink.
 
     **Returns:** one item per log, in order: a `FitResult` (read `.status`), or
     the exception (`LogError`, `ValueError`, ...) that made that log unusable.
@@ -218,7 +220,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
         try:
             if not isinstance(lg, Log):
                 raise TypeError(f"item {k} is not a Log but {type(lg).__name__}")
-            pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+            pk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s,
+                      progress=progress)
             sub = {names: make_problem(valve, [lg], names, **pk)}
             for st in stages[:-1]:
                 sub[st] = make_problem(valve, [lg], st, **pk)

@@ -45,9 +45,9 @@ def _tick(it, cost):
 @contextlib.contextmanager
 def progress_to(sink: Callable[[np.ndarray, np.ndarray], None]):
     """Within the block, `sink(iteration, cost)` is called after every LM
-    iteration of every fit (from inside the compiled loop, through
-    `jax.debug.callback`; batched fits pass arrays), so that a long fit shows
-    progress (the command line's bar).
+    iteration of every fit whose problem was made with `progress=True` (from
+    inside the compiled loop, through `jax.debug.callback`; batched fits pass
+    arrays), so that a long fit shows progress (the command line's bar).
 
     **Arguments:**
 
@@ -140,7 +140,8 @@ def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, 
         gn_tiny = gn2 <= GN_REJECT_SE ** 2 * s.cost / dof
         code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
-        jax.debug.callback(_tick, it, cost)
+        if prob.progress:  # static: only such problems carry the host callback
+            jax.debug.callback(_tick, it, cost)
         return LMState(theta, r, J, cost, lam, nu, it, code, n_small)
 
     return jax.lax.while_loop(cond, body, s0)

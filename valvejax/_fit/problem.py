@@ -205,6 +205,7 @@ class FitProblem(eqx.Module):
     transform: Transform
     sigmas: tuple = ()  # the measurement noise std of each log (output unit, `filters.noise_std`)
     smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
+    progress: bool = eqx.field(static=True, default=False)  # report every LM iteration (`lm.progress_to`)
     jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward-mode Jacobian; > 0: secant (see
     # `residual_and_jacobian`)
 
@@ -329,10 +330,12 @@ def check_names(valve, names):
 
 
 def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), method=None,
-                 dt_max_s: float | None = None) -> FitProblem:
+                 dt_max_s: float | None = None, progress: bool = False) -> FitProblem:
     """The least-squares problem of `fit` (for `residual_fn` and batching).
     method: the model's solver for every log (default `STEP_POLICY.for_fit` per
-    log, with `dt_max_s` as its largest RK4 step when given)."""
+    log, with `dt_max_s` as its largest RK4 step when given); progress: its LM
+    reports every iteration to `lm.progress_to`'s sink (a host callback: such a
+    program is not kept in the persistent compilation cache)."""
     current_cutoff_hz = as_cutoff(current_cutoff_hz)
     logs = as_logs(logs)
     names = tuple(names)
@@ -357,7 +360,7 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz: Cutoff 
         hs.append(float(lg.t[1] - lg.t[0]))
     return FitProblem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
                     y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
-                    n_off=len(logs) if offsets else 0, transform=tr, sigmas=tuple(sigmas))
+                    n_off=len(logs) if offsets else 0, transform=tr, sigmas=tuple(sigmas), progress=bool(progress))
 
 
 def residual_fn(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str], *, offsets: bool = False,

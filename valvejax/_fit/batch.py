@@ -24,6 +24,8 @@ the first; `multistart=None` retries, round by round, only the logs that
 are not good (`is_good`: not converged, fit below `min_fit_pct`, or
 cost above the noise-floor limit), with the scan's other minima and then
 `fit`'s seeded points, and keeps the best start, exactly as `fit` does.
+Each log is finished (probe, covariance, status) as soon as it needs no more
+starts, and `on_result` hears of it then, while the batch's other logs go on.
 """
 
 from __future__ import annotations
@@ -276,20 +278,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             tried[k].append(st)
             spent[k] += w
     best = {k: min(v, key=state_cost) for k, v in tried.items()}
-    if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
-        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-        pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
-               + multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
-        for r in range(max([len(v) for v in pts.values()], default=0)):
-            todo = [k for k in subs if r < len(pts[k]) and not is_good(best[k], subs[k][names], min_fit_pct)]
-            if not todo:
-                break
-            sts, ws = _run_starts([_Start(k, pts[k][r]) for k in todo], **run)
-            for k, st, w in zip(todo, sts, ws):
-                tried[k].append(st)
-                spent[k] += w
-                best[k] = min(tried[k], key=state_cost)
-    for k in subs:
+
+    def final(k):  # log k's probe and finish; its result is final (and reported) at once
         t0 = _time.perf_counter()
         try:
             def run_one(d, k=k):
@@ -304,6 +294,26 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             out[k] = exc
         if on_result is not None:
             on_result(k, out[k])
+
+    pending = list(subs)
+    if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
+        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+        pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
+               + multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
+        for r in range(max([len(v) for v in pts.values()], default=0)):
+            todo = [k for k in subs if r < len(pts[k]) and not is_good(best[k], subs[k][names], min_fit_pct)]
+            for k in [k for k in pending if k not in todo]:  # good, or out of starts: never retried again
+                final(k)
+                pending.remove(k)
+            if not todo:
+                break
+            sts, ws = _run_starts([_Start(k, pts[k][r]) for k in todo], **run)
+            for k, st, w in zip(todo, sts, ws):
+                tried[k].append(st)
+                spent[k] += w
+                best[k] = min(tried[k], key=state_cost)
+    for k in pending:
+        final(k)
     return out
 
 

@@ -189,6 +189,12 @@ def _header(names):
                 "converged"]
 
 
+def _why(path, exc):
+    """The message of `exc` without its leading path (the line starts with the path already)."""
+    msg = str(exc)
+    return msg[len(path) + 2:] if msg.startswith(f"{path}: ") else msg
+
+
 def _read(args, path):
     return read_log(path, time=args.time, voltage=args.voltage, current=args.current, output=args.output)
 
@@ -218,7 +224,7 @@ def run(args):
         except (LogError, ValueError, OSError) as exc:
             n_bad += 1
             book.put(name, _row(path, names, err=str(exc)))
-            bar.write(f"{path}: skipped: {exc}", file=sys.stderr)
+            bar.write(f"{path}: skipped: {_why(path, exc)}", file=sys.stderr)
             continue
         if not args.redo and book.job_in(name) == job:
             n_done += 1
@@ -246,7 +252,7 @@ def run(args):
             path, name, job, lg = chunk[k]
             if isinstance(res, Exception) or res.status == "failed":
                 n_bad += 1
-                why = str(res) if isinstance(res, Exception) else res.status_reason
+                why = _why(path, res) if isinstance(res, Exception) else res.status_reason
                 book.put(name, _row(path, names, err=why))
                 tqdm.write(f"{path}: failed: {why} (no valve file written)", file=sys.stderr)
                 return
@@ -298,7 +304,7 @@ def _run_joint(args, valve, names):
         except (LogError, ValueError, OSError) as exc:
             n_bad += 1
             book.put(book.name_for(path), _row(path, names, err=str(exc)))
-            print(f"{path}: skipped: {exc}", file=sys.stderr)
+            print(f"{path}: skipped: {_why(path, exc)}", file=sys.stderr)
     if not logs:
         print("no readable log", file=sys.stderr)
         return 1

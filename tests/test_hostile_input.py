@@ -232,7 +232,8 @@ def test_results_are_keyed_by_path_content_and_settings_and_summary_accumulates(
     assert "(0 already done" in capsys.readouterr().out  # another valve file: not the same job
 
 
-def test_sigint_stops_within_seconds_with_one_line_and_keeps_finished_results(tmp_path):
+def test_sigint_or_kill_keeps_finished_results_and_a_rerun_resumes(tmp_path):
+    """Ctrl-C stops within seconds with one line and exit 130; a kill loses nothing written either."""
     paths = [_write(tmp_path / f"log{k}.csv", *(_fast(step)))
              for k, step in enumerate((8, 4, 2))]  # three lengths: three chunks, one after another
     out = tmp_path / "out"
@@ -256,5 +257,17 @@ def test_sigint_stops_within_seconds_with_one_line_and_keeps_finished_results(tm
     rows = {r["log"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert rows[paths[0]]["status"] in ("ok", "suspect")
     mtime = os.path.getmtime(first)
-    rc = main(["identify", paths[0], "--out", str(out), *QUICK])  # resumes: the finished log is not refitted
-    assert rc == 0 and os.path.getmtime(first) == mtime
+    # the same command again resumes (the finished log is not refitted); killed outright this time
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    second = out / "log1.csv.valve.json"
+    t0 = time.perf_counter()
+    while not second.exists() and proc.poll() is None and time.perf_counter() - t0 < 300:
+        time.sleep(0.2)
+    assert second.exists() and proc.poll() is None
+    proc.kill()
+    stdout, stderr = proc.communicate(timeout=30)
+    assert "(1 already done" not in stdout  # killed before its summary line; the files tell what is done
+    assert os.path.getmtime(first) == mtime  # not refitted
+    rows = {r["log"]: r for r in csv.DictReader(open(out / "summary.csv"))}
+    assert rows[paths[0]]["status"] in ("ok", "suspect") and rows[paths[1]]["status"] in ("ok", "suspect")
+    assert vj.load_valve(second) is not None

@@ -318,9 +318,11 @@ def test_drive_noise_reverse_pass_equals_forward_tangents():
 
 
 def test_hac_covariance_is_scale_equivariant_and_survives_huge_columns():
-    """Scaling a Jacobian column by c scales its HAC standard error by 1/c (the same covariance,
-    computed without overflow at c = 1e200, where `andrews_bandwidth` raised OverflowError on a
-    reference log's refit in `diagnose`); a non-finite column gets an infinite variance."""
+    """At fixed lags, scaling a Jacobian column by c scales its HAC standard error by 1/c (computed
+    without overflow at c = 1e200, where `andrews_bandwidth` raised OverflowError on a reference log's
+    refit in `diagnose`); with the data-driven bandwidth the covariance equals the textbook formula on
+    the unscaled J (Andrews's bandwidth weighs the columns in their own units); a non-finite column
+    gets an infinite variance."""
     rng = np.random.default_rng(2)
     n = 3000
     t = np.linspace(0, 1, n)
@@ -330,12 +332,30 @@ def test_hac_covariance_is_scale_equivariant_and_survives_huge_columns():
     for k in range(1, n):
         e[k] = 0.7 * e[k - 1] + w[k]
     r = e - J @ np.linalg.lstsq(J, e, rcond=None)[0]
-    C = _func.hac_covariance(J, r)
     c = np.array([1.0, 1e100, 1e-5])
-    Cb = _func.hac_covariance(J * c, r)
-    np.testing.assert_allclose(np.sqrt(np.diag(Cb)) * c, np.sqrt(np.diag(C)), rtol=1e-8)
+    C8 = _func.hac_covariance(J, r, lags=8)
+    np.testing.assert_allclose(np.sqrt(np.diag(_func.hac_covariance(J * c, r, lags=8))) * c,
+                               np.sqrt(np.diag(C8)), rtol=1e-8)
+    for Jc in (J, J * np.array([1.0, 30.0, 1e-3])):  # the data-driven bandwidth of the unscaled scores
+        G = Jc * r[:, None]
+        bw = 0.0
+        num = den = 0.0
+        for a in range(3):  # Andrews (1991), AR(1) per column, written out
+            g = G[:, a] - G[:, a].mean()
+            rho = (g[1:] @ g[:-1]) / (g[:-1] @ g[:-1])
+            s2 = np.mean((g[1:] - rho * g[:-1]) ** 2)
+            num += 4 * rho ** 2 * s2 ** 2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
+            den += s2 ** 2 / (1 - rho) ** 4
+        bw = min(1.1447 * (num / den * n) ** (1 / 3), n / 4)
+        S = G.T @ G
+        for lag in range(1, int(bw) + 1):
+            Cl = G[lag:].T @ G[:-lag]
+            S = S + (1 - lag / (bw + 1)) * (Cl + Cl.T)
+        Hi = np.linalg.inv(Jc.T @ Jc)
+        np.testing.assert_allclose(_func.hac_covariance(Jc, r), Hi @ S @ Hi, rtol=1e-7)
+    C = _func.hac_covariance(J, r)
     Ch = _func.hac_covariance(J * np.array([1.0, 1e200, 1.0]), r)  # its variance underflows to 0; no error
-    np.testing.assert_allclose(np.diag(Ch)[[0, 2]], np.diag(C)[[0, 2]], rtol=1e-8)
+    assert np.all(np.isfinite(np.diag(Ch)[[0, 2]])) and np.all(np.diag(Ch)[[0, 2]] > 0)
     Jn = J.copy()
     Jn[5, 2] = np.nan
     Cn = _func.hac_covariance(Jn, r)

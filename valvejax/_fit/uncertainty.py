@@ -18,13 +18,19 @@ from .._solve.simulate import integrate
 from .problem import FitProblem, profiled_costs
 
 
-def andrews_bandwidth(G) -> float:
+def andrews_bandwidth(G, col_scale=None) -> float:
     """Andrews (1991) data-driven Bartlett bandwidth (lags) from the scores G
-    (n x m): an AR(1) fitted to each score column, bw = 1.1447 (alpha n)^(1/3)."""
+    (n x m): an AR(1) fitted to each score column, bw = 1.1447 (alpha n)^(1/3).
+    `col_scale` (m,): the scores are G * col_scale (columns computed scaled
+    down, so nothing overflows); alpha weighs each column by its innovation
+    variance squared, so the scale enters as (col_scale / max)^4."""
     G = np.asarray(G, dtype=float)
-    G = G[:, np.all(np.isfinite(G), axis=0)]
+    cs = np.ones(G.shape[1]) if col_scale is None else np.asarray(col_scale, dtype=float)
+    keep = np.all(np.isfinite(G), axis=0) & np.isfinite(cs)
+    G, cs = G[:, keep], cs[keep]
     scale = float(np.max(np.abs(G))) if G.size else 0.0
     G = G / scale if scale > 0 else G  # one global factor: alpha does not change, nothing overflows
+    w4 = (cs / np.max(cs)) ** 4 if cs.size else cs
     n = G.shape[0]
     num = den = 0.0
     for a in range(G.shape[1]):
@@ -34,8 +40,8 @@ def andrews_bandwidth(G) -> float:
             continue
         rho = float(np.clip((g[1:] @ g[:-1]) / d, -0.99, 0.99))
         s2 = float(np.mean((g[1:] - rho * g[:-1]) ** 2))
-        num += 4 * rho ** 2 * s2 ** 2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
-        den += s2 ** 2 / (1 - rho) ** 4
+        num += w4[a] * 4 * rho ** 2 * s2 ** 2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
+        den += w4[a] * s2 ** 2 / (1 - rho) ** 4
     alpha = num / den if den > 0 else 0.0
     return float(min(1.1447 * (alpha * n) ** (1.0 / 3.0), n / 4.0))
 
@@ -80,8 +86,10 @@ def hac_covariance(J, r, lags=None, segments=None):
     (Bartlett kernel). lags: an int, or None for Andrews' data-driven
     bandwidth; segments: (start, stop) rows of independent logs, whose long-run
     covariances add (default: one). Computed on columns scaled to unit
-    maximum and scaled back (the same covariance, without overflow where a
-    forward-mode Jacobian grew to 1e200); a column that is not finite gets an
+    maximum and scaled back, the data-driven bandwidth weighing the columns as
+    unscaled (the same covariance as on J itself, without overflow where a
+    forward-mode Jacobian grew to 1e200; the bandwidth, like Andrews's, depends
+    on the columns' units); a column that is not finite gets an
     infinite variance and no covariance; NaN throughout when r is not finite."""
     J = np.asarray(J, dtype=float)
     r = np.asarray(r, dtype=float)
@@ -102,7 +110,7 @@ def hac_covariance(J, r, lags=None, segments=None):
     segments = segments or [(0, G.shape[0])]
     S = 0.0
     for a, b in segments:
-        bw = andrews_bandwidth(G[a:b]) if lags is None else float(lags)
+        bw = andrews_bandwidth(G[a:b], D) if lags is None else float(lags)  # the bandwidth of the unscaled scores
         S = S + long_run_scores(G[a:b], bw)
     Hi = inv_psd(Jn.T @ Jn)
     with np.errstate(over="ignore", under="ignore"):  # a variance below 1e-308 is 0

@@ -250,8 +250,8 @@ def _short(reason):
     pytest.param("force_saturation", marks=pytest.mark.xfail(strict=True, reason=(
         "regressed, measured 2026-12-15: ranks first but `partial`, its refit ends at 2.19 % (floor 1.15 %) on "
         "commits 6b73ad8 and 8487073 (also with release_if_needed disabled, and with the old HAC bandwidth); "
-        "`supported` at 1.15 % on commits 9e3572b, 7c785db and f7296d0, deterministic on both sides; the package "
-        "diff f7296d0..6b73ad8 is release_if_needed (2ef46a8) and a refactor of diagnose (6b73ad8): bisect those"))),
+        "`supported` at 1.15 % on commits 9e3572b, 7c785db, f7296d0, 2ef46a8 and d5530c8, deterministic on both "
+        "sides: the first failing commit is 6b73ad8, the `_scaled_residual` refactor of _diagnose/diagnose.py"))),
     pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
         "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),

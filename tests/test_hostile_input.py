@@ -70,7 +70,7 @@ def test_constant_output_is_refused_and_no_valve_file_is_written(tmp_path, capsy
     _one_line_error(capsys, rc, 1, "flat.csv", "does not move")
 
 
-def test_an_output_that_never_leaves_its_noise_is_not_a_fit():
+def test_the_api_refuses_a_constant_output_too():
     t, u, i, q = _fast()
     lg = vj.log_from_arrays(t, u, 5.0 + 0.0 * q, i=i)
     with pytest.raises(vj.LogError, match="does not move"):

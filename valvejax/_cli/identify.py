@@ -163,9 +163,9 @@ class _Results:
         if name not in self.rows:
             self.rows[name] = {"log": path, "result": name, "status": "pending", "status_reason": "not fitted yet"}
 
-    def get(self, name):
-        r = self.rows.get(name)
-        return None if r is None else [r.get("log", "")] + [r.get(f, "") for f in self.fields[2:]]
+    def has_row(self, name):
+        """Whether the summary already holds a finished row for `name`."""
+        return bool(self.rows.get(name, {}).get("status"))
 
 
 def _row(log_path, names, res=None, err=None):
@@ -228,8 +228,7 @@ def run(args):
             continue
         if not args.redo and book.job_in(name) == job:
             n_done += 1
-            prev = book.get(name)
-            if prev is None or not prev[1]:
+            if not book.has_row(name):
                 book.put(name, _row_from_file(path, os.path.join(args.out, name), names))
             continue
         for note in lg.notes:

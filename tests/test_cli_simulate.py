@@ -2,6 +2,7 @@
 
 import csv
 import os
+import platform
 import json
 import subprocess
 import sys
@@ -9,6 +10,7 @@ import sys
 import pytest
 
 from valvejax._cli.main import main
+from valvejax._jit_cache import cpu_key as vj_cpu_key
 
 
 def test_help_lists_commands(capsys):
@@ -44,5 +46,7 @@ def test_compile_cache_dir_from_the_environment():
 
     assert compile_cache_dir({"VALVEJAX_CACHE_DIR": "off"}) is None
     assert compile_cache_dir({"VALVEJAX_CACHE_DIR": ""}) is None
-    assert compile_cache_dir({"VALVEJAX_CACHE_DIR": "/tmp/x"}) == "/tmp/x"
-    assert compile_cache_dir({}).endswith(os.path.join(".cache", "valvejax", "jax"))
+    key = vj_cpu_key()
+    assert key.startswith(platform.machine()) and len(key.split("-")[-1]) == 12
+    assert compile_cache_dir({"VALVEJAX_CACHE_DIR": "/tmp/x"}) == os.path.join("/tmp/x", key)
+    assert compile_cache_dir({}).endswith(os.path.join(".cache", "valvejax", "jax", key))

@@ -9,10 +9,22 @@ LLVM ("Cannot allocate memory", "Unable to allocate section memory") and the
 process aborts or segfaults. `release_if_needed` drops JAX's compiled
 executables (`jax.clear_caches`) when the process holds more than a share of
 the limit; arrays stay valid, later calls compile again.
+
+The persistent compilation cache (`enable_persistent_cache`) keeps compiled
+programs on disk between processes: the command line and every Dask worker use
+it. Its folder is keyed by the CPU (`cpu_key`), so that the workers of a mixed
+cluster sharing one folder never load a program compiled for another CPU.
+Trust boundary: a cached program is machine code that JAX loads and runs
+without checking where it came from, so anyone who can write into the cache
+folder can run code in every process that uses it. Keep it in a folder only
+the users of the cluster can write (the default, ~/.cache/valvejax/jax, is
+private to the user).
 """
 
 import gc
+import hashlib
 import os
+import platform
 
 import jax
 
@@ -53,3 +65,61 @@ def release_if_needed(share: float = MAP_SHARE) -> bool:
     jax.clear_caches()
     gc.collect()
     return True
+
+
+CACHE_ENV = "VALVEJAX_CACHE_DIR"
+"""The environment variable naming the persistent compilation cache's root ("off" or empty: none)."""
+
+
+def cache_root(environ=os.environ) -> str | None:
+    """The root of JAX's persistent compilation cache: $VALVEJAX_CACHE_DIR,
+    "off" (or empty) for none, default ~/.cache/valvejax/jax."""
+    d = environ.get(CACHE_ENV, os.path.join(os.path.expanduser("~"), ".cache", "valvejax", "jax"))
+    return None if d.strip().lower() in ("", "off", "none", "0") else d
+
+
+def cpu_key() -> str:
+    """This machine's CPU as a folder name: the architecture and 12 hex digits
+    of the SHA-256 of the CPU model and its feature flags (/proc/cpuinfo;
+    `platform.processor()` elsewhere). Programs compiled for one key may use
+    instructions another CPU lacks."""
+    found = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                key, _, value = line.partition(":")
+                key = {"Processor": "model name", "cpu model": "model name", "Features": "flags"}.get(key.strip(),
+                                                                                                  key.strip())
+                if key in ("model name", "flags") and key not in found:
+                    found[key] = " ".join(sorted(value.split())) if key == "flags" else value.strip()
+                if len(found) == 2:
+                    break
+    except OSError:
+        pass
+    model, flags = found.get("model name", platform.processor()), found.get("flags", "")
+    tag = hashlib.sha256(f"{model}|{flags}".encode()).hexdigest()[:12]
+    return f"{platform.machine() or 'cpu'}-{tag}"
+
+
+def cache_dir(root: str | None) -> str | None:
+    """The cache folder of this CPU under `root` (None: no cache)."""
+    return None if root is None else os.path.join(root, cpu_key())
+
+
+def enable_persistent_cache(root: str | None, min_compile_time_s: float = 0.0) -> str | None:
+    """Point JAX's persistent compilation cache at this CPU's folder under
+    `root` (`cache_dir`), caching every program whose compilation takes at
+    least `min_compile_time_s` (0: all, the small ones too). Call it before
+    the first compilation. **Returns:** the folder, or None (no root, or the
+    folder cannot be made: the process runs without the cache)."""
+    d = cache_dir(root)
+    if d is None:
+        return None
+    try:
+        os.makedirs(d, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return d

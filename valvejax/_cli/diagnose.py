@@ -17,6 +17,7 @@ from ..plots.diagnose import plot_journal, plot_ranking
 from .._results import LogError
 from .common import add_out, add_valve, check_number
 from .compare import add_log_columns, compare_to, preprocessing, read_logs
+from .fleet import Cluster, add_cluster_options, wants_cluster
 
 
 def add_parser(sub):
@@ -37,17 +38,19 @@ def add_parser(sub):
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise significance level (default 0.01)")
     p.add_argument("--max-iter", type=int, default=40, help="Levenberg-Marquardt iterations per refit")
     add_out(p)
+    add_cluster_options(p)  # the confirmation refits of the leaders run on the cluster's workers
     p.set_defaults(run=run)
     return p
 
 
 def diagnose_to(out, valve, logs, *, names, candidates=None, n_confirm=3, alpha=0.01, max_iter=40,
-                full_fit=True, baseline=None):
+                full_fit=True, baseline=None, map_fn=None):
     """Run `diagnose`, write diagnosis.json, diagnosed.valve.json and figures
     (`full_fit`: `diagnose`'s identification run of the leaders;
-    `baseline`: a baseline refit already done, None = `baseline_fit`)."""
+    `baseline`: a baseline refit already done, None = `baseline_fit`;
+    `map_fn`: where the confirmation refits run, see `diagnose`)."""
     dg = diagnose(valve, logs, names=names, candidates=candidates, n_confirm=n_confirm, alpha=alpha,
-                  max_iter=max_iter, full_fit=full_fit, baseline=baseline)
+                  max_iter=max_iter, full_fit=full_fit, baseline=baseline, map_fn=map_fn)
     os.makedirs(out, exist_ok=True)
     d = dg.to_dict()
     d["logs"] = [lg.path for lg in logs]
@@ -64,6 +67,7 @@ def run(args):
     check_number(args.confirm, "--confirm", low=0)
     check_number(args.alpha, "--alpha", low=0.0, low_open=True, high=0.5)
     check_number(args.max_iter, "--max-iter", low=1)
+    cluster = wants_cluster(args)
     valve = load_valve(args.valve)
     logs, errors = read_logs(args.logs, args)
     for e in errors:
@@ -73,8 +77,12 @@ def run(args):
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
     cands = [c.strip() for c in args.candidates.split(",") if c.strip()] or None
     t0 = time.perf_counter()
-    dg, _ = diagnose_to(args.out, valve, logs, names=names, candidates=cands, n_confirm=args.confirm,
-                        alpha=args.alpha, max_iter=args.max_iter)
+    kw = dict(names=names, candidates=cands, n_confirm=args.confirm, alpha=args.alpha, max_iter=args.max_iter)
+    if cluster:
+        with Cluster(args) as cl:
+            dg, _ = diagnose_to(args.out, valve, logs, map_fn=cl.map, **kw)
+    else:
+        dg, _ = diagnose_to(args.out, valve, logs, **kw)
     print(f"diagnosed {len(logs)} log(s) in {time.perf_counter() - t0:.0f} s: {dg.verdict_text}")
     for r in dg.ranking[:5]:
         after = "" if r["nrmse_after"] is None else f", NRMSE after {100 * r['nrmse_after']:.2f} %"

@@ -8,6 +8,7 @@ Results are written atomically; a re-run skips logs already done unless
 --redo.
 """
 
+import argparse
 import csv
 import hashlib
 import json
@@ -28,6 +29,7 @@ from .._results import LogError, UsageError
 from .._data.io import load_valve, save_valve
 from ..plots.identify import plot_fit
 from .common import add_out, add_valve, check_number, write_csv_atomic
+from .fleet import Cluster, add_cluster_options, wants_cluster
 
 
 def add_parser(sub):
@@ -52,6 +54,7 @@ def add_parser(sub):
     p.add_argument("--redo", action="store_true", help="refit logs whose result already exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_out(p)
+    add_cluster_options(p)
     p.set_defaults(run=run)
     return p
 
@@ -60,7 +63,10 @@ SUMMARY_PARAMS_MAX = 12
 LONG_LOG_SAMPLES = 100_000
 """Logs of at least this many samples show a bar of LM iterations while they are fitted (their programs
 carry a host callback, so they stay out of the persistent compilation cache; the shorter ones' do not)."""
-BATCH_CHUNK = 64  # logs per batch.fit_many call (of one length; each result is saved as soon as it is final)
+BATCH_CHUNK = 16
+"""The most logs in one work unit (one `batch.fit_many` call, logs of one length and rate). The logs of a length
+are split into equal chunks of at most this many; the chunks depend on the logs only, never on how many workers
+run them, so a cluster's results equal the serial run's (a vmapped batch's rounding depends on its members)."""
 
 
 def _valve_for(args):
@@ -148,11 +154,7 @@ class _Results:
         raise UsageError(f"{log_path}: two logs in this call have the same path")
 
     def job_in(self, name):
-        try:
-            with open(os.path.join(self.out, name), encoding="utf-8") as fh:
-                return json.load(fh).get("identification", {}).get("job", {}) or {}
-        except (OSError, ValueError, AttributeError):
-            return {}
+        return _job_in(self.out, name)
 
     def put(self, name, row):
         self.rows[name] = dict(zip(self.fields, row[:1] + [name] + row[1:]))
@@ -166,6 +168,15 @@ class _Results:
     def has_row(self, name):
         """Whether the summary already holds a finished row for `name`."""
         return bool(self.rows.get(name, {}).get("status"))
+
+
+def _job_in(out, name):
+    """The job stored in the result file `name` in `out` ({} when there is none)."""
+    try:
+        with open(os.path.join(out, name), encoding="utf-8") as fh:
+            return json.load(fh).get("identification", {}).get("job", {}) or {}
+    except (OSError, ValueError, AttributeError):
+        return {}
 
 
 def _row(log_path, names, res=None, err=None):
@@ -207,6 +218,9 @@ def _check_options(args):
 
 def run(args):
     _check_options(args)
+    cluster = wants_cluster(args)
+    if cluster and args.joint:
+        raise UsageError("--joint is one fit of all logs, run in this process: drop --workers/--scheduler")
     valve = _valve_for(args)
     names = _names(args, valve)
     os.makedirs(args.out, exist_ok=True)
@@ -235,47 +249,142 @@ def run(args):
             bar.write(f"{path}: {note}", file=sys.stderr)
         book.reserve(name, path)
         todo.append((path, name, job, lg))
-    # logs of equal length are fitted together (batch.fit_many: vmap over logs in one jit; measured faster than
-    # one by one, benchmarks/bench_identify.py); chunks hold logs of one length, and every log's result is
-    # written as soon as it is final (fit_many's on_result), so an interruption keeps each finished one
-    groups = {}
-    for item in todo:
-        groups.setdefault((item[3].n, round(item[3].fs, 6)), []).append(item)
-    chunks = [g[c0:c0 + BATCH_CHUNK] for g in groups.values() for c0 in range(0, len(g), BATCH_CHUNK)]
-    for chunk in chunks:
-        if not args.quiet:
-            print(f"identify: fitting {len(chunk)} log(s) of {chunk[0][3].n} samples", file=sys.stderr)
+    chunks = _chunks(todo)
+    settings_d = {k: getattr(args, k) for k in _SETTING_KEYS}
 
-        def done(k, res, chunk=chunk):
-            nonlocal n_bad, n_new
-            path, name, job, lg = chunk[k]
-            if isinstance(res, Exception) or res.status == "failed":
-                n_bad += 1
-                why = _why(path, res) if isinstance(res, Exception) else res.status_reason
-                book.put(name, _row(path, names, err=why))
-                tqdm.write(f"{path}: failed: {why} (no valve file written)", file=sys.stderr)
-                return
-            save_result(os.path.join(args.out, name), res, job=job, logs=[lg])
-            book.put(name, _row(path, names, res))
+    def report(o):
+        nonlocal n_bad, n_new
+        book.put(o["name"], o["row"])
+        tqdm.write(o["line"], file=sys.stderr)
+        if o["failed"]:
+            n_bad += 1
+        elif o["new"]:
             n_new += 1
-            tqdm.write(f"{path}: {res.status}, fit {res.fit_pct[0]:.2f} %, " + ", ".join(
-                f"{n}={res.values[n]:.4g}" for n in names[:4]) + ("" if res.status == "ok" else
-                                                                  f" [{res.status_reason}]"), file=sys.stderr)
 
-        long = chunk[0][3].n >= LONG_LOG_SAMPLES and not args.quiet
-        with tqdm(desc="identify: LM iterations", unit="it", file=sys.stderr, disable=not long) as lm_bar:
-            def tick(it, cost):
-                lm_bar.update(int(np.size(it)))
-                lm_bar.set_postfix_str(f"cost {float(np.min(cost)):.4g}", refresh=False)
+    if cluster:
+        with Cluster(args, quiet=args.quiet) as cl, \
+                tqdm(total=len(todo), desc="identify", unit="log", file=sys.stderr, disable=args.quiet) as lbar:
+            def chunk_done(c, value):
+                items = [(path, name, job) for path, name, job, _ in chunks[c]]
+                outs = value if isinstance(value, list) else _recover(args.out, items, names, value)
+                for o in outs:
+                    report(o)
+                lbar.update(len(items))
 
-            with progress_to(tick):
-                fit_many(valve, [lg for *_, lg in chunk], names, offsets=not args.no_offsets,
-                         multistart=args.multistart, max_iter=args.max_iter, on_result=done, progress=long)
+            cl.map(fit_chunk_task, [(settings_d, [(path, name, job) for path, name, job, _ in ch]) for ch in chunks],
+                   on_done=chunk_done)
+    else:
+        for chunk in chunks:
+            if not args.quiet:
+                print(f"identify: fitting {len(chunk)} log(s) of {chunk[0][3].n} samples", file=sys.stderr)
+            _fit_chunk(args, valve, names, [it[:3] for it in chunk], [it[3] for it in chunk], report)
     counts = {st: sum(1 for r in book.rows.values() if r.get("status") == st) for st in ("ok", "suspect", "failed")}
     print(f"identified {n_new} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit; "
           f"{n_bad} failed); {book.path} now holds {counts['ok']} ok, {counts['suspect']} suspect, "
           f"{counts['failed']} failed")
     return 1 if n_bad else 0
+
+
+_SETTING_KEYS = ("valve", "effects", "fit", "no_offsets", "multistart", "max_iter", "time", "voltage", "current",
+                 "output", "out", "quiet", "redo")
+"""The options a work unit needs (sent to a worker as plain data)."""
+
+
+def _chunks(todo):
+    """The work units: logs of one length and rate, split into equal chunks of at most `BATCH_CHUNK`
+    (a function of the logs only, so that a cluster fits the very batches the serial run fits)."""
+    groups = {}
+    for item in todo:
+        groups.setdefault((item[3].n, round(item[3].fs, 6)), []).append(item)
+    chunks = []
+    for g in groups.values():
+        n = -(-len(g) // BATCH_CHUNK)
+        size = -(-len(g) // n)
+        chunks += [g[c0:c0 + size] for c0 in range(0, len(g), size)]
+    return chunks
+
+
+def _outcome(path, name, row, line, *, failed=False, new=True):
+    return {"path": path, "name": name, "row": row, "line": line, "failed": failed, "new": new}
+
+
+def _fit_chunk(args, valve, names, items, logs, report=None):
+    """Fit one work unit (`items` of (path, result name, job), their `logs`) with
+    `batch.fit_many`, write each result's valve file atomically as soon as it is
+    final, and hand its outcome (summary row, console line) to `report`. A log
+    whose result file already holds its job (a task run again after its worker
+    died) is not fitted again, unless --redo. **Returns:** the outcomes, in the order of `items`."""
+    outs = [None] * len(items)
+    todo = []
+    for k, (path, name, job) in enumerate(items):
+        if not args.redo and _job_in(args.out, name) == job:
+            outs[k] = _outcome(path, name, _row_from_file(path, os.path.join(args.out, name), names),
+                               f"{path}: already written", new=False)
+            if report is not None:
+                report(outs[k])
+        else:
+            todo.append(k)
+
+    def done(j, res):
+        k = todo[j]
+        path, name, job = items[k]
+        if isinstance(res, Exception) or res.status == "failed":
+            why = _why(path, res) if isinstance(res, Exception) else res.status_reason
+            outs[k] = _outcome(path, name, _row(path, names, err=why), f"{path}: failed: {why} (no valve file written)",
+                               failed=True)
+        else:
+            save_result(os.path.join(args.out, name), res, job=job, logs=[logs[k]])
+            outs[k] = _outcome(path, name, _row(path, names, res), f"{path}: {res.status}, fit {res.fit_pct[0]:.2f} %, "
+                               + ", ".join(f"{n}={res.values[n]:.4g}" for n in names[:4])
+                               + ("" if res.status == "ok" else f" [{res.status_reason}]"))
+        if report is not None:
+            report(outs[k])
+
+    if not todo:
+        return outs
+    long = logs[todo[0]].n >= LONG_LOG_SAMPLES and not args.quiet
+    with tqdm(desc="identify: LM iterations", unit="it", file=sys.stderr, disable=not long) as lm_bar:
+        def tick(it, cost):
+            lm_bar.update(int(np.size(it)))
+            lm_bar.set_postfix_str(f"cost {float(np.min(cost)):.4g}", refresh=False)
+
+        with progress_to(tick):
+            fit_many(valve, [logs[k] for k in todo], names, offsets=not args.no_offsets, multistart=args.multistart,
+                     max_iter=args.max_iter, on_result=done, progress=long)
+    return outs
+
+
+def fit_chunk_task(settings, items):
+    """A worker's work unit: read the logs of `items` (paths), fit them as the
+    serial run does (`_fit_chunk`), write their valve files into the output
+    folder. **Returns:** the outcomes (the client writes summary.csv)."""
+    args = argparse.Namespace(**{**settings, "quiet": True})
+    valve = _valve_for(args)
+    names = _names(args, valve)
+    logs, ok, outs = [], [], []
+    for path, name, job in items:
+        try:
+            logs.append(_read(args, path))
+            ok.append((path, name, job))
+        except (LogError, ValueError, OSError) as exc:
+            outs.append(_outcome(path, name, _row(path, names, err=str(exc)), f"{path}: skipped: {_why(path, exc)}",
+                                 failed=True))
+    return outs + _fit_chunk(args, valve, names, ok, logs)
+
+
+def _recover(out, items, names, exc):
+    """The outcomes of a work unit that did not return (`exc`: its worker died on
+    every try, or it raised): the logs whose result file holds their job are
+    kept (nothing written is lost), the others are failed."""
+    outs = []
+    for path, name, job in items:
+        if _job_in(out, name) == job:
+            outs.append(_outcome(path, name, _row_from_file(path, os.path.join(out, name), names),
+                                 f"{path}: written before its worker stopped"))
+        else:
+            why = f"not fitted: {exc}"
+            outs.append(_outcome(path, name, _row(path, names, err=why), f"{path}: failed: {why}", failed=True))
+    return outs
 
 
 def _row_from_file(path, rp, names):

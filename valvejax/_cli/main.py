@@ -18,6 +18,8 @@ import threading
 import warnings
 
 from .._results import UsageError, ValvejaxError, ValvejaxWarning
+from .._jit_cache import cache_dir, cache_root, enable_persistent_cache
+from .fleet import use_one_thread_xla
 
 COMMANDS = ("demo", "simulate", "identify", "compare", "diagnose", "optimise")
 
@@ -48,26 +50,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def compile_cache_dir(environ=os.environ):
-    """Where the command line keeps JAX's persistent compilation cache:
-    $VALVEJAX_CACHE_DIR, "off" (or empty) for none, default
-    ~/.cache/valvejax/jax. Measured: the first fit of a 30 s log in a new
-    process 13.9 s without it, 7.0 s with it (1.8 s once compiled)."""
-    d = environ.get("VALVEJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "valvejax", "jax"))
-    return None if d.strip().lower() in ("", "off", "none", "0") else d
-
-
-def _enable_compile_cache():
-    d = compile_cache_dir()
-    if d is None:
-        return
-    import jax
-
-    try:
-        os.makedirs(d, exist_ok=True)
-    except OSError:
-        return  # read-only home: run without the cache
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    """Where the command line keeps JAX's persistent compilation cache: this
+    CPU's folder (`cpu_key`) under $VALVEJAX_CACHE_DIR, "off" (or empty) for
+    none, default ~/.cache/valvejax/jax (see `_jit_cache` for the cache's trust
+    boundary). Every program is cached, the small ones too, so that a Dask
+    worker's first log (`--workers`) loads what an earlier run compiled."""
+    return cache_dir(cache_root(environ))
 
 
 def _one_line_warnings():
@@ -129,11 +117,12 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     _one_line_warnings()
+    use_one_thread_xla()  # before the first computation: the same arithmetic in this process and in every worker
     if console and not debug:
         _stop_on_sigint(args)
     try:
         check_out(args)
-        _enable_compile_cache()
+        enable_persistent_cache(cache_root())
         return int(args.run(args) or 0)
     except UsageError as exc:
         if debug:

@@ -53,8 +53,9 @@ The steps (issue 4):
 
 from __future__ import annotations
 
+import functools
 import time as _time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -70,7 +71,7 @@ from .._model.effects import EFFECTS, effect_params
 from .._model.library import LIBRARY, typical_effect
 from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
-from .._results import LM_RESULTS, RESULTS
+from .._results import LM_RESULTS, RESULTS, ValvejaxError
 from .._fit.fit import FitResult, finish, fit, fit_stages
 from .._fit.status import whiteness
 from .._fit.lm import lm_continued
@@ -570,10 +571,26 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
     return best
 
 
+def _confirm_one(job, effect, size):
+    """One confirmation refit (`confirm_refit` with the leader's `size`)."""
+    return job(effect, size=size)
+
+
+def _serial_map(fn, items):
+    """`fn(*item)` for each item here; a `ValueError` (an unusable refit) is returned, not raised."""
+    out = []
+    for it in items:
+        try:
+            out.append(fn(*it))
+        except ValueError as exc:
+            out.append(exc)
+    return out
+
+
 def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = LUGRE,
              candidates: Sequence[str] | None = None, n_confirm: int | None = 3, alpha: float = 0.01,
              min_gain: float = 0.1, baseline: Refit | None = None, max_iter: int = 40,
-             full_fit: bool = True) -> Diagnosis:
+             full_fit: bool = True, map_fn: Callable | None = None) -> Diagnosis:
     """Which candidate effect is missing from `valve` on `logs`?
 
     **Arguments:**
@@ -596,6 +613,10 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     - `max_iter`: Levenberg-Marquardt iterations per refit.
     - `full_fit`: `confirm_refit`'s identification run (`fit` from `valve`);
       False: the cheaper from-null refit only.
+    - `map_fn`: runs the confirmation refits, `map_fn(fn, items)` -> the list
+      of `fn(*item)`, each the value or the exception it raised (default: one
+      after the other here; the command line's `--workers` passes a Dask
+      cluster's). The refits are independent, so the diagnosis is the same.
 
     **Returns:** a `Diagnosis` (the verdict rule: module docstring, step 3).
     """
@@ -616,15 +637,15 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     else:
         lead = {t.effect for t in testable[:n_confirm]}
         lead |= {t.effect for t in sorted(testable, key=lambda t: -t.share)[:n_confirm]}
-    for t in testable:
-        if t.effect not in lead:
+    jobs = [t for t in testable if t.effect in lead]
+    job = functools.partial(confirm_refit, base, logs, names, valve=valve, max_iter=max_iter, full_fit=full_fit)
+    done = (map_fn or _serial_map)(_confirm_one, [(job, t.effect, t.size or None) for t in jobs])
+    for t, rf in zip(jobs, done):
+        if isinstance(rf, (ValueError, ValvejaxError)):
+            conf[t.effect] = {"error": str(rf)}
             continue
-        try:
-            rf = confirm_refit(base, logs, names, t.effect, valve=valve, max_iter=max_iter, full_fit=full_fit,
-                               size=t.size or None)
-        except ValueError as exc:
-            conf[t.effect] = {"error": str(exc)}
-            continue
+        if isinstance(rf, BaseException):
+            raise rf
         r1 = _scaled_residual(rf)
         d = t.dof
         lr, dbic, _ = lr_statistic(r0, r1, sizes, d)

@@ -60,7 +60,7 @@ def progress_to(sink: Callable[[np.ndarray, np.ndarray], None]):
         _PROGRESS.remove(sink)
 
 
-CONVERGED_CODES = tuple(LM_RESULTS.index(r) for r in CONVERGED)
+CONVERGED_CODES = tuple([message(x) for x in LM_RESULTS].index(message(r)) for r in CONVERGED)
 """The LM loop's codes (indices into `LM_RESULTS`) that count as converged."""
 
 

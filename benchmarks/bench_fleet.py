@@ -1,0 +1,233 @@
+"""A fleet's logs on Dask (issue 15): throughput of `valvejax identify` run
+serially (one process, vmapped batches of up to BATCH_CHUNK logs), log by log
+(no batching), and on a LocalCluster of 1 and 2 workers, side by side in one
+run on this machine; the cost of a fresh worker's first work unit with and
+without the shared compilation cache; Dask's per-task overhead; a projection
+to 1000 logs.
+
+Logs: the independent reference simulator (tests/reference.py), 4 s triangle
+ramps at 250 Hz, friction drawn over the identification range, noise 0.3-1 %.
+Two settings: the CLI defaults (LuGre, multi-start when needed, 60 LM
+iterations) on `--n-default` logs, and a quick fit (`--fit Fc,Fs --multistart
+0 --max-iter 8`) on `--n-quick` logs (200: the issue's batch). Every command
+runs as a user runs it (a subprocess), all sharing one compilation cache that
+a first run warmed (unless said otherwise), and every run's summary.csv and
+valve files are compared with the serial run's.
+
+    python benchmarks/bench_fleet.py [--n-quick 200] [--n-default 32] [--out benchmarks/results/bench_fleet.md]
+"""
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+import reference as R  # noqa: E402
+
+QUICK = ["--fit", "Fc,Fs", "--multistart", "0", "--max-iter", "8"]
+
+
+def make_logs(folder, n, seed0=150):
+    os.makedirs(folder, exist_ok=True)
+    paths = []
+    for k in range(n):
+        rng = np.random.default_rng([seed0, k])
+        c = R.LogCase(seed=k, params=R.full_params(R.random_friction(rng)), knots=R.triangle_knots(4.0),
+                      protocol="triangle", fs=250.0, noise_pct=float(rng.uniform(0.3, 1.0)))
+        paths.append(R.write_csv(os.path.join(folder, f"log{k:04d}.csv"), R.make_log(c)))
+    return paths
+
+
+def n_entries(cache):
+    return sum(len(fs) for _, _, fs in os.walk(cache)) if os.path.isdir(cache) else 0
+
+
+def identify(logs, out, cache, *extra):
+    """Run the CLI; returns wall s, CPU s (this process's waited-for descendants), new cache entries, stderr."""
+    env = {**os.environ, "VALVEJAX_CACHE_DIR": cache}
+    env.pop("XLA_FLAGS", None)
+    before = n_entries(cache)
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "valvejax", "identify", *logs, "--out", out, "--quiet", *extra],
+                       env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode not in (0, 1):
+        raise RuntimeError(p.stderr[-3000:])
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    return {"wall": wall, "cpu": cpu, "new_entries": n_entries(cache) - before, "stderr": p.stderr}
+
+
+def results(out):
+    """summary.csv's text and every valve file without its wall time."""
+    with open(os.path.join(out, "summary.csv")) as fh:
+        summary = fh.read()
+    files = {}
+    for name in sorted(os.listdir(out)):
+        if name.endswith(".valve.json"):
+            with open(os.path.join(out, name)) as fh:
+                d = json.load(fh)
+            d["identification"].pop("time_s", None)
+            files[name] = d
+    return summary, files
+
+
+def unit_times(out, size):
+    """Mean per-log time_s of the first and of the later work units (a worker's logs in file order)."""
+    ts = []
+    for name in sorted(os.listdir(out)):
+        if name.endswith(".valve.json"):
+            with open(os.path.join(out, name)) as fh:
+                ts.append(json.load(fh)["identification"]["time_s"])
+    return float(np.mean(ts[:size])), float(np.mean(ts[size:]))
+
+
+BATCH_CODE = """
+import sys, time, json
+import valvejax as vj
+from valvejax._jit_cache import enable_persistent_cache
+enable_persistent_cache(sys.argv[1])
+logs = [vj.read_log(p) for p in sys.argv[3:]]
+batch = sys.argv[2] == "batch"
+kw = dict(multistart=0, max_iter=8)
+vj.fit_many(vj.thesis(), logs[:16], ("Fc", "Fs"), batch=batch, **kw)  # compile (or load) first
+t0 = time.perf_counter()
+vj.fit_many(vj.thesis(), logs[16:], ("Fc", "Fs"), batch=batch, **kw)
+print(json.dumps({"s": time.perf_counter() - t0, "n": len(logs) - 16}))
+"""
+
+
+def batch_vs_one_by_one(logs, cache):
+    """Warm per-log cost of `fit_many` in one process: vmapped batches against log by log (quick fit)."""
+    out = {}
+    for mode in ("batch", "one"):
+        env = {**os.environ}
+        env.pop("XLA_FLAGS", None)
+        p = subprocess.run([sys.executable, "-c", BATCH_CODE, os.path.join(cache, "..", "cache_batch"), mode, *logs],
+                           env=env, capture_output=True, text=True)
+        if p.returncode:
+            raise RuntimeError(p.stderr[-3000:])
+        d = json.loads(p.stdout.strip().splitlines()[-1])
+        out[mode] = d["s"] / d["n"]
+    return out
+
+
+def task_overhead(n_tasks=1000):
+    """Dask's round trip per task on a LocalCluster of 2 single-threaded workers (no-op tasks)."""
+    import distributed
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  silence_logs=40) as cl, distributed.Client(cl) as client:
+        client.gather(client.map(abs, range(10)))
+        t0 = time.perf_counter()
+        client.gather(client.map(abs, range(n_tasks), pure=False))
+        return (time.perf_counter() - t0) / n_tasks
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n-quick", type=int, default=200)
+    ap.add_argument("--n-default", type=int, default=32)
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "bench_fleet.md"))
+    ap.add_argument("--keep", default=None, help="keep the work folder here")
+    a = ap.parse_args()
+    work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
+    cache = os.path.join(work, "cache")
+    rows, notes = [], []
+    t_start = time.perf_counter()
+    for label, n, extra in (("quick fit (Fc, Fs; 8 iterations)", a.n_quick, QUICK),
+                            ("CLI defaults (LuGre)", a.n_default, [])):
+        logs = make_logs(os.path.join(work, f"logs_{n}"), n)
+        tag = "quick" if extra else "default"
+        warm = identify(logs[:16], os.path.join(work, f"warm_{tag}"), cache, *extra)  # fills the cache
+        notes.append(f"{label}: warm-up run of 16 logs {warm['wall']:.0f} s, {warm['new_entries']} cache entries")
+        runs = [("serial (one process, vmapped batches)", []), ("Dask, 1 worker", ["--workers", "1"]),
+                ("Dask, 2 workers", ["--workers", "2"])]
+        if tag == "default":
+            runs = [runs[0], runs[2]]
+        ref = None
+        for name, opts in runs:
+            out = os.path.join(work, f"{tag}_{len(opts) and opts[1]}")
+            shutil.rmtree(out, ignore_errors=True)
+            r = identify(logs, out, cache, *extra, *opts)
+            res = results(out)
+            same = "reference" if ref is None else ("yes" if res == ref else "NO")
+            ref = ref or res
+            cores = int(opts[1]) if opts else 1
+            rows.append({"setting": label, "run": name, "logs": n, "wall": r["wall"], "cpu": r["cpu"],
+                         "per_min": 60 * n / r["wall"], "per_core_min": 60 * n / (r["wall"] * cores),
+                         "same": same, "new": r["new_entries"]})
+            print(rows[-1], flush=True)
+    base = {s: next(r for r in rows if r["setting"] == s and r["run"].startswith("serial"))
+            for s in {r["setting"] for r in rows}}
+    # a fresh worker's first work unit against its later ones, with the warm shared cache and without a cache
+    logs = make_logs(os.path.join(work, "logs_32"), 32, seed0=151)
+    cold = {}
+    for label, c in (("shared cache (warm)", cache), ("no cache", "off")):
+        out = os.path.join(work, f"first_{c == 'off'}")
+        shutil.rmtree(out, ignore_errors=True)
+        r = identify(logs, out, c, *QUICK, "--workers", "1")
+        first, later = unit_times(out, 16)
+        cold[label] = (first, later, r["new_entries"])
+    bvo = batch_vs_one_by_one(logs, cache)
+    ovh = task_overhead()
+    elapsed = time.perf_counter() - t_start
+
+    q2 = next(r for r in rows if r["setting"].startswith("quick") and r["run"] == "Dask, 2 workers")
+    per_log_2 = q2["wall"] / q2["logs"]
+    lines = [
+        "# A fleet on Dask: throughput, cache, overhead (`benchmarks/bench_fleet.py`)", "",
+        f"Machine: {os.cpu_count()} cores (this project's shared CPU), no GPU. Measured in one run of "
+        f"{elapsed / 60:.0f} min; every command a subprocess, as a user runs it. Logs from the independent reference "
+        "simulator: 4 s triangle ramps at 250 Hz (1000 samples), friction drawn over the identification range.", "",
+        "| setting | run | logs | wall s | CPU s | logs/min | logs per core-minute | x serial | results = serial |"
+        " new cache entries |", "|---|---|---:|---:|---:|---:|---:|---:|---|---:|"]
+    for r in rows:
+        lines.append(f"| {r['setting']} | {r['run']} | {r['logs']} | {r['wall']:.1f} | {r['cpu']:.0f} | "
+                     f"{r['per_min']:.2f} | {r['per_core_min']:.2f} | "
+                     f"{base[r['setting']]['wall'] / r['wall']:.2f} | {r['same']} | {r['new']} |")
+    lines += ["", "Wall time includes starting the process (and the cluster: its workers import JAX and valvejax). "
+              "'x serial' is the serial run's wall time over this run's (throughput ratio, side by side). "
+              "'results = serial': summary.csv byte for byte and every valve file but its wall time.", ""]
+    lines += ["## A fresh worker's first work unit (1 worker, 32 logs in 2 units of 16, quick fit)", "",
+              "| cache | per-log time, first unit s | later unit s | first / later | new cache entries |",
+              "|---|---:|---:|---:|---:|"]
+    for label, (first, later, new) in cold.items():
+        lines.append(f"| {label} | {first:.2f} | {later:.2f} | {first / later:.2f} | {new} |")
+    lines += ["", "## Vmapped batch against log by log (one process, `fit_many`, quick fit, warm)", "",
+              f"- batched (16 logs per vmapped solve): {bvo['batch']:.3f} s per log; log by log: {bvo['one']:.3f} s "
+              f"per log; ratio {bvo['one'] / bvo['batch']:.2f} (logs per core-minute {60 / bvo['batch']:.1f} against "
+              f"{60 / bvo['one']:.1f}).", ""]
+    lines += ["", "(per-log time: `identification.time_s`, the log's share of its unit's wall time, compilation or "
+              "cache loading included.)", "",
+              "## Overhead and projection", "",
+              f"- Dask round trip per task (1000 no-op tasks, 2 workers): {1e3 * ovh:.2f} ms; a work unit holds up to "
+              "16 logs, so this is negligible next to a fit.",
+              f"- Projection to 1000 logs of this kind, 2 workers, quick fit: about {1000 * per_log_2 / 60:.0f} min "
+              f"({per_log_2:.2f} s per log as measured at 200, startup included once there), plus "
+              f"{-(-1000 // 16)} tasks x {1e3 * ovh:.1f} ms of scheduling; at the CLI defaults scale by the default "
+              "rows' per-log cost. A warm shared cache adds no entries (the hit rate is 100 % once each length's "
+              "programs exist).",
+              "- No GPU was lent to this task: the vmapped batch was not timed on one.", ""]
+    lines += ["Notes: " + "; ".join(notes) + "."]
+    os.makedirs(os.path.dirname(a.out), exist_ok=True)
+    with open(a.out, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    if a.keep is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""`valvejax identify --workers N` on a real Dask LocalCluster of 2 workers:
+the same results as the serial run (bit for bit), a bad log isolated, a worker
+killed mid-batch and a killed run both losing nothing.
+
+The logs come from the independent reference simulator (tests/reference.py).
+Every command runs in its own process (as a user runs it) and all share one
+persistent compilation cache, so the workers load what the serial run compiled."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import reference as R
+
+pytest.importorskip("distributed")
+
+FIT = ["--fit", "Fc,Fs", "--multistart", "0", "--max-iter", "8"]
+DURATIONS = (3.0, 3.2, 3.4, 3.6)  # one length each: four work units for two workers
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fleet")
+    logs = []
+    for k, dur in enumerate(DURATIONS):
+        rng = np.random.default_rng([15, k])
+        fr = {"Fc": float(rng.uniform(0.08, 0.16)), "Fs": float(rng.uniform(0.2, 0.3))}
+        c = R.LogCase(seed=k, params=R.full_params(fr), knots=R.triangle_knots(dur), protocol="triangle",
+                      fs=200.0, noise_pct=0.5)
+        logs.append(R.write_csv(str(d / f"log{k}.csv"), R.make_log(c)))
+    bad = d / "bad.csv"
+    bad.write_text("t,u,q\n0,0,0\n0.01,nan,0\n" + "\n".join(f"{k / 100},1,0" for k in range(2, 50)))
+    logs.insert(2, str(bad))
+    env = {**os.environ, "VALVEJAX_CACHE_DIR": str(d / "cache"), "PYTHONPATH": ""}
+    env.pop("XLA_FLAGS", None)
+    serial = d / "serial"
+    p = _identify(logs, serial, env)
+    assert p.returncode == 1, p.stderr[-2000:]  # the bad log
+    return {"dir": d, "logs": logs, "env": env, "serial": serial}
+
+
+def _cmd(logs, out, *extra):
+    return [sys.executable, "-m", "valvejax", "identify", *logs, *FIT, "--out", str(out), *extra]
+
+
+def _identify(logs, out, env, *extra):
+    return subprocess.run(_cmd(logs, out, *extra), env=env, capture_output=True, text=True, timeout=600)
+
+
+def _summary(out):
+    with open(os.path.join(out, "summary.csv"), newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _valve_files(out):
+    res = {}
+    for name in sorted(os.listdir(out)):
+        if name.endswith(".valve.json"):
+            with open(os.path.join(out, name)) as fh:
+                d = json.load(fh)
+            d["identification"].pop("time_s", None)  # wall time: the only field that may differ
+            res[name] = d
+    return res
+
+
+def _descendants(pid):
+    """PIDs of every process below `pid` (Linux /proc)."""
+    kids = {}
+    for e in os.listdir("/proc"):
+        if e.isdigit():
+            try:
+                with open(f"/proc/{e}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            kids.setdefault(ppid, []).append(int(e))
+    out, todo = [], [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _wait_for_result(out, proc, timeout=300):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if os.path.isdir(out) and any(n.endswith(".valve.json") for n in os.listdir(out)):
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def test_cluster_equals_serial_and_isolates_a_bad_log(fleet):
+    out = fleet["dir"] / "cluster"
+    p = _identify(fleet["logs"], out, fleet["env"], "--workers", "2")
+    assert p.returncode == 1, p.stderr[-2000:]
+    assert "cluster: local, 2 worker(s)" in p.stderr and "dashboard" in p.stderr
+    rows, ref = _summary(out), _summary(fleet["serial"])
+    assert rows == ref  # same rows, same order, same values
+    assert [r["status"] for r in rows].count("failed") == 1 and rows[2]["log"].endswith("bad.csv")
+    assert "row" in rows[2]["status_reason"]
+    files = _valve_files(out)
+    assert len(files) == 4 and files == _valve_files(fleet["serial"])
+
+
+def test_killed_workers_lose_nothing(fleet):
+    out = fleet["dir"] / "killed"
+    proc = subprocess.Popen(_cmd(fleet["logs"], out, "--workers", "2"), env=fleet["env"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert _wait_for_result(out, proc)
+        workers = [p for p in _descendants(proc.pid) if "spawn" in open(f"/proc/{p}/cmdline").read()]
+        assert workers
+        for w in workers:  # the work units they are running die with them
+            os.kill(w, signal.SIGKILL)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, err[-2000:]
+    assert "submitted again" in err
+    rows = _summary(out)
+    assert sorted(r["log"] for r in rows) == sorted(fleet["logs"])  # each log once: none lost, none twice
+    assert rows == _summary(fleet["serial"])
+    assert _valve_files(out) == _valve_files(fleet["serial"])
+
+
+def test_killed_run_resumes(fleet):
+    out = fleet["dir"] / "resumed"
+    proc = subprocess.Popen(_cmd(fleet["logs"], out, "--workers", "2"), env=fleet["env"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert _wait_for_result(out, proc)
+        os.killpg(proc.pid, signal.SIGKILL)  # the command and its cluster, at once
+        proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    done = set(_valve_files(out))
+    assert 1 <= len(done) <= 4
+    p = _identify(fleet["logs"], out, fleet["env"], "--workers", "2")
+    assert p.returncode == 1, p.stderr[-2000:]
+    n_before = sum(1 for n in done if n in _valve_files(out))
+    assert f"({n_before} already done" in p.stdout
+    assert _summary(out) == _summary(fleet["serial"])
+    assert _valve_files(out) == _valve_files(fleet["serial"])
+
+
+def test_no_dask_without_cluster_options_and_no_computation_at_import():
+    code = ("import sys, valvejax, valvejax._cli.main, valvejax._cli.identify, valvejax._cli.diagnose\n"
+            "from jax._src import xla_bridge\n"
+            "print(int('distributed' in sys.modules or 'dask' in sys.modules), int(xla_bridge.backends_are_initialized()))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.stdout.split() == ["0", "0"], p.stderr[-2000:]
+
+
+def test_cluster_options_are_checked():
+    from valvejax._cli.main import main
+
+    assert main(["identify", "x.csv", "--workers", "0"]) == 2
+    assert main(["identify", "x.csv", "--workers", "2", "--scheduler", "tcp://h:1"]) == 2
+    assert main(["identify", "x.csv", "--joint", "--workers", "2"]) == 2

@@ -41,10 +41,14 @@ def make_logs(folder, n, seed0=150):
     os.makedirs(folder, exist_ok=True)
     paths = []
     for k in range(n):
+        path = os.path.join(folder, f"log{k:04d}.csv")
+        if os.path.exists(path):  # made by an earlier run with --keep (deterministic per seed)
+            paths.append(path)
+            continue
         rng = np.random.default_rng([seed0, k])
         c = R.LogCase(seed=k, params=R.full_params(R.random_friction(rng)), knots=R.triangle_knots(4.0),
                       protocol="triangle", fs=250.0, noise_pct=float(rng.uniform(0.3, 1.0)))
-        paths.append(R.write_csv(os.path.join(folder, f"log{k:04d}.csv"), R.make_log(c)))
+        paths.append(R.write_csv(path, R.make_log(c)))
     return paths
 
 
@@ -52,10 +56,12 @@ def n_entries(cache):
     return sum(len(fs) for _, _, fs in os.walk(cache)) if os.path.isdir(cache) else 0
 
 
-def identify(logs, out, cache, *extra):
+def identify(logs, out, cache, *extra, xla_flags=None):
     """Run the CLI; returns wall s, CPU s (this process's waited-for descendants), new cache entries, stderr."""
     env = {**os.environ, "VALVEJAX_CACHE_DIR": cache}
     env.pop("XLA_FLAGS", None)
+    if xla_flags:
+        env["XLA_FLAGS"] = xla_flags
     before = n_entries(cache)
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -135,30 +141,91 @@ def task_overhead(n_tasks=1000):
         return (time.perf_counter() - t0) / n_tasks
 
 
+def eigen_threads(logs, work, cache):
+    """The serial quick fit with XLA's default multithreaded Eigen against the command line's single-threaded
+    one (each run twice: the first fills the cache for its options, the second is timed)."""
+    out = {}
+    for label, flags in (("single-threaded Eigen (the command line's)", None),
+                         ("multithreaded Eigen (XLA's default)", "--xla_cpu_multi_thread_eigen=true")):
+        walls = []
+        for k in range(2):
+            o = os.path.join(work, f"eigen_{flags is None}_{k}")
+            shutil.rmtree(o, ignore_errors=True)
+            walls.append(identify(logs, o, cache, *QUICK, xla_flags=flags)["wall"])
+        out[label] = (walls[1], results(o))
+    return out
+
+
+def eigen_section(ev, n):
+    (l1, (w1, r1)), (l2, (w2, r2)) = ev.items()
+    return ["## XLA's Eigen threads (serial, quick fit, warm cache)", "",
+            f"- {n} logs: {l1} {w1:.1f} s, {l2} {w2:.1f} s (ratio {w2 / w1:.2f}); results equal bit for bit: "
+            f"{'yes' if r1 == r2 else 'no'}.", ""]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-quick", type=int, default=200)
     ap.add_argument("--n-default", type=int, default=32)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "bench_fleet.md"))
     ap.add_argument("--keep", default=None, help="keep the work folder here")
+    ap.add_argument("--only-eigen", action="store_true",
+                    help="only the Eigen-threads comparison, appended to --out (the work folder of --keep reused)")
+    ap.add_argument("--only-scale", type=int, default=0, metavar="N",
+                    help="only the CLI defaults on N logs, serial and 2 workers, with the cache of an earlier run "
+                    "(--keep), appended to --out")
     a = ap.parse_args()
+    if a.only_scale:
+        work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
+        cache = os.path.join(work, "cache")
+        logs = make_logs(os.path.join(work, "logs_200"), a.only_scale)  # the first N of the quick runs' logs
+        walls, ref, same = {}, None, "yes"
+        for tag, opts in (("serial", []), ("2 workers", ["--workers", "2"])):
+            out = os.path.join(work, f"scale_{len(opts)}")
+            shutil.rmtree(out, ignore_errors=True)
+            r = identify(logs, out, cache, *opts)
+            walls[tag] = r
+            res = results(out)
+            if ref is not None and res != ref:
+                same = "NO"
+            ref = ref or res
+            print(tag, r["wall"], r["cpu"], r["new_entries"], flush=True)
+        s_, w_ = walls["serial"], walls["2 workers"]
+        lines = [f"## The issue's batch at the CLI defaults: {a.only_scale} logs (units of 16; the cache warm from the "
+                 "runs above)", "",
+                 "| run | wall s | CPU s | logs/min | x serial | new cache entries |", "|---|---:|---:|---:|---:|---:|",
+                 f"| serial | {s_['wall']:.0f} | {s_['cpu']:.0f} | {60 * a.only_scale / s_['wall']:.2f} | 1.00 | "
+                 f"{s_['new_entries']} |",
+                 f"| Dask, 2 workers | {w_['wall']:.0f} | {w_['cpu']:.0f} | {60 * a.only_scale / w_['wall']:.2f} | "
+                 f"{s_['wall'] / w_['wall']:.2f} | {w_['new_entries']} |", "",
+                 f"Results equal to the serial run's (summary.csv, valve files but their wall time): {same}.", ""]
+        with open(a.out, "a") as fh:
+            fh.write("\n" + "\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return
+    if a.only_eigen:
+        work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
+        logs = make_logs(os.path.join(work, f"logs_{a.n_quick}"), a.n_quick)
+        lines = eigen_section(eigen_threads(logs, work, os.path.join(work, "cache")), a.n_quick)
+        with open(a.out, "a") as fh:
+            fh.write("\n" + "\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return
     work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
     cache = os.path.join(work, "cache")
-    rows, notes = [], []
+    rows = []
     t_start = time.perf_counter()
     for label, n, extra in (("quick fit (Fc, Fs; 8 iterations)", a.n_quick, QUICK),
                             ("CLI defaults (LuGre)", a.n_default, [])):
         logs = make_logs(os.path.join(work, f"logs_{n}"), n)
         tag = "quick" if extra else "default"
-        warm = identify(logs[:16], os.path.join(work, f"warm_{tag}"), cache, *extra)  # fills the cache
-        notes.append(f"{label}: warm-up run of 16 logs {warm['wall']:.0f} s, {warm['new_entries']} cache entries")
-        runs = [("serial (one process, vmapped batches)", []), ("Dask, 1 worker", ["--workers", "1"]),
-                ("Dask, 2 workers", ["--workers", "2"])]
+        runs = [("serial, cold cache (compiles)", []), ("serial (one process, vmapped batches)", []),
+                ("Dask, 1 worker", ["--workers", "1"]), ("Dask, 2 workers", ["--workers", "2"])]
         if tag == "default":
-            runs = [runs[0], runs[2]]
+            runs = [runs[0], runs[1], runs[3]]
         ref = None
-        for name, opts in runs:
-            out = os.path.join(work, f"{tag}_{len(opts) and opts[1]}")
+        for i, (name, opts) in enumerate(runs):
+            out = os.path.join(work, f"{tag}_{i}")
             shutil.rmtree(out, ignore_errors=True)
             r = identify(logs, out, cache, *extra, *opts)
             res = results(out)
@@ -169,7 +236,7 @@ def main():
                          "per_min": 60 * n / r["wall"], "per_core_min": 60 * n / (r["wall"] * cores),
                          "same": same, "new": r["new_entries"]})
             print(rows[-1], flush=True)
-    base = {s: next(r for r in rows if r["setting"] == s and r["run"].startswith("serial"))
+    base = {s: next(r for r in rows if r["setting"] == s and r["run"].startswith("serial (one"))
             for s in {r["setting"] for r in rows}}
     # a fresh worker's first work unit against its later ones, with the warm shared cache and without a cache
     logs = make_logs(os.path.join(work, "logs_32"), 32, seed0=151)
@@ -190,7 +257,8 @@ def main():
         "# A fleet on Dask: throughput, cache, overhead (`benchmarks/bench_fleet.py`)", "",
         f"Machine: {os.cpu_count()} cores (this project's shared CPU), no GPU. Measured in one run of "
         f"{elapsed / 60:.0f} min; every command a subprocess, as a user runs it. Logs from the independent reference "
-        "simulator: 4 s triangle ramps at 250 Hz (1000 samples), friction drawn over the identification range.", "",
+        "simulator: 4 s triangle ramps at 250 Hz (1000 samples), friction drawn over the identification range.",
+        "Work units of at most 16 logs of one length: 200 logs are 13 units (12 of 16, one of 8), 32 are 2.", "",
         "| setting | run | logs | wall s | CPU s | logs/min | logs per core-minute | x serial | results = serial |"
         " new cache entries |", "|---|---|---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in rows:
@@ -198,7 +266,8 @@ def main():
                      f"{r['per_min']:.2f} | {r['per_core_min']:.2f} | "
                      f"{base[r['setting']]['wall'] / r['wall']:.2f} | {r['same']} | {r['new']} |")
     lines += ["", "Wall time includes starting the process (and the cluster: its workers import JAX and valvejax). "
-              "'x serial' is the serial run's wall time over this run's (throughput ratio, side by side). "
+              "The first row of each setting fills the shared cache; the others find every program in it. "
+              "'x serial' is the warm serial run's wall time over this run's (throughput ratio, side by side). "
               "'results = serial': summary.csv byte for byte and every valve file but its wall time.", ""]
     lines += ["## A fresh worker's first work unit (1 worker, 32 logs in 2 units of 16, quick fit)", "",
               "| cache | per-log time, first unit s | later unit s | first / later | new cache entries |",
@@ -220,7 +289,6 @@ def main():
               "rows' per-log cost. A warm shared cache adds no entries (the hit rate is 100 % once each length's "
               "programs exist).",
               "- No GPU was lent to this task: the vmapped batch was not timed on one.", ""]
-    lines += ["Notes: " + "; ".join(notes) + "."]
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
     with open(a.out, "w") as fh:
         fh.write("\n".join(lines) + "\n")

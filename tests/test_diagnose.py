@@ -248,10 +248,11 @@ def _short(reason):
         "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
     "coil_drift",
     pytest.param("force_saturation", marks=pytest.mark.xfail(strict=True, reason=(
-        "regressed, measured 2026-12-15: ranks first but `partial`, its refit ends at 2.19 % (floor 1.15 %) on "
-        "commits 6b73ad8 and 8487073 (also with release_if_needed disabled, and with the old HAC bandwidth); "
-        "`supported` at 1.15 % on commits 9e3572b, 7c785db, f7296d0, 2ef46a8 and d5530c8, deterministic on both "
-        "sides: the first failing commit is 6b73ad8, the `_scaled_residual` refactor of _diagnose/diagnose.py"))),
+        "measured 2026-12-15: ranks first but `partial`, its refit ends at 2.19 % (floor 1.15 %). Not a logic "
+        "regression: commit 6b73ad8 divides the residual by the span in NumPy instead of JAX, which moves the "
+        "screen's size estimate by one ulp (0.17468586635376596 vs ...593), and `vj.fit` from those two starts "
+        "ends at cost 40.7 vs 11.19 (x1.001: 40.7 again). The 1.15 % of earlier commits was a lucky start; "
+        "the identification run of confirm_refit needs starts that do not hinge on the last bit"))),
     pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
         "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),

@@ -154,6 +154,92 @@ def test_killed_run_resumes(fleet):
     assert _valve_files(out) == _valve_files(fleet["serial"])
 
 
+def test_existing_cluster_by_address_equals_serial(fleet):
+    """`--scheduler ADDRESS`: a scheduler and two workers started as a cluster's operator starts them
+    (`dask scheduler`, `dask worker`, without valvejax's environment: the workers set it up themselves)."""
+    d = fleet["dir"] / "existing"
+    d.mkdir()
+    sf = str(d / "scheduler.json")
+    env = {k: v for k, v in fleet["env"].items() if k != "VALVEJAX_CACHE_DIR"}
+    dask_cli = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    procs = [subprocess.Popen([*dask_cli, "--scheduler-file", sf, "--port", "0", "--dashboard-address", ":0"],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        t0 = time.time()
+        while not os.path.exists(sf) and time.time() - t0 < 60:
+            time.sleep(0.1)
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", sf,
+                                       "--nthreads", "1", "--nworkers", "2"], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+        with open(sf) as fh:
+            address = json.load(fh)["address"]
+        out = d / "out"
+        p = _identify(fleet["logs"], out, fleet["env"], "--scheduler", address)
+        assert p.returncode == 1, p.stderr[-2000:]
+        assert f"cluster: {address}" in p.stderr
+        assert _summary(out) == _summary(fleet["serial"])
+        assert _valve_files(out) == _valve_files(fleet["serial"])
+    finally:
+        for pr in procs[::-1]:
+            pr.terminate()
+        for pr in procs:
+            try:
+                pr.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                pr.kill()
+
+
+@pytest.mark.slow
+def test_diagnose_on_a_cluster_equals_serial(fleet):
+    """`diagnose --workers 2`: the confirmation refits run as tasks; diagnosis.json equals the serial one's
+    (bit for bit, wall times aside)."""
+    lg = os.path.join(os.path.dirname(R.__file__), "..", "valvejax", "data", "hidden_flow_force.csv")
+    valve = fleet["dir"] / "thesis.valve.json"
+    valve.write_text('{"preset": "thesis"}')
+    outs = {}
+    for tag, extra in (("serial", []), ("cluster", ["--workers", "2"])):
+        out = fleet["dir"] / f"diagnose_{tag}"
+        p = subprocess.run([sys.executable, "-m", "valvejax", "diagnose", lg, "--valve", str(valve), "--fit", "Fc,Fs",
+                            "--candidates", "flow_force,coil_drift,overlap", "--confirm", "1", "--max-iter", "8",
+                            "--out", str(out), *extra], env=fleet["env"], capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stderr[-2000:]
+        with open(out / "diagnosis.json") as fh:
+            outs[tag] = _without_times(json.load(fh))
+    assert outs["cluster"] == outs["serial"]
+    assert outs["serial"]["verdict"] == "flow_force"
+
+
+def _without_times(d):
+    if isinstance(d, dict):
+        return {k: _without_times(v) for k, v in d.items() if k not in ("time_s", "seconds")}
+    if isinstance(d, list):
+        return [_without_times(v) for v in d]
+    return d
+
+
+def _square_or_die(x):
+    if x < 0:
+        os._exit(3)  # the worker process dies, as one killed by the OOM killer does
+    return x * x
+
+
+def test_a_unit_whose_worker_dies_twice_is_reported_and_the_others_finish(monkeypatch):
+    import argparse
+
+    import cloudpickle
+
+    from valvejax._cli import fleet as F
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test file
+    monkeypatch.setenv("XLA_FLAGS", "")  # Cluster sets it for its workers; restored after the test
+    seen = []
+    with F.Cluster(argparse.Namespace(workers=2, scheduler=None), quiet=True) as cl:
+        out = cl.map(_square_or_die, [(2,), (-1,), (3,)], on_done=lambda k, v: seen.append(k))
+    assert out[0] == 4 and out[2] == 9
+    assert isinstance(out[1], F.WorkerDied) and "died 2 times" in str(out[1])
+    assert sorted(seen) == [0, 1, 2]
+
+
 def test_no_dask_without_cluster_options_and_no_computation_at_import():
     code = ("import sys, valvejax, valvejax._cli.main, valvejax._cli.identify, valvejax._cli.diagnose\n"
             "from jax._src import xla_bridge\n"

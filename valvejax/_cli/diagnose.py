@@ -79,7 +79,7 @@ def run(args):
     t0 = time.perf_counter()
     kw = dict(names=names, candidates=cands, n_confirm=args.confirm, alpha=args.alpha, max_iter=args.max_iter)
     if cluster:
-        with Cluster(args) as cl:
+        with Cluster(args, preload=__name__) as cl:
             dg, _ = diagnose_to(args.out, valve, logs, map_fn=cl.map, **kw)
     else:
         dg, _ = diagnose_to(args.out, valve, logs, **kw)

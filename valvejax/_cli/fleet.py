@@ -30,6 +30,7 @@ task's items are reported as failed (`WorkerDied`). What a task writes, it
 writes atomically itself, so nothing already written is lost.
 """
 
+import importlib.util
 import logging
 import os
 import sys
@@ -41,8 +42,7 @@ from .common import check_number
 ONE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false"
 """XLA's CPU options of every command-line process, serial or worker: single-threaded Eigen. A multithreaded
 contraction sums in another order, so a worker's results would differ from the serial run's in the last bits;
-with the same options they are equal bit for bit (tests/test_fleet.py). The model's work is a long chain of
-small steps, which a second Eigen thread does not speed up (benchmarks/results/bench_fleet.md)."""
+with the same options they are equal bit for bit (tests/test_fleet.py)."""
 
 WORKER_ENV = {
     "OMP_NUM_THREADS": "1",
@@ -142,14 +142,20 @@ def run_on_worker(fn, env, item):
 class Cluster:
     """A Dask client for one command: `with Cluster(args) as cl: cl.map(...)`.
 
-    **Arguments:** the command's parsed options (`--workers`, `--scheduler`)."""
+    **Arguments:** the command's parsed options (`--workers`, `--scheduler`);
+    `quiet`: no messages; `preload`: a module a local worker imports as it
+    starts (the command's own, so that its first task does not wait for JAX
+    to import). A local cluster's workers start in the background: the
+    command reads its logs meanwhile."""
 
-    def __init__(self, args, *, quiet: bool = False):
+    def __init__(self, args, *, quiet: bool = False, preload: str | None = None):
         self.workers = getattr(args, "workers", None)
         self.scheduler = getattr(args, "scheduler", None)
         self.quiet = quiet
+        self.preload = preload
         self.client = self.cluster = None
         self.env = {"pin": self.workers is not None, "cache_root": cache_root()}
+        self._config = None
 
     def __enter__(self):
         import dask  # the optional dependency: only a command run with --workers or --scheduler imports it
@@ -164,22 +170,23 @@ class Cluster:
             except (OSError, TimeoutError) as exc:
                 raise UsageError(f"--scheduler {self.scheduler}: cannot connect ({exc})") from None
             self._say(f"cluster: {self.scheduler}, {len(self.client.scheduler_info()['workers'])} worker(s), "
-                      f"dashboard {self.client.dashboard_link}")
+                      f"dashboard {self._dashboard()}")
             return self
         use_one_thread_xla()
         environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
         environ.update(WORKER_ENV, XLA_FLAGS=os.environ["XLA_FLAGS"])
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
-                              # a task whose worker dies fails at once; this class submits it once more itself
-                              "distributed.scheduler.allowed-failures": 0}):
-            self.cluster = distributed.LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                                    dashboard_address=":0", silence_logs=logging.ERROR)
-            self.client = distributed.Client(self.cluster)
-        try:
-            link = self.client.dashboard_link
-        except Exception:  # noqa: BLE001  (no bokeh: no dashboard)
-            link = "not available (pip install bokeh)"
-        self._say(f"cluster: local, {self.workers} worker(s) of 1 thread, dashboard {link}")
+        # kept for the cluster's life: its nannies read it when they start (in the background, and again
+        # when one restarts a dead worker)
+        self._config = dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
+                                        # a task whose worker dies fails at once; `map` submits it once more
+                                        "distributed.scheduler.allowed-failures": 0})
+        self._config.__enter__()
+        self.cluster = distributed.LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
+                                                dashboard_address=":0", silence_logs=logging.ERROR,
+                                                preload=[self.preload] if self.preload else None)
+        self.client = distributed.Client(self.cluster)
+        self.cluster.scale(self.workers)  # returns at once; the workers start while the command reads its input
+        self._say(f"cluster: local, {self.workers} worker(s) of 1 thread, dashboard {self._dashboard()}")
         return self
 
     def __exit__(self, *exc):
@@ -189,7 +196,15 @@ class Cluster:
                     c.close()
                 except Exception:  # noqa: BLE001  (closing a broken cluster must not hide the real error)
                     pass
+        if self._config is not None:
+            self._config.__exit__(None, None, None)
         return False
+
+    def _dashboard(self):
+        """The dashboard's address (Dask serves it only where bokeh is installed)."""
+        if importlib.util.find_spec("bokeh") is None:
+            return "not served (it needs bokeh: pip install 'valvejax[dask]')"
+        return self.client.dashboard_link
 
     def _say(self, text):
         if not self.quiet:

@@ -9,6 +9,7 @@ Results are written atomically; a re-run skips logs already done unless
 """
 
 import argparse
+import contextlib
 import csv
 import hashlib
 import json
@@ -226,58 +227,60 @@ def run(args):
     os.makedirs(args.out, exist_ok=True)
     if args.joint:
         return _run_joint(args, valve, names)
-    book = _Results(args.out, _header(names))
-    settings = _settings(args)
-    n_bad, n_done, n_new, todo = 0, 0, 0, []
-    bar = tqdm(args.logs, desc="identify: read", unit="log", file=sys.stderr, disable=args.quiet)
-    for path in bar:
-        name = book.name_for(path)
-        try:
-            lg = _read(args, path)
-            job = {"log": os.path.abspath(path), "sha256": _sha256_file(path), "settings_sha256": settings}
-        except (LogError, ValueError, OSError) as exc:
-            n_bad += 1
-            book.put(name, _row(path, names, err=str(exc)))
-            bar.write(f"{path}: skipped: {_why(path, exc)}", file=sys.stderr)
-            continue
-        if not args.redo and book.job_in(name) == job:
-            n_done += 1
-            if not book.has_row(name):
-                book.put(name, _row_from_file(path, os.path.join(args.out, name), names))
-            continue
-        for note in lg.notes:
-            bar.write(f"{path}: {note}", file=sys.stderr)
-        book.reserve(name, path)
-        todo.append((path, name, job, lg))
-    chunks = _chunks(todo)
-    settings_d = {k: getattr(args, k) for k in _SETTING_KEYS}
+    with contextlib.ExitStack() as stack:
+        # a local cluster's workers start (and import JAX) while this process reads the logs
+        cl = stack.enter_context(Cluster(args, quiet=args.quiet, preload=__name__)) if cluster else None
+        book = _Results(args.out, _header(names))
+        settings = _settings(args)
+        n_bad, n_done, n_new, todo = 0, 0, 0, []
+        bar = tqdm(args.logs, desc="identify: read", unit="log", file=sys.stderr, disable=args.quiet)
+        for path in bar:
+            name = book.name_for(path)
+            try:
+                lg = _read(args, path)
+                job = {"log": os.path.abspath(path), "sha256": _sha256_file(path), "settings_sha256": settings}
+            except (LogError, ValueError, OSError) as exc:
+                n_bad += 1
+                book.put(name, _row(path, names, err=str(exc)))
+                bar.write(f"{path}: skipped: {_why(path, exc)}", file=sys.stderr)
+                continue
+            if not args.redo and book.job_in(name) == job:
+                n_done += 1
+                if not book.has_row(name):
+                    book.put(name, _row_from_file(path, os.path.join(args.out, name), names))
+                continue
+            for note in lg.notes:
+                bar.write(f"{path}: {note}", file=sys.stderr)
+            book.reserve(name, path)
+            todo.append((path, name, job, lg))
+        chunks = _chunks(todo)
+        settings_d = {k: getattr(args, k) for k in _SETTING_KEYS}
 
-    def report(o):
-        nonlocal n_bad, n_new
-        book.put(o["name"], o["row"])
-        tqdm.write(o["line"], file=sys.stderr)
-        if o["failed"]:
-            n_bad += 1
-        elif o["new"]:
-            n_new += 1
+        def report(o):
+            nonlocal n_bad, n_new
+            book.put(o["name"], o["row"])
+            tqdm.write(o["line"], file=sys.stderr)
+            if o["failed"]:
+                n_bad += 1
+            elif o["new"]:
+                n_new += 1
 
-    if cluster:
-        with Cluster(args, quiet=args.quiet) as cl, \
-                tqdm(total=len(todo), desc="identify", unit="log", file=sys.stderr, disable=args.quiet) as lbar:
-            def chunk_done(c, value):
-                items = [(path, name, job) for path, name, job, _ in chunks[c]]
-                outs = value if isinstance(value, list) else _recover(args.out, items, names, value)
-                for o in outs:
-                    report(o)
-                lbar.update(len(items))
+        if cl is not None:
+            with tqdm(total=len(todo), desc="identify", unit="log", file=sys.stderr, disable=args.quiet) as lbar:
+                def chunk_done(c, value):
+                    items = [(path, name, job) for path, name, job, _ in chunks[c]]
+                    outs = value if isinstance(value, list) else _recover(args.out, items, names, value)
+                    for o in outs:
+                        report(o)
+                    lbar.update(len(items))
 
-            cl.map(fit_chunk_task, [(settings_d, [(path, name, job) for path, name, job, _ in ch]) for ch in chunks],
-                   on_done=chunk_done)
-    else:
-        for chunk in chunks:
-            if not args.quiet:
-                print(f"identify: fitting {len(chunk)} log(s) of {chunk[0][3].n} samples", file=sys.stderr)
-            _fit_chunk(args, valve, names, [it[:3] for it in chunk], [it[3] for it in chunk], report)
+                units = [(settings_d, [(path, name, job) for path, name, job, _ in ch]) for ch in chunks]
+                cl.map(fit_chunk_task, units, on_done=chunk_done)
+        else:
+            for chunk in chunks:
+                if not args.quiet:
+                    print(f"identify: fitting {len(chunk)} log(s) of {chunk[0][3].n} samples", file=sys.stderr)
+                _fit_chunk(args, valve, names, [it[:3] for it in chunk], [it[3] for it in chunk], report)
     counts = {st: sum(1 for r in book.rows.values() if r.get("status") == st) for st in ("ok", "suspect", "failed")}
     print(f"identified {n_new} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit; "
           f"{n_bad} failed); {book.path} now holds {counts['ok']} ok, {counts['suspect']} suspect, "

@@ -180,8 +180,8 @@ def main():
         cache = os.path.join(work, "cache")
         logs = make_logs(os.path.join(work, "logs_200"), a.only_scale)  # the first N of the quick runs' logs
         walls, ref, same = {}, None, "yes"
-        for tag, opts in (("serial", []), ("2 workers", ["--workers", "2"])):
-            out = os.path.join(work, f"scale_{len(opts)}")
+        for tag, opts in (("serial", []), ("2 workers", ["--workers", "2"]), ("serial, again", [])):
+            out = os.path.join(work, f"scale_{len(walls)}")
             shutil.rmtree(out, ignore_errors=True)
             r = identify(logs, out, cache, *opts)
             walls[tag] = r
@@ -190,14 +190,17 @@ def main():
                 same = "NO"
             ref = ref or res
             print(tag, r["wall"], r["cpu"], r["new_entries"], flush=True)
-        s_, w_ = walls["serial"], walls["2 workers"]
+        s_, w_, s2 = walls["serial"], walls["2 workers"], walls["serial, again"]
         lines = [f"## The issue's batch at the CLI defaults: {a.only_scale} logs (units of 16; the cache warm from the "
                  "runs above)", "",
                  "| run | wall s | CPU s | logs/min | x serial | new cache entries |", "|---|---:|---:|---:|---:|---:|",
                  f"| serial | {s_['wall']:.0f} | {s_['cpu']:.0f} | {60 * a.only_scale / s_['wall']:.2f} | 1.00 | "
                  f"{s_['new_entries']} |",
                  f"| Dask, 2 workers | {w_['wall']:.0f} | {w_['cpu']:.0f} | {60 * a.only_scale / w_['wall']:.2f} | "
-                 f"{s_['wall'] / w_['wall']:.2f} | {w_['new_entries']} |", "",
+                 f"{s_['wall'] / w_['wall']:.2f} | {w_['new_entries']} |",
+                 f"| serial, again (nothing left to compile) | {s2['wall']:.0f} | {s2['cpu']:.0f} | "
+                 f"{60 * a.only_scale / s2['wall']:.2f} | {s2['wall'] / w_['wall']:.2f} (2 workers over this) | "
+                 f"{s2['new_entries']} |", "",
                  f"Results equal to the serial run's (summary.csv, valve files but their wall time): {same}.", ""]
         with open(a.out, "a") as fh:
             fh.write("\n" + "\n".join(lines) + "\n")

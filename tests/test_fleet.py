@@ -154,6 +154,7 @@ def test_killed_run_resumes(fleet):
     assert _valve_files(out) == _valve_files(fleet["serial"])
 
 
+@pytest.mark.slow  # passed 2026-12-15 (in the full slow + default run of this file); slow to keep the suite in 12 min
 def test_existing_cluster_by_address_equals_serial(fleet):
     """`--scheduler ADDRESS`: a scheduler and two workers started as a cluster's operator starts them
     (`dask scheduler`, `dask worker`, without valvejax's environment: the workers set it up themselves)."""

@@ -13,6 +13,8 @@ Never import valvejax here: this is the oracle the tests judge it against.
 """
 
 import dataclasses
+import gzip
+import os
 import math
 import time as _time
 
@@ -1079,10 +1081,10 @@ class ClosedLoop:
     wall_s: float = 0.0
 
 
-def _coulomb_viscous_step(q, v, h, Fd, M, Fv, Fc):
-    """Exact solution of M v' = Fd - Fv v - Fc sign(v) over h with sticking
-    (v = 0 stays while |Fd| <= Fc). Fd, the driving force, is constant (N)."""
-    a = Fv / M
+def _coulomb_viscous_step(q, v, h, Fd, M, Fv, Fc, dFv=0.0):
+    """Exact solution of M v' = Fd - Fv_s v - Fc sign(v) over h with sticking
+    (v = 0 stays while |Fd| <= Fc). Fd, the driving force, is constant (N);
+    the viscous coefficient Fv_s = Fv + dFv sign(v) may differ by direction."""
     while h > 0.0:
         if v == 0.0:
             if abs(Fd) <= Fc:
@@ -1090,7 +1092,9 @@ def _coulomb_viscous_step(q, v, h, Fd, M, Fv, Fc):
             s = 1.0 if Fd > 0 else -1.0
         else:
             s = 1.0 if v > 0 else -1.0
-        v_inf = (Fd - Fc * s) / Fv
+        Fvs = Fv + dFv * s
+        a = Fvs / M
+        v_inf = (Fd - Fc * s) / Fvs
         tau0 = math.inf
         if v_inf * s <= 0.0 and v != 0.0 and v_inf != 0.0:  # decelerates through zero
             tau0 = math.log((v - v_inf) / (-v_inf)) / a
@@ -1110,7 +1114,8 @@ def emps_closed_loop(params=None, t=None, q_ref=None, pulse_V=None, controller=N
     sample times t (s); returns q, v, u, force at t.
 
     params: M (kg), Fv (N s/m), Fc (N), offset (N), gtau (N/V) (EMPS_IDIM
-    for missing ones); with friction "lugre" also Fs (N), vs (m/s), sigma0
+    for missing ones), dFv (N s/m, default 0: the viscous coefficient is
+    Fv + dFv moving towards +q and Fv - dFv towards -q; coulomb_viscous only); with friction "lugre" also Fs (N), vs (m/s), sigma0
     (N/m), sigma1 (N s/m) (EMPS_LUGRE_DEFAULTS; F = sigma0 z + sigma1 dz/dt +
     Fv v). controller: kp (1/s), kv (V/(m/s)), u_max (V), dt (s, for the
     derivative), position_filter (c0, c1). pulse_V: a voltage per sample
@@ -1127,6 +1132,7 @@ def emps_closed_loop(params=None, t=None, q_ref=None, pulse_V=None, controller=N
     q_ref = np.asarray(q_ref, float)
     pulse = np.zeros_like(t) if pulse_V is None else np.asarray(pulse_V, float)
     M, Fv, Fc, off, gt = (float(p[k]) for k in ("M", "Fv", "Fc", "offset", "gtau"))
+    dFv = float(p.get("dFv", 0.0))  # a viscous coefficient differing by direction: Fv +- dFv (coulomb_viscous)
     kp, kv, umax, dt = float(c["kp"]), float(c["kv"]), float(c["u_max"]), float(c["dt"])
     c0, c1 = (float(x) for x in c["position_filter"])
     n = len(t)
@@ -1156,7 +1162,7 @@ def emps_closed_loop(params=None, t=None, q_ref=None, pulse_V=None, controller=N
         Fd = gt * u - off
         q_prev, qf_prev = q, qf
         if friction == "coulomb_viscous":
-            q, v = _coulomb_viscous_step(q, v, h, Fd, M, Fv, Fc)
+            q, v = _coulomb_viscous_step(q, v, h, Fd, M, Fv, Fc, dFv)
         else:
             def f(_, y, Fd=Fd):
                 qq, vv, zz = y
@@ -1178,12 +1184,14 @@ def relerr_pct(y, yhat):
     return float(100.0 * np.linalg.norm(y - yhat) / np.linalg.norm(y))
 
 
-EMPS_CSV = "/work/shared/data/emps/emps_estimation.csv"
+EMPS_CSV = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "valvejax", "data", "emps_estimation.csv.gz")
+"""The EMPS estimation record as shipped in the package (gzip; read here as a file, valvejax is not imported)."""
 
 
 def read_emps(path=EMPS_CSV):
-    """The EMPS record: dict(t, q_ref, q, u) (s, m, m, V)."""
-    with open(path, encoding="utf-8") as fh:
+    """The EMPS record: dict(t, q_ref, q, u) (s, m, m, V); a `.gz` file is decompressed."""
+    opener = gzip.open if str(path).endswith(".gz") else open
+    with opener(path, "rt", encoding="utf-8") as fh:
         lines = [ln for ln in fh.read().splitlines() if ln.strip() and not ln.startswith("#")]
     cols = [c.strip() for c in lines[0].split(",")]
     data = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])

@@ -49,6 +49,14 @@ from ._model.params import (  # noqa: E402
     valve_to_dict as valve_to_dict,
 )
 from ._model.valve import Valve as Valve, evaluate as evaluate  # noqa: E402
+from ._model.axis import AbstractController as AbstractController, Axis as Axis, PDVelocity as PDVelocity  # noqa: E402
+from ._model.axis_library import (  # noqa: E402
+    AXIS_LIBRARY as AXIS_LIBRARY,
+    DirectionalViscous as DirectionalViscous,
+    PositionForce as PositionForce,
+    QuadraticDrag as QuadraticDrag,
+)
+from ._model.params import emps as emps  # noqa: E402
 
 # signals and drives
 from ._drives import (  # noqa: E402
@@ -96,6 +104,10 @@ from ._solve.methods import (  # noqa: E402
     LockedRK4 as LockedRK4,
     StepPolicy as StepPolicy,
 )
+from ._solve.closed_loop import (  # noqa: E402
+    ClosedLoopSolution as ClosedLoopSolution,
+    simulate_closed_loop as simulate_closed_loop,
+)
 from ._solve.simulate import (  # noqa: E402
     Solution as Solution,
     check as check,
@@ -128,6 +140,8 @@ from ._data.io import (  # noqa: E402
     write_log as write_log,
 )
 from ._data.log import (  # noqa: E402
+    ClosedLoopLog as ClosedLoopLog,
+    closed_loop_log_from_arrays as closed_loop_log_from_arrays,
     Log as Log,
     log_from_arrays as log_from_arrays,
     log_from_dataframe as log_from_dataframe,
@@ -143,6 +157,12 @@ from ._data.synthetic import hidden_effect_log as hidden_effect_log, synthetic_l
 
 # fitting
 from ._fit.batch import fit_many as fit_many  # noqa: E402
+from ._fit.closed_loop import (  # noqa: E402
+    ClosedLoopFit as ClosedLoopFit,
+    closed_loop_errors as closed_loop_errors,
+    closed_loop_outputs as closed_loop_outputs,
+    fit_closed_loop as fit_closed_loop,
+)
 from ._fit.fit import FitResult as FitResult, fit as fit  # noqa: E402
 from ._fit.problem import model_output as model_output, residual_fn as residual_fn  # noqa: E402
 from ._fit.starts import DEFAULT_RANGE as DEFAULT_RANGE, GlobalRange as GlobalRange  # noqa: E402
@@ -155,6 +175,10 @@ from ._diagnose.diagnose import (  # noqa: E402
     diagnose as diagnose,
     refit as refit,
     score_tests as score_tests,
+)
+from ._diagnose.closed_loop import (  # noqa: E402
+    ClosedLoopDiagnosis as ClosedLoopDiagnosis,
+    diagnose_closed_loop as diagnose_closed_loop,
 )
 from ._diagnose.journal import Journal as Journal  # noqa: E402
 

@@ -12,7 +12,12 @@ from .._data.io import load_valve, save_valve, write_json_atomic
 from .._data.io import read_log
 from .._diagnose.diagnose import diagnose, refit
 from .._diagnose.journal import Journal
-from .._model.params import thesis
+from .._data.log import ClosedLoopLog
+from .._diagnose.closed_loop import diagnose_closed_loop
+from .._fit.closed_loop import default_names, fit_closed_loop
+from .._model.axis import Axis
+from .._model.axis_library import AXIS_LIBRARY
+from .._model.params import LUGRE, thesis
 from ..plots.diagnose import plot_journal, plot_ranking
 from .._results import LogError
 from .common import add_out, add_valve, check_number
@@ -29,8 +34,9 @@ def add_parser(sub):
     p.add_argument("logs", nargs="+", metavar="LOG", help="ramp log CSV files of one valve (fitted jointly)")
     add_valve(p, required=True)
     add_log_columns(p)
-    p.add_argument("--fit", default="Fc,Fs,vs,sigma0,sigma1,sigma2",
-                   help="parameters refitted with each candidate (default: LuGre)")
+    p.add_argument("--fit", default=None,
+                   help="parameters refitted with each candidate (default: LuGre's Fc,Fs,vs,sigma0,sigma1,sigma2; "
+                   "for a closed-loop valve file M, Fv, offset and the friction's)")
     p.add_argument("--candidates", default="", help="comma-separated effects to test (default: all registered)")
     p.add_argument("--confirm", type=int, default=3,
                    help="refit the N candidates with the largest score statistics and the N with the largest share "
@@ -74,8 +80,10 @@ def run(args):
         print(f"skipped: {e}", file=sys.stderr)
     if not logs:
         raise LogError("no readable log" + (f": {errors[0]}" if len(errors) == 1 else ""))
-    names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
     cands = [c.strip() for c in args.candidates.split(",") if c.strip()] or None
+    if isinstance(valve, Axis):
+        return _run_closed_loop(args, valve, logs, errors, cands, cluster)
+    names = tuple(n.strip() for n in (args.fit or ",".join(LUGRE)).split(",") if n.strip())
     t0 = time.perf_counter()
     kw = dict(names=names, candidates=cands, n_confirm=args.confirm, alpha=args.alpha, max_iter=args.max_iter)
     if cluster:
@@ -87,6 +95,38 @@ def run(args):
     for r in dg.ranking[:5]:
         after = "" if r["nrmse_after"] is None else f", NRMSE after {100 * r['nrmse_after']:.2f} %"
         print(f"  {r['effect']:20s} LM {r['statistic']:9.1f}  p {r['p_value']:.2g}{after}")
+    print(f"-> {os.path.join(args.out, 'diagnosis.json')}")
+    return 1 if errors else 0
+
+
+def _run_closed_loop(args, axis, recs, errors, cands, cluster):
+    """`diagnose` on closed-loop records (a valve file with preset emps): the baseline refitted from the valve
+    file's values, then each candidate of the axis library refitted with it (`diagnose_closed_loop`)."""
+    bad = [r.path for r in recs if not isinstance(r, ClosedLoopLog)]
+    if bad:
+        raise LogError(f"{bad[0]}: not a closed-loop record (no 'q_ref' column), but the valve file is a closed-loop "
+                       "one (preset emps)")
+    names = default_names(axis) if args.fit is None else tuple(n.strip() for n in args.fit.split(",") if n.strip())
+    t0 = time.perf_counter()
+    base = fit_closed_loop(axis, recs, names, max_iter=args.max_iter)
+    if cluster:
+        with Cluster(args, preload=__name__) as cl:
+            dg = diagnose_closed_loop(base, recs, cands or AXIS_LIBRARY, max_iter=args.max_iter, map_fn=cl.map)
+    else:
+        dg = diagnose_closed_loop(base, recs, cands or AXIS_LIBRARY, max_iter=args.max_iter)
+    os.makedirs(args.out, exist_ok=True)
+    d = dg.to_dict()
+    d["logs"] = [r.path for r in recs]
+    write_json_atomic(os.path.join(args.out, "diagnosis.json"), d)
+    best = dg.refits[dg.verdict] if dg.verdict else base
+    save_valve(best.axis, os.path.join(args.out, "diagnosed.valve.json"),
+               extra={"diagnosis": {"verdict": dg.verdict, "verdict_kind": dg.verdict_kind,
+                                    "fit": best.to_dict()}})
+    print(f"diagnosed {len(recs)} closed-loop record(s) in {time.perf_counter() - t0:.0f} s: "
+          f"{dg.verdict or 'no verdict'} ({dg.verdict_kind}); {dg.remaining}")
+    for r in dg.ranking:
+        print(f"  {r['effect']:20s} Wald {r['statistic']:9.1f}  p {r['p_value']:.2g}  force error "
+              f"{r['relerr_u_before']:.3f} -> {r['relerr_u_after']:.3f} %")
     print(f"-> {os.path.join(args.out, 'diagnosis.json')}")
     return 1 if errors else 0
 

@@ -20,9 +20,12 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import __version__
+from .._data.log import ClosedLoopLog
 from .._fit.batch import fit_many
+from .._fit.closed_loop import default_names, fit_closed_loop
 from .._fit.fit import fit
 from .._fit.lm import progress_to
+from .._model.axis import Axis
 from .._model.effects import make_effect
 from .._model.params import LUGRE, param_names, thesis
 from .._data.io import read_log, shipped_log
@@ -39,9 +42,10 @@ def add_parser(sub):
                        "(CSV per contract.md). Writes <log>.valve.json per log and summary.csv into --out.")
     p.add_argument("logs", nargs="+", metavar="LOG", help="ramp log CSV files")
     add_valve(p)
-    p.add_argument("--fit", default=",".join(LUGRE),
+    p.add_argument("--fit", default=None,
                    help="comma-separated parameters to fit (flat names, effect ones as effect.param); "
-                   f"default {','.join(LUGRE)}")
+                   f"default {','.join(LUGRE)}; for a closed-loop valve file (preset emps): M, Fv, offset and "
+                   "the friction's")
     p.add_argument("--effects", default="",
                    help="comma-separated library effects to add at their null value; their parameters are fitted too")
     p.add_argument("--joint", action="store_true", help="fit all logs jointly (one valve, per-log offsets)")
@@ -78,6 +82,8 @@ def _valve_for(args):
 
 
 def _names(args, valve):
+    if args.fit is None:
+        return list(default_names(valve)) if isinstance(valve, Axis) else list(LUGRE)
     names = [n.strip() for n in args.fit.split(",") if n.strip()]
     for e in [e.strip() for e in args.effects.split(",") if e.strip()]:
         names += [n for n in param_names(valve) if n.startswith(e + ".") and n not in names]
@@ -109,7 +115,7 @@ def _sha256_file(path):
 def _settings(args):
     """What, besides the log's content, decides a fit's result (a re-run skips a log only when all are equal)."""
     valve = "thesis preset" if args.valve is None else _sha256_file(args.valve)
-    d = {"valve": valve, "fit": args.fit, "effects": args.effects, "joint": bool(args.joint),
+    d = {"valve": valve, "fit": args.fit if args.fit is not None else ",".join(LUGRE), "effects": args.effects, "joint": bool(args.joint),
          "offsets": not args.no_offsets, "multistart": args.multistart, "max_iter": args.max_iter,
          "columns": [args.time, args.voltage, args.current, args.output], "valvejax": __version__}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
@@ -225,6 +231,11 @@ def run(args):
     valve = _valve_for(args)
     names = _names(args, valve)
     os.makedirs(args.out, exist_ok=True)
+    if isinstance(valve, Axis):
+        if cluster:
+            raise UsageError("a closed-loop valve file (preset emps) is fitted in this process: drop "
+                             "--workers/--scheduler")
+        return _run_closed_loop(args, valve, names)
     if args.joint:
         return _run_joint(args, valve, names)
     with contextlib.ExitStack() as stack:
@@ -431,6 +442,76 @@ def _run_joint(args, valve, names):
     book.put("joint.valve.json", _row(label, names, res))
     print(res.summary())
     print(f"-> {rp}, {book.path}")
+    return 1 if n_bad else 0
+
+
+def _closed_loop_header(names):
+    h = ["log", "result", "status", "status_reason"]
+    for n in names:
+        h += [n, f"{n}_stderr"]
+    return h + ["relerr_q_pct", "relerr_u_pct", "fit_q_pct", "fit_u_pct", "noise_ratio", "n_iter", "converged"]
+
+
+def _closed_loop_row(path, names, res=None, err=None):
+    if res is None:
+        return [path, "failed", err] + [""] * (2 * len(names) + 7)
+    row = [path, res.status, res.status_reason]
+    for n in names:
+        row += [f"{res.values[n]:.6g}", f"{res.stderr[n]:.3g}"]
+    e, f = res.relerr_pct[0], res.fit_pct[0]
+    return row + [f"{e['q']:.4g}", f"{e['u']:.4g}", f"{f['q']:.3f}", f"{f['u']:.3f}", f"{res.noise_ratio:.3g}",
+                  str(res.n_iter), str(res.converged)]
+
+
+def _run_closed_loop(args, axis, names):
+    """`identify` on closed-loop records (a valve file with preset emps): one fit per record (or one joint fit)."""
+    book = _Results(args.out, _closed_loop_header(names))
+    settings = _settings(args)
+    recs, n_bad, n_done, n_new = [], 0, 0, 0
+    for path in args.logs:
+        name = "joint.valve.json" if args.joint else book.name_for(path)
+        try:
+            rec = _read(args, path)
+            if not isinstance(rec, ClosedLoopLog):
+                raise LogError(f"{path}: not a closed-loop record (no 'q_ref' column); the valve file is a "
+                               "closed-loop one (preset emps), which needs t,q_ref,q,u[,pulse_V]")
+        except (LogError, ValueError, OSError) as exc:
+            n_bad += 1
+            book.put(name if not args.joint else book.name_for(path), _closed_loop_row(path, names, err=str(exc)))
+            print(f"{path}: skipped: {_why(path, exc)}", file=sys.stderr)
+            continue
+        job = {"log": os.path.abspath(path), "sha256": _sha256_file(path), "settings_sha256": settings}
+        if not args.joint and not args.redo and book.job_in(name) == job:
+            n_done += 1
+            continue
+        recs.append((path, name, job, rec))
+    groups = [recs] if args.joint and recs else [[r] for r in recs]
+    for grp in groups:
+        label = "joint:" + "+".join(p for p, *_ in grp) if args.joint else grp[0][0]
+        name = "joint.valve.json" if args.joint else grp[0][1]
+        try:
+            res = fit_closed_loop(axis, [r for *_, r in grp], names, max_iter=args.max_iter)
+        except (ValueError, OSError) as exc:
+            n_bad += 1
+            book.put(name, _closed_loop_row(label, names, err=str(exc)))
+            print(f"{label}: failed: {exc}", file=sys.stderr)
+            continue
+        if res.status == "failed":
+            n_bad += 1
+            book.put(name, _closed_loop_row(label, names, err=res.status_reason))
+            print(f"{label}: failed: {res.status_reason} (no valve file written)", file=sys.stderr)
+            continue
+        ident = res.to_dict()
+        ident["job"] = grp[0][2] if not args.joint else {"logs": [os.path.abspath(p) for p, *_ in grp],
+                                                         "settings_sha256": settings}
+        save_valve(res.axis, os.path.join(args.out, name), extra={"identification": ident})
+        book.put(name, _closed_loop_row(label, names, res))
+        n_new += 1
+        print(f"{label}:\n{res.summary()}")
+    counts = {st: sum(1 for r in book.rows.values() if r.get("status") == st) for st in ("ok", "suspect", "failed")}
+    print(f"identified {n_new} closed-loop fit(s) of {len(args.logs)} record(s) ({n_done} already done, skipped; "
+          f"{n_bad} failed); {book.path} now holds {counts['ok']} ok, {counts['suspect']} suspect, "
+          f"{counts['failed']} failed")
     return 1 if n_bad else 0
 
 

@@ -7,6 +7,7 @@ file and an interrupted run leaves the previous version intact.
 """
 
 import csv
+import gzip
 import io
 import json
 import math
@@ -17,9 +18,10 @@ import numpy as np
 from jaxtyping import ArrayLike, Float  # noqa: F401
 
 from .._model.params import thesis, valve_from_dict, valve_to_dict
+from .._model.axis import Axis
 from .._model.valve import Valve
 from .._results import LogError, ValveFileError
-from .log import Log, parse_log_text
+from .log import ClosedLoopLog, Log, parse_log_text
 
 DATA_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
 """The folder of the data shipped in the package (valvejax/data)."""
@@ -83,9 +85,10 @@ def read_json(path):
         raise ValveFileError(f"{path}: cannot be read ({exc.strerror})") from None
 
 
-def read_log(path: str | os.PathLike, **kw) -> Log:
-    """Read and validate a ramp-log CSV (contract.md, "Measured log"). A
-    missing file, a folder or an unreadable file is a `LogError` naming the path.
+def read_log(path: str | os.PathLike, **kw) -> Log | ClosedLoopLog:
+    """Read and validate a ramp-log CSV (contract.md, "Measured log"), or a
+    closed-loop record (a `q_ref` column: "Closed-loop records"). A missing
+    file, a folder or an unreadable file is a `LogError` naming the path.
 
     **Arguments:**
 
@@ -93,7 +96,7 @@ def read_log(path: str | os.PathLike, **kw) -> Log:
     - `**kw`: the column options of `parse_log_text`: `time`, `voltage`,
       `current`, `output` (column names), `output_kind` ("q" or "p"), `resample`.
 
-    **Returns:** the validated `Log` (SI; output in L/min or bar).
+    **Returns:** the validated `Log` (SI; output in L/min or bar), or `ClosedLoopLog`.
     """
     path = os.fspath(path)
     if os.path.isdir(path):
@@ -105,6 +108,11 @@ def read_log(path: str | os.PathLike, **kw) -> Log:
             raw = fh.read()
     except OSError as exc:
         raise LogError(f"{path}: cannot be read ({exc.strerror})") from None
+    if path.endswith(".gz"):
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as exc:
+            raise LogError(f"{path}: not a valid gzip file ({exc})") from None
     return parse_log_text(raw, path, **kw)
 
 
@@ -135,26 +143,28 @@ def shipped_path(name: str) -> str:
     return os.path.join(DATA_DIR, name)
 
 
-def shipped_log(name: str = "ramp_valve_A.csv") -> Log:
-    """A log shipped in the package (`valvejax/data/`, described in its README.md).
+def shipped_log(name: str = "ramp_valve_A.csv") -> Log | ClosedLoopLog:
+    """A log shipped in the package (`valvejax/data/`, described in its
+    README.md): synthetic valve logs, and the real EMPS record
+    `emps_estimation.csv.gz` (a `ClosedLoopLog`).
 
     **Arguments:**
 
     - `name`: the file name.
 
-    **Returns:** the validated `Log`.
+    **Returns:** the validated `Log` or `ClosedLoopLog`.
     """
     return read_log(shipped_path(name))
 
 
-def load_valve(path: str | os.PathLike | None) -> Valve:
+def load_valve(path: str | os.PathLike | None) -> Valve | Axis:
     """Read a valve file (JSON, contract.md, "Valve file").
 
     **Arguments:**
 
     - `path`: the file, or None for the `thesis` preset.
 
-    **Returns:** the `Valve`.
+    **Returns:** the `Valve` (or the `Axis` of an `"emps"` file).
 
     **Raises:** `ValveFileError` for invalid JSON; `ValueError` naming the file
     for unknown or invalid contents.

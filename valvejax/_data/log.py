@@ -127,15 +127,125 @@ def _output_kind(colname: str) -> str:
     return "q"
 
 
+class ClosedLoopLog(eqx.Module):
+    """A validated closed-loop record (contract.md, "Closed-loop records"):
+    uniform samples of time, reference position, measured position and
+    control voltage, optionally a pulse voltage added to the controller's
+    output. Build one with `read_log` (a CSV with a `q_ref` column) or
+    `closed_loop_log_from_arrays`.
+
+    **Arguments:**
+
+    - `t`: time (s), uniform and increasing.
+    - `q_ref`: the reference position (m).
+    - `q`: the measured position (m).
+    - `u`: the control voltage (V).
+    - `pulse`: the voltage added before saturation (V), or None.
+    - `path`, `meta`, `notes`: as for `Log`.
+    """
+
+    t: Float[np.ndarray, " n"]
+    q_ref: Float[np.ndarray, " n"]
+    q: Float[np.ndarray, " n"]
+    u: Float[np.ndarray, " n"]
+    pulse: Float[np.ndarray, " n"] | None
+    path: str = eqx.field(static=True, default="<array>")
+    meta: tuple[str, ...] = eqx.field(static=True, default=())
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return int(np.shape(self.t)[0])
+
+    @property
+    def dt(self) -> float:
+        """The sample step (s)."""
+        return float((float(self.t[-1]) - float(self.t[0])) / (self.n - 1))
+
+    @property
+    def duration(self) -> float:
+        """Duration (s)."""
+        return float(self.t[-1]) - float(self.t[0])
+
+    @property
+    def name(self) -> str:
+        """The file name of `path`."""
+        return os.path.basename(self.path)
+
+    def segment(self, start_s: float, stop_s: float) -> "ClosedLoopLog":
+        """The samples with start_s <= t - t[0] < stop_s (s from the record's start), e.g. for a hold-out."""
+        k = (self.t - self.t[0] >= start_s) & (self.t - self.t[0] < stop_s)
+        return ClosedLoopLog(t=self.t[k], q_ref=self.q_ref[k], q=self.q[k], u=self.u[k],
+                             pulse=None if self.pulse is None else self.pulse[k], path=self.path, meta=self.meta,
+                             notes=self.notes + (f"samples {start_s:g}-{stop_s:g} s",))
+
+
+CLOSED_LOOP_RANGES = {"q_ref": (-100.0, 100.0), "q": (-100.0, 100.0), "u": (-1000.0, 1000.0),
+                      "pulse_V": (-1000.0, 1000.0)}
+"""Plausible ranges of a closed-loop record's columns (m, m, V, V): beyond them a unit is wrong (mm for m)."""
+
+
+def closed_loop_log_from_arrays(t: Float[ArrayLike, " n"], q_ref: Float[ArrayLike, " n"], q: Float[ArrayLike, " n"],
+                                u: Float[ArrayLike, " n"], pulse: Float[ArrayLike, " n"] | None = None, *,
+                                path: str = "<array>") -> ClosedLoopLog:
+    """A validated `ClosedLoopLog` from arrays (s, m, m, V, V); the same checks
+    as a file's (`LogError` naming the array and row)."""
+    arrs = {k: None if a is None else np.asarray(a, dtype=float).ravel()
+            for k, a in (("t", t), ("q_ref", q_ref), ("q", q), ("u", u), ("pulse_V", pulse))}
+    n = arrs["t"].shape[0]
+    for k, a in arrs.items():
+        if a is None:
+            continue
+        if a.shape[0] != n:
+            raise LogError(f"{path}: {k!r} has {a.shape[0]} samples, t has {n}")
+        bad = np.flatnonzero(~np.isfinite(a))
+        if bad.size:
+            raise LogError(f"{path}: column {k!r}, row {int(bad[0]) + 1}: value {a[bad[0]]!r} is not finite")
+    return _closed_loop_validated(path, arrs, (), line_of=None)
+
+
+def _closed_loop_validated(path, arrs, meta, *, line_of) -> ClosedLoopLog:
+    t = arrs["t"]
+    if t.shape[0] < 10:
+        raise LogError(f"{path}: only {t.shape[0]} data rows; a closed-loop record needs many more")
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        r = int(bad[0]) + 1
+        raise LogError(f"{path}: column 't', {_where(r, line_of)}: time not increasing ({t[r - 1]!r} then {t[r]!r})")
+    med = float(np.median(dt))
+    uneven = np.flatnonzero(np.abs(dt - med) > UNEVEN_REL_TOL * med)
+    if uneven.size:  # the controller runs at each sample: a record is never resampled
+        r = int(uneven[0]) + 1
+        raise LogError(f"{path}: column 't', {_where(r, line_of)}: uneven sampling (step {dt[r - 1]:g} s, median "
+                       f"{med:g} s); the controller runs at every sample of a closed-loop record, so it must be "
+                       "uniform")
+    for k, a in arrs.items():
+        if a is None or k == "t":
+            continue
+        lo, hi = CLOSED_LOOP_RANGES[k]
+        out = np.flatnonzero((a < lo) | (a > hi))
+        if out.size:
+            r = int(out[0])
+            raise LogError(f"{path}: column {k!r}, {_where(r, line_of)}: value {a[r]:g} is outside [{lo:g}, {hi:g}] "
+                           f"({'V' if k in ('u', 'pulse_V') else 'm: is it in mm?'})")
+    tu = t[0] + np.arange(t.shape[0]) * ((t[-1] - t[0]) / (t.shape[0] - 1))
+    return ClosedLoopLog(t=tu, q_ref=arrs["q_ref"], q=arrs["q"], u=arrs["u"], pulse=arrs["pulse_V"], path=str(path),
+                         meta=tuple(meta))
+
+
 def parse_log_text(raw: bytes, path: str = "<text>", *, time: str = "t", voltage: str = "u",
                    current: str | None = None, output: str | None = None, output_kind: str | None = None,
-                   resample: bool = True) -> Log:
+                   resample: bool = True) -> Log | ClosedLoopLog:
     """Parse and validate the bytes of a ramp-log CSV (contract.md); `path`
     names it in messages (`io.read_log` reads the file).
 
     Delimiter `,` `;` or tab is detected; with `;` or tab a decimal comma is
     accepted; a UTF-8 BOM and CRLF are fine; `#` lines before the header are
-    kept as metadata. Column names: `time`, `voltage`, `current` (default:
+    kept as metadata. A header with a `q_ref` column makes it a closed-loop
+    record (`ClosedLoopLog`: `t,q_ref,q,u[,pulse_V]`, never resampled).
+    Otherwise column names: `time`, `voltage`, `current` (default:
     `i` when present; a name given explicitly must exist) and `output`
     (default: `q`, else `p`). `output_kind` ("q" or "p") defaults to what the
     output's name suggests. Uneven sampling is resampled to the median step
@@ -185,6 +295,10 @@ def parse_log_text(raw: bytes, path: str = "<text>", *, time: str = "t", voltage
             vals[r] = v
         return vals
 
+    if "q_ref" in names:  # a closed-loop record: t, q_ref, q, u[, pulse_V]
+        arrs = {"t": column(time, "time"), "q_ref": column("q_ref", "q_ref"), "q": column("q", "output"),
+                "u": column(voltage, "voltage"), "pulse_V": column("pulse_V", "pulse") if "pulse_V" in names else None}
+        return _closed_loop_validated(path, arrs, tuple(meta), line_of=[ln for ln, _ in rows])
     if output is None:
         output = "q" if "q" in names else "p" if "p" in names else None
         if output is None:

@@ -68,6 +68,7 @@ from .._data.filters import noise_std
 from .._data.log import Log, as_logs
 from .. import _metrics as metrics
 from .._model.effects import EFFECTS, effect_params
+from .._model.axis_library import AXIS_LIBRARY
 from .._model.library import LIBRARY, typical_effect
 from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
@@ -327,7 +328,7 @@ def score_tests(fit: Refit, logs: Log | Sequence[Log], candidates: Sequence[str]
 
 
 def _library_order():
-    extra = [n for n in EFFECTS if n not in LIBRARY]
+    extra = [n for n in EFFECTS if n not in LIBRARY and n not in AXIS_LIBRARY]  # (a user's own effects)
     return list(LIBRARY) + extra
 
 

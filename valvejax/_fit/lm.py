@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._results import CONVERGED, LM_RESULTS, message
-from .problem import FitProblem, noise_floor_jnp, residual, residual_and_jacobian
+from .least_squares import AbstractLeastSquares
+from .problem import FitProblem
 
 
 class LMState(eqx.Module):
@@ -72,11 +73,13 @@ GN_REJECT_SE = 0.2  # see code 9
 
 
 @eqx.filter_jit
-def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, gtol: float, se_tol: float = 0.0):
-    """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)."""
-    r0, J0 = residual_and_jacobian(prob, theta0)
+def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xtol: float, gtol: float,
+             se_tol: float = 0.0):
+    """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)
+    on any `AbstractLeastSquares` problem."""
+    r0, J0 = prob.residual_and_jacobian(theta0)
     c0 = jnp.sum(r0 * r0)
-    floor = noise_floor_jnp(prob)
+    floor = prob.noise_floor()
     ok0 = jnp.isfinite(c0) & jnp.all(jnp.isfinite(J0))
     # the damping multiplies diag(H) (Marquardt scaling), so lam is dimensionless: 1e-3 (it was
     # 1e-3 max diag(H), ~800 on a 15 s log: the first ~8 iterations were near-zero steps)
@@ -93,12 +96,12 @@ def lm_solve(prob: FitProblem, theta0, max_iter: int, ftol: float, xtol: float, 
         A = H + s.lam * jnp.diag(D)
         delta = -jnp.linalg.solve(A, g)
         th_t = s.theta + delta
-        r_t = residual(prob, th_t)  # primal only; the Jacobian only for accepted steps
+        r_t = prob.residual(th_t)  # primal only; the Jacobian only for accepted steps
         c_t = jnp.sum(r_t * r_t)
         pred = -(2.0 * g @ delta + delta @ H @ delta)
         rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
         acc0 = jnp.isfinite(c_t) & (rho > 1e-4)
-        r_t, J_t = jax.lax.cond(acc0, lambda: residual_and_jacobian(prob, th_t), lambda: (s.r, s.J))
+        r_t, J_t = jax.lax.cond(acc0, lambda: prob.residual_and_jacobian(th_t), lambda: (s.r, s.J))
         acc = acc0 & jnp.all(jnp.isfinite(J_t)) & jnp.all(jnp.isfinite(r_t))
         lam_acc = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         lam = jnp.where(acc, lam_acc, s.lam * s.nu)
@@ -157,7 +160,7 @@ JAC_BROKEN_SE = 1e-6
 this in the fit coordinates (a relative error of a few ppm, which no log supports)."""
 
 
-def jacobian_broken(prob: FitProblem, st: LMState) -> bool:
+def jacobian_broken(prob: AbstractLeastSquares, st: LMState) -> bool:
     """Whether the state's Jacobian is useless for the search: not finite, or
     so large (forward-mode tangents grown through many slips) that it
     gives some parameter a standard error below JAC_BROKEN_SE in the fit

@@ -32,6 +32,7 @@ from .._model.params import BOUNDS, get_param, param_names, set_params
 from .._model.valve import Valve
 from .._solve.methods import STEP_POLICY
 from .._solve.simulate import integrate
+from .least_squares import AbstractLeastSquares
 
 # Bounds of effect parameters not in BOUNDS: (lower, upper, start when the valve
 # holds the null value). Effects may instead define a ClassVar
@@ -189,7 +190,7 @@ def make_transform(valve, names) -> tuple[Transform, dict]:
 
 
 
-class FitProblem(eqx.Module):
+class FitProblem(AbstractLeastSquares):
     """Everything the residual needs for one set of logs (arrays are leaves)."""
 
     valve: object
@@ -208,6 +209,15 @@ class FitProblem(eqx.Module):
     progress: bool = eqx.field(static=True, default=False)  # report every LM iteration (`lm.progress_to`)
     jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward-mode Jacobian; > 0: secant (see
     # `residual_and_jacobian`)
+
+    def residual(self, theta):
+        return residual(self, theta)
+
+    def residual_and_jacobian(self, theta):
+        return residual_and_jacobian(self, theta)
+
+    def noise_floor(self):
+        return noise_floor_jnp(self)
 
 
 def simulate_solutions(prob: FitProblem, values: dict, methods=None) -> list:

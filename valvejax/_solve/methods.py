@@ -109,6 +109,8 @@ class StepPolicy(eqx.Module):
     - `synthetic_dt_max_s`, `synthetic_dither_steps`: synthetic logs with dither.
     - `traced_dither_hz`, `traced_pwm_hz`: the frequency to size a step for
       when the frequency is traced (the top of the amplifier ranges).
+    - `closed_loop_dt_max_s`: the RK4 step bound of a closed-loop record
+      (`for_closed_loop`).
     """
 
     rtol: float = eqx.field(static=True, default=1e-8)
@@ -127,6 +129,7 @@ class StepPolicy(eqx.Module):
     synthetic_dither_steps: float = eqx.field(static=True, default=40.0)
     traced_dither_hz: float = eqx.field(static=True, default=350.0)
     traced_pwm_hz: float = eqx.field(static=True, default=400.0)
+    closed_loop_dt_max_s: float = eqx.field(static=True, default=2.5e-4)
 
     def adaptive(self) -> Adaptive:
         """The adaptive method at this policy's tolerances."""
@@ -193,6 +196,12 @@ class StepPolicy(eqx.Module):
         if dither_hz is None:
             return None
         return FixedStep(min(self.synthetic_dt_max_s, 1.0 / (self.synthetic_dither_steps * float(dither_hz))))
+
+    def for_closed_loop(self, sample_s: float) -> FixedStep:
+        """A closed-loop record sampled every `sample_s` (s): RK4 dividing
+        the sample step evenly, dt <= `closed_loop_dt_max_s` (the controller
+        holds its output over a sample, so each sample is one smooth piece)."""
+        return FixedStep(_even_step(float(sample_s), self.closed_loop_dt_max_s))
 
     def locked(self, samples_per_period: int = 16, substeps: int = 4) -> LockedRK4:
         """The dither-locked RK4 grid of the optimiser's loss."""

@@ -20,18 +20,28 @@ def scaled_rhs(t, ys, args):
     return dy / scale
 
 
+def rk4(f, t, y, h, f_half=None, f_end=None):
+    """One classical RK4 step of length h (s) of dy/dt = f(t, y) from (t, y).
+    f_half, f_end: the vector field to use at t + h/2 and t + h (default `f`)."""
+    fh = f if f_half is None else f_half
+    fe = f if f_end is None else f_end
+    k1 = f(t, y)
+    k2 = fh(t + h / 2, y + h / 2 * k1)
+    k3 = fh(t + h / 2, y + h / 2 * k2)
+    k4 = fe(t + h, y + h * k3)
+    return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def rk4_step(valve, drive, scale, t, y, h, drive_half=None, drive_end=None):
-    """One classical RK4 step of length h (s) of the vector field on the
-    scaled state y (physical state / scale). drive_half, drive_end: the
-    drive to use at t + h/2 and t + h (default `drive`; `_rk4_presampled`
-    passes values sampled there)."""
+    """One classical RK4 step (`rk4`) of length h (s) of the valve's vector
+    field on the scaled state y (physical state / scale). drive_half,
+    drive_end: the drive to use at t + h/2 and t + h (default `drive`;
+    `_rk4_presampled` passes values sampled there)."""
     dh = drive if drive_half is None else drive_half
     de = drive if drive_end is None else drive_end
-    k1 = scaled_rhs(t, y, (valve, drive, scale))
-    k2 = scaled_rhs(t + h / 2, y + h / 2 * k1, (valve, dh, scale))
-    k3 = scaled_rhs(t + h / 2, y + h / 2 * k2, (valve, dh, scale))
-    k4 = scaled_rhs(t + h, y + h * k3, (valve, de, scale))
-    return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return rk4(lambda tt, yy: scaled_rhs(tt, yy, (valve, drive, scale)), t, y, h,
+               lambda tt, yy: scaled_rhs(tt, yy, (valve, dh, scale)),
+               lambda tt, yy: scaled_rhs(tt, yy, (valve, de, scale)))
 
 
 UNROLL_SUBSTEPS = 8  # RK4 substeps per sample written out rather than looped

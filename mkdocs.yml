@@ -68,9 +68,11 @@ nav:
       - api/fit.md
       - api/diagnose.md
       - api/optimise.md
+      - api/closed_loop.md
       - api/cli.md
   - Notebooks:
       - notebooks/01_thesis_valve.ipynb
       - notebooks/02_identify.ipynb
       - notebooks/03_diagnose.ipynb
       - notebooks/04_optimise.ipynb
+      - notebooks/05_emps_real_data.ipynb

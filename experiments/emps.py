@@ -130,6 +130,14 @@ def main(argv=None):
                        f"{r['heldout_relerr_u_before']:.3f} -> {r['heldout_relerr_u_after']:.3f} | "
                        f"{100 * r['excess_share']:.0f} % |")
 
+    cmp_l, _ = vj_compare(fits["LuGre"].axis, est)
+    dl = vj.diagnose_closed_loop(fits["LuGre"], est, heldout=hold)
+    lines += ["", f"- the LuGre baseline: compare: {cmp_l['residual_signature']}; diagnose: verdict **{dl.verdict}** "
+              f"({dl.verdict_kind}): " + "; ".join(
+                  f"{r['effect']} p {r['p_value']:.2g}, force error {r['relerr_u_before']:.3f} -> "
+                  f"{r['relerr_u_after']:.3f} %, held-out {r['heldout_relerr_u_before']:.3f} -> "
+                  f"{r['heldout_relerr_u_after']:.3f} %" for r in dl.ranking)]
+
     # 4. add the named effect as a user would (public effect API), refit, diagnose again
     journal = [("Coulomb + viscous", base)]
     model = base
@@ -141,7 +149,7 @@ def main(argv=None):
             break
         ax = model.axis.with_effect(vj.EFFECTS[d.verdict].null())  # the public API: the effect, off, then refit
         names = tuple(model.names) + tuple(n for n in vj.param_names(ax) if n.startswith(d.verdict + "."))
-        model = vj.fit_closed_loop(ax, est, names)
+        model = vj.fit_closed_loop(ax, est, names, staged=False)  # (from the last fit, the effect off)
         journal.append((f"+ {d.verdict} ({d.verdict_kind})", model))
         if round_ == 2:
             lines += ["", f"Round 2 diagnosis of the augmented model: verdict {d.verdict} ({d.verdict_kind}); "
@@ -158,7 +166,12 @@ def main(argv=None):
               f"{h_final['u']:.3f} % against {h_idim['u']:.3f} % = **{ratio:.3f} x** "
               f"({'met' if ratio <= 0.8 else 'NOT met'}); position {h_final['q']:.4f} % against {h_idim['q']:.4f} % "
               f"({'no worse' if h_final['q'] <= h_idim['q'] else 'worse'}).",
-              "Final values: " + ", ".join(f"{n} {final.values[n]:.5g} +- {final.stderr[n]:.2g}" for n in final.names)]
+              "Final values: " + ", ".join(f"{n} {final.values[n]:.5g} +- {final.stderr[n]:.2g}" for n in final.names),
+              "", "How to read the effects: `directional_viscous.dFv` < 0 means the viscous coefficient is Fv + dFv "
+              "towards +q and Fv - dFv towards -q (lower moving towards +q). A negative `quadratic_drag.c` is not a "
+              "drag: it is a force growing with the square of the speed *along* the motion, i.e. with the larger Fv "
+              "a viscous friction that grows less than linearly with the speed. The library's candidates are "
+              "shapes of a force residual; the diagnosis names the shape, the values say which physics fits it."]
 
     # 6. time of the default fit on the full record, warm, one core
     cv = vj.valve_from_dict({"preset": "emps", "friction": "coulomb"})

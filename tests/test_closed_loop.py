@@ -188,3 +188,22 @@ def test_bad_closed_loop_inputs_name_the_file_row_and_key(tmp_path):
     rec = vj.closed_loop_log_from_arrays(np.arange(100) * 2e-3, np.zeros(100), np.zeros(100), np.ones(100))
     with pytest.raises(vj.ValvejaxError, match="sampled every 0.002 s but the controller runs every dt = 0.001"):
         vj.fit_closed_loop(vj.emps("coulomb"), rec)
+
+
+@pytest.mark.slow  # ~1 min: four closed-loop fits in a fresh process
+def test_cli_diagnose_on_the_real_record_names_the_direction_dependent_viscous_friction(tmp_path):
+    d = _segment(0.0, 8.0)
+    log = tmp_path / "emps8.csv"
+    np.savetxt(log, np.column_stack([d["t"], d["q_ref"], d["q"], d["u"]]), delimiter=",", header="t,q_ref,q,u",
+               comments="", fmt="%.10g")
+    vf = tmp_path / "cv.json"
+    vf.write_text(json.dumps({"preset": "emps", "friction": "coulomb"}))
+    assert _run("identify", str(log), "--valve", str(vf), "--out", str(tmp_path / "id")).returncode == 0
+    p = _run("diagnose", str(log), "--valve", str(tmp_path / "id" / "emps8.csv.valve.json"), "--out",
+             str(tmp_path / "dg"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    dg = json.loads((tmp_path / "dg" / "diagnosis.json").read_text())
+    assert dg["verdict"] == "directional_viscous" and dg["verdict_kind"] in ("partial", "supported")
+    assert dg["ranking"][0]["nrmse_after"] < dg["ranking"][0]["nrmse_before"]
+    fitted = json.loads((tmp_path / "dg" / "diagnosed.valve.json").read_text())
+    assert "directional_viscous" in fitted["effects"]

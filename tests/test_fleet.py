@@ -100,20 +100,10 @@ def _wait_for_result(out, proc, timeout=300):
     return False
 
 
-def test_cluster_equals_serial_and_isolates_a_bad_log(fleet):
-    out = fleet["dir"] / "cluster"
-    p = _identify(fleet["logs"], out, fleet["env"], "--workers", "2")
-    assert p.returncode == 1, p.stderr[-2000:]
-    assert "cluster: local, 2 worker(s)" in p.stderr and "dashboard" in p.stderr
-    rows, ref = _summary(out), _summary(fleet["serial"])
-    assert rows == ref  # same rows, same order, same values
-    assert [r["status"] for r in rows].count("failed") == 1 and rows[2]["log"].endswith("bad.csv")
-    assert "row" in rows[2]["status_reason"]
-    files = _valve_files(out)
-    assert len(files) == 4 and files == _valve_files(fleet["serial"])
-
-
-def test_killed_workers_lose_nothing(fleet):
+def test_cluster_equals_serial_isolates_a_bad_log_and_killed_workers_lose_nothing(fleet):
+    """One cluster run (one run serves both checks, to keep the suite short): both workers are killed
+    after the first result; their units are submitted again, and the run still ends with the serial
+    run's rows, order and values, the bad log isolated."""
     out = fleet["dir"] / "killed"
     proc = subprocess.Popen(_cmd(fleet["logs"], out, "--workers", "2"), env=fleet["env"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -126,12 +116,16 @@ def test_killed_workers_lose_nothing(fleet):
         _, err = proc.communicate(timeout=600)
     finally:
         proc.kill()
-    assert proc.returncode == 1, err[-2000:]
+    assert proc.returncode == 1, err[-2000:]  # the bad log
+    assert "cluster: local, 2 worker(s)" in err and "dashboard" in err
     assert "submitted again" in err
-    rows = _summary(out)
+    rows, ref = _summary(out), _summary(fleet["serial"])
     assert sorted(r["log"] for r in rows) == sorted(fleet["logs"])  # each log once: none lost, none twice
-    assert rows == _summary(fleet["serial"])
-    assert _valve_files(out) == _valve_files(fleet["serial"])
+    assert rows == ref  # same rows, same order, same values
+    assert [r["status"] for r in rows].count("failed") == 1 and rows[2]["log"].endswith("bad.csv")
+    assert "row" in rows[2]["status_reason"]
+    files = _valve_files(out)
+    assert len(files) == 4 and files == _valve_files(fleet["serial"])
 
 
 def test_killed_run_resumes(fleet):

@@ -178,6 +178,7 @@ from ._diagnose.diagnose import (  # noqa: E402
 )
 from ._diagnose.closed_loop import (  # noqa: E402
     ClosedLoopDiagnosis as ClosedLoopDiagnosis,
+    closed_loop_signature as closed_loop_signature,
     diagnose_closed_loop as diagnose_closed_loop,
 )
 from ._diagnose.journal import Journal as Journal  # noqa: E402

@@ -8,7 +8,7 @@ import numpy as np
 
 from .._data.io import load_valve, write_json_atomic
 from .._data.log import ClosedLoopLog
-from .._diagnose.closed_loop import residual_signature
+from .._diagnose.closed_loop import closed_loop_signature
 from .._fit.closed_loop import closed_loop_errors
 from .._fit.status import whiteness
 from .._model.axis import Axis
@@ -92,7 +92,7 @@ def compare_closed_loop_to(out, axis, record):
     d = {"log": record.path, "closed_loop": True, "relerr_pct": e["relerr_pct"], "fit_pct": e["fit_pct"],
          "model_ok": e["ok"], "residual_white": white, "autocorrelation_outside_fraction": share,
          "regimes": regimes, "regime_speed_m_s": REST_SPEED,
-         "residual_signature": residual_signature(record, ru, gt), "preprocessing": list(record.notes)}
+         "residual_signature": closed_loop_signature(record, ru, gt), "preprocessing": list(record.notes)}
     os.makedirs(out, exist_ok=True)
     write_json_atomic(os.path.join(out, "comparison.json"), d)
     tag = os.path.splitext(os.path.basename(record.path))[0]

@@ -189,8 +189,16 @@ CLOSED_LOOP_RANGES = {"q_ref": (-100.0, 100.0), "q": (-100.0, 100.0), "u": (-100
 def closed_loop_log_from_arrays(t: Float[ArrayLike, " n"], q_ref: Float[ArrayLike, " n"], q: Float[ArrayLike, " n"],
                                 u: Float[ArrayLike, " n"], pulse: Float[ArrayLike, " n"] | None = None, *,
                                 path: str = "<array>") -> ClosedLoopLog:
-    """A validated `ClosedLoopLog` from arrays (s, m, m, V, V); the same checks
-    as a file's (`LogError` naming the array and row)."""
+    """A validated `ClosedLoopLog` from arrays, with the checks of a file.
+
+    **Arguments:**
+
+    - `t`: time (s), uniform; `q_ref`, `q`: reference and measured position (m); `u`: control voltage (V).
+    - `pulse`: the voltage added to the controller's output (V), or None.
+    - `path`: the name used in messages.
+
+    **Returns:** the `ClosedLoopLog`. **Raises:** `LogError` naming the array and row.
+    """
     arrs = {k: None if a is None else np.asarray(a, dtype=float).ravel()
             for k, a in (("t", t), ("q_ref", q_ref), ("q", q), ("u", u), ("pulse_V", pulse))}
     n = arrs["t"].shape[0]

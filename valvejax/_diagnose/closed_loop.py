@@ -4,7 +4,8 @@ records"; `diagnose` on a record with `q_ref`.)
 Each candidate (`AXIS_LIBRARY`, or any registered stateless effect) is added
 at its null value and the model refitted with it (`fit_closed_loop`, the
 baseline's parameters and the effect's, started from the baseline fit and
-the effect off: never from a known answer). Its evidence:
+the effect off: never from a known answer; the baseline's parameters that the
+record does not determine are held, `HOLD_REL_SE`). Its evidence:
 
 - the Wald statistic of the effect's parameters with the HAC covariance
   (the residual of a closed loop is strongly autocorrelated; the iid one
@@ -21,10 +22,13 @@ signature of the rest); `none` when no candidate is significant or none
 removes at least `MIN_SHARE` of the excess.
 """
 
+from collections.abc import Callable, Sequence
+
 import equinox as eqx
 import numpy as np
 from scipy import stats
 
+from .._custom_types import ArrayLike, Float
 from .._data.log import ClosedLoopLog
 from .._fit.closed_loop import ClosedLoopFit, closed_loop_errors, fit_closed_loop
 from .._model.axis import Axis
@@ -37,6 +41,10 @@ ALPHA = 0.01
 """Significance level of a candidate's Wald test."""
 FLOOR_RATIO = 1.3
 """A refit within this factor of the noise floor explains the record (`supported`)."""
+HOLD_REL_SE = 1.0
+"""Baseline parameters at a bound, or with a relative standard error above this, are held at their baseline
+values in the candidates' refits (the record does not determine them; refitted, their flat directions stall
+the LM: a LuGre baseline's Stribeck velocity at its bound did)."""
 MIN_SHARE = 0.1
 """A candidate must remove at least this share of the baseline's excess cost to be named at all."""
 
@@ -73,11 +81,18 @@ class ClosedLoopDiagnosis(eqx.Module):
                              "values": self.baseline.values, "relerr_pct": self.baseline.relerr_pct}}
 
 
-def residual_signature(record: ClosedLoopLog, u_residual, gtau: float) -> str:
-    """What the force residual gtau (u - u_model) follows, in words: its
-    correlation with the speed |q'|, the velocity q', the position q and
-    the acceleration q'' (derivatives of the measured position, smoothed over
-    10 samples), strongest first."""
+def closed_loop_signature(record: ClosedLoopLog, u_residual: Float[ArrayLike, " n"], gtau: float) -> str:
+    """What the force residual gtau (u - u_model) follows, in words.
+
+    **Arguments:**
+
+    - `record`: the `ClosedLoopLog`.
+    - `u_residual`: measured minus model control voltage at its samples (V).
+    - `gtau`: the drive gain (N/V).
+
+    **Returns:** its RMS (N) and its correlation with the speed |q'|, the velocity q', the position q and
+    the acceleration q'' (derivatives of the measured position, smoothed over 10 samples), strongest first.
+    """
     q = np.asarray(record.q)
     k = 10
     qs = np.convolve(q, np.ones(k) / k, mode="same")
@@ -93,8 +108,10 @@ def residual_signature(record: ClosedLoopLog, u_residual, gtau: float) -> str:
             ", ".join(f"{n} (r = {cs[n]:+.2f})" for n in order))
 
 
-def diagnose_closed_loop(fit: ClosedLoopFit, records, candidates=AXIS_LIBRARY, *, heldout=(), max_iter: int = 60,
-                         map_fn=None) -> ClosedLoopDiagnosis:
+def diagnose_closed_loop(fit: ClosedLoopFit, records: ClosedLoopLog | Sequence[ClosedLoopLog],
+                         candidates: Sequence[str] = AXIS_LIBRARY, *,
+                         heldout: ClosedLoopLog | Sequence[ClosedLoopLog] = (), max_iter: int = 60,
+                         map_fn: Callable | None = None) -> ClosedLoopDiagnosis:
     """Rank candidate effects for what the fitted closed-loop model misses
     (module docstring).
 
@@ -121,10 +138,13 @@ def diagnose_closed_loop(fit: ClosedLoopFit, records, candidates=AXIS_LIBRARY, *
     u0 = float(np.mean([e["u"] for e in fit.relerr_pct]))
     h0 = float(np.mean([closed_loop_errors(base, h)["relerr_pct"]["u"] for h in held])) if held else None
 
+    held_fixed = tuple(n for n in fit.names if n in fit.at_bound or not fit.rel_stderr[n] <= HOLD_REL_SE)
+    kept = tuple(n for n in fit.names if n not in held_fixed)
+
     def refit(name):
         ax = base.with_effect(EFFECTS[name].null())
         enames = [n for n in param_names(ax) if n.startswith(name + ".")]
-        return fit_closed_loop(ax, recs, tuple(fit.names) + tuple(enames), max_iter=max_iter)
+        return fit_closed_loop(ax, recs, kept + tuple(enames), max_iter=max_iter, staged=False)
 
     results = list(map_fn(refit, list(candidates))) if map_fn is not None else [refit(c) for c in candidates]
     rows, refits = [], {}
@@ -142,7 +162,7 @@ def diagnose_closed_loop(fit: ClosedLoopFit, records, candidates=AXIS_LIBRARY, *
                "values": {res.names[k]: res.values[res.names[k]] for k in idx},
                "relerr_u_before": u0, "relerr_u_after": float(np.mean([e["u"] for e in res.relerr_pct])),
                "excess_share": float((cost0 - res.cost) / excess), "noise_ratio_after": res.noise_ratio,
-               "status_after": res.status,
+               "status_after": res.status, "held_fixed": list(held_fixed),
                "heldout_relerr_u_before": h0,
                "heldout_relerr_u_after": (float(np.mean([closed_loop_errors(res.axis, h)["relerr_pct"]["u"]
                                                          for h in held])) if held else None)}
@@ -157,7 +177,7 @@ def diagnose_closed_loop(fit: ClosedLoopFit, records, candidates=AXIS_LIBRARY, *
             verdict = b["effect"]
             kind = "supported" if (res.noise_ratio <= FLOOR_RATIO or res.white) else "partial"
     last = refits[verdict] if verdict else fit
-    rem = "; ".join(residual_signature(rc, res_u["u"], float(last.axis.gtau))
+    rem = "; ".join(closed_loop_signature(rc, res_u["u"], float(last.axis.gtau))
                     for rc, res_u in zip(recs, last.residuals or []))
     if kind == "partial":
         rem = (f"{verdict} explains {100 * rows[0]['excess_share']:.0f} % of the excess error over the noise floor; "

@@ -17,7 +17,9 @@ one LM (`lm.lm_solve`), with the same bounds transform, covariance and
 status rules as the valve's fits.
 """
 
+import dataclasses
 import time
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -29,22 +31,29 @@ from .. import _metrics as metrics
 from .._custom_types import Float
 from .._data.log import ClosedLoopLog
 from .._model.axis import Axis
-from .._model.params import AXIS_CORE, get_param, param_names, set_params
+from .._model.friction import Coulomb
+from .._model.params import AXIS_CORE, EMPS_EPS_V, get_param, param_names, set_params
 from .._results import ValvejaxError
 from .._solve.closed_loop import ClosedLoopSolution, simulate_closed_loop, start_velocity
 from .least_squares import AbstractLeastSquares
-from .lm import CONVERGED_CODES, code_message, lm_solve
+from .lm import CONVERGED_CODES, JAC_REL_STEP, code_message, jacobian_broken, lm_solve
 from .fit import AT_BOUND_SHARE
 from .problem import Transform, make_transform
 from .status import DETERMINED_REL_SE, classify, whiteness
 from .uncertainty import hac_covariance
 
 STAGE_ONE = ("M", "Fv", "gtau", "offset", "Fc")
-"""Fitted first, with the friction's dynamics (Stribeck, bristles) held at their start: the levels that a
-rough start is far from; then everything (from a rough start the whole LuGre fit stalls at 11 % force
-error on the EMPS record, experiments/results/emps.md)."""
-STAGE_ONE_FS_OVER_FC = 1.1
-"""After the first stage, Fs starts at this multiple of the Fc found."""
+"""Fitted first on a Coulomb law of the same Fc (a friction with states, LuGre, is replaced by it): the levels
+that a rough start is far from; then the friction's dynamics start from the best point of `DYNAMICS_GRID` and
+everything is fitted (from the rough start the whole LuGre fit stalled at 11-20 % force error on the EMPS
+record, against 4.4 % for Coulomb + viscous)."""
+DYNAMICS_GRID = {"Fs": (1.05, 1.3, 1.8), "vs": (1e-3, 1e-2), "sigma0": (1e5, 1e6, 1e7), "sigma1": (1e2, 1e3, 1e4)}
+"""After the first stage, the friction's dynamics start at the best point of this grid (the closed loop's
+cost at each, vmapped): Fs as a multiple of the Fc found (1/1), vs (m/s), sigma0 (N/m), sigma1 (N s/m)."""
+
+STUCK_CODES = (5, 6)
+"""LM codes (`LM_RESULTS`: no acceptable step; the model failed at the start) after which the fit is redone
+with the secant Jacobian."""
 
 SIGNALS = ("q", "u")
 """The outputs of a closed-loop record, in the residual's order."""
@@ -79,6 +88,7 @@ class ClosedLoopProblem(AbstractLeastSquares):
     transform: Transform
     names: tuple = eqx.field(static=True)
     progress: bool = eqx.field(static=True, default=False)
+    jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward mode; > 0: the secant Jacobian
 
     def solutions(self, values: dict) -> list[ClosedLoopSolution]:
         ax = set_params(self.axis, values)
@@ -103,7 +113,15 @@ class ClosedLoopProblem(AbstractLeastSquares):
         return jnp.where(bad, jnp.nan, m - self._data())
 
     def residual_and_jacobian(self, theta):
-        J, (m, bad) = jax.jacfwd(lambda th: (lambda mb: (mb[0], mb))(self._model(th)), has_aux=True)(theta)
+        if self.jac_rel_step > 0:  # central differences over +-jac_rel_step of each parameter (lm.JAC_REL_STEP)
+            p = theta.shape[0]
+            h = self.transform.rel_step(theta, self.jac_rel_step)
+            E = jnp.diag(h)
+            Ms = jax.vmap(lambda th: self._model(th)[0])(jnp.concatenate([theta + E, theta - E]))
+            J = ((Ms[:p] - Ms[p:]) / (2.0 * h[:, None])).T
+            m, bad = self._model(theta)
+        else:
+            J, (m, bad) = jax.jacfwd(lambda th: (lambda mb: (mb[0], mb))(self._model(th)), has_aux=True)(theta)
         return jnp.where(bad, jnp.nan, m - self._data()), J
 
     def noise_floor(self):
@@ -112,6 +130,26 @@ class ClosedLoopProblem(AbstractLeastSquares):
             n = q.shape[0]
             tot = tot + n * ((sg[0] / sc[0]) ** 2 + (sg[1] / sc[1]) ** 2)
         return jnp.asarray(tot)
+
+
+def _best_dynamics(axis, recs, dyn):
+    """`axis` with the parameters `dyn` (of `DYNAMICS_GRID`) at the grid point of lowest cost."""
+    grid = np.array(np.meshgrid(*[DYNAMICS_GRID[n] for n in dyn], indexing="ij")).reshape(len(dyn), -1).T
+    fc = float(get_param(axis, "Fc"))
+    vals = np.where(np.array(dyn) == "Fs", grid * fc, grid)
+    prob = make_closed_loop_problem(axis, recs, tuple(dyn))
+    ths = jnp.asarray(prob.transform.to_theta(vals))
+    costs = np.asarray(_grid_costs(prob, ths))
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    if not np.any(np.isfinite(costs)):
+        return axis
+    best = vals[int(np.argmin(costs))]
+    return set_params(axis, {n: float(best[k]) for k, n in enumerate(dyn)})
+
+
+@eqx.filter_jit
+def _grid_costs(prob, thetas):
+    return jax.lax.map(lambda th: jnp.sum(prob.residual(th) ** 2), thetas)
 
 
 def make_closed_loop_problem(axis: Axis, records, names) -> ClosedLoopProblem:
@@ -139,15 +177,36 @@ def make_closed_loop_problem(axis: Axis, records, names) -> ClosedLoopProblem:
 
 
 def closed_loop_outputs(axis: Axis, record: ClosedLoopLog) -> ClosedLoopSolution:
-    """`axis` simulated in closed loop from `record`'s reference (and pulse),
-    started at its first position and first step's velocity."""
-    return simulate_closed_loop(axis, record.t, record.q_ref, record.pulse, q0=float(record.q[0]),
-                                v0=start_velocity(record.t, record.q))
+    """`axis` simulated in closed loop from `record`'s reference (and pulse).
+
+    **Arguments:**
+
+    - `axis`: the `Axis`.
+    - `record`: the `ClosedLoopLog`; the run starts at its first position and first step's velocity.
+
+    **Returns:** the `ClosedLoopSolution` at the record's sample times (jitted; cached per structure).
+    """
+    pulse = np.zeros(record.n) if record.pulse is None else record.pulse
+    return _simulate(axis, jnp.asarray(record.t), jnp.asarray(record.q_ref), jnp.asarray(pulse),
+                     jnp.asarray(float(record.q[0])), jnp.asarray(start_velocity(record.t, record.q)))
+
+
+@eqx.filter_jit
+def _simulate(axis, t, q_ref, pulse, q0, v0):
+    return simulate_closed_loop(axis, t, q_ref, pulse, q0=q0, v0=v0)
 
 
 def closed_loop_errors(axis: Axis, record: ClosedLoopLog) -> dict:
-    """The benchmark's errors of `axis` on `record`: `relerr_pct` and
-    `fit_pct` per signal (`q`, `u`), and the model's outputs."""
+    """The benchmark's errors of `axis` on `record`.
+
+    **Arguments:**
+
+    - `axis`: the `Axis`.
+    - `record`: the `ClosedLoopLog` (simulated by `closed_loop_outputs`).
+
+    **Returns:** a dict of `relerr_pct` and `fit_pct` ({"q": .., "u": ..}, %: 100 ||y - yhat|| / ||y|| and
+    100 (1 - NRMSE)), `q_model` (m) and `u_model` (V) (NumPy), and `ok` (the simulation succeeded).
+    """
     sol = closed_loop_outputs(axis, record)
     q, u = np.asarray(sol.q), np.asarray(sol.u)
     return {"relerr_pct": {"q": metrics.relerr_pct(record.q, q), "u": metrics.relerr_pct(record.u, u)},
@@ -168,6 +227,8 @@ class ClosedLoopFit(eqx.Module):
     - `identifiable`: name -> relative standard error at most 5 %.
     - `status`, `status_reason`: "ok", "suspect" or "failed" and why (`status.classify`).
     - `initial`: the start values; `time_s`: wall time (s); `record_paths`: the records.
+    - `cov`: the HAC covariance of the values; `at_bound`: the names at a bound; `residuals`: per record,
+      measured minus model `q` and `u`.
     """
 
     axis: Axis
@@ -190,6 +251,7 @@ class ClosedLoopFit(eqx.Module):
     time_s: float
     record_paths: list[str]
     cov: Float[np.ndarray, "p p"] | None = None  # HAC covariance of the fitted values (order of `names`)
+    at_bound: tuple[str, ...] = ()  # fitted parameters that ended at a bound of their range
     residuals: list | None = None  # per record {"q": measured - model, "u": ...}
 
     def summary(self) -> str:
@@ -216,8 +278,8 @@ class ClosedLoopFit(eqx.Module):
                 "time_s": self.time_s, "weighting": "residual of q and u each divided by the signal's norm"}
 
 
-def fit_closed_loop(axis: Axis, records: ClosedLoopLog | list[ClosedLoopLog], names=None, *, max_iter: int = 60,
-                    ftol: float = 1e-8, xtol: float = 1e-10, gtol: float = 1e-12) -> ClosedLoopFit:
+def fit_closed_loop(axis: Axis, records: ClosedLoopLog | list[ClosedLoopLog], names: Sequence[str] | None = None, *, max_iter: int = 60,
+                    ftol: float = 1e-8, xtol: float = 1e-10, gtol: float = 1e-12, staged: bool = True) -> ClosedLoopFit:
     """Fit parameters of `axis` to closed-loop records by output error
     (module docstring), from the values in `axis`.
 
@@ -227,6 +289,9 @@ def fit_closed_loop(axis: Axis, records: ClosedLoopLog | list[ClosedLoopLog], na
     - `records`: one `ClosedLoopLog` or several of the same axis (fitted jointly).
     - `names`: the flat names to fit; default `default_names(axis)` (M, Fv, offset, the friction).
     - `max_iter`, `ftol`, `xtol`, `gtol`: the LM's limits (`lm.lm_solve`).
+    - `staged`: from a rough start, fit the levels (`STAGE_ONE`) first on a Coulomb law and start the
+      friction's dynamics from the best point of `DYNAMICS_GRID`; False starts every name from `axis`
+      (a start that is already a fit, e.g. the diagnosis's refits).
 
     **Returns:** a `ClosedLoopFit`.
     """
@@ -236,20 +301,31 @@ def fit_closed_loop(axis: Axis, records: ClosedLoopLog | list[ClosedLoopLog], na
     initial = {n: float(get_param(axis, n)) for n in names}
     n_it = 0
     first = tuple(n for n in names if n in STAGE_ONE)
-    if len(first) < len(names) and first:  # the levels first, the friction's dynamics then
-        p1 = make_closed_loop_problem(axis, recs, first)
+    dyn = [n for n in names if n in DYNAMICS_GRID]
+    if staged and len(first) < len(names) and first:  # the levels first (on a Coulomb law), the friction's dynamics then
+        coul = eqx.tree_at(lambda a: a.friction, axis, Coulomb(Fc=axis.friction.Fc, eps_v=EMPS_EPS_V)) \
+            if hasattr(axis.friction, "Fc") and axis.friction.n_states else axis
+        p1 = make_closed_loop_problem(coul, recs, first)
         s1 = lm_solve(p1, jnp.asarray(p1.transform.to_theta(np.array([initial[n] for n in first]))), int(max_iter),
                       float(ftol), float(xtol), float(gtol), 0.0)
         n_it += int(s1.it)
         if np.isfinite(float(s1.cost)):
             v1 = np.asarray(p1.transform.to_phys(np.asarray(s1.theta)))
             axis = set_params(axis, {n: float(v1[k]) for k, n in enumerate(first)})
-            if "Fs" in names and "Fc" in first:  # a static level just above the sliding one found
-                axis = set_params(axis, {"Fs": STAGE_ONE_FS_OVER_FC * float(get_param(axis, "Fc"))})
+        if dyn:
+            axis = _best_dynamics(axis, recs, dyn)
     prob = make_closed_loop_problem(axis, recs, names)
     th0 = jnp.asarray(prob.transform.to_theta(np.array([float(get_param(axis, n)) for n in names])))
     st = lm_solve(prob, th0, int(max_iter), float(ftol), float(xtol), float(gtol), 0.0)
     n_it += int(st.it)
+    if int(st.code) in STUCK_CODES or jacobian_broken(prob, st):
+        # the forward-mode Jacobian misleads here (a stiff friction law through sticking): the secant one
+        prob_s = dataclasses.replace(prob, jac_rel_step=JAC_REL_STEP)
+        th1 = st.theta if np.isfinite(float(st.cost)) else th0
+        st2 = lm_solve(prob_s, th1, int(max_iter), float(ftol), float(xtol), float(gtol), 0.0)
+        n_it += int(st2.it)
+        if np.isfinite(float(st2.cost)) and float(st2.cost) <= float(st.cost):
+            st, prob = st2, prob_s
     theta = np.asarray(st.theta)
     p = np.asarray(prob.transform.to_phys(theta))
     values = {n: float(p[k]) for k, n in enumerate(names)}
@@ -283,5 +359,5 @@ def fit_closed_loop(axis: Axis, records: ClosedLoopLog | list[ClosedLoopLog], na
         noise_ratio=ratio, white=white, converged=int(st.code) in CONVERGED_CODES, message=code_message(int(st.code)),
         n_iter=n_it, identifiable={n: bool(rel[n] <= DETERMINED_REL_SE) for n in names}, status=status,
         status_reason=reason, initial=initial, time_s=time.perf_counter() - t0, record_paths=[rc.path for rc in recs],
-        cov=cov, residuals=[{"q": rc.q - e["q_model"], "u": rc.u - e["u_model"]} for rc, e in zip(recs, errs)])
+        cov=cov, at_bound=tuple(at_bound), residuals=[{"q": rc.q - e["q_model"], "u": rc.u - e["u_model"]} for rc, e in zip(recs, errs)])
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from .._custom_types import Array, ArrayLike, Float, Int, RealScalarLike
 from .._model.axis import Axis
 from .methods import STEP_POLICY, FixedStep
-from .rk4 import UNROLL_SUBSTEPS, rk4
+from .rk4 import rk4
 
 
 class ClosedLoopSolution(eqx.Module):
@@ -84,11 +84,8 @@ def simulate_closed_loop(axis: Axis, ts: Float[ArrayLike, " n"], q_ref: Float[Ar
         u, mem = axis.controller.control(qr, y[0], mem, pu)
         out = (y[0], y[1], u, axis.friction_force(y))
         fu, hh = f(u), h / n_sub
-        if n_sub <= UNROLL_SUBSTEPS:
-            for _ in range(n_sub):
-                y = rk4(fu, 0.0, y, hh)
-        else:
-            y = jax.lax.fori_loop(0, n_sub, lambda _, yy: rk4(fu, 0.0, yy, hh), y)
+        y = jax.lax.fori_loop(0, n_sub, lambda _, yy: rk4(fu, 0.0, yy, hh), y)  # (a loop, not written out:
+        # half the compile time and run time, benchmarks/results/bench_closed_loop.md)
         return (y, mem), out
 
     (y_end, _), (q, v, u, F) = jax.lax.scan(body, (y0, m0), (q_ref, pulse, hs))

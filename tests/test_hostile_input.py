@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
+from valvejax._cli.identify import _Results
 from valvejax._cli.main import main
 
 from helpers import DATA
@@ -271,3 +272,17 @@ def test_sigint_or_kill_keeps_finished_results_and_a_rerun_resumes(tmp_path):
     rows = {r["log"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert rows[paths[0]]["status"] in ("ok", "suspect") and rows[paths[1]]["status"] in ("ok", "suspect")
     assert vj.load_valve(second) is not None
+
+
+def test_a_pending_summary_row_is_not_a_finished_one(tmp_path):
+    """A run killed between writing a result file and its summary row leaves a `pending` row; the re-run that
+    skips the log (its job is done) must refresh the row from the file, so `pending` is not a finished row."""
+    book = _Results(str(tmp_path), ["log", "result", "status", "status_reason"])
+    book.reserve("a.csv.valve.json", "a.csv")
+    assert not book.has_row("a.csv.valve.json")
+    book.put("a.csv.valve.json", ["a.csv", "ok", "cost 1.0 x the noise floor"])
+    assert book.has_row("a.csv.valve.json")
+    again = _Results(str(tmp_path), ["log", "result", "status", "status_reason"])  # read back from summary.csv
+    assert again.has_row("a.csv.valve.json")
+    again.put("b.csv.valve.json", ["b.csv", "pending", "not fitted yet"])
+    assert not _Results(str(tmp_path), ["log", "result", "status", "status_reason"]).has_row("b.csv.valve.json")

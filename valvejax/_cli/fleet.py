@@ -179,7 +179,12 @@ class Cluster:
         # when one restarts a dead worker)
         self._config = dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
                                         # a task whose worker dies fails at once; `map` submits it once more
-                                        "distributed.scheduler.allowed-failures": 0})
+                                        "distributed.scheduler.allowed-failures": 0,
+                                        # one task per worker at a time, the rest wait on the scheduler: a
+                                        # worker that dies takes only the unit it runs with it (by default,
+                                        # 1.1 x 1 thread, a second unit queued on it died too and could be
+                                        # reported failed, innocent, on its second try)
+                                        "distributed.scheduler.worker-saturation": 1.0})
         self._config.__enter__()
         self.cluster = distributed.LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
                                                 dashboard_address=":0", silence_logs=logging.ERROR,

@@ -173,8 +173,9 @@ class _Results:
             self.rows[name] = {"log": path, "result": name, "status": "pending", "status_reason": "not fitted yet"}
 
     def has_row(self, name):
-        """Whether the summary already holds a finished row for `name`."""
-        return bool(self.rows.get(name, {}).get("status"))
+        """Whether the summary already holds a finished row for `name` (not a `pending` one: a run killed
+        between writing a result file and its summary row left that)."""
+        return self.rows.get(name, {}).get("status") not in (None, "", "pending")
 
 
 def _job_in(out, name):

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Array, ArrayLike, Float, Int, RealScalarLike
 from .._model.axis import Axis
+from .._results import RESULTS, SOLVER_RESULTS
 from .methods import STEP_POLICY, FixedStep
 from .rk4 import rk4
 
@@ -37,6 +38,11 @@ class ClosedLoopSolution(eqx.Module):
     force: Float[Array, " n"]
     F: Float[Array, " n"]
     status: Int[Array, ""]
+
+    @property
+    def result(self):
+        """The outcome as a `RESULTS` item (`SOLVER_RESULTS[status]`)."""
+        return RESULTS.where(self.status == 0, SOLVER_RESULTS[0], SOLVER_RESULTS[2])
 
 
 def start_velocity(t: Float[ArrayLike, " n"], q: Float[ArrayLike, " n"]) -> float:

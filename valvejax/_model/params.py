@@ -101,6 +101,8 @@ loop agrees with the exact sticking Coulomb law of tests/reference.py to 0.05 % 
 
 
 def _friction_of(name: str, params: dict, defaults: dict, eps_v: float | None = None):
+    """The friction law `name` with its parameters from `params`, else `defaults`, else 0 (and the
+    smoothing scale `eps_v` of a Coulomb-type law, when given)."""
     cls = FRICTION_MODELS[name]
     fields = [f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)]
     kw = {k: _f(params.get(k, defaults.get(k, 0.0))) for k in fields}
@@ -309,35 +311,13 @@ def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
     if out not in ("q", "flow", "p", "pressure"):
         raise ValveFileError(f"{source}: unknown output {out!r}; known: 'q' (flow) or 'p' (pressure)")
     valve = PRESETS[preset](PressureOutput() if out == "p" or out == "pressure" else FlowOutput())
-    params = d.get("params", {}) or {}
-    for k, val in params.items():
-        try:
-            fv = float(val)
-        except (TypeError, ValueError):
-            raise ValveFileError(f"{source}: parameter {k!r} is not a number: {val!r}") from None
-        if not math.isfinite(fv):
-            raise ValveFileError(f"{source}: parameter {k!r} is not finite: {val!r}")
-        if k in POSITIVE and not fv > 0:
-            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be > 0 ({UNITS.get(k, '')})")
-        if k in NON_NEGATIVE and not fv >= 0:
-            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be >= 0 ({UNITS.get(k, '')})")
+    params = _checked_params(d, source)
     fname = d.get("friction", "lugre")
     if fname != "lugre":
         if fname not in FRICTION_MODELS:
             raise ValveFileError(f"{source}: unknown friction model {fname!r}; known: {sorted(FRICTION_MODELS)}")
-        cls = FRICTION_MODELS[fname]
-        fields = [f.name for f in dataclasses.fields(cls) if not f.metadata.get("static", False)]
-        fr = cls(**{k: _f(params.get(k, THESIS.get(k, 0.0))) for k in fields})
-        valve = eqx.tree_at(lambda a: a.friction, valve, fr)
-    for name, pars in (d.get("effects") or {}).items():
-        if name not in EFFECTS:
-            raise ValveFileError(f"{source}: unknown effect {name!r}; known: {sorted(EFFECTS)}")
-        if pars is not None and not isinstance(pars, dict):
-            raise ValveFileError(f"{source}: effect {name!r}: its parameters must be an object, not {pars!r}")
-        try:
-            valve = valve.with_effect(make_effect(name, **(pars or {})))
-        except (TypeError, ValueError) as exc:
-            raise ValveFileError(f"{source}: effect {name!r}: {exc}") from None
+        valve = eqx.tree_at(lambda a: a.friction, valve, _friction_of(fname, params, THESIS))
+    valve = _with_effects(valve, d, source)
     known = set(param_names(valve))
     bad = [k for k in params if k not in known]
     if bad:
@@ -351,6 +331,37 @@ def valve_from_dict(d: dict, source: str = "<dict>") -> Valve:
                           "below the sliding one; meant only for a contact that slides more easily at rest, "
                           "usually a swapped pair)", ValvejaxWarning, stacklevel=3)
     return set_params(valve, {k: float(v) for k, v in params.items()})
+
+
+def _checked_params(d: dict, source: str) -> dict:
+    """The valve file's `params`, each a finite number of the right sign (`ValveFileError` naming the key)."""
+    params = d.get("params", {}) or {}
+    for k, val in params.items():
+        try:
+            fv = float(val)
+        except (TypeError, ValueError):
+            raise ValveFileError(f"{source}: parameter {k!r} is not a number: {val!r}") from None
+        if not math.isfinite(fv):
+            raise ValveFileError(f"{source}: parameter {k!r} is not finite: {val!r}")
+        if k in POSITIVE and not fv > 0:
+            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be > 0 ({UNITS.get(k, '')})")
+        if k in NON_NEGATIVE and not fv >= 0:
+            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be >= 0 ({UNITS.get(k, '')})")
+    return params
+
+
+def _with_effects(model, d: dict, source: str):
+    """`model` (a `Valve` or an `Axis`) with the valve file's `effects` added."""
+    for name, pars in (d.get("effects") or {}).items():
+        if name not in EFFECTS:
+            raise ValveFileError(f"{source}: unknown effect {name!r}; known: {sorted(EFFECTS)}")
+        if pars is not None and not isinstance(pars, dict):
+            raise ValveFileError(f"{source}: effect {name!r}: its parameters must be an object, not {pars!r}")
+        try:
+            model = model.with_effect(make_effect(name, **(pars or {})))
+        except (TypeError, ValueError) as exc:
+            raise ValveFileError(f"{source}: effect {name!r}: {exc}") from None
+    return model
 
 
 def _axis_from_dict(d: dict, source: str) -> Axis:
@@ -380,28 +391,9 @@ def _axis_from_dict(d: dict, source: str) -> Axis:
     pf = ctrl.get("position_filter", EMPS_CONTROLLER["position_filter"])
     if not (isinstance(pf, (list, tuple)) and len(pf) == 2 and all(isinstance(x, (int, float)) for x in pf)):
         raise ValveFileError(f"{source}: controller: 'position_filter' must be two numbers [c0, c1], not {pf!r}")
-    params = d.get("params", {}) or {}
-    for k, val in params.items():
-        try:
-            fv = float(val)
-        except (TypeError, ValueError):
-            raise ValveFileError(f"{source}: parameter {k!r} is not a number: {val!r}") from None
-        if not math.isfinite(fv):
-            raise ValveFileError(f"{source}: parameter {k!r} is not finite: {val!r}")
-        if k in POSITIVE and not fv > 0:
-            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be > 0 ({UNITS.get(k, '')})")
-        if k in NON_NEGATIVE and not fv >= 0:
-            raise ValveFileError(f"{source}: parameter {k!r} = {val!r} must be >= 0 ({UNITS.get(k, '')})")
+    params = _checked_params(d, source)
     axis = emps(fname, {**ctrl, "kind": kind})
-    for name, pars in (d.get("effects") or {}).items():
-        if name not in EFFECTS:
-            raise ValveFileError(f"{source}: unknown effect {name!r}; known: {sorted(EFFECTS)}")
-        if pars is not None and not isinstance(pars, dict):
-            raise ValveFileError(f"{source}: effect {name!r}: its parameters must be an object, not {pars!r}")
-        try:
-            axis = axis.with_effect(make_effect(name, **(pars or {})))
-        except (TypeError, ValueError) as exc:
-            raise ValveFileError(f"{source}: effect {name!r}: {exc}") from None
+    axis = _with_effects(axis, d, source)
     known = set(param_names(axis))
     bad = [k for k in params if k not in known]
     if bad:

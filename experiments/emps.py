@@ -40,6 +40,7 @@ from valvejax._cli.compare import compare_closed_loop_to  # noqa: E402  (the com
 from valvejax._data.io import write_text_atomic  # noqa: E402
 
 SPLIT_S = 18.0
+DIAGNOSE_MAX_ITER = 40  # `valvejax diagnose`'s --max-iter default (identify's is 60, fit_closed_loop's default)
 PUBLISHED = {"q": 0.0138, "u": 5.85}  # closed-loop simulation from q_ref, IDIM-LS parameters (README of the data)
 
 
@@ -118,7 +119,7 @@ def main(argv=None):
                   f"{k} {v['force_residual_rms_N']:.3g} N RMS (mean {v['force_residual_mean_N']:+.3g} N)"
                   for k, v in cmp_d["regimes"].items()), ""]
     t0 = time.perf_counter()
-    dg = vj.diagnose_closed_loop(base, est, heldout=hold)
+    dg = vj.diagnose_closed_loop(base, est, heldout=hold, max_iter=DIAGNOSE_MAX_ITER)
     t_dg = time.perf_counter() - t0
     lines += [f"- diagnose ({t_dg:.0f} s): verdict **{dg.verdict}** ({dg.verdict_kind}); remaining: {dg.remaining}", "",
               "| candidate | Wald (HAC) | p | fitted effect | force error fitted part | held-out force error | excess share |",
@@ -131,7 +132,7 @@ def main(argv=None):
                        f"{100 * r['excess_share']:.0f} % |")
 
     cmp_l, _ = vj_compare(fits["LuGre"].axis, est)
-    dl = vj.diagnose_closed_loop(fits["LuGre"], est, heldout=hold)
+    dl = vj.diagnose_closed_loop(fits["LuGre"], est, heldout=hold, max_iter=DIAGNOSE_MAX_ITER)
     lines += ["", f"- the LuGre baseline: compare: {cmp_l['residual_signature']}; diagnose: verdict **{dl.verdict}** "
               f"({dl.verdict_kind}): " + "; ".join(
                   f"{r['effect']} p {r['p_value']:.2g}, force error {r['relerr_u_before']:.3f} -> "
@@ -143,7 +144,8 @@ def main(argv=None):
     model = base
     for round_ in (1, 2):
         d = dg if round_ == 1 else vj.diagnose_closed_loop(
-            model, est, [c for c in vj.AXIS_LIBRARY if c not in [e.name for e in model.axis.effects]], heldout=hold)
+            model, est, [c for c in vj.AXIS_LIBRARY if c not in [e.name for e in model.axis.effects]], heldout=hold,
+            max_iter=DIAGNOSE_MAX_ITER)
         if d.verdict is None:
             lines += ["", f"Round {round_}: no candidate supported ({d.remaining}); the loop stops."]
             break

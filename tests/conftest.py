@@ -1,8 +1,31 @@
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-os.environ.setdefault("VALVEJAX_CACHE_DIR", "off")  # tests calling cli.main leave no compilation cache behind
+
+# One persistent JAX compilation cache for the whole run, in a temporary folder removed at the end: the
+# test processes (both xdist workers), the CLI subprocesses, notebook kernels and Dask workers load what
+# another one compiled instead of compiling it again. The first process of a run (the xdist controller, or
+# a plain pytest) makes the folder; the processes it starts inherit the variables.
+_CACHE_ENV = "VALVEJAX_TEST_JAX_CACHE"
+_OWNER = _CACHE_ENV not in os.environ
+if _OWNER:
+    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="valvejax-test-jax-cache-")
+_ROOT = os.environ[_CACHE_ENV]
+os.environ.setdefault("VALVEJAX_CACHE_DIR", _ROOT)  # the CLI's cache (in its CPU-keyed subfolder)
 
 import jax  # noqa: E402
 
+from valvejax._jit_cache import cache_dir, enable_persistent_cache  # noqa: E402
+
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir(_ROOT))  # kernels and other plain processes
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 jax.config.update("jax_enable_x64", True)
+enable_persistent_cache(_ROOT)
+
+
+def pytest_unconfigure(config):
+    if _OWNER:
+        shutil.rmtree(_ROOT, ignore_errors=True)

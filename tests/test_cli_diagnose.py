@@ -41,6 +41,8 @@ def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
     d = json.load(open(tmp_path / "diagnosis.json"))
     assert d["verdict"] == "flow_force" and d["verdict_kind"] == "supported" and d["partial"] is None
     assert d["noise_floor_nrmse"] > 0 and "strongest" in d["remaining"]
+    top = d["ranking"][0]  # the error falls from well above the noise floor to it
+    assert top["nrmse_before"] > 3 * d["noise_floor_nrmse"] and top["nrmse_after"] < 1.2 * d["noise_floor_nrmse"]
     assert [r["effect"] for r in d["ranking"]][0] == "flow_force"
     for r in d["ranking"]:
         assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)

@@ -87,6 +87,8 @@ def _case(effect, seed, names=FAST, n_confirm=1, noise_pct=0.5, base_iter=30, ma
     return lg, dg
 
 
+@pytest.mark.slow  # (the suite's 12 min) the default suite diagnoses a hidden flow force twice already: the CLI
+# contract test (verdict, ranking, the error from > 3x to < 1.2x the floor) and notebook 03
 def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
     # no identification run of the leaders (the slow tests use it) to keep it short; two confirmations: at the least-squares
     # baseline (its friction absorbs the flow force, Fc 0.137 for 0.1) pwm_ripple's score statistic (83) is

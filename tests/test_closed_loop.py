@@ -85,6 +85,7 @@ def test_closed_loop_forward_derivative_matches_finite_differences():
     g = jax.jacfwd(f)(p0)
     fd = central_difference(f, p0, 1e-5 * p0)
     assert np.allclose(g, fd, rtol=2e-4), (g, fd)
+    assert np.allclose(jax.grad(f)(p0), g, rtol=1e-8)  # reverse mode through the checkpointed scan
 
 
 @pytest.mark.parametrize("seed", [0, 1])

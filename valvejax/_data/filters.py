@@ -164,6 +164,14 @@ HOLD_MIN_S = 0.3  # holds shorter than this are not used by `noise_std`
 HOLD_SETTLE_S = 0.15  # the start of a hold skipped by `noise_std` (the spool settles)
 
 
+def second_difference_std(y) -> float:
+    """The std of white noise on a series y (its unit) from the median absolute deviation of its second
+    difference: var(y[k+1] - 2 y[k] + y[k-1]) = 6 sigma^2 (it underestimates noise that a sensor filtered)."""
+    y = np.asarray(y, dtype=float)
+    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+    return float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / np.sqrt(6.0)
+
+
 def noise_std(t, u, y, dither_hz: float | None = None) -> float:
     """The std of the measurement noise on a series y (its unit), robust to
     coloured (sensor-filtered) noise.
@@ -180,8 +188,7 @@ def noise_std(t, u, y, dither_hz: float | None = None) -> float:
     overestimates white noise)."""
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
-    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
-    sig_d2 = float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / np.sqrt(6.0)
+    sig_d2 = second_difference_std(y)
     fs = (len(t) - 1) / (t[-1] - t[0])
     num, den = 0.0, 0
     for s in detect_segments(t, u):

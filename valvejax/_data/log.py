@@ -8,11 +8,11 @@ file, the column and the first bad row (contract.md, "Measured log").
 Reading files is `io.read_log`; preprocessing is `preprocess.py`.
 """
 
-from __future__ import annotations
 
 import os
 
 import equinox as eqx
+from equinox import AbstractVar
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
@@ -49,7 +49,32 @@ MIN_SPAN_NOISE = 10.0
 THESIS_CUTOFF_HZ = 20.0  # thesis Appendix: butter(5, 20/(fs/2)) + filtfilt
 
 
-class Log(eqx.Module):
+class AbstractRecord(eqx.Module):
+    """A validated, uniformly sampled record read from a file (`Log`, `ClosedLoopLog`).
+
+    **Arguments:** the fields of the subclass; every one has `t` (s) and `path`.
+    """
+
+    t: AbstractVar[Float[np.ndarray, " n"]]
+    path: AbstractVar[str]
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return int(np.shape(self.t)[0])
+
+    @property
+    def duration(self) -> float:
+        """Duration (s)."""
+        return float(self.t[-1]) - float(self.t[0])
+
+    @property
+    def name(self) -> str:
+        """The file name of `path`."""
+        return os.path.basename(self.path)
+
+
+class Log(AbstractRecord):
     """A validated, uniformly sampled ramp log (SI; output in its unit). Build
     one with `read_log`, `log_from_arrays` or `log_from_dataframe`.
 
@@ -76,25 +101,12 @@ class Log(eqx.Module):
     notes: tuple[str, ...] = eqx.field(static=True, default=())
     dither_hz: float | None = eqx.field(static=True, default=None)
 
-    @property
-    def n(self) -> int:
-        """Number of samples."""
-        return int(np.shape(self.t)[0])
 
     @property
     def fs(self) -> float:
         """Sampling rate (Hz)."""
         return float((self.n - 1) / (float(self.t[-1]) - float(self.t[0])))
 
-    @property
-    def duration(self) -> float:
-        """Duration (s)."""
-        return float(self.t[-1]) - float(self.t[0])
-
-    @property
-    def name(self) -> str:
-        """The file name of `path`."""
-        return os.path.basename(self.path)
 
     @property
     def dither_period(self) -> float | None:
@@ -127,7 +139,7 @@ def _output_kind(colname: str) -> str:
     return "q"
 
 
-class ClosedLoopLog(eqx.Module):
+class ClosedLoopLog(AbstractRecord):
     """A validated closed-loop record (contract.md, "Closed-loop records"):
     uniform samples of time, reference position, measured position and
     control voltage, optionally a pulse voltage added to the controller's
@@ -153,25 +165,12 @@ class ClosedLoopLog(eqx.Module):
     meta: tuple[str, ...] = eqx.field(static=True, default=())
     notes: tuple[str, ...] = eqx.field(static=True, default=())
 
-    @property
-    def n(self) -> int:
-        """Number of samples."""
-        return int(np.shape(self.t)[0])
 
     @property
     def dt(self) -> float:
         """The sample step (s)."""
         return float((float(self.t[-1]) - float(self.t[0])) / (self.n - 1))
 
-    @property
-    def duration(self) -> float:
-        """Duration (s)."""
-        return float(self.t[-1]) - float(self.t[0])
-
-    @property
-    def name(self) -> str:
-        """The file name of `path`."""
-        return os.path.basename(self.path)
 
     def segment(self, start_s: float, stop_s: float) -> "ClosedLoopLog":
         """The samples with start_s <= t - t[0] < stop_s (s from the record's start), e.g. for a hold-out."""

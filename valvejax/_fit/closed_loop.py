@@ -29,6 +29,7 @@ import scipy.special
 
 from .. import _metrics as metrics
 from .._custom_types import Float
+from .._data.filters import second_difference_std
 from .._data.log import ClosedLoopLog
 from .._model.axis import Axis
 from .._model.friction import Coulomb
@@ -64,12 +65,6 @@ def default_names(axis: Axis) -> tuple[str, ...]:
     and the friction's parameters but its viscous term (`Fv` is it)."""
     fr = [n for n in param_names(axis) if n not in AXIS_CORE and n != "sigma2"]
     return ("M", "Fv", "offset", *fr)
-
-
-def _noise_std(y) -> float:
-    """White-noise std from the median absolute second difference (its unit)."""
-    d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
-    return float(np.median(np.abs(d2 - np.median(d2)))) / 0.6745 / np.sqrt(6.0)
 
 
 class ClosedLoopProblem(AbstractLeastSquares):
@@ -172,7 +167,7 @@ def make_closed_loop_problem(axis: Axis, records, names) -> ClosedLoopProblem:
         qs=tuple(jnp.asarray(r.q) for r in records), us=tuple(jnp.asarray(r.u) for r in records),
         starts=tuple((float(r.q[0]), start_velocity(r.t, r.q)) for r in records),
         scales=tuple((float(np.linalg.norm(r.q)), float(np.linalg.norm(r.u))) for r in records),
-        sigmas=tuple((_noise_std(r.q), _noise_std(r.u)) for r in records),
+        sigmas=tuple((second_difference_std(r.q), second_difference_std(r.u)) for r in records),
         transform=tr, names=tuple(names))
 
 

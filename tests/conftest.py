@@ -15,9 +15,15 @@ if _OWNER:
 _ROOT = os.environ[_CACHE_ENV]
 os.environ.setdefault("VALVEJAX_CACHE_DIR", _ROOT)  # the CLI's cache (in its CPU-keyed subfolder)
 
-import jax  # noqa: E402
-
+from valvejax._cli.fleet import use_one_thread_xla  # noqa: E402  (computes nothing: XLA starts later)
 from valvejax._jit_cache import cache_dir, enable_persistent_cache  # noqa: E402
+
+# The command line's XLA options (`ONE_THREAD_XLA`) here too, before XLA starts: the compiled programs of
+# the test processes and of the command-line processes they start are then the same (the persistent cache's
+# key holds the options), and two workers on two cores do not contend for threads.
+use_one_thread_xla()
+
+import jax  # noqa: E402
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir(_ROOT))  # kernels and other plain processes
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")

@@ -238,7 +238,8 @@ def test_sigint_or_kill_keeps_finished_results_and_a_rerun_resumes(tmp_path):
     paths = [_write(tmp_path / f"log{k}.csv", *(_fast(step)))
              for k, step in enumerate((8, 4, 2))]  # three lengths: three chunks, one after another
     out = tmp_path / "out"
-    env = dict(os.environ, VALVEJAX_CACHE_DIR="off", PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")  # with the run's shared compilation cache: a loaded program
+    # still leaves each log seconds of fitting, so each run below is inside a fit when it is stopped
     cmd = [sys.executable, "-X", "faulthandler", "-m", "valvejax", "identify", *paths, "--out", str(out), *QUICK]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     first = out / "log0.csv.valve.json"

@@ -47,7 +47,7 @@ from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem
-from .problem import dynamic, make_problem, make_transform, residual, stack_problems, structure_key
+from .problem import make_problem, make_transform, residual, stack_problems, structure_key
 from .starts import (N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
                      second_opinion)
 
@@ -81,15 +81,16 @@ def _index(tree, k):
 def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
     """`fit`'s `solve` (continuation stages, then the raw outputs) for a list
     of problems of one structure and finite starts `th0` (internal
-    coordinates); a single problem is solved unbatched, as by `fit` (but see `dynamic`)."""
-    lm = (int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
+    coordinates); a single problem is solved unbatched, as by `fit`."""
+    lm = (jnp.asarray(int(max_iter)), *(jnp.asarray(float(x)) for x in (ftol, xtol, gtol, se_tol)))  # arrays: one
+    # compilation serves every limit (`lm.lm_solve`)
     th = [jnp.asarray(t) for t in th0]
     n_it = np.zeros(len(probs), int)
     sts = [None] * len(probs)
     for w in tuple(smoothing_s) + (0.0,):
         pw = [eqx.tree_at(lambda pr: pr.smooth_s, p, jnp.asarray(float(w))) for p in probs]
         if len(pw) == 1:
-            out = [lm_solve(dynamic(pw[0]), th[0], *lm)]
+            out = [lm_solve(pw[0], th[0], *lm)]
         else:
             batched, shared = stack_problems(pw)
             ok = np.asarray(_start_ok_batch(batched, shared, jnp.stack(th)))
@@ -98,7 +99,7 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
             # run its failing simulation: it is solved alone (it stops at once, code 6) and its
             # slot in the batch is filled with a copy of a good element (same batch size, no recompile)
             for k in np.flatnonzero(~ok):
-                out[k] = lm_solve(dynamic(pw[k]), th[k], *lm)
+                out[k] = lm_solve(pw[k], th[k], *lm)
             if ok.any():
                 use = [k if ok[k] else int(np.flatnonzero(ok)[0]) for k in range(len(pw))]
                 if not ok.all():
@@ -114,7 +115,7 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
     # a broken forward-mode Jacobian (`lm.jacobian_broken`): that log's runs again with the secant one, as `fit`
     for k, p in enumerate(probs):
         if p.jac_rel_step == 0 and jacobian_broken(p, sts[k]):
-            st = lm_continued(secant_problem(dynamic(p)), th[k], smoothing_s, max_iter=int(max_iter),
+            st = lm_continued(secant_problem(p), th[k], smoothing_s, max_iter=int(max_iter),
                               ftol=float(ftol), xtol=float(xtol), gtol=float(gtol), se_tol=float(se_tol))
             n_it[k] += int(st.it)
             sts[k] = st

@@ -20,7 +20,7 @@ import numpy as np
 
 from .._results import CONVERGED, LM_RESULTS, message
 from .least_squares import AbstractLeastSquares
-from .problem import FitProblem
+from .problem import FitProblem, dynamic
 
 
 class LMState(eqx.Module):
@@ -72,11 +72,22 @@ N_SMALL = 3
 GN_REJECT_SE = 0.2  # see code 9
 
 
-@eqx.filter_jit
 def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xtol: float, gtol: float,
-             se_tol: float = 0.0):
+             se_tol: float = 0.0) -> LMState:
     """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)
-    on any `AbstractLeastSquares` problem."""
+    on any `AbstractLeastSquares` problem, from `theta0`. The limits
+    (`max_iter`; `ftol`, `xtol`, `gtol`, `se_tol`, see the stop codes in
+    `LMState`) and the problem's numeric Python scalars (the valve's fixed
+    parameters, each log's span: `problem.dynamic`) enter the compiled loop as
+    arrays, not as static values, so one compilation serves every problem of
+    one structure: every limit (a refit, a fit's stage, another `max_iter`)
+    and every valve of one preset and effects, whatever its values."""
+    return _lm_solve(dynamic(prob), theta0, jnp.asarray(max_iter, dtype=jnp.int64), *(
+        jnp.asarray(x, dtype=jnp.float64) for x in (ftol, xtol, gtol, se_tol)))
+
+
+@eqx.filter_jit
+def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
     r0, J0 = prob.residual_and_jacobian(theta0)
     c0 = jnp.sum(r0 * r0)
     floor = prob.noise_floor()

@@ -345,7 +345,9 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz: Cutoff 
     method: the model's solver for every log (default `STEP_POLICY.for_fit` per
     log, with `dt_max_s` as its largest RK4 step when given); progress: its LM
     reports every iteration to `lm.progress_to`'s sink (a host callback: such a
-    program is not kept in the persistent compilation cache)."""
+    program is not kept in the persistent compilation cache). The problem's
+    numeric Python scalars (the valve's fixed parameters) are arrays
+    (`dynamic`), so that one compilation serves every valve of one structure."""
     current_cutoff_hz = as_cutoff(current_cutoff_hz)
     logs = as_logs(logs)
     names = tuple(names)
@@ -368,9 +370,10 @@ def make_problem(valve, logs, names, *, offsets=True, current_cutoff_hz: Cutoff 
         y0s.append(jnp.asarray(d.current(t[0]) if d.current_driven else 0.0))
         methods.append(STEP_POLICY.for_fit(lg.fs, lg.dither_hz, dt_max_s) if method is None else method)
         hs.append(float(lg.t[1] - lg.t[0]))
-    return FitProblem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
-                    y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
-                    n_off=len(logs) if offsets else 0, transform=tr, sigmas=tuple(sigmas), progress=bool(progress))
+    return dynamic(FitProblem(valve=valve, drives=tuple(drives), ts=tuple(ts), ys=tuple(ys), spans=tuple(spans),
+                              y0s=tuple(y0s), methods=tuple(methods), hs=tuple(hs), names=names,
+                              n_off=len(logs) if offsets else 0, transform=tr, sigmas=tuple(sigmas),
+                              progress=bool(progress)))
 
 
 def residual_fn(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str], *, offsets: bool = False,

@@ -26,7 +26,20 @@ import hashlib
 import os
 import platform
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
+
+def dynamic(tree):
+    """`tree` with its numeric Python-scalar leaves (ints and floats, not
+    bools) as arrays. `eqx.filter_jit` treats a Python scalar as static, so a
+    valve's fixed parameters or a log's span would be compiled in as
+    constants and every new value would compile the program again (in
+    memory and in the persistent cache); as arrays, one compilation serves
+    every value of one structure."""
+    return jax.tree.map(lambda x: jnp.asarray(x) if isinstance(x, (int, float)) and not isinstance(x, bool)
+                        else x, tree)
+
 
 MAP_SHARE = 0.5
 """The share of `vm.max_map_count` above which `release_if_needed` clears the caches."""

@@ -31,6 +31,7 @@ from .. import _metrics as metrics
 from .._custom_types import Float
 from .._data.filters import second_difference_std
 from .._data.log import ClosedLoopLog
+from .._jit_cache import dynamic
 from .._model.axis import Axis
 from .._model.friction import Coulomb
 from .._model.params import AXIS_CORE, EMPS_EPS_V, get_param, param_names, set_params
@@ -161,14 +162,14 @@ def make_closed_loop_problem(axis: Axis, records, names) -> ClosedLoopProblem:
         if not (np.linalg.norm(r.u) > 0 and np.linalg.norm(r.q) > 0):
             raise ValvejaxError(f"{r.path}: column 'q' or 'u' is all zero: nothing to identify")
     tr, _ = make_transform(axis, names)  # (Fc as Fs / ratio when both are fitted)
-    return ClosedLoopProblem(
+    return dynamic(ClosedLoopProblem(  # (numeric scalars as arrays: one compilation per structure)
         axis=axis, ts=tuple(jnp.asarray(r.t) for r in records), q_refs=tuple(jnp.asarray(r.q_ref) for r in records),
         pulses=tuple(jnp.zeros(r.n) if r.pulse is None else jnp.asarray(r.pulse) for r in records),
         qs=tuple(jnp.asarray(r.q) for r in records), us=tuple(jnp.asarray(r.u) for r in records),
         starts=tuple((float(r.q[0]), start_velocity(r.t, r.q)) for r in records),
         scales=tuple((float(np.linalg.norm(r.q)), float(np.linalg.norm(r.u))) for r in records),
         sigmas=tuple((second_difference_std(r.q), second_difference_std(r.u)) for r in records),
-        transform=tr, names=tuple(names))
+        transform=tr, names=tuple(names)))
 
 
 def closed_loop_outputs(axis: Axis, record: ClosedLoopLog) -> ClosedLoopSolution:
@@ -182,7 +183,7 @@ def closed_loop_outputs(axis: Axis, record: ClosedLoopLog) -> ClosedLoopSolution
     **Returns:** the `ClosedLoopSolution` at the record's sample times (jitted; cached per structure).
     """
     pulse = np.zeros(record.n) if record.pulse is None else record.pulse
-    return _simulate(axis, jnp.asarray(record.t), jnp.asarray(record.q_ref), jnp.asarray(pulse),
+    return _simulate(dynamic(axis), jnp.asarray(record.t), jnp.asarray(record.q_ref), jnp.asarray(pulse),
                      jnp.asarray(float(record.q[0])), jnp.asarray(start_velocity(record.t, record.q)))
 
 

@@ -20,7 +20,8 @@ import numpy as np
 
 from .._results import CONVERGED, LM_RESULTS, message
 from .least_squares import AbstractLeastSquares
-from .problem import FitProblem, dynamic
+from .._jit_cache import dynamic
+from .problem import FitProblem
 
 
 class LMState(eqx.Module):
@@ -78,7 +79,7 @@ def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xto
     on any `AbstractLeastSquares` problem, from `theta0`. The limits
     (`max_iter`; `ftol`, `xtol`, `gtol`, `se_tol`, see the stop codes in
     `LMState`) and the problem's numeric Python scalars (the valve's fixed
-    parameters, each log's span: `problem.dynamic`) enter the compiled loop as
+    parameters, each log's span: `_jit_cache.dynamic`) enter the compiled loop as
     arrays, not as static values, so one compilation serves every problem of
     one structure: every limit (a refit, a fit's stage, another `max_iter`)
     and every valve of one preset and effects, whatever its values."""

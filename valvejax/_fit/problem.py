@@ -28,6 +28,7 @@ from .._custom_types import Array, Float
 from .._data.filters import noise_std
 from .._data.log import Log, as_logs, check_output_moves
 from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff, log_drive, simulate_log
+from .._jit_cache import dynamic
 from .._model.params import BOUNDS, get_param, param_names, set_params
 from .._model.valve import Valve
 from .._solve.methods import STEP_POLICY
@@ -485,14 +486,6 @@ def _same(a, b) -> bool:
 
 def _numeric(x) -> bool:
     return eqx.is_array(x) or (isinstance(x, (int, float)) and not isinstance(x, bool))
-
-
-def dynamic(prob):
-    """The problem with its numeric Python-scalar leaves (e.g. each log's
-    output span) as arrays: `eqx.filter_jit` treats Python scalars as static,
-    so `lm_solve` would recompile for every new log; with arrays one compilation serves every log
-    of the same structure."""
-    return jax.tree.map(lambda x: jnp.asarray(x) if _numeric(x) and not eqx.is_array(x) else x, prob)
 
 
 def stack_problems(probs):

@@ -40,6 +40,7 @@ import optax
 from .. import _metrics as metrics
 from .._custom_types import ArrayLike, Float
 from .._fit.fit import FitResult
+from .._jit_cache import dynamic
 from .._model.valve import Valve
 from .._signals import AbstractSignal
 from .._solve.simulate import Solution
@@ -196,8 +197,9 @@ def dither_map(valve: Valve, amplitudes: Float[ArrayLike, " n_amp"], frequencies
     fp = None if pwm_frequency_hz is None else jnp.asarray(pwm_frequency_hz, dtype=float)
     t0 = time.perf_counter()
     rows, oks = [], []
+    dyn = dynamic(valve)  # (its parameters traced: one compilation serves every valve of one structure)
     for f in frequencies:
-        v, ok = _row(valve, proto, cfg, amps, jnp.asarray(float(f)), fp)
+        v, ok = _row(dyn, proto, cfg, amps, jnp.asarray(float(f)), fp)
         rows.append(np.asarray(v))
         oks.append(np.asarray(ok))
     vals = np.stack(rows)  # [n_f, n_a, n_terms]
@@ -268,7 +270,7 @@ def pwm_value_and_grad(valves, pwm_frequency_hz, *, cfg: LossConfig | None = Non
     if fp <= 0:
         raise ValueError(f"PWM frequency must be > 0 Hz, got {fp:g}")
     _check_pwm_cfg(cfg, fp, fp)
-    v, g, ok = _pwm_jvp(valves, proto, cfg, jnp.asarray(fp, dtype=jnp.float64), robust)
+    v, g, ok = _pwm_jvp(dynamic(valves), proto, cfg, jnp.asarray(fp, dtype=jnp.float64), robust)
     keys = TERMS + ("worst",)
     v, g = np.asarray(v), np.asarray(g)
     return {k: float(v[i]) for i, k in enumerate(keys)}, {k: float(g[i]) for i, k in enumerate(keys)}, bool(ok)
@@ -450,8 +452,10 @@ def optimise(valves: Valve | Sequence[Valve], *, bounds: Bounds | None = None, c
     order = np.argsort(obj_map, axis=None)[:n_starts]
     t1 = time.perf_counter()
 
+    dyn = dynamic(valves)
+
     def vg(th):
-        return _value_and_grad(th, valves, proto, cfg, bounds, robust)
+        return _value_and_grad(th, dyn, proto, cfg, bounds, robust)
 
     starts = [to_theta((amps[ai], freqs[fi]), bounds)
               for fi, ai in (np.unravel_index(flat, obj_map.shape) for flat in order)]
@@ -495,10 +499,12 @@ def _optimise_pwm(valves, bounds, cfg, map_pwm_frequencies, n_starts, lr, max_it
     obj_map = mp["objective"]
     keys = TERMS + ("worst",)
 
+    dyn = dynamic(valves)
+
     def vg(th):
         s = jax.nn.sigmoid(th)
         fp = lo + (hi - lo) * s
-        v, g, ok = _pwm_jvp(valves, proto, cfg, fp[0], robust)
+        v, g, ok = _pwm_jvp(dyn, proto, cfg, fp[0], robust)
         aux = {k: v[i] for i, k in enumerate(keys) if k != "loss"}
         aux["ok"] = ok
         return v[0], g[0] * (hi - lo) * s * (1 - s), aux

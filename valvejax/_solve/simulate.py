@@ -35,6 +35,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from .._jit_cache import dynamic
 from .._drives import AbstractDrive, AveragedPWM, CurrentDrive, FourierPWM, SineDither, VoltageDrive
 from .._model.valve import Valve, evaluate
 from .._results import RESULTS, SOLVER_RESULTS, SimulationError, message
@@ -250,7 +251,7 @@ def simulate(valve: Valve, drive: AbstractDrive, *, fs: float = 1000.0, ts: Arra
             raise ValueError("FixedStep needs uniformly spaced ts")
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((valve, drive, y0)))
     try:
-        return integrate(valve, drive, ts, y0, method, adj, float(ts[1] - ts[0]), bool(throw))
+        return integrate(dynamic(valve), drive, ts, y0, method, adj, float(ts[1] - ts[0]), bool(throw))
     except eqx.EquinoxRuntimeError as exc:
         if traced:
             raise

@@ -26,19 +26,26 @@ import hashlib
 import os
 import platform
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+
+def _as_array(x):
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return x
+    return jnp.asarray(x, dtype=jnp.float64 if isinstance(x, float) else jnp.int64)
+
+
 def dynamic(tree):
-    """`tree` with its numeric Python-scalar leaves (ints and floats, not
-    bools) as arrays. `eqx.filter_jit` treats a Python scalar as static, so a
-    valve's fixed parameters or a log's span would be compiled in as
-    constants and every new value would compile the program again (in
-    memory and in the persistent cache); as arrays, one compilation serves
-    every value of one structure."""
-    return jax.tree.map(lambda x: jnp.asarray(x) if isinstance(x, (int, float)) and not isinstance(x, bool)
-                        else x, tree)
+    """`tree` with its numeric Python-scalar leaves (ints and floats, NumPy
+    scalars included, not bools) as float64 / int64 arrays. `eqx.filter_jit`
+    treats a Python scalar as static, so a valve's fixed parameters or a
+    log's span would be compiled in as constants and every new value would
+    compile the program again (in memory and in the persistent cache); as
+    arrays of one dtype (never weakly typed, so that a Python float and a
+    NumPy one give the same program), one compilation serves every value of
+    one structure."""
+    return jax.tree.map(_as_array, tree)
 
 
 MAP_SHARE = 0.5

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._jit_cache import dynamic
 from .._results import CONVERGED, LM_RESULTS, message
 from .least_squares import AbstractLeastSquares
-from .._jit_cache import dynamic
 from .problem import FitProblem
 
 

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import valvejax as vj
-import valvejax as vj
 from valvejax._fit import batch as _fbatch
 from valvejax._fit import lm as _flm
 from valvejax._fit import problem as _fproblem
@@ -17,45 +16,70 @@ NAMES = ("Fc", "Fs")
 FS = 200.0
 
 
-def _logs(n=3, scale=0.1, fs=FS):
+def _logs(n=3, scale=0.1, fs=FS, stretch=0.0):
     out = []
     for s in range(n):
         truth = vj.set_params(vj.thesis(), {"Fc": 0.11 + 0.01 * s, "Fs": 0.24 + 0.01 * s})
-        out.append(vj.synthetic_log(truth, vj.thesis_exp(scale=scale), fs=fs, noise_i_A=2e-5, noise_y=0.03,
-                                    seed=s, path=f"log{s}.csv"))
+        out.append(vj.synthetic_log(truth, vj.thesis_exp(scale=scale * (1 + stretch * s)), fs=fs, noise_i_A=2e-5,
+                                    noise_y=0.03, seed=s, path=f"log{s}.csv"))
     return out
 
 
 @pytest.fixture(scope="module")
 def logs():
-    return _logs()
+    """Three logs of three lengths (601, 619, 637 samples) that pad to one (`bucket_length`: 640)."""
+    return _logs(stretch=0.03)
 
 
 KW = dict(multistart=0, max_iter=4)  # one set of LM settings: the tests share their compilations
 LM = (4, 1e-6, 1e-8, 1e-10, 0.05)  # max_iter, ftol, xtol, gtol, se_tol as fit uses them with KW
 
 
-def test_structure_key_groups_equal_length_logs(logs):
+def test_structure_key_groups_logs_of_one_padded_length(logs):
+    """Logs of different lengths differ in structure; padded to their `bucket_length` they share it (and
+    one batch), with the same residual, Jacobian and noise floor on their own samples and zero rows after."""
     v = vj.thesis()
+    assert [lg.n for lg in logs] == [601, 619, 637]
+    assert {_fproblem.bucket_length(lg.n) for lg in logs} == {640}
     p = [_fproblem.make_problem(v, [lg], NAMES) for lg in logs]
+    q = [_fproblem.pad_problem(pr) for pr in p]
+    assert len({_fproblem.structure_key(pr) for pr in p}) == 3
+    assert _fproblem.structure_key(q[0]) == _fproblem.structure_key(q[1]) == _fproblem.structure_key(q[2])
     lg = logs[0]
-    short = vj.log_from_arrays(lg.t[:-20], lg.u[:-20], lg.y[:-20], i=lg.i[:-20], path="short.csv")
-    other = _fproblem.make_problem(v, [short], NAMES)
-    assert _fproblem.structure_key(p[0]) == _fproblem.structure_key(p[1]) == _fproblem.structure_key(p[2])
-    assert _fproblem.structure_key(p[0]) != _fproblem.structure_key(other)
-    b, _ = _fproblem.stack_problems(p)
-    assert b.ys[0].shape == (3,) + p[0].ys[0].shape
-    np.testing.assert_array_equal(np.asarray(b.ys[0][1]), np.asarray(p[1].ys[0]))
+    short = vj.log_from_arrays(lg.t[:-100], lg.u[:-100], lg.y[:-100], i=lg.i[:-100], path="short.csv")
+    assert _fproblem.structure_key(_fproblem.pad_problem(_fproblem.make_problem(v, [short], NAMES))) != \
+        _fproblem.structure_key(q[0])  # 501 samples: padded to 512
+    b, _ = _fproblem.stack_problems(q)
+    assert b.ys[0].shape == (3, 640)
+    np.testing.assert_array_equal(np.asarray(b.ys[0][1])[:619], np.asarray(p[1].ys[0]))
+    th = jnp.asarray(np.concatenate([p[2].transform.to_theta([0.12, 0.25]), [0.01]]))
+    r, J = (np.asarray(x) for x in _fproblem.residual_and_jacobian(p[2], th))
+    rq, Jq = (np.asarray(x) for x in _fproblem.residual_and_jacobian(q[2], th))
+    rows = _fproblem.real_rows(q[2])
+    assert rows.tolist() == list(range(637))
+    np.testing.assert_array_equal(rq[rows], r)
+    np.testing.assert_array_equal(Jq[rows], J)
+    assert np.all(rq[637:] == 0) and np.all(Jq[637:] == 0)
+    assert _fproblem.noise_floor(q[2]) == _fproblem.noise_floor(p[2]) > 0
+    assert float(_fproblem.profiled_cost(q[2], th[:2])) == pytest.approx(float(_fproblem.profiled_cost(p[2], th[:2])),
+                                                                         rel=1e-12)
 
 
-def test_batched_fit_equals_one_by_one(logs):
-    """A few LM iterations from the same start: the vmapped solve follows the
-    same path as the unbatched one on each log, and as `fit` (float rounding only)."""
+def test_batched_fit_equals_one_by_one(logs, monkeypatch):
+    """A few LM iterations from the same start: the vmapped solve of the three
+    logs padded to one length follows the same path as the unbatched,
+    unpadded one on each log, and as `fit` (float rounding only)."""
+    sizes, run_chunk = [], _fbatch._run_chunk
+    monkeypatch.setattr(_fbatch, "_run_chunk", lambda probs, *a, **k: sizes.append(len(probs)) or run_chunk(probs, *a, **k))
     many = vj.fit_many(vj.thesis(), logs, NAMES, **KW)
-    ones = vj.fit_many(vj.thesis(), logs, NAMES, batch=False, **KW)
+    assert sizes and set(sizes) == {3}  # every LM round: the three logs in one batch
+    sizes.clear()
+    ones = vj.fit_many(vj.thesis(), [logs[0], logs[2]], NAMES, batch=False, **KW)  # (each length compiles its
+    # own unpadded programs: two of the three are enough, 39 and 3 samples padded in the batch)
+    assert set(sizes) == {1}
     assert all(isinstance(r, vj.FitResult) for r in many + ones)
-    ref = vj.fit(vj.thesis(), logs[0], NAMES, **KW)  # fit itself compiles once per log: one is enough
-    for rb, rs in [(many[0], ref)] + list(zip(many, ones)):
+    ref = vj.fit(vj.thesis(), logs[0], NAMES, **KW)
+    for rb, rs in [(many[0], ref), (many[0], ones[0]), (many[2], ones[1])]:
         assert rb.n_iter == rs.n_iter
         for n in NAMES:
             assert rb.values[n] == pytest.approx(rs.values[n], rel=1e-7)
@@ -72,8 +96,8 @@ def test_bad_element_is_reported_and_the_others_finish(logs):
     own status (6, model failed at the start), the others as if solved
     alone; an unusable log comes back as its exception."""
     v = vj.thesis()
-    probs = [_fproblem.make_problem(vj.set_params(v, {"sigma0": 1e9}) if k == 1 else v, [lg], NAMES)
-             for k, lg in enumerate(logs)]
+    probs = [_fproblem.pad_problem(_fproblem.make_problem(vj.set_params(v, {"sigma0": 1e9}) if k == 1 else v, [lg],
+                                                          NAMES)) for k, lg in enumerate(logs)]
     assert isinstance(probs[0].methods[0], vj.FixedStep)
     th0 = [np.concatenate([p.transform.to_theta([0.12, 0.25]), [0.0]]) for p in probs]
     sts = _fbatch._run_chunk(probs, th0, *LM[:4], (), LM[4])

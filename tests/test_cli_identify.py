@@ -23,6 +23,7 @@ def test_identify_help():
     with pytest.raises(SystemExit) as e:
         main(["identify", "--help"])
     assert e.value.code == 0
+    assert main(["identify", "x.csv", "--chunk", "0"]) == 2  # a usage error, before any log is read
 
 
 def test_batch_of_bad_logs_reports_each_and_exits_1(tmp_path, capsys):

@@ -21,8 +21,9 @@ import reference as R
 
 pytest.importorskip("distributed")
 
-FIT = ["--fit", "Fc,Fs", "--multistart", "0", "--max-iter", "8"]
-DURATIONS = (3.0, 3.2, 3.4, 3.6)  # one length each: four work units for two workers
+FIT = ["--fit", "Fc,Fs", "--multistart", "0", "--max-iter", "8", "--chunk", "1"]  # one log per work unit
+DURATIONS = (3.25, 3.35, 3.45, 3.5)  # four lengths (651-701 samples) of one padded length (704): four work units
+# for two workers, all of them running the same compiled programs
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +44,7 @@ def fleet(tmp_path_factory):
     serial = d / "serial"
     p = _identify(logs, serial, env)
     assert p.returncode == 1, p.stderr[-2000:]  # the bad log
+    assert p.stderr.count("fitting 1 log(s) of 704 samples (padded)") == 4, p.stderr[-2000:]
     return {"dir": d, "logs": logs, "env": env, "serial": serial}
 
 

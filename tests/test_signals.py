@@ -106,3 +106,26 @@ def test_log_spline_lookup_matches_scipy():
     tq = np.linspace(0.0, 2.013, 3001)
     got = np.asarray(jax.vmap(sp)(jnp.asarray(tq)))
     np.testing.assert_allclose(got, CubicSpline(ts, ys)(tq), rtol=0, atol=1e-12)
+
+
+def test_padded_signals_keep_their_values_and_hold_the_last_one():
+    """`LogSignal.padded` / `Spline.padded` (the batched fit's length padding): the same values up to the
+    last knot (against SciPy's spline and NumPy's interp), the last value held on the added knots."""
+    from scipy.interpolate import CubicSpline
+
+    from valvejax import LogSignal, Spline
+
+    ts = np.arange(0, 2.0, 0.05)
+    ys = np.sin(3 * ts)
+    tq = np.linspace(0.0, ts[-1], 2001)
+    tail = np.linspace(ts[-1], ts[-1] + 10 * 0.05, 50)
+    sp = Spline.through(ts, ys).padded(50, 2.45)
+    lsig = LogSignal.of(ts, ys).padded(50, 2.45)
+    assert sp.ts.shape == (50,) and sp.coef.shape == (4, 49) and lsig.ts.shape == (50,)
+    assert sp.gridded and lsig.gridded and sp.t1 == lsig.t1 == 2.45
+    np.testing.assert_allclose(np.asarray(jax.vmap(sp)(jnp.asarray(tq))), CubicSpline(ts, ys)(tq), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.vmap(lsig)(jnp.asarray(tq))), np.interp(tq, ts, ys), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(jax.vmap(sp)(jnp.asarray(tail))), ys[-1], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lsig)(jnp.asarray(tail))), ys[-1])
+    with pytest.raises(ValueError, match="cannot pad"):
+        LogSignal.of(ts, ys).padded(10, 1.0)

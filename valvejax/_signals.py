@@ -305,6 +305,30 @@ class LogSignal(AbstractSignal):
     def t1(self):
         return self.t_end
 
+    def padded(self, n: int, t_end: float) -> "LogSignal":
+        """This signal on `n` >= len(ts) knots: the grid continued past the
+        last knot at its last spacing, the last value held there (so the
+        values up to the last knot are unchanged); `t_end` the static end time
+        (equal for every signal padded to one length, so that they stack)."""
+        ts, ys = _pad_knots(self.ts, n), _hold(self.ys, n)
+        return LogSignal(jnp.asarray(ts), jnp.asarray(ys), float(t_end), is_gridded(ts))
+
+
+def _pad_knots(ts, n):
+    """Knots `ts` continued to `n` at the last spacing (NumPy: no compiled program per length)."""
+    ts = np.asarray(ts, dtype=float)
+    if n < ts.shape[0]:
+        raise ValueError(f"cannot pad {ts.shape[0]} knots to {n}")
+    h = ts[-1] - ts[-2]
+    return np.concatenate([ts, ts[-1] + h * np.arange(1, n - ts.shape[0] + 1)])
+
+
+def _hold(a, n, axis=0):
+    """`a` with its last entry along `axis` repeated up to length `n` (NumPy)."""
+    a = np.asarray(a)
+    last = np.take(a, [a.shape[axis] - 1], axis=axis)
+    return np.concatenate([a, np.repeat(last, n - a.shape[axis], axis=axis)], axis=axis)
+
 
 class Spline(AbstractSignal):
     """A C2 cubic spline through samples (knots ts in s, static count);
@@ -340,6 +364,19 @@ class Spline(AbstractSignal):
     @property
     def t1(self):
         return self.t_end
+
+    def padded(self, n: int, t_end: float) -> "Spline":
+        """This spline on `n` >= len(ts) knots: the grid continued past the
+        last knot at its last spacing, with constant pieces holding the value
+        at the last knot (the values up to it are unchanged; the spline is only
+        continuous there); `t_end` as `LogSignal.padded`."""
+        ts = _pad_knots(self.ts, n)
+        c = np.asarray(self.coef)
+        d = float(ts[self.ts.shape[0] - 1] - ts[self.ts.shape[0] - 2])
+        end = ((c[0, -1] * d + c[1, -1]) * d + c[2, -1]) * d + c[3, -1]  # the value at the last knot
+        const = np.zeros((4, n - self.ts.shape[0]) + c.shape[2:])
+        const[3] = end
+        return Spline(jnp.asarray(ts), jnp.asarray(np.concatenate([c, const], axis=1)), float(t_end), is_gridded(ts))
 
 
 def protocol(spec: str, Vmax: float = 12.0) -> AbstractSignal:

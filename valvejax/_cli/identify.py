@@ -25,6 +25,7 @@ from .._fit.batch import fit_many
 from .._fit.closed_loop import default_names, fit_closed_loop
 from .._fit.fit import fit
 from .._fit.lm import progress_to
+from .._fit.problem import bucket_length
 from .._model.axis import Axis
 from .._model.effects import make_effect
 from .._model.params import LUGRE, param_names, thesis
@@ -57,6 +58,8 @@ def add_parser(sub):
     p.add_argument("--current", default=None, help="current column (A); default 'i' when present")
     p.add_argument("--output", default=None, help="output column; default 'q', else 'p'")
     p.add_argument("--redo", action="store_true", help="refit logs whose result already exists")
+    p.add_argument("--chunk", type=int, default=None, metavar="N",
+                   help=f"the most logs fitted as one batch (one work unit on a cluster; default {BATCH_CHUNK})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_out(p)
     add_cluster_options(p)
@@ -69,9 +72,10 @@ LONG_LOG_SAMPLES = 100_000
 """Logs of at least this many samples show a bar of LM iterations while they are fitted (their programs
 carry a host callback, so they stay out of the persistent compilation cache; the shorter ones' do not)."""
 BATCH_CHUNK = 16
-"""The most logs in one work unit (one `batch.fit_many` call, logs of one length and rate). The logs of a length
-are split into equal chunks of at most this many; the chunks depend on the logs only, never on how many workers
-run them, so a cluster's results equal the serial run's (a vmapped batch's rounding depends on its members)."""
+"""The most logs in one work unit by default (`--chunk`; one `batch.fit_many` call, logs of one padded length,
+`bucket_length`, and one rate). The logs of a padded length are split into equal chunks of at most this many;
+the chunks depend on the logs and `--chunk` only, never on how many workers run them, so a cluster's results
+equal the serial run's (a vmapped batch's rounding depends on its members)."""
 
 
 def _valve_for(args):
@@ -222,6 +226,8 @@ def _check_options(args):
     check_number(args.max_iter, "--max-iter", low=1)
     if args.multistart is not None:
         check_number(args.multistart, "--multistart", low=0)
+    if getattr(args, "chunk", None) is not None:
+        check_number(args.chunk, "--chunk", low=1, integer=True)
 
 
 def run(args):
@@ -265,7 +271,7 @@ def run(args):
                 bar.write(f"{path}: {note}", file=sys.stderr)
             book.reserve(name, path)
             todo.append((path, name, job, lg))
-        chunks = _chunks(todo)
+        chunks = _chunks(todo, args.chunk)
         settings_d = {k: getattr(args, k) for k in _SETTING_KEYS}
 
         def report(o):
@@ -291,7 +297,8 @@ def run(args):
         else:
             for chunk in chunks:
                 if not args.quiet:
-                    print(f"identify: fitting {len(chunk)} log(s) of {chunk[0][3].n} samples", file=sys.stderr)
+                    print(f"identify: fitting {len(chunk)} log(s) of {bucket_length(chunk[0][3].n)} samples (padded)",
+                          file=sys.stderr)
                 _fit_chunk(args, valve, names, [it[:3] for it in chunk], [it[3] for it in chunk], report)
     counts = {st: sum(1 for r in book.rows.values() if r.get("status") == st) for st in ("ok", "suspect", "failed")}
     print(f"identified {n_new} of {len(args.logs)} log(s) ({n_done} already done, skipped; --redo to refit; "
@@ -305,15 +312,17 @@ _SETTING_KEYS = ("valve", "effects", "fit", "no_offsets", "multistart", "max_ite
 """The options a work unit needs (sent to a worker as plain data)."""
 
 
-def _chunks(todo):
-    """The work units: logs of one length and rate, split into equal chunks of at most `BATCH_CHUNK`
-    (a function of the logs only, so that a cluster fits the very batches the serial run fits)."""
+def _chunks(todo, size_max=None):
+    """The work units: logs of one padded length (`bucket_length`: the batched fit pads each log to it) and
+    rate, split into equal chunks of at most `size_max` (default `BATCH_CHUNK`; a function of the logs only, so
+    that a cluster fits the very batches the serial run fits)."""
+    size_max = BATCH_CHUNK if size_max is None else size_max
     groups = {}
     for item in todo:
-        groups.setdefault((item[3].n, round(item[3].fs, 6)), []).append(item)
+        groups.setdefault((bucket_length(item[3].n), round(item[3].fs, 6)), []).append(item)
     chunks = []
     for g in groups.values():
-        n = -(-len(g) // BATCH_CHUNK)
+        n = -(-len(g) // size_max)
         size = -(-len(g) // n)
         chunks += [g[c0:c0 + size] for c0 in range(0, len(g), size)]
     return chunks

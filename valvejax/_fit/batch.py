@@ -2,9 +2,14 @@
 
 `fit_many(valve, logs, params)` gives the same result per log as
 `fit(valve, log, params)` called log by log, but the logs whose
-least-squares problems have the same structure (equal length and sampling,
-same drive kind and solver, same fitted names) are solved together: their
-problems are stacked along a batch axis and the whole LM solve
+least-squares problems have the same structure (equal padded length and
+sampling, same drive kind and solver, same fitted names) are solved together:
+each log is padded to its `bucket_length` (less than 1/8 more samples, held
+drive and output, zero weight: `problem.pad_problem`), so that logs of
+similar lengths share one structure, one batch and one set of compiled
+programs (the scans, the probe and the finish's simulations run on the
+padded problems too, with the same costs and results on the log's own
+samples); their problems are stacked along a batch axis and the whole LM solve
 (`lm_solve`: residual, forward-mode Jacobian, damping loop) is
 `jax.vmap`ped inside one `eqx.filter_jit`. On a CPU this amortises the
 per-step overhead of the fixed-step solver's loop over the batch
@@ -47,7 +52,8 @@ from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem
-from .problem import make_problem, make_transform, residual, stack_problems, structure_key
+from .problem import (make_problem, make_transform, pad_problem, real_rows, residual, stack_problems,
+                      structure_key)
 from .starts import (N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
                      second_opinion)
 
@@ -122,11 +128,23 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
     return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)]
 
 
-def _solve_grouped(probs, th0, lm_kw, batch, max_batch):
+def _unpadded(prob, st):
+    """A state solved on `pad_problem(...)` of a problem, reduced to that problem's rows."""
+    if not prob.weights:
+        return st
+    rows = real_rows(prob)  # (NumPy: no compiled program per length)
+    return eqx.tree_at(lambda x: (x.r, x.J), st, (jnp.asarray(np.asarray(st.r)[rows]), jnp.asarray(np.asarray(st.J)[rows])))
+
+
+def _solve_grouped(probs, th0, lm_kw, batch, max_batch, pad=True):
     """`_run_chunk` over problems grouped by structure, in equal chunks of at
-    most `max_batch` (the last padded: one compilation per group). Returns
-    (states, wall seconds per problem)."""
+    most `max_batch` (the last padded: one compilation per group). With
+    `batch` and `pad`, each log is first padded to its `bucket_length`
+    (`pad_problem`), so that logs of similar length share a group. Returns (states with the
+    rows of `probs`, wall seconds per problem)."""
     states, wall = [None] * len(probs), [0.0] * len(probs)
+    if batch and pad:
+        probs = [pad_problem(p) for p in probs]
     groups = {}
     for j, p in enumerate(probs):
         groups.setdefault(structure_key(p) if batch else j, []).append(j)
@@ -140,7 +158,7 @@ def _solve_grouped(probs, th0, lm_kw, batch, max_batch):
             sts = _run_chunk([probs[j] for j in chunk], [th0[j] for j in chunk], **lm_kw)
             dt = (_time.perf_counter() - t0) / len(real)
             for j, st in zip(real, sts):
-                states[j], wall[j] = st, dt
+                states[j], wall[j] = _unpadded(probs[j], st), dt
     return states, wall
 
 
@@ -151,7 +169,7 @@ class _Start(NamedTuple):
     start: dict
 
 
-def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch):
+def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch, pad=True):
     """`fit`'s `run` (the stages of `fit_stages`, each from the last) for many
     (log, start) items at once: each stage is one grouped, batched solve.
     Returns (final states with the total iteration count, wall s per item)."""
@@ -171,7 +189,7 @@ def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch):
                 pr = eqx.tree_at(lambda q: q.valve, pr, set_params(full.valve, fixed))
             probs.append(pr)
             th0.append(np.concatenate([pr.transform.to_theta([ds[j][n] for n in names_k]), offs[j]]))
-        states, ws = _solve_grouped(probs, th0, lm_kw, batch, max_batch)
+        states, ws = _solve_grouped(probs, th0, lm_kw, batch, max_batch, pad)
         for j, st, w, pr in zip(idx, states, ws, probs):
             sts[j] = st
             n_it[j] += int(st.it)
@@ -193,12 +211,16 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
              max_batch: int | None = 64, scan: bool = True, dt_max_s: float | None = None,
              search: GlobalRange | None = None,
              on_result: Callable[[int, FitResult | Exception], None] | None = None,
-             progress: bool = False) -> list[FitResult | Exception]:
+             progress: bool = False, pad: bool = True) -> list[FitResult | Exception]:
     """Fit `params` of `valve` to each log separately (not jointly), batching
     the logs of equal structure (see the module docstring).
 
     **Arguments:** as `fit`, plus `batch` (False: log by log, for comparison)
-    and `max_batch` (the largest batch, for memory); with `search`, the global
+    and `max_batch` (the largest batch, for memory), `pad` (default True:
+    with `batch`, each log is padded to its `bucket_length` for the solves,
+    scans, probe and finish, `pad_problem`, so that logs of similar lengths
+    share one batch and one set of compiled programs; False: only logs of
+    equal length do); with `search`, the global
     phase's grid runs batched across logs of equal structure (`global_starts_many`);
     `on_result(k, result)` is called as soon as log k's result is final (its
     exception when the log is found unusable, else after its finish), so that a
@@ -237,7 +259,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
                                  "start from a valve file (--valve) without the guess")
             sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
             if not scan or search is None:
-                scanned[k] = scan_starts(valve, [lg], names, base, **sk)[0] if scan else [base]
+                scanned[k] = scan_starts(valve, [lg], names, base, pad=batch and pad, **sk)[0] if scan else [base]
                 bases[k] = scanned[k][0]
             subs[k], geom[k] = sub, base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
@@ -260,7 +282,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     lm_kw = dict(max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=tuple(smoothing_s),
                  se_tol=se_tol)
     run = dict(subs=subs, names=names, stages=stages, n_off=1 if offsets else 0, lm_kw=lm_kw, batch=batch,
-               max_batch=max_batch)
+               max_batch=max_batch, pad=pad)
     items = []
     for k in subs:
         items.append(_Start(k, bases[k]))
@@ -286,10 +308,12 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             def run_one(d, k=k):
                 return _run_starts([_Start(k, d)], **run)[0][0]
 
-            best[k], pr = probe_and_restart(subs[k][names], names, best[k], tried[k], run_one)
+            sim = pad_problem(subs[k][names]) if batch and pad else None  # (its probe and finish: the padded length's
+            # compiled programs)
+            best[k], pr = probe_and_restart(subs[k][names], names, best[k], tried[k], run_one, sim=sim)
             res = finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
                          max_iter, cutoff_hz=current_cutoff_hz, start_costs=[state_cost(st) for st in tried[k]],
-                         probe=pr)
+                         probe=pr, sim=sim)
             out[k] = eqx.tree_at(lambda r: r.time_s, res, res.time_s + spent[k])
         except Exception as exc:
             out[k] = exc
@@ -299,7 +323,8 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     pending = list(subs)
     if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
         sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-        pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], **sk)[0])
+        pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], pad=batch and pad,
+                                                          **sk)[0])
                + multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
         for r in range(max([len(v) for v in pts.values()], default=0)):
             todo = [k for k in subs if r < len(pts[k]) and not is_good(best[k], subs[k][names], min_fit_pct)]

@@ -54,7 +54,7 @@ from .._model.params import LUGRE, get_param, param_names, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .lm import CONVERGED_CODES, code_message, lm_continued
-from .problem import (make_problem, make_transform, noise_floor, residual_and_jacobian_phys,
+from .problem import (FitProblem, make_problem, make_transform, noise_floor, real_rows, residual_and_jacobian_phys,
                       simulate_solutions)
 from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      second_opinion,
@@ -328,22 +328,24 @@ def state_cost(s) -> float:
     return c if np.isfinite(c) else np.inf
 
 
-def probe_and_restart(prob, names, best, results: list, run) -> tuple:
+def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
     """The likelihood probe at the best LM state (`probe_state`); a probed
     point below its cost is one more start (`run`: physical values -> final
     state, appended to `results`). After a restart that wins, the errors are
     the wider of the two probes'. They span every start in `results` whose
     cost is at most EQUIVALENT_CHI2 noise variances above the best's
     (`covering_scale`: equally supported minima). Used by `fit` and
-    `fit_many`. Returns (best state, probe)."""
-    pr = probe_state(prob, best)
+    `fit_many`. `sim`: `prob` padded (`pad_problem`), whose costs are
+    `prob`'s, to evaluate them on. Returns (best state, probe)."""
+    sim = prob if sim is None else sim
+    pr = probe_state(sim, best)
     first = None
     if pr is not None and pr.better_theta is not None:
         ph = prob.transform.to_phys(pr.better_theta)
         results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
         old, best = best, min(results, key=state_cost)
         if best is not old:
-            first, pr = pr, probe_state(prob, best)
+            first, pr = pr, probe_state(sim, best)
     if pr is None:
         return best, pr
     # the cost is rough at the scale of one standard error: the wider of the two probes, and intervals that
@@ -390,7 +392,14 @@ def is_good(s, prob, min_fit_pct, noise_ratio: float | None = None):
 
 
 def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz: Cutoff = AutoCutoff(),
-           drive_noise=True, start_costs=None, assess: bool = True, probe: Probe | None = None) -> FitResult:
+           drive_noise=True, start_costs=None, assess: bool = True, probe: Probe | None = None,
+           sim: FitProblem | None = None) -> FitResult:
+    """The result of a fit from its final LM state `s` on `prob`: covariances,
+    likelihood probe, identifiability, fit statistics and status. `sim`:
+    `prob` padded (`pad_problem`; the batched fit's), on which the simulations
+    run (the same values on `prob`'s samples; one compiled program per padded
+    length instead of one per length)."""
+    sim = prob if sim is None else sim
     p = len(names)
     theta = np.asarray(s.theta)
     J = np.asarray(s.J)
@@ -409,8 +418,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     # its bound keeps its column, so its correlation with the others inflates their errors
     offs_span = theta[p:]
     if np.any(at_bound) and np.all(np.isfinite(r)):
-        _, Jph = residual_and_jacobian_phys(prob, jnp.asarray(phys), jnp.asarray(offs_span))
-        Jph = np.asarray(Jph)
+        _, Jph = residual_and_jacobian_phys(sim, jnp.asarray(phys), jnp.asarray(offs_span))
+        Jph = np.asarray(Jph)[real_rows(sim)]
     elif tr.coupled:  # Fc = Fs / ratio: J_theta = J_phys dphys/dtheta, a full matrix (offsets: output units)
         Jph = np.concatenate([np.linalg.solve(tr.dphys_dtheta(theta[:p]).T, J[:, :p].T).T, J[:, p:]], axis=1)
     else:
@@ -426,7 +435,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
         segs.append((k0, k0 + y.shape[0]))
         k0 += y.shape[0]
     cov_hac_p = hac_covariance(Jph, r, None, segs) if ok else np.full((m, m), np.nan)
-    cov_drive = drive_noise_covariance(prob, logs, phys, Jph, current_cutoff_hz=cutoff_hz) if ok and drive_noise \
+    cov_drive = drive_noise_covariance(sim, logs, phys, Jph, current_cutoff_hz=cutoff_hz) if ok and drive_noise \
         else np.zeros((m, m))
     cov_hac_p = cov_hac_p + cov_drive
     cov_iid_p = cov_iid_p + cov_drive
@@ -435,7 +444,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     se = np.maximum(se_iid, se_hac)
     # the likelihood probe widens the errors where the cost is not quadratic over +-1 SE (stick-slip)
     if assess and ok and probe is None:
-        probe = probe_state(prob, s)
+        probe = probe_state(sim, s)
     widen = np.ones(m)
     if probe is not None:
         widen[:p] = probe.scale
@@ -451,8 +460,14 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}
     ident, advice = {}, []
     values_all = {**values}
-    sols = simulate_solutions(prob, values_all) if assess and np.all(np.isfinite(r)) else None
-    v_max = float(max(np.max(np.abs(np.asarray(sl.v))) for sl in sols)) if sols is not None else None
+    n_logs = [int(y.shape[0]) for y in prob.ys]
+
+    def outputs(methods=None):  # (v, q) of every log on its own samples (NumPy)
+        return [(np.asarray(sl.v)[:nk], np.asarray(sl.q)[:nk])
+                for sl, nk in zip(simulate_solutions(sim, values_all, methods), n_logs)]
+
+    sols = outputs() if assess and np.all(np.isfinite(r)) else None
+    v_max = float(max(np.max(np.abs(v)) for v, _ in sols)) if sols is not None else None
     dithered = any(lg.dither_hz is not None for lg in logs)
     vs_now = values.get("vs", float(get_param(prob.valve, "vs")) if "vs" in param_names(prob.valve) else None)
     for k, nm in enumerate(names):
@@ -525,10 +540,10 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     white = all(whiteness(e)[0] for e in resid)
     repro = None
     if sols is not None and all(isinstance(mt, FixedStep) for mt in prob.methods):
-        fine = simulate_solutions(prob, values_all, tuple(FixedStep(mt.dt / 4.0) for mt in prob.methods))
+        fine = outputs(tuple(FixedStep(mt.dt / 4.0) for mt in prob.methods))
         d_rms, d_max = 0.0, 0.0
-        for a, b, sg, sp in zip(sols, fine, prob.sigmas, prob.spans):
-            dq = np.asarray(a.q) - np.asarray(b.q)
+        for (_, qa), (_, qb), sg, sp in zip(sols, fine, prob.sigmas, prob.spans):
+            dq = qa - qb
             d_rms = max(d_rms, float(np.sqrt(np.mean(dq * dq)) / max(float(sg), 1e-300)))
             d_max = max(d_max, float(np.max(np.abs(dq)) / float(sp)))
         repro = (d_rms, d_max)

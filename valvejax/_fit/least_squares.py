@@ -37,3 +37,7 @@ class AbstractLeastSquares(eqx.Module):
     @abc.abstractmethod
     def noise_floor(self) -> Float[Array, ""]:
         """The cost that measurement noise alone would give (estimated from the data)."""
+
+    def n_data(self, r: Float[Array, " n"]):
+        """How many rows of the residual `r` are data (all of them, unless the problem pads: `problem.pad_problem`)."""
+        return r.shape[0]

@@ -132,7 +132,8 @@ def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
         # ... or, whatever the cost does, a step below se_tol standard errors with the noise at most the
         # data's noise floor (far from the fit the cost overstates it): on a stick-slip log such steps
         # keep lowering the cost by % (slips flip) without moving the estimate
-        dof = max(r0.shape[0] - theta0.shape[0], 1)
+        dof = prob.n_data(r0) - theta0.shape[0]  # (traced for a padded problem)
+        dof = max(dof, 1) if isinstance(dof, int) else jnp.maximum(dof, 1)
         step2 = delta @ H @ delta
         small_se = acc & (((step2 <= se_tol ** 2 * s.cost / dof) & ((s.cost - c_t) <= 1e-4 * s.cost))
                           | (step2 <= se_tol ** 2 * jnp.minimum(s.cost, floor) / dof))
@@ -182,7 +183,8 @@ def jacobian_broken(prob: AbstractLeastSquares, st: LMState) -> bool:
     p = len(prob.names)
     if not (np.all(np.isfinite(J)) and np.all(np.isfinite(r))):
         return True
-    n, m = J.shape
+    m = J.shape[1]
+    n = int(np.asarray(prob.n_data(r)))
     s2 = float(r @ r) / max(n - m, 1)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         H = J.T @ J

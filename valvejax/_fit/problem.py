@@ -15,6 +15,7 @@ the joint fit all solve this problem with `lm.lm_solve`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -210,6 +211,8 @@ class FitProblem(AbstractLeastSquares):
     progress: bool = eqx.field(static=True, default=False)  # report every LM iteration (`lm.progress_to`)
     jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward-mode Jacobian; > 0: secant (see
     # `residual_and_jacobian`)
+    weights: tuple = ()  # per log, 1 on its samples and 0 on the samples padded after them (`pad_problem`);
+    # () when nothing is padded
 
     def residual(self, theta):
         return residual(self, theta)
@@ -219,6 +222,13 @@ class FitProblem(AbstractLeastSquares):
 
     def noise_floor(self):
         return noise_floor_jnp(self)
+
+    def n_data(self, r):
+        return r.shape[0] if not self.weights else sum(jnp.sum(w) for w in self.weights)
+
+    def row_weights(self):
+        """The weights of the stacked residual rows (1 where a log has data, 0 where it is padded), or None."""
+        return jnp.concatenate(self.weights) if self.weights else None
 
 
 def simulate_solutions(prob: FitProblem, values: dict, methods=None) -> list:
@@ -258,7 +268,8 @@ def smoother(prob):
 def offset_matrix(prob):
     cols = []
     for k, (y, s) in enumerate(zip(prob.ys, prob.spans)):
-        cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(1.0 / s))
+        col = 1.0 / s if not prob.weights else prob.weights[k] / s
+        cols.append(jnp.zeros((y.shape[0], prob.n_off)).at[:, k].set(col))
     return jnp.concatenate(cols)
 
 
@@ -270,6 +281,8 @@ def residual(prob: FitProblem, theta):
     r = jnp.concatenate([(sm(t, o) - sm(t, y)) / s for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans)])
     if prob.n_off:
         r = r + offset_matrix(prob) @ theta[p:]
+    if prob.weights:
+        r = r * prob.row_weights()
     return jnp.where(bad, jnp.nan, r)
 
 
@@ -282,10 +295,13 @@ def profiled_cost(prob: FitProblem, th):
     outs, bad = model_outputs(prob, th[:p])
     w = jnp.asarray(prob.smooth_s)
     c = 0.0
-    for t, o, y, s in zip(prob.ts, outs, prob.ys, prob.spans):
+    for k, (t, o, y, s) in enumerate(zip(prob.ts, outs, prob.ys, prob.spans)):
         r = (o - y) / s
         r = jnp.where(w > 0, metrics.period_average(t, r, jnp.where(w > 0, w, 1.0)), r)
-        if prob.n_off:
+        if prob.weights:  # a padded log: its padded samples count for nothing
+            wk = prob.weights[k]
+            r = (r - (jnp.sum(wk * r) / jnp.sum(wk) if prob.n_off else 0.0)) * wk
+        elif prob.n_off:
             r = r - jnp.mean(r)
         c = c + jnp.sum(r * r)
     return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
@@ -304,9 +320,13 @@ def residual_and_jacobian(prob: FitProblem, theta):
     p = len(prob.names)
     sm = smoother(prob)
 
+    wr = prob.row_weights()
+
     def f(th):
         outs, bad = model_outputs(prob, th)
         q = jnp.concatenate([sm(t, o) / s for t, o, s in zip(prob.ts, outs, prob.spans)])
+        if wr is not None:  # padded samples: zero rows
+            q = q * wr
         return q, (q, bad)
 
     if prob.jac_rel_step > 0:
@@ -321,7 +341,8 @@ def residual_and_jacobian(prob: FitProblem, theta):
         q, bad = f(theta[:p])[1]
     else:
         Jp, (q, bad) = jax.jacfwd(f, has_aux=True)(theta[:p])
-    r = q - jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)])
+    r = q - jnp.concatenate([sm(t, y) / s for t, y, s in zip(prob.ts, prob.ys, prob.spans)]) * (
+        1.0 if wr is None else wr)
     J = Jp
     if prob.n_off:
         E = offset_matrix(prob)
@@ -430,8 +451,9 @@ def model_output(valve: Valve, log: Log, current_cutoff_hz: Cutoff = AutoCutoff(
 def noise_floor_jnp(prob: FitProblem):
     """`noise_floor` in jnp (inside the LM loop)."""
     tot = 0.0
-    for y, s, sig in zip(prob.ys, prob.spans, prob.sigmas):
-        tot = tot + y.shape[0] * (sig / s) ** 2
+    for k, (y, s, sig) in enumerate(zip(prob.ys, prob.spans, prob.sigmas)):
+        n = y.shape[0] if not prob.weights else jnp.sum(prob.weights[k])
+        tot = tot + n * (sig / s) ** 2
     return tot
 
 
@@ -441,8 +463,8 @@ def noise_floor(prob: FitProblem) -> float:
     noise std estimated from the data (`filters.noise_std`: the spread on the
     command's holds, so sensor-filtered noise counts in full; the median
     second difference where a log has no holds)."""
-    return float(sum(np.shape(y)[0] * (float(sig) / float(s)) ** 2
-                     for y, s, sig in zip(prob.ys, prob.spans, prob.sigmas)))
+    ns = [np.shape(y)[0] for y in prob.ys] if not prob.weights else [float(np.sum(w)) for w in prob.weights]
+    return float(sum(n * (float(sig) / float(s)) ** 2 for n, s, sig in zip(ns, prob.spans, prob.sigmas)))
 
 
 @eqx.filter_jit
@@ -457,6 +479,9 @@ def residual_and_jacobian_phys(prob: FitProblem, p, offs):
 
     Jp, q = jax.jacfwd(f, has_aux=True)(p)
     r = q - jnp.concatenate([y / s for y, s in zip(prob.ys, prob.spans)])
+    if prob.weights:
+        wr = prob.row_weights()
+        r, Jp = r * wr, Jp * wr[:, None]
     if prob.n_off:
         E = offset_matrix(prob)
         r = r + E @ offs
@@ -465,6 +490,72 @@ def residual_and_jacobian_phys(prob: FitProblem, p, offs):
 
 
 # ------------------------------------------- stacking problems for batched solves
+
+PAD_MANTISSA_BITS = 3
+"""Padded lengths (`bucket_length`) are m 2^e with m of this many bits after a leading one (8-15 times a power
+of two): a log is padded by less than 1/8 of its length, and a decade of lengths shares about 27 programs."""
+
+
+def bucket_length(n: int) -> int:
+    """The length a log of `n` samples is padded to for a batched solve: the
+    least m 2^e >= n with 2^PAD_MANTISSA_BITS <= m < 2^(PAD_MANTISSA_BITS+1)
+    (so less than 1/8 more samples); n itself below 2^(PAD_MANTISSA_BITS+1)."""
+    n = int(n)
+    top = 1 << (PAD_MANTISSA_BITS + 1)
+    if n <= top:
+        return n
+    e = (n - 1).bit_length() - (PAD_MANTISSA_BITS + 1)  # n - 1 < 2^(e + bits + 1)
+    return -(-n // (1 << e)) << e
+
+
+def _pad_signal(sig, n, t_end):
+    pad = getattr(sig, "padded", None)
+    if pad is None:
+        raise ValueError(f"cannot pad a drive signal of type {type(sig).__name__}")
+    return pad(n, t_end)
+
+
+def _pad_drive(d, n, t_end):
+    d = eqx.tree_at(lambda x: x.cmd, d, _pad_signal(d.cmd, n, t_end))
+    if d.current_driven:
+        d = eqx.tree_at(lambda x: x.cur, d, _pad_signal(d.cur, n, t_end))
+    return d
+
+
+def pad_problem(prob: FitProblem, lengths: Callable[[int], int] = bucket_length) -> FitProblem:
+    """`prob` with each log's samples continued to `lengths(n)` (default
+    `bucket_length`): the time grid continued at the log's sample interval,
+    the drive and the measured output held at their last values there, and
+    `weights` 0 on the added samples, so that residual, cost, Jacobian, offsets
+    and noise floor are those of `prob` (the added rows are zero) while logs of
+    different lengths share one problem structure, hence one compiled program
+    and one batch (`stack_problems`). The model is simulated over the added
+    samples too (at most 1/8 more steps with the default lengths). Reduce a
+    solved state to `prob`'s rows with `real_rows`."""
+    if prob.weights:
+        raise ValueError("the problem is padded already")
+    ts, ys, drives, ws = [], [], [], []
+    for t, y, d, h in zip(prob.ts, prob.ys, prob.drives, prob.hs):
+        n0 = int(t.shape[0])
+        n = int(lengths(n0))
+        t_np = np.asarray(t)
+        t_end = float(t_np[0] + (n - 1) * h)  # static in the drive: equal for logs of one start and rate
+        ts.append(jnp.asarray(np.concatenate([t_np, t_np[-1] + h * np.arange(1, n - n0 + 1)])))  # (NumPy: no
+        # compiled program per length)
+        y_np = np.asarray(y)
+        ys.append(jnp.asarray(np.concatenate([y_np, np.full(n - n0, y_np[-1])])))
+        drives.append(_pad_drive(d, n, t_end))
+        ws.append(jnp.asarray(np.concatenate([np.ones(n0), np.zeros(n - n0)])))
+    return dataclasses.replace(prob, ts=tuple(ts), ys=tuple(ys), drives=tuple(drives), weights=tuple(ws))
+
+
+def real_rows(prob: FitProblem) -> np.ndarray:
+    """The indices of the residual rows of a padded problem (`pad_problem`)
+    that belong to samples of the logs (all rows when nothing is padded)."""
+    if not prob.weights:
+        return np.arange(sum(int(y.shape[0]) for y in prob.ys))
+    return np.flatnonzero(np.concatenate([np.asarray(w) for w in prob.weights]) > 0)
+
 
 
 def structure_key(prob):

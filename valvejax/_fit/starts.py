@@ -15,7 +15,7 @@ from .._data.preprocess import AutoCutoff, Cutoff
 from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
-from .problem import (make_problem, noise_floor, profiled_cost, profiled_costs,
+from .problem import (make_problem, noise_floor, pad_problem, profiled_cost, profiled_costs,
                       stack_problems, structure_key)
 
 JUMP_GAP_SHARE = 0.25  # share of Fs - Fc in the loop's half-width (initial_guess)
@@ -187,7 +187,7 @@ scan_costs = profiled_costs  # the line scans' costs (`problem.profiled_costs`; 
 
 
 def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), n_keep: int = 4,
-                prob=None, method=None, dt_max_s=None, d_factors=None, rerank: bool = True):
+                prob=None, method=None, dt_max_s=None, d_factors=None, rerank: bool = True, pad: bool = False):
     """Better starts for Fc, Fs by two cheap line scans of the cost (one
     vmapped batch of simulations each, RK4 at SCAN_DT_S, the other
     parameters at `base`): Fs - Fc over SCAN_D factors of the start's at the
@@ -207,7 +207,9 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     is not fitted. d_factors: (lo, hi, n) in place of SCAN_D (the global
     phase scans Fs - Fc over its whole Fs/Fc range). rerank=False: the
     candidates ranked by the scan's own costs (when `prob` already is the
-    model to rank on)."""
+    model to rank on). pad: the scans' problems padded to the logs'
+    `bucket_length`s (`pad_problem`; the same costs), so that logs of similar
+    lengths share the compiled scans (`fit_many`)."""
     if "Fc" not in names or "Fs" not in names:
         return [dict(base)], {}
     fixed = {n: v for n, v in base.items() if n not in ("Fc", "Fs")}
@@ -216,6 +218,8 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
                             current_cutoff_hz=current_cutoff_hz, dt_max_s=STEP_POLICY.scan_dt_s)
     elif fixed:
         prob = eqx.tree_at(lambda q: q.valve, prob, set_params(prob.valve, fixed))
+    if pad and not prob.weights:
+        prob = pad_problem(prob)
     fc0, fs0 = float(base["Fc"]), float(base["Fs"])
     d0 = max(fs0 - fc0, 0.05 * fc0)
     tr = prob.transform
@@ -272,6 +276,8 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
     if rerank:
         fine = make_problem(prob.valve, logs, ("Fc", "Fs"), offsets=offsets, current_cutoff_hz=current_cutoff_hz,
                             method=method, dt_max_s=dt_max_s)
+        if pad:
+            fine = pad_problem(fine)
         th = np.stack([tr.to_theta(list(c)) for c in cand])
         th = np.concatenate([th, np.repeat(th[-1:], N_RERANK - th.shape[0], axis=0)])
         c_fine = np.asarray(scan_costs(fine, jnp.asarray(th)))[:len(cand)]

@@ -168,18 +168,21 @@ def drive_noise_covariance(prob: FitProblem, logs, p, Jph, *, n_draws: int = 16,
     Hi = inv_psd(Jph.T @ Jph)
     k0 = 0
     for k, lg in enumerate(logs):
-        nk = int(prob.ys[k].shape[0])
+        nk = lg.n  # the log's rows of Jph; a padded problem (`pad_problem`) simulates n_pad >= nk samples,
+        n_pad = int(prob.ys[k].shape[0])  # its added ones get zero cotangents and zero coefficient noise
         sd = current_noise_std(lg) if prob.drives[k].current_driven else 0.0
         if sd > 0:
             rng = np.random.default_rng(seed + k)
             C = np.asarray(current_spline(lg, rng.normal(0.0, sd, (lg.n, n_draws)), current_cutoff_hz).coef)
+            C = np.concatenate([C, np.zeros((C.shape[0], n_pad - nk) + C.shape[2:])], axis=1)
             Jk = Jph[k0:k0 + nk]
             if isinstance(prob.methods[k], FixedStep):
-                W = np.asarray(_drive_vjps(prob, k, jnp.asarray(p), jnp.asarray(Jk.T)))  # (m, *coef)
+                ct = np.concatenate([Jk.T, np.zeros((Jk.shape[1], n_pad - nk))], axis=1)
+                W = np.asarray(_drive_vjps(prob, k, jnp.asarray(p), jnp.asarray(ct)))  # (m, *coef)
                 G = np.tensordot(W, C, axes=(tuple(range(1, W.ndim)), tuple(range(C.ndim - 1))))  # (m, draws)
             else:
                 dq = np.asarray(_drive_jvps(prob, k, jnp.asarray(p), jnp.asarray(np.moveaxis(C, -1, 0))))
-                G = Jk.T @ dq.T
+                G = Jk.T @ dq[:, :nk].T
             if np.all(np.isfinite(G)):
                 dth = -(Hi @ G).T
                 cov += dth.T @ dth / n_draws

@@ -51,9 +51,8 @@ from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
-from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem
-from .problem import (make_problem, make_transform, pad_problem, real_rows, residual, stack_problems,
-                      structure_key)
+from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem, unpadded_state
+from .problem import make_problem, make_transform, pad_problem, residual, stack_problems, structure_key
 from .starts import (N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
                      second_opinion)
 
@@ -128,14 +127,6 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
     return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)]
 
 
-def _unpadded(prob, st):
-    """A state solved on `pad_problem(...)` of a problem, reduced to that problem's rows."""
-    if not prob.weights:
-        return st
-    rows = real_rows(prob)  # (NumPy: no compiled program per length)
-    return eqx.tree_at(lambda x: (x.r, x.J), st, (jnp.asarray(np.asarray(st.r)[rows]), jnp.asarray(np.asarray(st.J)[rows])))
-
-
 def _solve_grouped(probs, th0, lm_kw, batch, max_batch, pad=True):
     """`_run_chunk` over problems grouped by structure, in equal chunks of at
     most `max_batch` (the last padded: one compilation per group). With
@@ -158,7 +149,7 @@ def _solve_grouped(probs, th0, lm_kw, batch, max_batch, pad=True):
             sts = _run_chunk([probs[j] for j in chunk], [th0[j] for j in chunk], **lm_kw)
             dt = (_time.perf_counter() - t0) / len(real)
             for j, st in zip(real, sts):
-                states[j], wall[j] = _unpadded(probs[j], st), dt
+                states[j], wall[j] = unpadded_state(probs[j], st), dt
     return states, wall
 
 

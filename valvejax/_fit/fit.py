@@ -53,9 +53,9 @@ from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
-from .lm import CONVERGED_CODES, code_message, lm_continued
-from .problem import (FitProblem, make_problem, make_transform, noise_floor, real_rows, residual_and_jacobian_phys,
-                      simulate_solutions)
+from .lm import CONVERGED_CODES, code_message, lm_continued, unpadded_state
+from .problem import (FitProblem, make_problem, make_transform, noise_floor, pad_problem, real_rows,
+                      residual_and_jacobian_phys, simulate_solutions)
 from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      second_opinion,
                      scan_starts)
@@ -222,7 +222,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
         xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
         min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
         method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,
-        dt_max_s: float | None = None, search: GlobalRange | None = None) -> FitResult:
+        dt_max_s: float | None = None, search: GlobalRange | None = None, pad: bool = True) -> FitResult:
     """Fit parameters of `valve` to one log, or jointly to several logs of one
     valve (shared physics, a per-log output offset), by output-error
     Levenberg-Marquardt on the one least-squares problem (`problem.py`).
@@ -255,6 +255,10 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
       current (`drive_noise_covariance`) to the standard errors.
     - `smoothing_s`: continuation windows (s, widest first; off by default).
     - `joint`: accepted for symmetry with the CLI (a list of logs is always joint).
+    - `pad`: simulate each log padded to its `bucket_length` (`pad_problem`:
+      less than 1/8 more samples, with zero weight; the same results), so that
+      logs of similar lengths share compiled programs, with each other and
+      with `fit_many`'s.
 
     **Returns:** a `FitResult`: values and standard errors (SI), the status
     (`ok`, `suspect` or `failed` with its reason, `status.py`), which
@@ -276,7 +280,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     elif search is not None:
         scanned = global_starts(valve, logs, names, base, search, **sk)[0]
     else:
-        scanned = scan_starts(valve, logs, names, base, **sk)[0]
+        scanned = scan_starts(valve, logs, names, base, pad=pad, **sk)[0]
     starts = scanned[:1]
     if isinstance(multistart, int) and multistart > 0:
         starts += multistart_points(names, starts[0], multistart)
@@ -285,6 +289,8 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     for st in stages[:-1]:
         sub[st] = make_problem(valve, logs, st, **pk)
     sub[names] = prob
+    solve = {k: pad_problem(v) if pad else v for k, v in sub.items()}  # what the LM solves
+    sim = solve[names]
 
     def run(d):
         d = dict(d)
@@ -292,11 +298,12 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
         n_it, st = 0, None
         for names_k in stages:
             fixed = {n: v for n, v in d.items() if n not in names_k}
-            pr = sub[names_k]
+            pr = solve[names_k]
             if fixed:
                 pr = eqx.tree_at(lambda q: q.valve, pr, set_params(prob.valve, fixed))
             th = jnp.asarray(np.concatenate([pr.transform.to_theta([d[n] for n in names_k]), offs]))
-            st = lm_continued(pr, th, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, se_tol=se_tol)
+            st = unpadded_state(pr, lm_continued(pr, th, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol,
+                                                 gtol=gtol, se_tol=se_tol))
             n_it += int(st.it)
             if not np.isfinite(float(st.cost)):
                 break
@@ -310,15 +317,15 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     results = [run(d) for d in starts]
     best = min(results, key=state_cost)
     if multistart is None and not is_good(best, prob, min_fit_pct):
-        others = scanned[1:] if scan else scan_starts(valve, logs, names, base, **sk)[0]
+        others = scanned[1:] if scan else scan_starts(valve, logs, names, base, pad=pad, **sk)[0]
         for d in others + multistart_points(names, starts[0], N_RESTARTS):
             results.append(run(d))
             best = min(results, key=state_cost)
             if is_good(best, prob, min_fit_pct):
                 break
-    best, pr = probe_and_restart(prob, names, best, results, run)
+    best, pr = probe_and_restart(prob, names, best, results, run, sim=sim)
     return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
-                  start_costs=[state_cost(st) for st in results], probe=pr)
+                  start_costs=[state_cost(st) for st in results], probe=pr, sim=sim)
 
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from .._jit_cache import dynamic
 from .._results import CONVERGED, LM_RESULTS, message
 from .least_squares import AbstractLeastSquares
-from .problem import FitProblem
+from .problem import FitProblem, real_rows
 
 
 class LMState(eqx.Module):
@@ -195,6 +195,17 @@ def jacobian_broken(prob: AbstractLeastSquares, st: LMState) -> bool:
         w = np.maximum(w, 1e-13 * max(float(w.max()), 1e-300))
         var = np.diag((V / w) @ V.T) / d ** 2 * s2
     return bool(np.min(np.sqrt(np.maximum(var[:p], 0.0))) < JAC_BROKEN_SE)
+
+
+def unpadded_state(prob: FitProblem, st: LMState) -> LMState:
+    """A state solved on a padded problem (`problem.pad_problem`) with its
+    residual and Jacobian reduced to the logs' own rows (`real_rows`): the
+    state of the unpadded problem (the cost is the same)."""
+    if not prob.weights:
+        return st
+    rows = real_rows(prob)  # (NumPy: no compiled program per length)
+    return eqx.tree_at(lambda x: (x.r, x.J), st, (jnp.asarray(np.asarray(st.r)[rows]),
+                                                  jnp.asarray(np.asarray(st.J)[rows])))
 
 
 def secant_problem(prob: FitProblem) -> FitProblem:

@@ -9,7 +9,10 @@ compilation cache (what a fresh worker or a first run meets):
 - how many XLA programs were compiled and the seconds XLA spent on them
   (`JAX_LOG_COMPILES`);
 - the results: every log's estimates, standard errors, cost and status in
-  both modes.
+  both modes;
+- what padding costs one `fit` of one log (the shipped `ramp_valve_A.csv`,
+  15 001 samples padded to 15 360): warm run times of `fit(pad=True)` and
+  `fit(pad=False)` alternating in one process, medians.
 
 Logs: the independent reference simulator (tests/reference.py), triangle
 ramps of `--n` durations drawn in 3.0-3.7 s at 200 Hz (601-741 samples: three
@@ -37,6 +40,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 NAMES = ("Fc", "Fs")
+REPEATS = 5
 
 
 def _make_logs(d, n):
@@ -69,6 +73,27 @@ def _child(mode, paths):
     print("RESULT " + json.dumps(out))
 
 
+def _single():
+    import valvejax as vj
+    from valvejax._fit.problem import bucket_length
+
+    lg = vj.read_log(os.path.join(os.path.dirname(vj.__file__), "data", "ramp_valve_A.csv"))
+    t, res = {True: [], False: []}, {}
+    for pad in (True, False, True, False):  # the first two compile
+        t0 = time.perf_counter()
+        res[pad] = vj.fit(vj.thesis(), lg, NAMES, pad=pad)
+        t[pad].append(time.perf_counter() - t0)
+    for _ in range(REPEATS - 1):
+        for pad in (True, False):
+            t0 = time.perf_counter()
+            vj.fit(vj.thesis(), lg, NAMES, pad=pad)
+            t[pad].append(time.perf_counter() - t0)
+    out = {"n": lg.n, "bucket": bucket_length(lg.n), "padded": float(np.median(t[True][1:])),
+           "unpadded": float(np.median(t[False][1:])),
+           "dv": max(abs(res[True].values[n] / res[False].values[n] - 1) for n in NAMES)}
+    print("RESULT " + json.dumps(out))
+
+
 def _run(mode, paths):
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "VALVEJAX_CACHE_DIR": cache, "JAX_COMPILATION_CACHE_DIR": os.path.join(cache, "jax"),
@@ -93,11 +118,14 @@ def main():
     ap.add_argument("--child", default=None)
     ap.add_argument("paths", nargs="*")
     a = ap.parse_args()
+    if a.child == "single":
+        return _single()
     if a.child:
         return _child(a.child, a.paths)
     with tempfile.TemporaryDirectory() as d:
         paths = _make_logs(d, a.n)
         runs = {m: _run(m, paths) for m in ("padded", "unpadded")}
+        one = _run("single", [])
     P, U = runs["padded"], runs["unpadded"]
     dv = max(abs(rp["values"][n] / ru["values"][n] - 1) for rp, ru in zip(P["results"], U["results"]) for n in NAMES)
     ds = max(abs(rp["stderr"][n] / ru["stderr"][n] - 1) for rp, ru in zip(P["results"], U["results"]) for n in NAMES)
@@ -117,7 +145,11 @@ def main():
     lines += ["", f"Cold run, padded over unpadded: {P['cold'] / U['cold']:.2f}; warm run: {P['warm'] / U['warm']:.2f} "
               "(padding simulates the added samples too). Results, padded against unpadded: largest relative "
               f"difference {dv:.1e} in the estimates, {ds:.1e} in the standard errors, {dc:.1e} in the cost; "
-              f"statuses {'equal' if same_status else 'DIFFERENT'}.", ""]
+              f"statuses {'equal' if same_status else 'DIFFERENT'}.", "",
+              f"One `fit` of one log (`ramp_valve_A.csv`, {one['n']} samples padded to {one['bucket']}, Fc and Fs, the "
+              f"fit's defaults otherwise), warm, median of {REPEATS} alternating runs: padded {one['padded']:.2f} s, "
+              f"unpadded {one['unpadded']:.2f} s, ratio {one['padded'] / one['unpadded']:.3f}; estimates equal to "
+              f"{one['dv']:.1e}. (A log just above a padded length pays up to 1/8 more simulated samples.)", ""]
     text = "\n".join(lines)
     print(text)
     out = os.path.join(HERE, "results", "bench_padding.md")

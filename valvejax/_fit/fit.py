@@ -403,7 +403,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
            sim: FitProblem | None = None) -> FitResult:
     """The result of a fit from its final LM state `s` on `prob`: covariances,
     likelihood probe, identifiability, fit statistics and status. `sim`:
-    `prob` padded (`pad_problem`; the batched fit's), on which the simulations
+    `prob` padded (`pad_problem`; `fit`'s and `fit_many`'s), on which the simulations
     run (the same values on `prob`'s samples; one compiled program per padded
     length instead of one per length)."""
     sim = prob if sim is None else sim

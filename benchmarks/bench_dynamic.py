@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import valvejax as vj
-from valvejax._data.io import read_log
+from valvejax._data.io import read_log, write_text_atomic
 from valvejax._fit import lm
 from valvejax._fit.problem import make_problem
 
@@ -77,10 +77,7 @@ def main():
               f"{'yes' if costs['arrays'][:2] == costs['constants'][:2] else 'NO'}.", ""]
     text = "\n".join(lines)
     print(text)
-    out = os.path.join(HERE, "results", "bench_dynamic.md")
-    with open(out + ".tmp", "w") as fh:
-        fh.write(text)
-    os.replace(out + ".tmp", out)
+    write_text_atomic(os.path.join(HERE, "results", "bench_dynamic.md"), text)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,8 @@ import time
 
 import numpy as np
 
+from valvejax._data.io import write_text_atomic
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 NAMES = ("Fc", "Fs")
@@ -152,10 +154,7 @@ def main():
               f"{one['dv']:.1e}. (A log just above a padded length pays up to 1/8 more simulated samples.)", ""]
     text = "\n".join(lines)
     print(text)
-    out = os.path.join(HERE, "results", "bench_padding.md")
-    with open(out + ".tmp", "w") as fh:
-        fh.write(text)
-    os.replace(out + ".tmp", out)
+    write_text_atomic(os.path.join(HERE, "results", "bench_padding.md"), text)
 
 
 if __name__ == "__main__":

@@ -74,12 +74,12 @@ def test_batched_fit_equals_one_by_one(logs, monkeypatch):
     many = vj.fit_many(vj.thesis(), logs, NAMES, **KW)
     assert sizes and set(sizes) == {3}  # every LM round: the three logs in one batch
     sizes.clear()
-    ones = vj.fit_many(vj.thesis(), [logs[0], logs[2]], NAMES, batch=False, **KW)  # (each length compiles its
-    # own unpadded programs: two of the three are enough, 39 and 3 samples padded in the batch)
+    ones = vj.fit_many(vj.thesis(), logs[:1], NAMES, batch=False, **KW)  # (each length compiles its own
+    # unpadded programs: the log padded most in the batch, 601 samples to 640, is enough)
     assert set(sizes) == {1}
     assert all(isinstance(r, vj.FitResult) for r in many + ones)
-    ref = vj.fit(vj.thesis(), logs[0], NAMES, **KW)
-    for rb, rs in [(many[0], ref), (many[0], ones[0]), (many[2], ones[1])]:
+    ref = vj.fit(vj.thesis(), logs[0], NAMES, pad=False, **KW)  # (the programs of ones[0])
+    for rb, rs in [(many[0], ref), (many[0], ones[0])]:
         assert rb.n_iter == rs.n_iter
         for n in NAMES:
             assert rb.values[n] == pytest.approx(rs.values[n], rel=1e-7)

@@ -75,8 +75,8 @@ from .._model.valve import Valve
 from .._results import LM_RESULTS, RESULTS, ValvejaxError
 from .._fit.fit import FitResult, finish, fit, fit_stages
 from .._fit.status import whiteness
-from .._fit.lm import lm_continued
-from .._fit.problem import FitProblem, make_problem, make_transform, residual, simulate_outputs
+from .._fit.lm import lm_continued, unpadded_state
+from .._fit.problem import FitProblem, make_problem, make_transform, pad_problem, residual, simulate_outputs
 from .._fit.starts import scan_starts
 from .compare import DIAG_METHOD, residual_signature
 from .statistics import Whitener, lm_statistic, lr_statistic
@@ -134,6 +134,7 @@ def refit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE,
     logs = as_logs(logs)
     names = tuple(names)
     prob = refit_problem(valve, logs, names)
+    solve = pad_problem(prob)  # as `fit` solves: each log padded to its bucket length (the same programs as fit's)
     _, starts = make_transform(valve, names)
     p0 = [starts.get(n, float(get_param(valve, n))) for n in names]
     off0 = np.zeros(len(logs)) if offsets0 is None else np.asarray(offsets0, float)
@@ -144,11 +145,13 @@ def refit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE,
     for n in starts:  # a parameter starting off its null bound: pick the best of a few sizes
         k = names.index(n)
         cands = [[f * starts[n] if j == k else v for j, v in enumerate(p0)] for f in START_FACTORS]
-        p0 = min(cands, key=lambda pk: _cost(prob, theta_of(pk)))
-    st = lm_continued(prob, theta_of(p0), smooth_s, max_iter=max_iter, **{**LM_TOL, "ftol": ftol, "xtol": xtol})
+        p0 = min(cands, key=lambda pk: _cost(solve, theta_of(pk)))
+    st = unpadded_state(solve, lm_continued(solve, theta_of(p0), smooth_s, max_iter=max_iter,
+                                            **{**LM_TOL, "ftol": ftol, "xtol": xtol}))
     if LM_RESULTS[int(st.code)] == RESULTS.bad_start:
         raise ValueError("refit: the model fails at the starting parameters")
-    return finish(prob, logs, names, st, 1, dict(zip(names, p0)), t0, max_iter, drive_noise=False, assess=False)
+    return finish(prob, logs, names, st, 1, dict(zip(names, p0)), t0, max_iter, drive_noise=False, assess=False,
+                  sim=solve)
 
 
 def evaluate_fit(valve, logs, offsets=None) -> dict:

@@ -530,8 +530,11 @@ def pad_problem(prob: FitProblem, lengths: Callable[[int], int] = bucket_length)
     and noise floor are those of `prob` (the added rows are zero) while logs of
     different lengths share one problem structure, hence one compiled program
     and one batch (`stack_problems`). The model is simulated over the added
-    samples too (at most 1/8 more steps with the default lengths). Reduce a
-    solved state to `prob`'s rows with `real_rows`."""
+    samples too (at most 1/8 more steps with the default lengths). With a
+    continuation window (`smooth_s` > 0) the last half window of a log's rows
+    also averages the held samples; the final, unsmoothed stage is exact.
+    Reduce a solved state to `prob`'s rows with `real_rows`
+    (`lm.unpadded_state`)."""
     if prob.weights:
         raise ValueError("the problem is padded already")
     ts, ys, drives, ws = [], [], [], []

@@ -457,7 +457,7 @@ def scanned_valve(fit: Refit, logs, names):
     cost rough across Fs - Fc, so a refit from there with the effect on
     stops in the next valley (NRMSE 2.5 %, truth 1.17 %)."""
     vals = {n: float(get_param(fit.valve, n)) for n in names}
-    best = scan_starts(fit.valve, logs, names, vals, method=DIAG_METHOD, n_keep=1)[0][0]
+    best = scan_starts(fit.valve, logs, names, vals, method=DIAG_METHOD, n_keep=1, pad=True)[0][0]  # (as fit scans)
     return set_params(fit.valve, {n: best[n] for n in ("Fc", "Fs") if n in best})
 
 

@@ -249,12 +249,11 @@ def _short(reason):
         "refits stop at 2.5x the floor and magnetic_hysteresis leads as partial (2.40 %); passed with the plain "
         "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
     "coil_drift",
-    pytest.param("force_saturation", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-15: ranks first but `partial`, its refit ends at 2.19 % (floor 1.15 %). Not a logic "
-        "regression: commit 6b73ad8 divides the residual by the span in NumPy instead of JAX, which moves the "
-        "screen's size estimate by one ulp (0.17468586635376596 vs ...593), and `vj.fit` from those two starts "
-        "ends at cost 40.7 vs 11.19 (x1.001: 40.7 again). The 1.15 % of earlier commits was a lucky start; "
-        "the identification run of confirm_refit needs starts that do not hinge on the last bit"))),
+    # force_saturation: a strict xfail until 2026-12-20 (ranked first but `partial`, its refit at 2.19 % against
+    # a 1.15 % floor, the outcome hinging on the last bit of a start: commit 6b73ad8 moved it by one ulp). It
+    # passed (XPASS strict) at commit 0c10748, where the diagnosis's refits and scan run on padded problems
+    # (other rounding); the dependence on the last bit is not removed, so it may flip back.
+    "force_saturation",
     pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
         "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),

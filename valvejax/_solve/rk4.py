@@ -44,7 +44,11 @@ def rk4_step(valve, drive, scale, t, y, h, drive_half=None, drive_end=None):
                lambda tt, yy: scaled_rhs(tt, yy, (valve, de, scale)))
 
 
-UNROLL_SUBSTEPS = 8  # RK4 substeps per sample written out rather than looped
+UNROLL_SUBSTEPS = 0
+"""`_rk4_presampled` writes a sample's RK4 substeps out as straight-line code when there are at most this
+many, and loops them in an inner `lax.scan` otherwise. 0 (always the loop): it compiles faster and runs
+faster than the substeps written out, forward and in forward mode, with the same outputs to float rounding
+(`benchmarks/bench_substeps.py` compares the two)."""
 
 
 class _FrozenCurrent(AbstractDrive):
@@ -105,8 +109,9 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
     """RK4 at h = h_out / n_sub between samples for a current drive. The drive is evaluated
     beforehand on the grid of stage times (every h/2), vectorised, and enters
     the loop as scanned rows: inside the loop the vector field then does no
-    signal lookups or sines (faster, same outputs; one sample per scan
-    iteration: unrolling more was slower; see `benchmarks/results/bench_simulate.md`)."""
+    signal lookups or sines (faster, same outputs). One sample per iteration of
+    the outer scan, its substeps in an inner scan (`UNROLL_SUBSTEPS`; see
+    `benchmarks/results/bench_substeps.md`)."""
     scale = valve.state_scale()
     n_sub = max(1, int(round(h_out / method.dt)))
     h = h_out / n_sub

@@ -46,8 +46,8 @@ def rk4_step(valve, drive, scale, t, y, h, drive_half=None, drive_end=None):
 
 UNROLL_SUBSTEPS = 0
 """`_rk4_presampled` writes a sample's RK4 substeps out as straight-line code when there are at most this
-many, and loops them in an inner `lax.scan` otherwise. 0 (always the loop): it compiles faster and runs
-faster than the substeps written out, forward and in forward mode, with the same outputs to float rounding
+many, and loops them in an inner `lax.scan` otherwise. 0 (always the loop): a simulation and its
+forward-mode Jacobian compile and run faster than with the substeps written out, with the same outputs to float rounding
 (`benchmarks/bench_substeps.py` compares the two)."""
 
 

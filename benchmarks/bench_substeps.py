@@ -1,6 +1,6 @@
 """Benchmark: a current-driven log's RK4 substeps (`_solve/rk4.py`,
 `_rk4_presampled`) written out as straight-line code (`UNROLL_SUBSTEPS = 8`,
-the setting before 2026-12-20) beside an inner `lax.scan` over them
+the setting before commit 21b1d15) beside an inner `lax.scan` over them
 (`UNROLL_SUBSTEPS = 0`, the default), side by side in one run, each variant in
 a fresh process without a compilation cache:
 

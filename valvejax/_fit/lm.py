@@ -2,7 +2,11 @@
 scaling), written as one `lax.while_loop` under one `eqx.filter_jit`: each
 iteration takes the residual and its forward-mode Jacobian (`jax.jacfwd`) in
 one pass (or the secant one, `FitProblem.jac_rel_step`, when the forward-mode
-one is broken: `jacobian_broken`); rejected steps cost a primal residual only. Its stop reasons are
+one is broken: `jacobian_broken`); rejected steps cost a primal residual only.
+The start is evaluated by the loop's first pass, through the accepted step's
+branch, so that the compiled program holds two copies of the simulation (the
+trial residual; the residual with its Jacobian), not three
+(benchmarks/results/bench_lm_sites.md). Its stop reasons are
 `RESULTS` items (`LM_RESULTS`, `CONVERGED`). It was measured against
 `optimistix.LevenbergMarquardt` and `GaussNewton` (benchmarks/lm_choice.py,
 benchmarks/results/lm_choice.md)."""
@@ -34,6 +38,7 @@ class LMState(eqx.Module):
     it: jnp.ndarray
     code: jnp.ndarray  # 0 running, 1 ftol, 2 xtol, 3 gtol, 4 max_iter, 5 stuck, 6 bad start, 7 step < se_tol SE
     n_small: jnp.ndarray = 0  # accepted steps in a row that met the ftol or se_tol test
+    ready: jnp.ndarray = True  # False before the first pass of the loop has evaluated the start
 
 
 _PROGRESS = []  # the active progress sinks (`progress_to`); the innermost gets every LM iteration
@@ -89,31 +94,43 @@ def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xto
 
 @eqx.filter_jit
 def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
-    r0, J0 = prob.residual_and_jacobian(theta0)
-    c0 = jnp.sum(r0 * r0)
+    # One site of each evaluation in the program (XLA compiles every copy of the simulation): the first
+    # pass of the loop (`ready` False) evaluates the residual and Jacobian at theta0 through the same
+    # `lax.cond` branch that later passes use for an accepted step, and skips the trial residual.
+    r_shape, J_shape = jax.eval_shape(prob.residual_and_jacobian, theta0)
+    zero = jnp.zeros((), dtype=jnp.float64)
+    s0 = LMState(theta0, jnp.zeros(r_shape.shape, r_shape.dtype), jnp.zeros(J_shape.shape, J_shape.dtype), zero,
+                 jnp.full_like(zero, 1e-3), jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(0), jnp.asarray(0),
+                 jnp.asarray(False))
     floor = prob.noise_floor()
-    ok0 = jnp.isfinite(c0) & jnp.all(jnp.isfinite(J0))
-    # the damping multiplies diag(H) (Marquardt scaling), so lam is dimensionless: 1e-3 (it was
-    # 1e-3 max diag(H), ~800 on a 15 s log: the first ~8 iterations were near-zero steps)
-    lam0 = jnp.full_like(c0, 1e-3)
-    s0 = LMState(theta0, r0, J0, c0, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.where(ok0, 0, 6), jnp.asarray(0))
+    # the degrees of freedom of the stop rules (traced for a padded problem)
+    dof = prob.n_data(s0.r) - theta0.shape[0]
+    dof = max(dof, 1) if isinstance(dof, int) else jnp.maximum(dof, 1)
 
     def cond(s):
         return s.code == 0
 
     def body(s):
+        first = ~s.ready
         g = s.J.T @ s.r
         H = s.J.T @ s.J
         D = jnp.maximum(jnp.diag(H), 1e-12 * jnp.max(jnp.diag(H)) + 1e-300)
         A = H + s.lam * jnp.diag(D)
-        delta = -jnp.linalg.solve(A, g)
+        delta = jnp.where(first, 0.0, -jnp.linalg.solve(jnp.where(first, jnp.eye(A.shape[0]), A), g))
         th_t = s.theta + delta
-        r_t = prob.residual(th_t)  # primal only; the Jacobian only for accepted steps
+        # primal only (the Jacobian only for accepted steps); none on the first pass
+        r_t = jax.lax.cond(first, lambda: s.r, lambda: prob.residual(th_t))
         c_t = jnp.sum(r_t * r_t)
         pred = -(2.0 * g @ delta + delta @ H @ delta)
         rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
-        acc0 = jnp.isfinite(c_t) & (rho > 1e-4)
+        acc0 = first | (jnp.isfinite(c_t) & (rho > 1e-4))
         r_t, J_t = jax.lax.cond(acc0, lambda: prob.residual_and_jacobian(th_t), lambda: (s.r, s.J))
+        c_j = jnp.sum(r_t * r_t)
+        # the first pass: the starting state (code 6 when the start is not finite)
+        # the damping multiplies diag(H) (Marquardt scaling), so lam is dimensionless: 1e-3 (it was
+        # 1e-3 max diag(H), ~800 on a 15 s log: the first ~8 iterations were near-zero steps)
+        ok0 = jnp.isfinite(c_j) & jnp.all(jnp.isfinite(J_t))
+        start = LMState(theta0, r_t, J_t, c_j, s.lam, s.nu, s.it, jnp.where(ok0, 0, 6), s.n_small, jnp.asarray(True))
         acc = acc0 & jnp.all(jnp.isfinite(J_t)) & jnp.all(jnp.isfinite(r_t))
         lam_acc = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         lam = jnp.where(acc, lam_acc, s.lam * s.nu)
@@ -132,8 +149,6 @@ def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
         # ... or, whatever the cost does, a step below se_tol standard errors with the noise at most the
         # data's noise floor (far from the fit the cost overstates it): on a stick-slip log such steps
         # keep lowering the cost by % (slips flip) without moving the estimate
-        dof = prob.n_data(r0) - theta0.shape[0]  # (traced for a padded problem)
-        dof = max(dof, 1) if isinstance(dof, int) else jnp.maximum(dof, 1)
         step2 = delta @ H @ delta
         small_se = acc & (((step2 <= se_tol ** 2 * s.cost / dof) & ((s.cost - c_t) <= 1e-4 * s.cost))
                           | (step2 <= se_tol ** 2 * jnp.minimum(s.cost, floor) / dof))
@@ -158,7 +173,8 @@ def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
         if prob.progress:  # static: only such problems carry the host callback
             jax.debug.callback(_tick, it, cost)
-        return LMState(theta, r, J, cost, lam, nu, it, code, n_small)
+        step = LMState(theta, r, J, cost, lam, nu, it, code, n_small, jnp.asarray(True))
+        return jax.tree.map(lambda a, b: jnp.where(first, a, b), start, step)
 
     return jax.lax.while_loop(cond, body, s0)
 

@@ -52,7 +52,7 @@ from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem, unpadded_state
-from .problem import make_problem, make_transform, pad_problem, residual, stack_problems, structure_key
+from .problem import make_problem, make_transform, pad_problem, residual, stack_problems, structure_key, windowed
 from .starts import (N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
                      second_opinion)
 
@@ -92,8 +92,9 @@ def _run_chunk(probs, th0, max_iter, ftol, xtol, gtol, smoothing_s, se_tol=0.0):
     th = [jnp.asarray(t) for t in th0]
     n_it = np.zeros(len(probs), int)
     sts = [None] * len(probs)
-    for w in tuple(smoothing_s) + (0.0,):
-        pw = [eqx.tree_at(lambda pr: pr.smooth_s, p, jnp.asarray(float(w))) for p in probs]
+    ws = tuple(float(w) for w in smoothing_s)
+    for w in ws + (0.0,):
+        pw = [windowed(p, w, smoothed=any(x > 0 for x in ws)) for p in probs]  # (one program for all runs)
         if len(pw) == 1:
             out = [lm_solve(pw[0], th[0], *lm)]
         else:

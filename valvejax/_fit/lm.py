@@ -25,7 +25,7 @@ import numpy as np
 from .._jit_cache import dynamic
 from .._results import CONVERGED, LM_RESULTS, message
 from .least_squares import AbstractLeastSquares
-from .problem import FitProblem, real_rows
+from .problem import FitProblem, real_rows, windowed
 
 
 class LMState(eqx.Module):
@@ -248,8 +248,9 @@ def lm_continued(prob: FitProblem, theta0, smoothing_s=(), *, max_iter: int, fto
 
 def _continued(prob, theta0, smoothing_s, *, max_iter, ftol, xtol, gtol, se_tol):
     theta, n_it, st = jnp.asarray(theta0), 0, None
-    for w in tuple(float(w) for w in smoothing_s if w > 0) + (0.0,):
-        pw = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(w))
+    ws = tuple(float(w) for w in smoothing_s if w > 0)
+    for w in ws + (0.0,):
+        pw = windowed(prob, w, smoothed=bool(ws))  # (one program for the windows and the raw run)
         st = lm_solve(pw, theta, int(max_iter), float(ftol), float(xtol), float(gtol), float(se_tol))
         n_it += int(st.it)
         if np.isfinite(float(st.cost)):

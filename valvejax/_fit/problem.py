@@ -207,7 +207,9 @@ class FitProblem(AbstractLeastSquares):
     n_off: int = eqx.field(static=True)
     transform: Transform
     sigmas: tuple = ()  # the measurement noise std of each log (output unit, `filters.noise_std`)
-    smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation)
+    smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation), when `smoothed`
+    smoothed: bool = eqx.field(static=True, default=False)  # the program holds the moving average (`windowed`);
+    # False: outputs compared raw, and no average compiled (it was ~40 % of an LM program's XLA compile time)
     progress: bool = eqx.field(static=True, default=False)  # report every LM iteration (`lm.progress_to`)
     jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward-mode Jacobian; > 0: secant (see
     # `residual_and_jacobian`)
@@ -256,7 +258,19 @@ def model_outputs(prob: FitProblem, th):
     return simulate_outputs(prob, {n: p[k] for k, n in enumerate(prob.names)})
 
 
+def windowed(prob: FitProblem, w: float, *, smoothed: bool | None = None) -> FitProblem:
+    """`prob` with the continuation window `w` (s; 0: the raw outputs).
+    `smoothed` (default: `w` > 0) puts the moving average in the compiled
+    program; the runs of one continuation (its windows, then 0) pass True, so
+    that they share one program. Without it (`smoothed` False) the window is
+    ignored."""
+    smoothed = w > 0 if smoothed is None else smoothed
+    return dataclasses.replace(prob, smooth_s=jnp.asarray(float(w)), smoothed=bool(smoothed))
+
+
 def smoother(prob):
+    if not prob.smoothed:  # static: no moving average in the program
+        return lambda t, y: y
     w = jnp.asarray(prob.smooth_s)
 
     def sm(t, y):
@@ -288,7 +302,7 @@ def residual(prob: FitProblem, theta):
 
 def profiled_cost(prob: FitProblem, th):
     """The cost (sum of squared scaled residuals, the problem's `smooth_s`
-    window applied) at the fit coordinates `th` of `prob.names`, with each
+    window applied when `smoothed`) at the fit coordinates `th` of `prob.names`, with each
     log's offset profiled out (set to its least-squares value, the residual's
     mean) when the problem fits offsets; +inf where the simulation fails."""
     p = len(prob.names)
@@ -297,7 +311,8 @@ def profiled_cost(prob: FitProblem, th):
     c = 0.0
     for k, (t, o, y, s) in enumerate(zip(prob.ts, outs, prob.ys, prob.spans)):
         r = (o - y) / s
-        r = jnp.where(w > 0, metrics.period_average(t, r, jnp.where(w > 0, w, 1.0)), r)
+        if prob.smoothed:
+            r = jnp.where(w > 0, metrics.period_average(t, r, jnp.where(w > 0, w, 1.0)), r)
         if prob.weights:  # a padded log: its padded samples count for nothing
             wk = prob.weights[k]
             r = (r - (jnp.sum(wk * r) / jnp.sum(wk) if prob.n_off else 0.0)) * wk

@@ -16,7 +16,7 @@ from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
 from .problem import (make_problem, noise_floor, pad_problem, profiled_cost, profiled_costs,
-                      stack_problems, structure_key)
+                      stack_problems, structure_key, windowed)
 
 JUMP_GAP_SHARE = 0.25  # share of Fs - Fc in the loop's half-width (initial_guess)
 
@@ -183,7 +183,7 @@ NOISE_RATIO_LIMIT = 3.0
 N_RESTARTS = 2  # seeded restarts (after the scan's other minima) when the first start is not good
 
 
-scan_costs = profiled_costs  # the line scans' costs (`problem.profiled_costs`; smooth_s is 0 there)
+scan_costs = profiled_costs  # the line scans' costs (`problem.profiled_costs`; no window there)
 
 
 def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), n_keep: int = 4,
@@ -410,7 +410,7 @@ def _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz):
     dlogs = [decimate_log(lg, search.fs_max_hz) for lg in logs]
     dt = STEP_POLICY.fit_dt_max_s if search.dt_s is None else float(search.dt_s)
     prob = make_problem(vl, dlogs, gn, offsets=offsets, current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
-    prob = eqx.tree_at(lambda q: q.smooth_s, prob, jnp.asarray(float(search.smooth_s)))
+    prob = windowed(prob, float(search.smooth_s))
     pts = search.grid([base["Fc"]] if "Fc" in base else [])
     cols = [GLOBAL_NAMES.index(n) for n in gn]
     pts = pts[:, cols]

@@ -142,9 +142,10 @@ def main():
     ref = names[0]
     dif = max(abs(x - y) for c in names[1:] for s, p in keys
               for x, y in zip(by[(s, ref, p)]["theta"], by[(s, c, p)]["theta"]))
-    same = all(by[(s, ref, p)][k] == by[(s, c, p)][k] for c in names[1:] for s, p in keys for k in ("it", "code", "cost"))
-    lines += ["", f"Iterations, stop codes and costs equal in every case: {same}; largest difference of the "
-              f"solutions from {ref}'s (fit coordinates): {dif:.3g}.", ""]
+    same = all(by[(s, ref, p)][k] == by[(s, c, p)][k] for c in names[1:] for s, p in keys for k in ("it", "code"))
+    dc = max(abs(by[(s, c, p)]["cost"] / by[(s, ref, p)]["cost"] - 1.0) for c in names[1:] for s, p in keys)
+    lines += ["", f"Iterations and stop codes equal in every case: {same}; largest relative difference of the costs "
+              f"from {ref}'s: {dc:.2g}; of the solutions (fit coordinates): {dif:.3g}.", ""]
     write_text_atomic(os.path.join(HERE, "results", "bench_lm_program.md"), "\n".join(lines))
     print("\n".join(lines))
 

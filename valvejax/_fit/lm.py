@@ -6,7 +6,7 @@ one is broken: `jacobian_broken`); rejected steps cost a primal residual only.
 The start is evaluated by the loop's first pass, through the accepted step's
 branch, so that the compiled program holds two copies of the simulation (the
 trial residual; the residual with its Jacobian), not three
-(benchmarks/results/bench_lm_sites.md). Its stop reasons are
+(benchmarks/results/bench_lm_program.md). Its stop reasons are
 `RESULTS` items (`LM_RESULTS`, `CONVERGED`). It was measured against
 `optimistix.LevenbergMarquardt` and `GaussNewton` (benchmarks/lm_choice.py,
 benchmarks/results/lm_choice.md)."""

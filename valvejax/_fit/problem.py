@@ -209,7 +209,7 @@ class FitProblem(AbstractLeastSquares):
     sigmas: tuple = ()  # the measurement noise std of each log (output unit, `filters.noise_std`)
     smooth_s: jnp.ndarray = 0.0  # moving-average window (s) on model and data (continuation), when `smoothed`
     smoothed: bool = eqx.field(static=True, default=False)  # the program holds the moving average (`windowed`);
-    # False: outputs compared raw, and no average compiled (it was ~40 % of an LM program's XLA compile time)
+    # False: outputs compared raw, and no average compiled (benchmarks/results/bench_lm_program.md)
     progress: bool = eqx.field(static=True, default=False)  # report every LM iteration (`lm.progress_to`)
     jac_rel_step: float = eqx.field(static=True, default=0.0)  # 0: forward-mode Jacobian; > 0: secant (see
     # `residual_and_jacobian`)

@@ -34,10 +34,10 @@ enable_persistent_cache(_ROOT)
 
 # The order in which the two xdist workers receive the test files (`--no-loadscope-reorder`, pyproject.toml):
 # longest first (greedy, so that both workers finish together; their file times measured in a run of the
-# suite on 2 cores, 2026-12-20), then the other files in collection order. Only the order changes.
-LONGEST_FIRST = ("test_notebooks.py", "test_fleet.py", "test_identify_reference.py", "test_hostile_input.py",
-                 "test_optimise.py", "test_cli_diagnose.py", "test_identify.py", "test_batch.py", "test_diagnose.py",
-                 "test_closed_loop.py", "test_demo.py", "test_reference_oracle.py", "test_tsit5_loop.py",
+# suite on 2 cores, 2026-12-21), then the other files in collection order. Only the order changes.
+LONGEST_FIRST = ("test_notebooks.py", "test_fleet.py", "test_cli_diagnose.py", "test_identify_reference.py",
+                 "test_optimise.py", "test_hostile_input.py", "test_identify.py", "test_batch.py", "test_closed_loop.py",
+                 "test_diagnose.py", "test_demo.py", "test_tsit5_loop.py", "test_reference_oracle.py",
                  "test_gradients.py", "test_reference.py", "test_signals.py")
 
 

@@ -34,6 +34,7 @@ import tempfile
 import time
 
 import numpy as np
+from _timing import lower_and_compile, lm_args
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -70,12 +71,8 @@ def _worker(seed, version, package_root):
     for names in FITS:
         prob = P.pad_problem(P.make_problem(v, [lg], names))
         th = jnp.asarray(list(prob.transform.to_theta([float(getattr(v.friction, k)) for k in names])) + [0.0])
-        args = (dynamic(prob), th, jnp.asarray(30), *(jnp.asarray(x, dtype=jnp.float64) for x in (1e-10, 1e-10, 1e-10, 0.0)))
-        t0 = time.perf_counter()
-        low = L._lm_solve.lower(*args)
-        t1 = time.perf_counter()
-        comp = low.compile()
-        t2 = time.perf_counter()
+        args = lm_args(dynamic, prob, th)
+        lower_s, compile_s, comp = lower_and_compile(L._lm_solve, *args)
         st = jax.block_until_ready(comp(*args))
         ts = []
         for _ in range(REPEATS):
@@ -83,7 +80,7 @@ def _worker(seed, version, package_root):
             jax.block_until_ready(comp(*args))
             ts.append(time.perf_counter() - t3)
         print(json.dumps({"seed": seed, "version": version, "p": len(names), "n": lg.n, "fs": lg.fs,
-                          "lower_s": t1 - t0, "compile_s": t2 - t1, "run_s": float(np.median(ts)), "it": int(st.it),
+                          "lower_s": lower_s, "compile_s": compile_s, "run_s": float(np.median(ts)), "it": int(st.it),
                           "cost": float(st.cost), "code": int(st.code), "theta": [float(x) for x in st.theta]}))
 
 

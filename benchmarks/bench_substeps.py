@@ -30,6 +30,7 @@ import tempfile
 import time
 
 import numpy as np
+from _timing import lower_and_compile, lm_args
 
 from valvejax._data.io import write_text_atomic
 
@@ -86,14 +87,10 @@ def _worker(seed, unroll, out_npy):
     v = vj.thesis()
     prob6 = P.pad_problem(P.make_problem(v, [lg], vj.LUGRE))
     th6 = jnp.asarray(list(prob6.transform.to_theta([float(getattr(v.friction, k)) for k in vj.LUGRE])) + [0.0])
-    args = (dynamic(prob6), th6, jnp.asarray(30), *(jnp.asarray(x, dtype=jnp.float64) for x in (1e-10, 1e-10, 1e-10, 0.0)))
-    t0 = time.perf_counter()
-    low = L._lm_solve.lower(*args)
-    t1 = time.perf_counter()
-    comp = low.compile()
-    t2 = time.perf_counter()
+    args = lm_args(dynamic, prob6, th6)
+    lower_s, compile_s, comp = lower_and_compile(L._lm_solve, *args)
     st, _, run = timed(comp, *args)
-    row.update(lm_lower_s=t1 - t0, lm_compile_s=t2 - t1, lm_run_s=run, lm_it=int(st.it), lm_cost=float(st.cost))
+    row.update(lm_lower_s=lower_s, lm_compile_s=compile_s, lm_run_s=run, lm_it=int(st.it), lm_cost=float(st.cost))
     print(json.dumps(row))
 
 

@@ -1,17 +1,22 @@
 """Friction identification on synthetic logs from known parameters."""
 
+import dataclasses
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import valvejax as vj
+from valvejax import _metrics
 from valvejax._data import preprocess as _dprep
 from valvejax._fit import fit as _ffit
 from valvejax._fit import lm as _flm
 from valvejax._fit import problem as _fproblem
 from valvejax._fit import starts as _fstarts
 from valvejax._fit import uncertainty as _func
+from helpers import shipped_log
 
 TRUTH = {"Fc": 0.12, "Fs": 0.25}
 
@@ -139,6 +144,29 @@ def test_restarts_recover_from_a_wrong_slip_count_slow():
     assert res.n_starts > 1
     for n, v in TRUTH.items():
         assert abs(res.values[n] / v - 1) < 0.05, (n, res.values[n], res.n_starts)
+
+
+def test_continuation_window_is_compiled_only_into_windowed_problems():
+    """`problem.windowed`: a window averages model and data over it (`period_average`, here its NumPy
+    path as the reference), a window of 0 in a windowed problem gives the raw residual, and a problem that
+    is not windowed ignores `smooth_s` (no average in its program)."""
+    lg = shipped_log("hidden_none.csv")
+    prob = _fproblem.make_problem(vj.thesis(), [lg], ("Fc", "Fs"))
+    th = jnp.asarray(list(prob.transform.to_theta([0.11, 0.23])) + [0.004])
+    res = eqx.filter_jit(_fproblem.residual)
+    raw = np.asarray(res(prob, th))
+    assert not prob.smoothed
+    np.testing.assert_array_equal(np.asarray(res(dataclasses.replace(prob, smooth_s=jnp.asarray(0.05)), th)), raw)
+    np.testing.assert_allclose(np.asarray(res(_fproblem.windowed(prob, 0.0, smoothed=True), th)), raw, rtol=0,
+                               atol=1e-13)
+    win = _fproblem.windowed(prob, 0.05)
+    assert win.smoothed and _fproblem.windowed(prob, 0.0).smoothed is False
+    (out,), _ = _fproblem.model_outputs(prob, th[:2])
+    t, y, s = np.asarray(prob.ts[0]), np.asarray(prob.ys[0]), float(prob.spans[0])
+    want = (_metrics.period_average(t, np.asarray(out), 0.05) - _metrics.period_average(t, y, 0.05)) / s + 0.004 / s
+    got = np.asarray(res(win, th))
+    assert np.max(np.abs(got - raw)) > 1e-3  # the window changes the residual ...
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)  # ... to the averaged one
 
 
 def test_initial_guess_from_geometry_is_close():

@@ -44,8 +44,9 @@ class LMState(eqx.Module):
 _PROGRESS = []  # the active progress sinks (`progress_to`); the innermost gets every LM iteration
 
 
-def _tick(it, cost):
-    if _PROGRESS:
+def _tick(it, cost, first):
+    # (not on the first pass, which evaluates the start; a batch's elements take it together)
+    if _PROGRESS and not np.any(np.asarray(first)):
         _PROGRESS[-1](np.asarray(it), np.asarray(cost))
 
 
@@ -172,7 +173,7 @@ def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
         code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)
         code = jnp.where((code == 0) & (it >= max_iter), 4, code)
         if prob.progress:  # static: only such problems carry the host callback
-            jax.debug.callback(_tick, it, cost)
+            jax.debug.callback(_tick, it, cost, first)
         step = LMState(theta, r, J, cost, lam, nu, it, code, n_small, jnp.asarray(True))
         return jax.tree.map(lambda a, b: jnp.where(first, a, b), start, step)
 

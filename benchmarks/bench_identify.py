@@ -145,7 +145,7 @@ def single(scale, n_warm, run_scipy, scipy_from_scan=False):
            "vj_cold_cpu": cpus[0], "vj_warm_cpu": float(np.median(cpus[1:])), "vj_sse_own": sse_valvejax(lg, res.values),
            "sse_truth": sse_valvejax(lg, TRUTH), "sse_noise": float(lg.n * 0.03 ** 2)}
     with Timer() as tsc:
-        scanned, info = _fstarts.scan_starts(vj.thesis(), [lg], NAMES, start, offsets=False)
+        scanned, info = _fstarts.scan_starts(vj.thesis(), [lg], NAMES, start, offsets=False, pad=True)  # (as `vj.fit` scans)
     out["scan"] = dict(cpu=tsc.cpu, wall=tsc.wall, start=scanned[0], n_sim=info.get("n_sim", 0))
     # valvejax's LM from the scanned start (no guess, no scan): the start SciPy also gets below
     # (with and without the drive-noise covariance in alternation, so that both see the same host speed)

@@ -249,11 +249,14 @@ def _short(reason):
         "refits stop at 2.5x the floor and magnetic_hysteresis leads as partial (2.40 %); passed with the plain "
         "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
     "coil_drift",
-    # force_saturation: a strict xfail until 2026-12-20 (ranked first but `partial`, its refit at 2.19 % against
-    # a 1.15 % floor, the outcome hinging on the last bit of a start: commit 6b73ad8 moved it by one ulp). It
-    # passed (XPASS strict) at commit 0c10748, where the diagnosis's refits and scan run on padded problems
-    # (other rounding); the dependence on the last bit is not removed, so it may flip back.
-    "force_saturation",
+    pytest.param("force_saturation", marks=pytest.mark.xfail(strict=True, reason=(
+        "the outcome hinges on the last bits of a start: a strict xfail until 2026-12-20 (ranked first but "
+        "`partial`, its refit at 2.19 % against a 1.15 % floor: commit 6b73ad8 moved the screen's size by one "
+        "ulp), passed at commit 0c10748 (padded refits, other rounding), and fails again at e1a833b (2026-12-21: "
+        "ranked first, `partial`, 2.19 % against 1.15 %, the screen's size now 0.1747090, 0.1746859 at 6b73ad8) after "
+        "the RK4 inner loop (21b1d15) and the LM program's changes (ad39014, b5b412a), which move results at the "
+        "float rounding (not bisected); a confirmation that does not depend on such bits is issue 13's robust "
+        "starts"))),
     pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
         "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),

@@ -480,6 +480,39 @@ def _staged_refit(valve, logs, names, en, offsets0, max_iter):
     return rf
 
 
+EFFECT_SCAN = (0.1, 3.0, 9)
+"""(lo, hi, n): the log grid of sizes (times the typical strength; 1 not among its points) over which a
+confirmation's identification run picks its effect's start (`effect_start`)."""
+
+
+def effect_start(base: Refit, logs, names, effect: str, size: float | None = None) -> float:
+    """The effect's start (times its typical strength) for the identification
+    run of a confirmation: of the sizes of EFFECT_SCAN (with the screen's sign
+    when `size`, the screen's estimate `ScoreTest.size`, is given; both signs
+    for a signed effect otherwise) and `size`, the one whose start scan of
+    Fc, Fs (`scan_starts`, the other parameters at the baseline's) costs
+    least. Why: the baseline's friction absorbs the missing effect, so the
+    screen's linearised size is short of the effect's (measured on the
+    full-LuGre force_saturation log of the slow test: screen 0.17, scan 0.36;
+    the identification run from 0.17 stopped at 1.9x the noise floor's NRMSE,
+    from 0.36 at 1.01x). CONFIRM_START or `size` when Fc or Fs is not fitted."""
+    if "Fc" not in names or "Fs" not in names:
+        return size if size else CONFIRM_START
+    lo, hi, n = EFFECT_SCAN
+    grid = tuple(np.exp(np.linspace(np.log(lo), np.log(hi), n)))
+    sizes = tuple(np.copysign(f, size) for f in grid) + (size,) if size else _grid(effect, grid)
+    en = tuple(effect_names_of(effect))
+    best, c_best = sizes[0], np.inf
+    for f in sizes:
+        v = base.valve.with_effect(typical_effect(effect, float(f)))
+        vals = {k: float(get_param(v, k)) for k in tuple(names) + en}
+        _, info = scan_starts(v, logs, tuple(names) + en, vals, method=DIAG_METHOD, n_keep=1, pad=True)
+        c = float(np.min(info["cost_fine"]))
+        if c < c_best:
+            best, c_best = float(f), c
+    return best
+
+
 def _grid(effect, starts):
     """`starts` (times the typical strength), mirrored to negative sizes for an
     effect whose parameters may be negative (its `bounds`)."""
@@ -507,12 +540,9 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
       with the effect on, because stick-slip makes the output-error cost
       rough and the baseline's friction has absorbed the missing effect, so
       a refit next to it stops short of the optimum. The effect's start is
-      `size` x its typical strength (the screen's estimate from the
-      baseline's residual, `ScoreTest.size`) when given, else CONFIRM_START x
-      typical (never the truth; picking among a grid by the cost of a
-      refit of the effect with Fc, Fs from the baseline chose the wrong sign
-      of flow_force: those costs differ by 3 % where the baseline's friction
-      absorbed it); then `fit`
+      `effect_start`'s (a log grid of sizes, with the sign of the screen's
+      estimate `size` when given, each with a start scan of Fc, Fs; never
+      the truth); then `fit`
       (identification's loop-geometry guess, scans, stages, second opinion
       and restarts) of `names` and the effect from `valve` (the model the
       diagnosis started from; default the baseline's valve) with the effect
@@ -562,7 +592,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
                 best = rf
         except ValueError:
             pass
-        f0 = size if size else CONFIRM_START
+        f0 = effect_start(base, logs, names, effect, size)
         pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
         v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
         try:

@@ -15,6 +15,9 @@ from valvejax._diagnose import diagnose as D
 from valvejax import AbstractEffect
 from valvejax._diagnose import statistics as _dstat
 from valvejax._data import synthetic as _dsyn
+from helpers import reference_log
+
+R = pytest.importorskip("reference")  # the independent simulator (tests/reference.py)
 
 FAST = ("Fc", "Fs")  # the fitted friction in the fast cases (the slow ones fit all of LuGre)
 
@@ -204,6 +207,30 @@ def test_no_hidden_effect_gives_no_verdict():
     assert dg.to_dict()["verdict"] is None
 
 
+def test_effect_start_scans_past_the_screens_short_size(tmp_path):
+    """A log valvejax did not make (`tests/reference.py`: a 6 s ramp at 500 Hz, Fc and Fs drawn away from the
+    preset, force_saturation at a drawn strength): the baseline (Fc, Fs refitted from the preset) absorbs part of
+    the effect, so the screen's linearised size falls short of it, and the confirmation's identification run
+    would start there (the slow full-LuGre force_saturation case stopped at 1.9x the floor). `effect_start`
+    (a grid of sizes, each with a start scan of Fc, Fs) picks a size nearer the truth: within a grid step of
+    it here (measured: truth 2.03, screen 0.69, pick 1.96)."""
+    rng = np.random.default_rng([21, 0])
+    strength = R._loguniform(rng, 0.5, 3.0)  # never a grid point (EFFECT_SCAN holds 0.1-3 x typical)
+    fc = R._loguniform(rng, 0.06, 0.16)
+    fs = fc * float(rng.uniform(1.5, 2.5))
+    case = R.DiagnosisCase(seed=0, params=R.full_params({"Fc": fc, "Fs": fs}), knots=R.thesis_exp_knots(6.0, 12.0),
+                           protocol="fast_ramp", fs=500.0, drive="voltage", log_current=False,
+                           effects={"force_saturation": R.effect_at("force_saturation", strength)}, noise_pct=0.5,
+                           noise_filter_hz=50.0, effect="force_saturation", strength=strength)
+    lg = reference_log(R, case, tmp_path / "force_saturation.csv")
+    base = D.refit(vj.thesis(), lg, FAST, max_iter=30)
+    size = {t.effect: t for t in D.score_tests(base, [lg], ["force_saturation"])[0]}["force_saturation"].size
+    f0 = D.effect_start(base, [lg], FAST, "force_saturation", size)
+    assert abs(np.log(f0 / strength)) < abs(np.log(size / strength)), (f0, size, strength)
+    lo, hi, n = D.EFFECT_SCAN
+    assert abs(np.log(f0 / strength)) < np.log(hi / lo) / (n - 1), (f0, strength)  # within one grid step
+
+
 class FlowMeterCyclicError(AbstractEffect):
     """Outside the library: a turbine flow meter's cyclic error, y_m = y + a sin(2 pi y / P) (L/min)."""
 
@@ -249,14 +276,7 @@ def _short(reason):
         "refits stop at 2.5x the floor and magnetic_hysteresis leads as partial (2.40 %); passed with the plain "
         "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
     "coil_drift",
-    pytest.param("force_saturation", marks=pytest.mark.xfail(strict=True, reason=(
-        "the outcome hinges on the last bits of a start: a strict xfail until 2026-12-20 (ranked first but "
-        "`partial`, its refit at 2.19 % against a 1.15 % floor: commit 6b73ad8 moved the screen's size by one "
-        "ulp), passed at commit 0c10748 (padded refits, other rounding), and fails again at e1a833b (2026-12-21: "
-        "ranked first, `partial`, 2.19 % against 1.15 %, the screen's size now 0.1747090, 0.1746859 at 6b73ad8) after "
-        "the RK4 inner loop (21b1d15) and the LM program's changes (ad39014, b5b412a), which move results at the "
-        "float rounding (not bisected); a confirmation that does not depend on such bits is issue 13's robust "
-        "starts"))),
+    "force_saturation",  # a strict xfail until effect_start (2026-12-21): see README, slow tests
     pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
         "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),

@@ -213,7 +213,7 @@ def test_effect_start_scans_past_the_screens_short_size(tmp_path):
     the effect, so the screen's linearised size falls short of it, and the confirmation's identification run
     would start there (the slow full-LuGre force_saturation case stopped at 1.9x the floor). `effect_start`
     (a grid of sizes, each with a start scan of Fc, Fs) picks a size nearer the truth: within a grid step of
-    it here (measured: truth 2.03, screen 0.69, pick 1.96)."""
+    it here (measured: truth 2.03, screen 1.47, pick 1.96)."""
     rng = np.random.default_rng([21, 0])
     strength = R._loguniform(rng, 0.5, 3.0)  # never a grid point (EFFECT_SCAN holds 0.1-3 x typical)
     fc = R._loguniform(rng, 0.06, 0.16)
@@ -276,10 +276,8 @@ def _short(reason):
         "refits stop at 2.5x the floor and magnetic_hysteresis leads as partial (2.40 %); passed with the plain "
         "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
     "coil_drift",
-    "force_saturation",  # a strict xfail until effect_start (2026-12-21): see README, slow tests
-    pytest.param("stroke_force", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-15: ranks first, kx 986 for 1000, but `partial`: its refit stops at 2.07 % (floor "
-        "1.15 %; from 0.8 x typical with the old retry rule `vj.fit` reached 1.15 %); still fails on commit f6f8962"))),
+    "force_saturation",  # a strict xfail until effect_start (2026-12-21): see the README's slow tests
+    "stroke_force",  # a strict xfail until effect_start (2026-12-21)
     "overlap", "pwm_ripple",
     pytest.param("magnetic_hysteresis", marks=_short("before the identification run of the leaders: ranks 2nd, "
                                                      "force_saturation's refit reaches 1.18 % (floor 1.19 %); with "

@@ -33,7 +33,7 @@ The steps (issue 4):
    sees only the rest; or every testable candidate), each with its effect on
    (`confirm_refit`: the best of a from-null run, a grid multi-start, a
    continuation run and the identification engine, `fit` from `valve` with
-   the effect started at the screen's size; likelihood ratio on the
+   the effect started at `effect_start`'s size; likelihood ratio on the
    prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
    evidence: refitted candidates first, by their error after, then the
    others by score statistic. The verdict (`verdict_kind`, `_verdict`):
@@ -440,7 +440,8 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
 
 CONFIRM_START = 0.8
 """Times the typical strength: the identification run's start of an effect the screen gives no size for
-(`ScoreTest.size` 0); not 1, where a hidden effect in a test or a study may sit."""
+(`ScoreTest.size` 0) when Fc or Fs is not fitted (`effect_start` scans otherwise); not 1, where a hidden
+effect in a test or a study may sit."""
 CONFIRM_STARTS = (0.25, 0.8, 2.5)
 """Times the typical strength: the multi-start of a confirmation (a log grid over 0.3-3 x typical, 1 not among
 them); the continuation run starts from the size whose stage 1 fitted best."""
@@ -492,10 +493,16 @@ def effect_start(base: Refit, logs, names, effect: str, size: float | None = Non
     for a signed effect otherwise) and `size`, the one whose start scan of
     Fc, Fs (`scan_starts`, the other parameters at the baseline's) costs
     least. Why: the baseline's friction absorbs the missing effect, so the
-    screen's linearised size is short of the effect's (measured on the
-    full-LuGre force_saturation log of the slow test: screen 0.17, scan 0.36;
-    the identification run from 0.17 stopped at 1.9x the noise floor's NRMSE,
-    from 0.36 at 1.01x). CONFIRM_START or `size` when Fc or Fs is not fitted."""
+    screen's linearised size falls short of the effect's, and the
+    identification run from it can stop in another valley
+    (benchmarks/README.md). CONFIRM_START or `size` when Fc or Fs is not
+    fitted.
+
+    **Arguments:** `base` (the baseline refit), `logs`, `names` (the fitted
+    parameters), `effect` (a library name), `size` (the screen's estimate,
+    times typical; None or 0 when it has none).
+
+    **Returns:** the start, times the typical strength (signed)."""
     if "Fc" not in names or "Fs" not in names:
         return size if size else CONFIRM_START
     lo, hi, n = EFFECT_SCAN

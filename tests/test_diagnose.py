@@ -274,7 +274,10 @@ def _short(reason):
     pytest.param("flow_force", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-15: the identification baseline already absorbs it (NRMSE 2.78 %, floor 1.17 %), its "
         "refits stop at 2.5x the floor and magnetic_hysteresis leads as partial (2.40 %); passed with the plain "
-        "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962"))),
+        "refit as baseline and 1 x typical among the starts; still fails on commit f6f8962 and on b8e4acb (2026-12-21, "
+        "effect_start): the baseline's Fs is 1.6 N for 0.2, the screen's statistic 0.9; the identification run "
+        "from the scan's 0.1 x or the screen's 0.83 x typical ends at Kf 16.8 / 16.5 (17 hidden) but NRMSE "
+        "2.40 % / 2.34 % against a 1.16 % floor, `suspect`: its friction stops in another valley"))),
     "coil_drift",
     "force_saturation",  # a strict xfail until effect_start (2026-12-21): see the README's slow tests
     "stroke_force",  # a strict xfail until effect_start (2026-12-21)

@@ -223,6 +223,8 @@ def test_effect_start_scans_past_the_screens_short_size(tmp_path):
                            effects={"force_saturation": R.effect_at("force_saturation", strength)}, noise_pct=0.5,
                            noise_filter_hz=50.0, effect="force_saturation", strength=strength)
     lg = reference_log(R, case, tmp_path / "force_saturation.csv")
+    # the hidden size in valvejax's units (times its typical s), from the reference's own value
+    strength = case.effects["force_saturation"]["s"] / float(vj.EFFECTS["force_saturation"].typical["s"])
     base = D.refit(vj.thesis(), lg, FAST, max_iter=30)
     size = {t.effect: t for t in D.score_tests(base, [lg], ["force_saturation"])[0]}["force_saturation"].size
     f0 = D.effect_start(base, [lg], FAST, "force_saturation", size)

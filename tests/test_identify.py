@@ -105,8 +105,9 @@ def test_truth_sits_at_the_noise_floor_with_the_command_referenced_drive():
 
 def test_short_log_fit_stops_when_the_gauss_newton_step_is_negligible():
     """A 6 s log from the scanned start: at the noise floor after ~2 steps; the stop on a rejected
-    step whose Gauss-Newton step is below GN_REJECT_SE standard errors ends it (before that rule:
-    18 iterations, the last 15 moving the estimate by < 0.02 SE). Truth within 3 SE."""
+    step whose Gauss-Newton step is below GN_REJECT_SE standard errors (GN_REJECT_FLOOR_SE at the noise
+    floor) ends it (before that rule: 18 iterations, the last 15 moving the estimate by < 0.02 SE). Truth
+    within 3 SE."""
     lg = _log(seed=1, scale=0.2)
     res = vj.fit(vj.thesis(), lg, ("Fc", "Fs"), multistart=0, offsets=False)
     assert res.converged and res.n_iter <= 8, (res.n_iter, res.message)

@@ -31,7 +31,7 @@ class RESULTS(eqx.Enumeration):
     bad_start = "the model failed at the starting point"
     se_tol = "step below se_tol standard errors"
     gn_small = "no acceptable step, but the Gauss-Newton step is below 0.5 standard errors (rough cost surface)"
-    gn_reject = ("step rejected and the Gauss-Newton step below 0.2 standard errors, or 0.5 at the noise floor "
+    gn_reject = ("step rejected and the Gauss-Newton step below 0.2 standard errors, or 1 at the noise floor "
                  "(rough cost surface)")
 
 

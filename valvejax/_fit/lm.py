@@ -77,7 +77,7 @@ def code_message(code: int) -> str:
     return message(LM_RESULTS[int(code)])
 N_SMALL = 3
 GN_REJECT_SE = 0.2  # see code 9
-GN_REJECT_FLOOR_SE = 0.5  # see code 9
+GN_REJECT_FLOOR_SE = 1.0  # see code 9
 
 
 def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xtol: float, gtol: float,
@@ -170,10 +170,11 @@ def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
         # the cost is rough at that scale and the estimate cannot move by more, so stop (measured on a 6 s
         # log: after 2 iterations the fit sat at the noise floor with a Gauss-Newton step of 0.14 SE, and 14
         # more iterations, 9 of them rejected, moved it by < 0.02 SE)
-        # ... or below GN_REJECT_FLOOR_SE standard errors with the noise at most the data's noise floor (as
-        # for se_tol, far from the fit the cost overstates the noise): at the floor the cost is rough at that
-        # scale (measured on a 30 s log: 2.8 SE Gauss-Newton steps promised 8 noise variances and lost 6, and
-        # after the 4th iteration 19 more moved the estimate by < 0.01 SE)
+        # ... or below GN_REJECT_FLOOR_SE (1) standard errors with the noise at most the data's noise floor (as
+        # for se_tol, far from the fit the cost overstates the noise): what the quadratic model still promises
+        # is then below one noise variance (a chi-square change below 1: the point lies within one standard
+        # error of the model's minimum), and the rejection shows that the cost is rough at that scale
+        # (benchmarks/README.md: the LM's trace on a 30 s log)
         gn_tiny = ((gn2 <= GN_REJECT_SE ** 2 * s.cost / dof)
                    | (gn2 <= GN_REJECT_FLOOR_SE ** 2 * jnp.minimum(s.cost, floor) / dof))
         code = jnp.where((code == 0) & ~acc & gn_tiny, 9, code)

@@ -16,6 +16,8 @@ from valvejax._fit import lm as _flm
 from valvejax._fit import problem as _fproblem
 from valvejax._fit import starts as _fstarts
 from valvejax._fit import uncertainty as _func
+from valvejax._fit.least_squares import AbstractLeastSquares
+from valvejax._results import RESULTS, message
 from helpers import shipped_log
 
 TRUTH = {"Fc": 0.12, "Fs": 0.25}
@@ -113,6 +115,56 @@ def test_short_log_fit_stops_when_the_gauss_newton_step_is_negligible():
     assert res.converged and res.n_iter <= 8, (res.n_iter, res.message)
     for k, v in TRUTH.items():
         assert abs(res.values[k] - v) <= 3 * res.stderr[k], (k, res.values[k], res.stderr[k])
+
+
+class _StepCost(AbstractLeastSquares):
+    """A line fit y = theta x whose cost jumps up just past the start (a step in the model with a zero
+    derivative, as a slip that flips on a stick-slip log), so that every LM step from the start is rejected."""
+
+    x: jnp.ndarray
+    y: jnp.ndarray
+    jump_at: jnp.ndarray
+    jump: jnp.ndarray
+    floor: jnp.ndarray
+    names: tuple = eqx.field(static=True, default=("theta",))
+    progress: bool = eqx.field(static=True, default=False)
+
+    def residual(self, theta):
+        return self.x * theta[0] + jnp.where(theta[0] > self.jump_at, self.jump, 0.0) - self.y
+
+    def residual_and_jacobian(self, theta):
+        return self.residual(theta), self.x[:, None] * jnp.ones((1, 1))
+
+    def noise_floor(self):
+        return self.floor
+
+
+def _stopped_at_first_rejection(k_se, floor_over_min):
+    """The LM's stop code after one iteration from k_se standard errors below a line fit's minimum
+    (noise from the minimum's cost), with a cost jump of 50 noise variances just past the start."""
+    rng = np.random.default_rng(0)
+    x = np.linspace(0.1, 1.0, 400)
+    y = 2.0 * x + 0.1 * rng.standard_normal(x.size)
+    best = x @ y / (x @ x)
+    c_min = float(np.sum((best * x - y) ** 2))
+    se = np.sqrt(c_min / (x.size - 1) / (x @ x))
+    th0 = best - k_se * se
+    jump = np.sqrt(50.0 * c_min / (x.size - 1) / x.size)
+    prob = _StepCost(jnp.asarray(x), jnp.asarray(y), jnp.asarray(th0 + 1e-9 * se), jnp.asarray(jump),
+                     jnp.asarray(floor_over_min * c_min))
+    st = _flm.lm_solve(prob, jnp.asarray([th0]), 1, 1e-12, 0.0, 0.0, 0.0)
+    return _flm.code_message(int(st.code))
+
+
+def test_rejected_step_stops_within_one_noise_variance_of_the_minimum_at_the_floor():
+    """`lm.GN_REJECT_FLOOR_SE`: a rejected step at the noise floor ends the fit when the Gauss-Newton step
+    is below 1 SE (0.5 SE here, which the 0.2 SE rule alone would not stop), not at 1.5 SE; and far above
+    the floor (the floor 1/100 of the cost) the 0.5 SE case goes on."""
+    gn_reject = message(RESULTS.gn_reject)
+    assert _stopped_at_first_rejection(0.5, 1.0) == gn_reject
+    assert _stopped_at_first_rejection(0.1, 0.01) == gn_reject  # the 0.2 SE rule, on the cost's own noise
+    assert _stopped_at_first_rejection(1.5, 1.0) != gn_reject
+    assert _stopped_at_first_rejection(0.5, 0.01) != gn_reject
 
 
 def _state_at(prob, fc, fs):

@@ -133,7 +133,7 @@ class _StepCost(AbstractLeastSquares):
         return self.x * theta[0] + jnp.where(theta[0] > self.jump_at, self.jump, 0.0) - self.y
 
     def residual_and_jacobian(self, theta):
-        return self.residual(theta), self.x[:, None] * jnp.ones((1, 1))
+        return self.residual(theta), self.x[:, None]
 
     def noise_floor(self):
         return self.floor
@@ -159,12 +159,12 @@ def _stopped_at_first_rejection(k_se, floor_over_min):
 def test_rejected_step_stops_within_one_noise_variance_of_the_minimum_at_the_floor():
     """`lm.GN_REJECT_FLOOR_SE`: a rejected step at the noise floor ends the fit when the Gauss-Newton step
     is below 1 SE (0.5 SE here, which the 0.2 SE rule alone would not stop), not at 1.5 SE; and far above
-    the floor (the floor 1/100 of the cost) the 0.5 SE case goes on."""
-    gn_reject = message(RESULTS.gn_reject)
+    the floor (the floor 1/100 of the cost) the 0.5 SE case goes on (to the iteration limit of 1)."""
+    gn_reject, max_iter = message(RESULTS.gn_reject), message(RESULTS.max_iter)
     assert _stopped_at_first_rejection(0.5, 1.0) == gn_reject
     assert _stopped_at_first_rejection(0.1, 0.01) == gn_reject  # the 0.2 SE rule, on the cost's own noise
-    assert _stopped_at_first_rejection(1.5, 1.0) != gn_reject
-    assert _stopped_at_first_rejection(0.5, 0.01) != gn_reject
+    assert _stopped_at_first_rejection(1.5, 1.0) == max_iter
+    assert _stopped_at_first_rejection(0.5, 0.01) == max_iter
 
 
 def _state_at(prob, fc, fs):

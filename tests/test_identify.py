@@ -161,6 +161,9 @@ def test_rejected_step_stops_within_one_noise_variance_of_the_minimum_at_the_flo
     is below 1 SE (0.5 SE here, which the 0.2 SE rule alone would not stop), not at 1.5 SE; and far above
     the floor (the floor 1/100 of the cost) the 0.5 SE case goes on (to the iteration limit of 1)."""
     gn_reject, max_iter = message(RESULTS.gn_reject), message(RESULTS.max_iter)
+    # the message states both thresholds (written out in _results.py, which lm.py imports)
+    stated = f"below {_flm.GN_REJECT_SE:g} standard errors, or {_flm.GN_REJECT_FLOOR_SE:g} at the noise floor"
+    assert stated in gn_reject, gn_reject
     assert _stopped_at_first_rejection(0.5, 1.0) == gn_reject
     assert _stopped_at_first_rejection(0.1, 0.01) == gn_reject  # the 0.2 SE rule, on the cost's own noise
     assert _stopped_at_first_rejection(1.5, 1.0) == max_iter

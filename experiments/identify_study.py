@@ -16,6 +16,7 @@ the truth), SE coverage (truth within 3 SE, all estimates), the status counts,
 the undetermined parameters flagged, the worst cases, the time per log.
 
     python experiments/identify_study.py [--n 50] [--seed0 0] [--out experiments/results/identify_study.md]
+        [--truth-from OLD.jsonl]   (step 1 copied from an earlier run's rows of the same seeds)
 """
 
 import argparse
@@ -38,7 +39,30 @@ NAMES = vj.LUGRE
 DETERMINED_REL_SE = 0.05
 
 
-def one(seed: int, tmp: str) -> dict:
+TRUTH_KEYS = ("conditioning", "rel_se_at_truth", "cost_over_floor_at_truth", "truth_error", "determined")
+"""What `at_truth` computes (the same for a seed whatever the search does); `--truth-from` copies them."""
+
+
+def at_truth(case, log, truth, truth_valve) -> dict:
+    """The conditioning and the fit from the TRUE parameters: which parameters the log determines."""
+    row = {}
+    try:
+        row["conditioning"] = float(R.conditioning(case)) if case.dither is None and case.duration <= 35 else None
+    except Exception:
+        row["conditioning"] = None
+    try:
+        at = vj.fit(truth_valve, log, NAMES, guess=False, scan=False, multistart=0)
+        row["rel_se_at_truth"] = {k: float(at.stderr[k] / max(abs(truth[k]), 1e-300)) for k in NAMES}
+        row["cost_over_floor_at_truth"] = float(getattr(at, "noise_ratio", np.nan))
+    except Exception as exc:  # the truth itself may fail to simulate (reported)
+        row["rel_se_at_truth"] = {k: np.inf for k in NAMES}
+        row["truth_error"] = str(exc)
+    row["determined"] = [k for k in NAMES if row["rel_se_at_truth"][k] <= DETERMINED_REL_SE]
+    return row
+
+
+def one(seed: int, tmp: str, prior: dict | None = None) -> dict:
+    """One seed's row; `prior`: an earlier row of the seed whose `TRUTH_KEYS` are reused (same log)."""
     case = R.random_identification_case(seed)
     t0 = time.perf_counter()
     lg_d = R.make_log(case)
@@ -52,18 +76,12 @@ def one(seed: int, tmp: str) -> dict:
     row = dict(seed=seed, protocol=case.protocol, duration=case.duration, fs=case.fs, drive=case.drive,
                log_current=case.log_current, dither=case.dither, noise_pct=case.noise_pct, truth=truth,
                gen_s=t_gen)
-    try:
-        row["conditioning"] = float(R.conditioning(case)) if case.dither is None and case.duration <= 35 else None
-    except Exception:
-        row["conditioning"] = None
-    try:
-        at = vj.fit(truth_valve, log, NAMES, guess=False, scan=False, multistart=0)
-        row["rel_se_at_truth"] = {k: float(at.stderr[k] / max(abs(truth[k]), 1e-300)) for k in NAMES}
-        row["cost_over_floor_at_truth"] = float(getattr(at, "noise_ratio", np.nan))
-    except Exception as exc:  # the truth itself may fail to simulate (reported)
-        row["rel_se_at_truth"] = {k: np.inf for k in NAMES}
-        row["truth_error"] = str(exc)
-    row["determined"] = [k for k in NAMES if row["rel_se_at_truth"][k] <= DETERMINED_REL_SE]
+    if prior is not None:
+        if json.loads(json.dumps(prior["truth"])) != json.loads(json.dumps(truth)):
+            raise ValueError(f"seed {seed}: the --truth-from row has another truth")
+        row.update({k: prior[k] for k in TRUTH_KEYS if k in prior}, truth_from=True)
+    else:
+        row.update(at_truth(case, log, truth, truth_valve))
     t1 = time.perf_counter()
     res = vj.fit_many(base, [log], NAMES)[0]
     row["fit_s"] = time.perf_counter() - t1
@@ -74,7 +92,7 @@ def one(seed: int, tmp: str) -> dict:
                identifiable={k: bool(res.identifiable[k]) for k in NAMES}, fit_pct=float(res.fit_pct[0]),
                status=getattr(res, "status", "ok" if res.converged else "suspect"),
                reason=getattr(res, "status_reason", res.message), noise_ratio=float(getattr(res, "noise_ratio", np.nan)),
-               converged=bool(res.converged), advice=list(res.advice))
+               converged=bool(res.converged), advice=list(res.advice), n_starts=int(res.n_starts))
     return row
 
 
@@ -141,7 +159,14 @@ def main(argv=None):
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_study.md"))
     ap.add_argument("--note", default="", help="a paragraph for the results file (machine, commit, load)")
+    ap.add_argument("--truth-from", default=None, metavar="JSONL",
+                    help="reuse the truth's part (conditioning, fit from the truth) of the seeds in this earlier "
+                         "study's rows (the same logs: the reference is seeded)")
     a = ap.parse_args(argv)
+    prior = {}
+    if a.truth_from:
+        with open(a.truth_from) as fh:
+            prior = {r["seed"]: r for r in map(json.loads, filter(str.strip, fh))}
     rows, done = [], {}
     jl = a.out + ".jsonl"  # one row per log, appended as each finishes: a re-run resumes
     if os.path.exists(jl):
@@ -155,7 +180,7 @@ def main(argv=None):
             if s in done:
                 rows.append(done[s])
                 continue
-            r = json.loads(json.dumps(one(s, tmp), default=str))
+            r = json.loads(json.dumps(one(s, tmp, prior.get(s)), default=str))
             jax.clear_caches()  # each log has its own shapes: its compiled programs are not reused (memory)
             rows.append(r)
             with open(jl, "a") as fh:

@@ -1,5 +1,6 @@
 """`valvejax identify` end to end: a batch with bad logs in it."""
 
+import argparse
 import csv
 import os
 import shutil
@@ -24,6 +25,17 @@ def test_identify_help():
         main(["identify", "--help"])
     assert e.value.code == 0
     assert main(["identify", "x.csv", "--chunk", "0"]) == 2  # a usage error, before any log is read
+
+
+def test_search_options_set_the_global_range():
+    from valvejax._cli import identify as cli
+
+    assert cli.search_of(argparse.Namespace(search="global", search_range="")) == vj.DEFAULT_RANGE
+    g = cli.search_of(argparse.Namespace(search="global", search_range="vs=2e-5:5e-4, Fc=0.05:0.3"))
+    assert g.vs == (2e-5, 5e-4) and g.Fc == (0.05, 0.3) and g.sigma0 == vj.DEFAULT_RANGE.sigma0
+    assert cli.search_of(argparse.Namespace(search="local", search_range="")) is None
+    for bad in ("vs=1e-3:1e-5", "mass=1:2", "vs=1e-5", "Fs_over_Fc=0.5:2", "sigma0=0:1e6"):
+        assert main(["identify", "x.csv", "--search-range", bad]) == 2  # a usage error, before any log is read
 
 
 def test_batch_of_bad_logs_reports_each_and_exits_1(tmp_path, capsys):

@@ -27,11 +27,27 @@ def _short_case(seed):
 def test_global_range_default_and_grid():
     g = _fstarts.GlobalRange()
     assert g.Fc == (0.02, 0.5) and g.Fs_over_Fc == (1.05, 3.0) and g.vs == (1e-5, 1e-3) and g.sigma0 == (1e4, 1e6)
-    pts = g.grid([0.3])
-    assert pts.shape == ((g.n_Fc + 1) * g.n_ratio * g.n_vs * g.n_sigma0, 4)
-    assert pts[:, 0].min() == pytest.approx(0.02) and pts[:, 0].max() == pytest.approx(0.5)
-    assert np.all(pts[:, 1] / pts[:, 0] >= 1.05 - 1e-12) and np.all(pts[:, 1] / pts[:, 0] <= 3 + 1e-12)
-    assert set(np.round(pts[:, 2], 12)) == {1e-5, 1e-4, 1e-3}
+    lv = g.levels(NAMES)
+    assert len(lv) == g.n_vs * g.n_sigma0
+    vss, s0s = sorted({a for a, _ in lv}), sorted({b for _, b in lv})
+    assert vss[0] == pytest.approx(1e-5) and vss[-1] == pytest.approx(1e-3)
+    assert s0s[0] == pytest.approx(1e4) and s0s[-1] == pytest.approx(1e6)
+    assert np.all(np.diff(np.log(vss)) < np.log(2.2))  # levels about a factor 2 apart (the basin's width)
+    assert g.levels(("Fc", "Fs", "vs")) == [(a, None) for a in vss]  # sigma0 not fitted: its level is the valve's
+    # the geometry's (Fc, Fs) clipped to the range, and the line scan around it
+    assert g.geometry(1.0, 5.0) == pytest.approx((0.5, 1.5))
+    assert g.geometry(0.1, 0.101) == pytest.approx((0.1, 0.105))
+    d = g.line(0.1, 0.15)
+    assert d[0] == pytest.approx(0.025) and d[-1] == pytest.approx(0.1) and len(d) == g.d_factors[2]
+
+
+def test_global_phase_applies_only_where_it_can_rank():
+    lg, dithered = vj.shipped_log("ramp_valve_A.csv"), vj.shipped_log("ramp_valve_A_dither.csv")
+    assert lg.dither_hz is None and dithered.dither_hz is not None
+    assert _fstarts.searches_globally(NAMES, _fstarts.DEFAULT_RANGE, [lg])
+    assert not _fstarts.searches_globally(("Fc", "Fs"), _fstarts.DEFAULT_RANGE, [lg])  # nothing to grid
+    assert not _fstarts.searches_globally(NAMES, None, [lg])
+    assert not _fstarts.searches_globally(NAMES, _fstarts.DEFAULT_RANGE, [lg, dithered])  # (see its docstring)
 
 
 @pytest.mark.slow  # (a documented limit; the default suite's reference-log fits: test_identify_reference.py)

@@ -11,6 +11,7 @@ Results are written atomically; a re-run skips logs already done unless
 import argparse
 import contextlib
 import csv
+import dataclasses
 import hashlib
 import json
 import os
@@ -26,6 +27,7 @@ from .._fit.closed_loop import default_names, fit_closed_loop
 from .._fit.fit import fit
 from .._fit.lm import progress_to
 from .._fit.problem import bucket_length
+from .._fit.starts import DEFAULT_RANGE, GlobalRange
 from .._model.axis import Axis
 from .._model.effects import make_effect
 from .._model.params import LUGRE, param_names, thesis
@@ -35,6 +37,10 @@ from .._data.io import load_valve, save_valve
 from ..plots.identify import plot_fit
 from .common import add_out, add_valve, check_number, write_csv_atomic
 from .fleet import Cluster, add_cluster_options, wants_cluster
+
+
+RANGE_NAMES = ("Fc", "Fs_over_Fc", "vs", "sigma0")
+"""The ranges of `GlobalRange` that --search-range sets."""
 
 
 def add_parser(sub):
@@ -53,6 +59,13 @@ def add_parser(sub):
     p.add_argument("--no-offsets", action="store_true", help="no per-log output offset")
     p.add_argument("--multistart", type=int, default=None, help="extra seeded starts (default: only if needed)")
     p.add_argument("--max-iter", type=int, default=60, help="Levenberg-Marquardt iterations per start")
+    p.add_argument("--search", choices=("global", "local"), default="global",
+                   help="global (default): add the starts of a grid over vs x sigma0 (the global phase, "
+                   "`GlobalRange`); local: the start around the loop geometry only, with a second opinion and "
+                   "restarts")
+    p.add_argument("--search-range", default="", metavar="NAME=LO:HI,...",
+                   help="the global phase's range, any of Fc (N), Fs_over_Fc, vs (m/s), sigma0 (N/m); default "
+                   f"{_range_text(DEFAULT_RANGE)}")
     p.add_argument("--time", default="t", help="time column (s)")
     p.add_argument("--voltage", default="u", help="command voltage column (V)")
     p.add_argument("--current", default=None, help="current column (A); default 'i' when present")
@@ -121,6 +134,7 @@ def _settings(args):
     valve = "thesis preset" if args.valve is None else _sha256_file(args.valve)
     d = {"valve": valve, "fit": args.fit if args.fit is not None else ",".join(LUGRE), "effects": args.effects, "joint": bool(args.joint),
          "offsets": not args.no_offsets, "multistart": args.multistart, "max_iter": args.max_iter,
+         "search": getattr(args, "search", "global"), "search_range": getattr(args, "search_range", ""),
          "columns": [args.time, args.voltage, args.current, args.output], "valvejax": __version__}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
@@ -222,8 +236,36 @@ def _read(args, path):
     return read_log(path, time=args.time, voltage=args.voltage, current=args.current, output=args.output)
 
 
+def _range_text(g: GlobalRange) -> str:
+    return ",".join(f"{n}={getattr(g, n)[0]:g}:{getattr(g, n)[1]:g}" for n in RANGE_NAMES)
+
+
+def search_of(args) -> GlobalRange | None:
+    """The global phase's `GlobalRange` from --search and --search-range (None for --search local)."""
+    if getattr(args, "search", "global") == "local":
+        return None
+    spec = getattr(args, "search_range", "") or ""
+    kw = {}
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        name, _, val = item.partition("=")
+        lo, _, hi = val.partition(":")
+        if name.strip() not in RANGE_NAMES:
+            raise UsageError(f"--search-range: unknown name {name.strip()!r} (one of {', '.join(RANGE_NAMES)})")
+        try:
+            a, b = float(lo), float(hi)
+        except ValueError:
+            raise UsageError(f"--search-range: {item!r} is not NAME=LO:HI") from None
+        if not (np.isfinite(a) and np.isfinite(b) and 0 < a < b):
+            raise UsageError(f"--search-range: {name.strip()} needs 0 < LO < HI, got {item!r}")
+        kw[name.strip()] = (a, b)
+    if "Fs_over_Fc" in kw and kw["Fs_over_Fc"][0] < 1.0:
+        raise UsageError("--search-range: Fs_over_Fc must be >= 1 (a static level at or above the sliding one)")
+    return dataclasses.replace(DEFAULT_RANGE, **kw)
+
+
 def _check_options(args):
     check_number(args.max_iter, "--max-iter", low=1)
+    search_of(args)
     if args.multistart is not None:
         check_number(args.multistart, "--multistart", low=0)
     if getattr(args, "chunk", None) is not None:
@@ -307,8 +349,8 @@ def run(args):
     return 1 if n_bad else 0
 
 
-_SETTING_KEYS = ("valve", "effects", "fit", "no_offsets", "multistart", "max_iter", "time", "voltage", "current",
-                 "output", "out", "quiet", "redo")
+_SETTING_KEYS = ("valve", "effects", "fit", "no_offsets", "multistart", "max_iter", "search", "search_range", "time",
+                 "voltage", "current", "output", "out", "quiet", "redo")
 """The options a work unit needs (sent to a worker as plain data)."""
 
 
@@ -374,7 +416,7 @@ def _fit_chunk(args, valve, names, items, logs, report=None):
 
         with progress_to(tick):
             fit_many(valve, [logs[k] for k in todo], names, offsets=not args.no_offsets, multistart=args.multistart,
-                     max_iter=args.max_iter, on_result=done, progress=long)
+                     max_iter=args.max_iter, search=search_of(args), on_result=done, progress=long)
     return outs
 
 
@@ -440,7 +482,8 @@ def _run_joint(args, valve, names):
     if not logs:
         print("no readable log", file=sys.stderr)
         return 1
-    res = fit(valve, logs, names, offsets=not args.no_offsets, multistart=args.multistart, max_iter=args.max_iter)
+    res = fit(valve, logs, names, offsets=not args.no_offsets, multistart=args.multistart, max_iter=args.max_iter,
+              search=search_of(args))
     label = "joint:" + "+".join(lg.path for lg in logs)
     if res.status == "failed":
         book.put("joint.valve.json", _row(label, names, err=res.status_reason))

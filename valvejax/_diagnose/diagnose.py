@@ -431,7 +431,7 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     logs = as_logs(logs)
     cands = [refit(valve, logs, names, max_iter=max_iter)]
     try:
-        f = fit(valve, logs, names)
+        f = fit(valve, logs, names, search=None)  # (the local start: the global phase is not yet in diagnose)
         cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
     except ValueError:
         pass
@@ -603,7 +603,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
         pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
         v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
         try:
-            f = fit(v0, logs, names + en, drive_noise=False)
+            f = fit(v0, logs, names + en, drive_noise=False, search=None)
             rf = refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
         except ValueError:
             rf = best

@@ -24,9 +24,12 @@ across devices.
 
 Starts and multi-start follow `fit`: each log's start is its loop-geometry
 guess refined by `scan_starts` (per log, one vmapped batch of
-simulations per line scan); `multistart=k` batches the k extra starts with
-the first; `multistart=None` retries, round by round, only the logs that
-are not good (`is_good`: not converged, fit below `min_fit_pct`, or
+simulations per line scan); the global phase (`search`, default
+`DEFAULT_RANGE`: `starts.global_starts_many`, its vs x sigma0 grid batched
+across logs of equal structure) adds its starts, batched with the first;
+`multistart=k` batches the k extra starts with the first; for the logs
+without the global phase's starts, `multistart=None` runs the second
+opinion and retries, round by round, only the logs that are not good (`is_good`: not converged, fit below `min_fit_pct`, or
 cost above the noise-floor limit), with the scan's other minima and then
 `fit`'s seeded points, and keeps the best start, exactly as `fit` does.
 Each log is finished (probe, covariance, status) as soon as it needs no more
@@ -53,7 +56,7 @@ from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem, unpadded_state
 from .problem import make_problem, make_transform, pad_problem, residual, stack_problems, structure_key, windowed
-from .starts import (N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
+from .starts import (DEFAULT_RANGE, N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
                      second_opinion)
 
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
@@ -201,7 +204,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
              min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True,
              se_tol: float = 0.05, method: FixedStep | None = None, batch: bool = True,
              max_batch: int | None = 64, scan: bool = True, dt_max_s: float | None = None,
-             search: GlobalRange | None = None,
+             search: GlobalRange | None = DEFAULT_RANGE,
              on_result: Callable[[int, FitResult | Exception], None] | None = None,
              progress: bool = False, pad: bool = True) -> list[FitResult | Exception]:
     """Fit `params` of `valve` to each log separately (not jointly), batching
@@ -212,8 +215,9 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     with `batch`, each log is padded to its `bucket_length` for the solves,
     scans, probe and finish, `pad_problem`, so that logs of similar lengths
     share one batch and one set of compiled programs; False: only logs of
-    equal length do); with `search`, the global
-    phase's grid runs batched across logs of equal structure (`global_starts_many`);
+    equal length do); `search`: the global phase's range (`GlobalRange`,
+    None: the local start only), its grid batched across logs of equal
+    structure (`global_starts_many`);
     `on_result(k, result)` is called as soon as log k's result is final (its
     exception when the log is found unusable, else after its finish), so that a
     caller can write each result at once (the command line does, atomically);
@@ -250,17 +254,18 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
                 raise ValueError(f"{lg.path}: non-finite starting value for {bad} (from the loop geometry); "
                                  "start from a valve file (--valve) without the guess")
             sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-            if not scan or search is None:
-                scanned[k] = scan_starts(valve, [lg], names, base, pad=batch and pad, **sk)[0] if scan else [base]
-                bases[k] = scanned[k][0]
+            scanned[k] = scan_starts(valve, [lg], names, base, pad=batch and pad, **sk)[0] if scan else [base]
+            bases[k] = scanned[k][0]
             subs[k], geom[k] = sub, base
         except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
             if on_result is not None:
                 on_result(k, exc)
+    extra = {k: [] for k in subs}  # the global phase's starts per log (none where it does not apply)
     if scan and search is not None and subs:  # the global phase, its grid batched across logs
         ks = list(subs)
-        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s,
+                  pad=batch and pad)
         gs = global_starts_many(valve, [logs[k] for k in ks], names, [geom[k] for k in ks], search, **sk)
         for k, g in zip(ks, gs):
             if isinstance(g, Exception):
@@ -269,8 +274,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
                 if on_result is not None:
                     on_result(k, g)
             else:
-                scanned[k] = g[0]
-                bases[k] = scanned[k][0]
+                extra[k] = g[0]
     lm_kw = dict(max_iter=max_iter, ftol=ftol, xtol=xtol, gtol=gtol, smoothing_s=tuple(smoothing_s),
                  se_tol=se_tol)
     run = dict(subs=subs, names=names, stages=stages, n_off=1 if offsets else 0, lm_kw=lm_kw, batch=batch,
@@ -278,6 +282,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     items = []
     for k in subs:
         items.append(_Start(k, bases[k]))
+        items += [_Start(k, d) for d in extra[k]]
         if isinstance(multistart, int) and multistart > 0:
             items += [_Start(k, d) for d in multistart_points(names, bases[k], multistart)]
     states, wall = _run_starts(items, **run)
@@ -286,10 +291,11 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
     for it, st, w in zip(items, states, wall):
         tried[it.k].append(st)
         spent[it.k] += w
-    if multistart is None and subs:  # as `fit`: the second opinion, a round of its own (the same batch sizes as
+    local = [k for k in subs if not extra[k]]  # the logs without the global phase's starts
+    if multistart is None and local:  # as `fit`: the second opinion, a round of its own (the same batch sizes as
         # the first round's, so the same compiled programs)
-        sts, ws = _run_starts([_Start(k, second_opinion(names, bases[k])) for k in subs], **run)
-        for k, st, w in zip(subs, sts, ws):
+        sts, ws = _run_starts([_Start(k, second_opinion(names, bases[k])) for k in local], **run)
+        for k, st, w in zip(local, sts, ws):
             tried[k].append(st)
             spent[k] += w
     best = {k: min(v, key=state_cost) for k, v in tried.items()}
@@ -317,7 +323,7 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
         sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
         pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], pad=batch and pad,
                                                           **sk)[0])
-               + multistart_points(names, bases[k], N_FALLBACK_STARTS) for k in subs}
+               + multistart_points(names, bases[k], N_FALLBACK_STARTS) if not extra[k] else [] for k in subs}
         for r in range(max([len(v) for v in pts.values()], default=0)):
             todo = [k for k in subs if r < len(pts[k]) and not is_good(best[k], subs[k][names], min_fit_pct)]
             for k in [k for k in pending if k not in todo]:  # good, or out of starts: never retried again

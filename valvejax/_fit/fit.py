@@ -12,16 +12,16 @@ for its discrete scheme). With more than Fc, Fs the fit is staged
 (`fit_stages`).
 
 Starts: the loop geometry (`starts.initial_guess`), then line scans of the
-cost over Fs - Fc and Fc (`starts.scan_starts`), or the global phase over a
-`GlobalRange` (`starts.global_starts`, opt-in): with stick-slip the cost is
+cost over Fs - Fc and Fc (`starts.scan_starts`): with stick-slip the cost is
 rough across Fs - Fc (the slip heights set the slip count) and its valleys
-are narrow. Besides the first start, a second opinion (`starts.second_opinion`: vs,
-sigma0, sigma1 moved) always runs. A fit is "good" when converged, fit % >=
-min_fit_pct and its cost below NOISE_RATIO_LIMIT times the noise floor
-estimated from the data (`problem.noise_floor`); otherwise `fit` restarts
-from the scan's other minima and seeded points. Every start that ends within
-EQUIVALENT_CHI2 noise variances of the best widens the errors to span it
-(`probe_and_restart`). When both Fc and Fs are fitted, Fc is fitted as
+are narrow. The global phase over a `GlobalRange` (`starts.global_starts`,
+the default) adds the starts of a vs x sigma0 grid; without it, a second
+opinion (`starts.second_opinion`: vs, sigma0, sigma1 moved) runs, and when
+the best is not "good" (converged, fit % >= min_fit_pct and its cost below
+NOISE_RATIO_LIMIT times the noise floor estimated from the data,
+`problem.noise_floor`) `fit` restarts from the scan's other minima and
+seeded points. Every start that ends within `equivalent_cost_gap` of the
+best widens the errors to span it (`probe_and_restart`). When both Fc and Fs are fitted, Fc is fitted as
 Fs / (Fs/Fc) with the ratio on `problem.FS_OVER_FC_BOUNDS` (eq. 6: a static
 level at or above the sliding one).
 
@@ -56,7 +56,7 @@ from .._solve.methods import FixedStep
 from .lm import CONVERGED_CODES, code_message, lm_continued, unpadded_state
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, pad_problem, real_rows,
                       residual_and_jacobian_phys, simulate_solutions)
-from .starts import (N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
+from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      second_opinion,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
@@ -222,7 +222,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
         xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
         min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
         method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,
-        dt_max_s: float | None = None, search: GlobalRange | None = None, pad: bool = True) -> FitResult:
+        dt_max_s: float | None = None, search: GlobalRange | None = DEFAULT_RANGE, pad: bool = True) -> FitResult:
     """Fit parameters of `valve` to one log, or jointly to several logs of one
     valve (shared physics, a per-log output offset), by output-error
     Levenberg-Marquardt on the one least-squares problem (`problem.py`).
@@ -242,11 +242,15 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
       relative cost reduction below ftol, a step below xtol (internal
       coordinates), a gradient below gtol, or a step below se_tol standard errors.
     - `guess`: start from the loop geometry (`initial_guess`), else from `valve`.
-    - `scan`, `search`: refine the start by the line scans of Fc, Fs around it
-      (`scan_starts`), or with `search` a `GlobalRange` (e.g. `DEFAULT_RANGE`)
-      by the global phase over that range (`global_starts`; opt-in and
-      experimental: on the independent reference logs it has not yet met its
-      accuracy target and it is slower, experiments/results/identify_study.md).
+    - `scan`: refine the start by the line scans of Fc, Fs around it
+      (`scan_starts`); False: start from the guess (or `valve`) as it is.
+    - `search`: a `GlobalRange` (default `DEFAULT_RANGE`): the global phase
+      over that range adds its starts (`global_starts`: a grid of vs x sigma0
+      levels, a line scan of Fs - Fc at each) to the scanned one, in place of
+      the second opinion and the restarts; None: the local start only (the
+      scanned start, the second opinion, restarts when not good). The phase
+      applies when Fc, Fs and vs or sigma0 are fitted on logs without dither
+      (`searches_globally`).
     - `staged`: fit in the stages of `fit_stages`, each from the last.
     - `current_cutoff_hz`: the drive current's low-pass (`filter_current`): a
       cut-off (Hz), `AutoCutoff()` (default) or None.
@@ -275,13 +279,9 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     g0 = initial_guess(valve, logs, names) if guess else {}
     base = {n: g0.get(n, starts_null.get(n, float(get_param(valve, n)))) for n in names}
     sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-    if not scan:
-        scanned = [base]
-    elif search is not None:
-        scanned = global_starts(valve, logs, names, base, search, **sk)[0]
-    else:
-        scanned = scan_starts(valve, logs, names, base, pad=pad, **sk)[0]
-    starts = scanned[:1]
+    scanned = scan_starts(valve, logs, names, base, pad=pad, **sk)[0] if scan else [base]
+    extra = global_starts(valve, logs, names, base, search, pad=pad, **sk)[0] if scan and search is not None else []
+    starts = scanned[:1] + extra
     if isinstance(multistart, int) and multistart > 0:
         starts += multistart_points(names, starts[0], multistart)
     stages = fit_stages(names) if staged else [names]
@@ -312,11 +312,11 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             offs = np.asarray(st.theta[len(names_k):])
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
 
-    if multistart is None:
+    if multistart is None and not extra:  # (the global phase's starts are the second opinions)
         starts = starts + [second_opinion(names, starts[0])]
     results = [run(d) for d in starts]
     best = min(results, key=state_cost)
-    if multistart is None and not is_good(best, prob, min_fit_pct):
+    if multistart is None and not extra and not is_good(best, prob, min_fit_pct):
         others = scanned[1:] if scan else scan_starts(valve, logs, names, base, pad=pad, **sk)[0]
         for d in others + multistart_points(names, starts[0], N_RESTARTS):
             results.append(run(d))
@@ -340,7 +340,7 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
     point below its cost is one more start (`run`: physical values -> final
     state, appended to `results`). After a restart that wins, the errors are
     the wider of the two probes'. They span every start in `results` whose
-    cost is at most EQUIVALENT_CHI2 noise variances above the best's
+    cost is at most `equivalent_cost_gap` above the best's
     (`covering_scale`: equally supported minima). Used by `fit` and
     `fit_many`. `sim`: `prob` padded (`pad_problem`), whose costs are
     `prob`'s, to evaluate them on. Returns (best state, probe)."""
@@ -360,10 +360,23 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
     sc = pr.scale if first is None else np.maximum(pr.scale, first.scale)
     r = np.asarray(best.r)
     s2 = float(r @ r) / max(r.shape[0] - np.asarray(best.theta).shape[0], 1)
+    tol = equivalent_cost_gap(prob, best, s2)
     for other in results:
-        if other is not best and state_cost(other) - state_cost(best) <= EQUIVALENT_CHI2 * s2:
+        if other is not best and state_cost(other) - state_cost(best) <= tol:
             sc = np.maximum(sc, covering_scale(other.theta, best.theta, best.J, s2, len(names)))
     return best, eqx.tree_at(lambda q: q.scale, pr, sc)
+
+
+def equivalent_cost_gap(prob, best, s2: float) -> float:
+    """The largest cost gap (scaled cost units) over the best start's at which
+    another start's minimum is equally supported: EQUIVALENT_CHI2 noise
+    variances `s2`, or the best's own excess over the noise floor
+    (`noise_floor`) when that is larger. The excess is the misfit that noise
+    does not explain (the model's and the solver's error, the noise in the
+    measured drive), and minima whose costs differ by less than it cannot be
+    ranked by the data (measured: the truth's own cost lies 1.0-1.2x the
+    floor on the reference logs, experiments/results/identify_study.md)."""
+    return max(EQUIVALENT_CHI2 * s2, state_cost(best) - noise_floor(prob))
 
 
 def probe_state(prob, s) -> Probe | None:

@@ -16,7 +16,7 @@ from .._data.filters import detect_segments, lowpass
 from .._model.params import get_param, set_params
 from .._solve.methods import STEP_POLICY
 from .problem import (make_problem, noise_floor, pad_problem, profiled_cost, profiled_costs,
-                      stack_problems, structure_key, windowed)
+                      stack_problems, structure_key)
 
 JUMP_GAP_SHARE = 0.25  # share of Fs - Fc in the loop's half-width (initial_guess)
 
@@ -299,29 +299,32 @@ def scan_starts(valve, logs, names, base: dict, *, offsets=True, current_cutoff_
 @dataclasses.dataclass(frozen=True)
 class GlobalRange:
     """The physical range the global start phase covers (`fit(search=...)`,
-    `fit_many(search=...)`), and the phase's sizes. Default: the range of
-    issue 12, Fc 0.02-0.5 N, Fs/Fc 1.05-3, vs 1e-5-1e-3 m/s, sigma0 1e4-1e6
-    N/m (sigma1, sigma2 start at the valve's values, as before).
+    `fit_many(search=...)`, the default of both and of `valvejax identify`),
+    and the phase's sizes. Default range (issue 12): Fc 0.02-0.5 N, Fs/Fc
+    1.05-3, vs 1e-5-1e-3 m/s, sigma0 1e4-1e6 N/m; sigma1, sigma2 start at the
+    valve's values.
 
-    The phase (`global_starts`):
+    The phase (`global_starts`, `global_starts_many`):
 
-    1. a grid, log-spaced: `n_Fc` levels of Fc over the range plus the loop
-       geometry's Fc (`initial_guess`, which does not depend on the preset's
-       friction), times `n_ratio` levels of Fs/Fc, `n_vs` of vs and
-       `n_sigma0` of sigma0; one vmapped batch of simulations per
-       SCAN_BATCH points, on the logs decimated (block means) to at most
-       `fs_max_hz` (logs with dither are not decimated) and RK4 at `dt_s`
-       (default `STEP_POLICY.fit_dt_max_s`; a coarser step can rank the truth
-       below a wrong point, benchmarks/README.md, "Measurements behind the
-       code's choices");
-    2. the `n_cells` best grid points refined by `scan_starts`'s line scans
-       in Fs - Fc (`n_d` points over the whole Fs/Fc range at the point's
-       Fc: the grid's coarse Fs/Fc levels miss the narrow valleys of the
-       stick-slip staircase) and Fc (vs, sigma0 at the grid point's);
-    3. vs over `n_vs_scan` and sigma0 over `n_sigma0_scan` levels of their
-       range at each refined (Fc, Fs);
-    4. the refined points, and those of `scan_starts`'s line scans around
-       the loop-geometry guess, ranked on the fit's own model.
+    1. Fc and Fs - Fc come from the loop geometry (`initial_guess`: the
+       loop's width and slip heights, which do not depend on the preset's
+       friction), clipped to the `Fc` and `Fs_over_Fc` ranges;
+    2. a grid of `n_vs` x `n_sigma0` levels of vs and sigma0 (log-spaced over
+       their ranges); at each, a line scan of the cost over Fs - Fc
+       (`d_factors`: lo, hi, points, log-spaced factors of the geometry's)
+       at the geometry's Fc; all of it vmapped in batches of SCAN_BATCH
+       simulations, on the logs decimated (block means) to at most
+       `fs_max_hz` and RK4 at `dt_s`;
+    3. the `n_starts` (vs, sigma0) levels whose line scans reach the lowest
+       costs each become a start: `scan_starts` around the geometry guess at
+       those vs, sigma0, on the fit's own model.
+
+    Why vs and sigma0: with the loop geometry's Fc, Fs the line scans and the
+    LM reach the truth's cost from the truth's vs and sigma0 alone, but not
+    from the truth's Fc, Fs (or sigma1, sigma2) with the preset's vs and
+    sigma0; the basin in (vs, sigma0) is about a factor 2 wide, hence levels
+    about a factor 2 apart (benchmarks/README.md, "Measurements behind the
+    code's choices").
 
     **Arguments:**
 
@@ -329,41 +332,44 @@ class GlobalRange:
     - `Fs_over_Fc`: the range of Fs / Fc, default (1.05, 3).
     - `vs`: the range of vs (m/s), default (1e-5, 1e-3).
     - `sigma0`: the range of sigma0 (N/m), default (1e4, 1e6).
-    - `n_Fc`, `n_ratio`, `n_vs`, `n_sigma0`: the grid's levels (step 1).
-    - `n_cells`: the grid points refined (step 2); `n_d`: the points of the Fs - Fc scan.
-    - `n_vs_scan`, `n_sigma0_scan`: the levels of step 3.
+    - `n_vs`, `n_sigma0`: the grid's levels.
+    - `d_factors`: the Fs - Fc line scan at each level: (lo, hi, points).
+    - `n_starts`: the grid's levels that become starts.
     - `fs_max_hz`: the decimated logs' largest sampling rate (Hz).
-    - `dt_s`: the grid's RK4 step (s), default `STEP_POLICY.fit_dt_max_s`.
-    - `smooth_s`: a moving-average window (s) on the residual of the grid's costs, default 0 (none).
+    - `dt_s`: the grid's RK4 step (s).
     """
 
     Fc: tuple[float, float] = (0.02, 0.5)
     Fs_over_Fc: tuple[float, float] = (1.05, 3.0)
     vs: tuple[float, float] = (1e-5, 1e-3)
     sigma0: tuple[float, float] = (1e4, 1e6)
-    n_Fc: int = 6
-    n_ratio: int = 4
-    n_vs: int = 3
-    n_sigma0: int = 1
-    n_cells: int = 2
-    n_vs_scan: int = 5
-    n_sigma0_scan: int = 3
-    n_d: int = 121
+    n_vs: int = 7
+    n_sigma0: int = 7
+    d_factors: tuple[float, float, int] = (0.5, 2.0, 71)
+    n_starts: int = 3
     fs_max_hz: float = 1000.0
-    dt_s: float | None = None
-    smooth_s: float = 0.0
+    dt_s: float = 1e-3
 
-    def grid(self, fc_extra=()):
-        """The grid's points as (Fc, Fs, vs, sigma0) rows."""
-        fcs = list(np.geomspace(*self.Fc, self.n_Fc)) + [float(f) for f in fc_extra]
-        rat = np.geomspace(*self.Fs_over_Fc, self.n_ratio)
-        vss = np.geomspace(*self.vs, self.n_vs)
-        s0s = np.geomspace(*self.sigma0, self.n_sigma0 + 2)[1:-1] if self.n_sigma0 > 0 else [np.sqrt(np.prod(self.sigma0))]
-        return np.array([(f, f * r, w, s) for f in fcs for r in rat for w in vss for s in s0s])
+    def levels(self, names) -> list[tuple[float, float]]:
+        """The grid's (vs, sigma0) levels; a name not in `names` keeps None (the valve's value)."""
+        vss = np.geomspace(*self.vs, self.n_vs) if "vs" in names else [None]
+        s0s = np.geomspace(*self.sigma0, self.n_sigma0) if "sigma0" in names else [None]
+        return [(a, b) for a in vss for b in s0s]
+
+    def geometry(self, fc: float, fs: float) -> tuple[float, float]:
+        """The geometry's (Fc, Fs) clipped to the range."""
+        fc = float(np.clip(fc, *self.Fc))
+        ratio = float(np.clip(fs / fc, *self.Fs_over_Fc)) if fc > 0 and np.isfinite(fs) else 1.5
+        return fc, fc * ratio
+
+    def line(self, fc: float, fs: float):
+        """The Fs - Fc values (N) of one level's line scan around the geometry's (Fc, Fs)."""
+        lo, hi, n = self.d_factors
+        d0 = max(fs - fc, 0.05 * fc)
+        return d0 * np.exp(np.linspace(np.log(lo), np.log(hi), int(n)))
 
 
 DEFAULT_RANGE = GlobalRange()
-GLOBAL_NAMES = ("Fc", "Fs", "vs", "sigma0")
 
 
 def decimate_log(lg: Log, fs_max_hz: float) -> Log:
@@ -386,7 +392,7 @@ grid_costs = profiled_costs  # the grid's costs: the problem's profiled cost (`p
 
 @eqx.filter_jit
 def grid_costs_batch(batched, shared, thetas):
-    """`grid_costs` vmapped over problems stacked by `batch.stack_problems`
+    """`grid_costs` vmapped over problems stacked by `problem.stack_problems`
     (thetas: logs x points x parameters)."""
     return jax.vmap(lambda b, th: jax.vmap(lambda t: profiled_cost(eqx.combine(b, shared), t))(th))(batched, thetas)
 
@@ -403,151 +409,108 @@ def _chunked(prob, th):
                            for k in range(0, th.shape[0], SCAN_BATCH)])[:n]
 
 
-def _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz):
-    gn = tuple(n for n in GLOBAL_NAMES if n in names)
+def searches_globally(names, search, logs=()) -> bool:
+    """Whether the global phase applies: a `GlobalRange`, Fc and Fs fitted,
+    vs or sigma0 too, and no log with dither (the dither keeps the spool
+    moving, so the friction levels that the grid ranks do not show, and its
+    RK4 step is 40 steps per dither period: `STEP_POLICY.for_fit`)."""
+    return search is not None and "Fc" in names and "Fs" in names and ("vs" in names or "sigma0" in names) \
+        and not any(lg.dither_hz is not None for lg in logs)
+
+
+def _grid_setup(valve, logs, names, base, search: GlobalRange, offsets, current_cutoff_hz, pad):
+    """The grid's problem (decimated logs, the names of step 2) and its points in the fit coordinates."""
+    gn = tuple(n for n in ("Fc", "Fs", "vs", "sigma0") if n in names)
     fixed = {n: v for n, v in base.items() if n not in gn}
     vl = set_params(valve, fixed) if fixed else valve
     dlogs = [decimate_log(lg, search.fs_max_hz) for lg in logs]
-    dt = STEP_POLICY.fit_dt_max_s if search.dt_s is None else float(search.dt_s)
-    prob = make_problem(vl, dlogs, gn, offsets=offsets, current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
-    prob = windowed(prob, float(search.smooth_s))
-    pts = search.grid([base["Fc"]] if "Fc" in base else [])
-    cols = [GLOBAL_NAMES.index(n) for n in gn]
-    pts = pts[:, cols]
-    if "vs" not in gn or "sigma0" not in gn:  # a level that is not fitted: keep the unique rows
-        pts = np.unique(pts, axis=0)
-    return gn, vl, dlogs, dt, prob, pts
+    prob = make_problem(vl, dlogs, gn, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
+                        dt_max_s=float(search.dt_s))
+    if pad:
+        prob = pad_problem(prob)
+    fc, fs = search.geometry(float(base["Fc"]), float(base["Fs"]))
+    ds = search.line(fc, fs)
+    levels = search.levels(names)
+    rows = []
+    for a, b in levels:
+        lv = {"vs": a, "sigma0": b}
+        for d in ds:
+            p = {"Fc": fc, "Fs": fc + d, **{n: lv[n] for n in ("vs", "sigma0") if n in gn}}
+            rows.append(prob.transform.to_theta([p[n] for n in gn]))
+    return prob, np.stack(rows), levels, len(ds), (fc, fs)
 
 
-def grid_search(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                current_cutoff_hz: Cutoff = AutoCutoff()):
-    """Step 1 of the global phase (see `GlobalRange`): the grid's costs.
-    Returns (names of the grid, points (physical), costs, noise floor of the grid's problem)."""
-    gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz)
-    th = np.stack([prob.transform.to_theta(list(p)) for p in pts])
-    return gn, pts, _chunked(prob, th), noise_floor(prob)
-
-
-def refine_cells(valve, logs, names, base: dict, gn, pts, costs, search: GlobalRange = DEFAULT_RANGE, *,
-                 offsets=True, current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
-    """Steps 2-4 of the global phase (see `GlobalRange`) from the grid's
-    costs. Returns (starts, info): dicts of every name in `names` (others at
-    `base`), best first on the fit's model."""
-    order = [i for i in np.argsort(costs) if np.isfinite(costs[i])]
-    if not order:
-        order = [0]
-    cells = [dict(base, **{n: float(pts[i][j]) for j, n in enumerate(gn)}) for i in order[:max(search.n_cells, 1)]]
-    dt = STEP_POLICY.fit_dt_max_s if search.dt_s is None else float(search.dt_s)
-    dlogs = [decimate_log(lg, search.fs_max_hz) for lg in logs]
-    cands, n_sim = [], int(len(pts))
-    # the line scans around the loop-geometry guess itself (as without the global phase), as candidates too:
-    # on a 15 s, 500 Hz log the grid's best cell (Fc 0.073) led to a valley 38 % off in Fc that the
-    # ranking on the fit's model preferred to the grid's other cells, not to the guess's own scan
-    if "Fc" in base and "Fs" in base:
-        fixed = {n: v for n, v in base.items() if n not in ("Fc", "Fs")}
-        line = make_problem(set_params(valve, fixed) if fixed else valve, dlogs, ("Fc", "Fs"), offsets=offsets,
-                            current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
-        pts_g, info_g = scan_starts(valve, dlogs, names, base, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
-                                    n_keep=2, prob=line, dt_max_s=dt, rerank=False)
-        cands += pts_g
-        n_sim += info_g.get("n_sim", 0)
-    for cell in cells:
-        fixed = {n: v for n, v in cell.items() if n not in ("Fc", "Fs")}
-        line = make_problem(set_params(valve, fixed), dlogs, ("Fc", "Fs"), offsets=offsets,
-                            current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
-        fc, d0 = cell["Fc"], max(cell["Fs"] - cell["Fc"], 0.05 * cell["Fc"])
-        dfac = ((search.Fs_over_Fc[0] - 1) * fc / d0, (search.Fs_over_Fc[1] - 1) * fc / d0, search.n_d)
-        pts_l, info_l = scan_starts(valve, dlogs, names, cell, offsets=offsets, current_cutoff_hz=current_cutoff_hz,
-                                    n_keep=2, prob=line, dt_max_s=dt, d_factors=dfac, rerank=False)
-        n_sim += info_l.get("n_sim", 0)
-        best = pts_l[0]
-        sub = tuple(n for n in ("vs", "sigma0") if n in names)
-        if sub:
-            fixed = {n: v for n, v in best.items() if n not in sub}
-            pr = make_problem(set_params(valve, fixed), dlogs, sub, offsets=offsets,
-                              current_cutoff_hz=current_cutoff_hz, dt_max_s=dt)
-            lv = {"vs": np.geomspace(*search.vs, search.n_vs_scan),
-                  "sigma0": np.geomspace(*search.sigma0, search.n_sigma0_scan)}
-            grid = [[best[n]] + list(lv[n]) for n in sub]
-            rows = np.array(np.meshgrid(*grid, indexing="ij")).reshape(len(sub), -1).T
-            c = _chunked(pr, np.stack([pr.transform.to_theta(list(r)) for r in rows]))
-            n_sim += len(rows)
-            k = int(np.argmin(np.where(np.isfinite(c), c, np.inf)))
-            best = dict(best, **{n: float(rows[k][j]) for j, n in enumerate(sub)})
-        cands.append(best)
-        cands += pts_l[1:]
-    # rank on the fit's model
-    fixed = {n: v for n, v in base.items() if n not in gn}
-    fine = make_problem(set_params(valve, fixed) if fixed else valve, logs, gn, offsets=offsets,
-                        current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
-    th = np.stack([fine.transform.to_theta([c[n] for n in gn]) for c in cands])
-    c_fine = _chunked(fine, th)
-    n_sim += len(cands)
-    order = [i for i in np.argsort(c_fine) if np.isfinite(c_fine[i])] or [0]
-    out = [cands[i] for i in order[:max(n_keep, 1)]]
-    return out, {"cells": cells, "candidates": cands, "cost_fine": c_fine, "n_sim": n_sim}
-
-
-def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                  current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
-    """The global start phase over `search`'s physical range (see
-    `GlobalRange`): grid, line scans around its best cells, vs and sigma0
-    levels, ranking on the fit's model. `base`: the loop-geometry guess
-    (its Fc joins the grid; its other values are kept for the names not
-    searched). Returns (starts, info) like `scan_starts`; `[base]` when Fc
-    or Fs is not fitted."""
-    if "Fc" not in names or "Fs" not in names:
-        return [dict(base)], {}
-    gn, pts, costs, floor = grid_search(valve, logs, names, base, search, offsets=offsets,
-                                        current_cutoff_hz=current_cutoff_hz)
-    out, info = refine_cells(valve, logs, names, base, gn, pts, costs, search, offsets=offsets,
-                             current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s, n_keep=n_keep)
-    info.update(grid=pts, grid_costs=costs, grid_floor=floor)
+def _levels_to_starts(valve, logs, names, base, search, costs, levels, n_line, geom, sk):
+    """Step 3: the `n_starts` best levels, each a `scan_starts` start on the fit's model."""
+    per = np.asarray(costs, float).reshape(len(levels), n_line)
+    best = np.min(np.where(np.isfinite(per), per, np.inf), axis=1)
+    order = [int(j) for j in np.argsort(best) if np.isfinite(best[j])][:max(int(search.n_starts), 1)]
+    fc, fs = geom
+    out = []
+    for j in order:
+        a, b = levels[j]
+        d = dict(base, Fc=fc, Fs=fs)
+        if a is not None:
+            d["vs"] = float(a)
+        if b is not None:
+            d["sigma0"] = float(b)
+        out.append(scan_starts(valve, logs, names, d, **sk)[0][0])
+    info = {"levels": levels, "level_costs": best, "grid_costs": per, "order": order, "geometry": geom,
+            "n_sim": int(per.size)}
     return out, info
 
 
+def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
+                  current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, pad: bool = False):
+    """The global phase over `search`'s range (see `GlobalRange`) for the
+    logs fitted jointly. `base`: the loop-geometry guess (its other values
+    are kept for the names not searched). Returns (starts, info): up to
+    `search.n_starts` starts (dicts of every name in `names`), best level
+    first; `([], {})` when the phase does not apply (`searches_globally`)."""
+    if not searches_globally(names, search, logs):
+        return [], {}
+    prob, th, levels, n_line, geom = _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz, pad)
+    sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s, pad=pad)
+    return _levels_to_starts(valve, logs, names, base, search, _chunked(prob, th), levels, n_line, geom, sk)
+
+
 def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
-                       current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, n_keep: int = 4):
-    """`global_starts` for many logs fitted separately (`fit_many`): the grid
-    runs batched across logs of equal structure (one vmapped call per
-    SCAN_BATCH points for all of them); the refinement runs per log.
-    bases: one dict per log. Returns a list of (starts, info) or exceptions."""
-    out = [None] * len(logs)
-    if "Fc" not in names or "Fs" not in names:
-        return [([dict(b)], {}) for b in bases]
-    setups, groups = {}, {}
+                       current_cutoff_hz: Cutoff = AutoCutoff(), method=None, dt_max_s=None, pad: bool = False):
+    """`global_starts` for many logs fitted separately (`fit_many`): the
+    grid runs batched across logs of equal structure (one vmapped call per
+    SCAN_BATCH points for all of them; `pad` buckets their lengths); the
+    starts' scans run per log. bases: one dict per log. Returns a list of
+    (starts, info), `([], {})` where the phase does not apply, or the
+    exception that made that log's phase fail."""
+    out, setups, groups = [None] * len(logs), {}, {}
     for k, (lg, b) in enumerate(zip(logs, bases)):
+        if not searches_globally(names, search, [lg]):
+            out[k] = ([], {})
+            continue
         try:
-            gn, vl, dlogs, dt, prob, pts = _grid_setup(valve, [lg], names, b, search, offsets, current_cutoff_hz)
-            setups[k] = (gn, prob, pts)
-            groups.setdefault((structure_key(prob), pts.shape), []).append(k)
-        except Exception as exc:
+            setups[k] = _grid_setup(valve, [lg], names, b, search, offsets, current_cutoff_hz, pad)
+            groups.setdefault((structure_key(setups[k][0]), setups[k][1].shape), []).append(k)
+        except Exception as exc:  # a bad log is reported in its slot; the others go on
             out[k] = exc
     costs = {}
     for idx in groups.values():
         if len(idx) == 1:
-            gn, prob, pts = setups[idx[0]]
-            costs[idx[0]] = _chunked(prob, np.stack([prob.transform.to_theta(list(p)) for p in pts]))
+            costs[idx[0]] = _chunked(setups[idx[0]][0], setups[idx[0]][1])
             continue
-        batched, shared = stack_problems([setups[k][1] for k in idx])
+        batched, shared = stack_problems([setups[k][0] for k in idx])
         ths = []
         for k in idx:
-            gn, prob, pts = setups[k]
-            th, n = _pad(np.stack([prob.transform.to_theta(list(p)) for p in pts]))
+            th, n = _pad(setups[k][1])
             ths.append(th)
         ths = np.stack(ths)
         c = np.concatenate([np.asarray(grid_costs_batch(batched, shared, jnp.asarray(ths[:, j:j + SCAN_BATCH])))
                             for j in range(0, ths.shape[1], SCAN_BATCH)], axis=1)[:, :n]
         for m, k in enumerate(idx):
             costs[k] = c[m]
-    for k in setups:
-        gn, prob, pts = setups[k]
+    sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s, pad=pad)
+    for k, (prob, th, levels, n_line, geom) in setups.items():
         try:
-            st, info = refine_cells(valve, [logs[k]], names, bases[k], gn, pts, costs[k], search, offsets=offsets,
-                                    current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s,
-                                    n_keep=n_keep)
-            info.update(grid=pts, grid_costs=costs[k])
-            out[k] = (st, info)
+            out[k] = _levels_to_starts(valve, [logs[k]], names, bases[k], search, costs[k], levels, n_line, geom, sk)
         except Exception as exc:
             out[k] = exc
     return out

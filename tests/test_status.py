@@ -48,3 +48,29 @@ def test_advice_names_the_experiment():
     assert "without dither" in S.advice_for("Fc", dither=True, v_max=1e-3, vs=1e-4, base="x")
     assert "Stribeck" in S.advice_for("vs", dither=False, v_max=1e-4, vs=1e-3, base="x")
     assert S.advice_for("sigma1", dither=False, v_max=1e-2, vs=1e-4, base="base advice") == "base advice"
+
+
+def test_covering_scale_spans_the_other_minimum_in_physical_units():
+    """With Fc fitted as Fs / (Fs/Fc), the interval of Fc must reach the other minimum's Fc, computed
+    from the physical covariance (by finite differences of `to_phys` here, independently of
+    `dphys_dtheta`), not from the ratio coordinate's error."""
+    import valvejax as vj
+    from valvejax._fit.problem import make_transform
+    from valvejax._fit.uncertainty import covering_scale, inv_psd
+
+    tr, _ = make_transform(vj.thesis(), ("Fc", "Fs"))
+    assert tr.coupled
+    tb = np.asarray(tr.to_theta([0.10, 0.15]))
+    ta = np.asarray(tr.to_theta([0.05, 0.148]))  # Fc 50 % lower, Fs about the same
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(400, 2)) * np.array([3.0, 40.0])
+    s2 = 1e-4
+    C = s2 * inv_psd(J.T @ J)
+    h = 1e-6
+    D = np.stack([(np.asarray(tr.to_phys(tb + h * e)) - np.asarray(tr.to_phys(tb - h * e))) / (2 * h)
+                  for e in np.eye(2)], axis=1)  # row: value, column: coordinate
+    se_phys = np.sqrt(np.diag(D @ C @ D.T))
+    want = np.maximum(1.0, np.abs(np.array([0.05, 0.148]) - np.array([0.10, 0.15])) / se_phys)
+    got = covering_scale(ta, tb, J, s2, 2, tr)
+    assert np.allclose(got, want, rtol=1e-4)
+    assert got[0] * se_phys[0] >= 0.05 * (1 - 1e-6)  # Fc's widened error reaches the other minimum

@@ -363,7 +363,7 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
     tol = equivalent_cost_gap(prob, best, s2)
     for other in results:
         if other is not best and state_cost(other) - state_cost(best) <= tol:
-            sc = np.maximum(sc, covering_scale(other.theta, best.theta, best.J, s2, len(names)))
+            sc = np.maximum(sc, covering_scale(other.theta, best.theta, best.J, s2, len(names), prob.transform))
     return best, eqx.tree_at(lambda q: q.scale, pr, sc)
 
 

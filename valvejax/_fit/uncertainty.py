@@ -296,13 +296,25 @@ def likelihood_probe(prob: FitProblem, theta, J, s2: float, levels=PROBE_LEVELS)
                  better_cost=None if best_th is None else best_c, n_sim=n_sim)
 
 
-def covering_scale(theta_a, theta_b, J, s2: float, p: int) -> np.ndarray:
+def covering_scale(theta_a, theta_b, J, s2: float, p: int, transform=None) -> np.ndarray:
     """Per parameter, the factor (>= 1) by which the linearised standard
     errors at `theta_b` (Gauss-Newton from `J`, residual variance `s2`)
-    must be widened to reach `theta_a`: two minima whose costs differ by a
-    few noise variances are equally supported by the data, so the interval
-    spans both (fit coordinates, the first `p` entries)."""
-    C = s2 * inv_psd(np.asarray(J).T @ np.asarray(J))
-    se = np.sqrt(np.maximum(np.diag(C)[:p], 1e-300))
-    d = np.abs(np.asarray(theta_a)[:p] - np.asarray(theta_b)[:p])
+    must be widened to reach `theta_a`: two minima whose costs differ by
+    little are equally supported by the data, so the interval spans both.
+    With `transform` (the problem's `Transform`) in physical units, per
+    physical parameter, as the errors it widens are (with Fc fitted as
+    Fs / (Fs/Fc) a well-determined Fc has a poorly determined ratio
+    coordinate: on a reference log, two minima 50 % apart in Fc were 4.5
+    linearised errors apart in the ratio's coordinate and 141 in Fc's,
+    benchmarks/README.md);
+    without it, in the fit coordinates (the first `p` entries)."""
+    C = s2 * inv_psd(np.asarray(J).T @ np.asarray(J))[:p, :p]
+    ta, tb = np.asarray(theta_a, float)[:p], np.asarray(theta_b, float)[:p]
+    if transform is None:
+        se, d = np.sqrt(np.maximum(np.diag(C), 1e-300)), np.abs(ta - tb)
+    else:
+        D = np.asarray(transform.dphys_dtheta(tb))
+        D = np.diag(D) if D.ndim == 1 else D  # row: value, column: coordinate
+        se = np.sqrt(np.maximum(np.diag(D @ C @ D.T), 1e-300))
+        d = np.abs(np.asarray(transform.to_phys(ta)) - np.asarray(transform.to_phys(tb)))
     return np.maximum(1.0, d / se)

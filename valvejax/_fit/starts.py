@@ -312,9 +312,10 @@ class GlobalRange:
     2. a grid of `n_vs` x `n_sigma0` levels of vs and sigma0 (log-spaced over
        their ranges); at each, a line scan of the cost over Fs - Fc
        (`d_factors`: lo, hi, points, log-spaced factors of the geometry's)
-       at the geometry's Fc; all of it vmapped in batches of SCAN_BATCH
-       simulations, on the logs decimated (block means) to at most
-       `fs_max_hz` and RK4 at `dt_s`;
+       at the geometry's Fc; all of it vmapped in batches of GRID_BATCH
+       simulations (SCAN_BATCH per log when logs are batched together),
+       on the logs decimated (block means) to at most `fs_max_hz` and RK4
+       at `dt_s`;
     3. the `n_starts` (vs, sigma0) levels whose line scans reach the lowest
        costs each become a start: `scan_starts` around the geometry guess at
        those vs, sigma0, on the fit's own model.
@@ -403,10 +404,17 @@ def _pad(th, batch=SCAN_BATCH):
     return np.concatenate([th, np.repeat(th[-1:], m - n, axis=0)]), n
 
 
-def _chunked(prob, th):
-    th, n = _pad(np.asarray(th))
-    return np.concatenate([np.asarray(grid_costs(prob, jnp.asarray(th[k:k + SCAN_BATCH])))
-                           for k in range(0, th.shape[0], SCAN_BATCH)])[:n]
+GRID_BATCH = 64
+"""Simulations per vmapped call of one log's grid (`_chunked`). Measured on a warm 30 s, 1 kHz log's grid
+(3 479 simulations, one core): 14.1 s at 16, 12.8 s at 32, 11.5 s at 64, with bit-equal costs
+(benchmarks/README.md). Logs batched together (`global_starts_many`) keep SCAN_BATCH points per call:
+their batch is already logs x points wide, and its memory grows with both."""
+
+
+def _chunked(prob, th, batch: int = GRID_BATCH):
+    th, n = _pad(np.asarray(th), batch)
+    return np.concatenate([np.asarray(grid_costs(prob, jnp.asarray(th[k:k + batch])))
+                           for k in range(0, th.shape[0], batch)])[:n]
 
 
 def searches_globally(names, search, logs=()) -> bool:

@@ -29,7 +29,8 @@ simulations per line scan); the global phase (`search`, default
 across logs of equal structure) adds its starts, batched with the first;
 `multistart=k` batches the k extra starts with the first; for the logs
 without the global phase's starts, `multistart=None` runs the second
-opinion and retries, round by round, only the logs that are not good (`is_good`: not converged, fit below `min_fit_pct`, or
+opinion and retries, round by round, only the logs that are not good
+(`is_good`: not converged, fit below `min_fit_pct`, or
 cost above the noise-floor limit), with the scan's other minima and then
 `fit`'s seeded points, and keeps the best start, exactly as `fit` does.
 Each log is finished (probe, covariance, status) as soon as it needs no more

@@ -52,8 +52,9 @@ def test_global_phase_applies_only_where_it_can_rank():
 
 @pytest.mark.slow  # (a documented limit; the default suite's reference-log fits: test_identify_reference.py)
 @pytest.mark.xfail(strict=True, reason="issue 12 open: from the preset, with vs and sigma0 fitted too, the global "
-                   "phase misses (2026-12-21, the vs x sigma0 grid: seed 6 `ok` with sigma0 12 % off yet reported "
-                   "determined; seed 16 Fc 23 % off, suspect: a local minimum)")
+                   "phase misses (2026-12-21, the vs x sigma0 grid: seed 6 `ok` at 0.994x the floor with sigma0 12 % "
+                   "off yet reported determined, while the fit from the truth ends at 1.21x: the data favour the "
+                   "wrong minimum; seed 16 Fc 23 % off, suspect: a local minimum)")
 @pytest.mark.parametrize("seed", [6, 16])
 def test_fit_from_preset_finds_friction_far_from_it(seed, tmp_path):
     case = _short_case(seed)

@@ -21,8 +21,8 @@ the best is not "good" (converged, fit % >= min_fit_pct and its cost below
 NOISE_RATIO_LIMIT times the noise floor estimated from the data,
 `problem.noise_floor`) `fit` restarts from the scan's other minima and
 seeded points. Every start that ends within `equivalent_cost_gap` of the
-best widens the errors to span it (`probe_and_restart`). When both Fc and Fs are fitted, Fc is fitted as
-Fs / (Fs/Fc) with the ratio on `problem.FS_OVER_FC_BOUNDS` (eq. 6: a static
+best widens the errors to span it (`probe_and_restart`). When both Fc and
+Fs are fitted, Fc is fitted as Fs / (Fs/Fc) with the ratio on `problem.FS_OVER_FC_BOUNDS` (eq. 6: a static
 level at or above the sliding one).
 
 Uncertainty (`uncertainty.py`), in physical coordinates (a parameter at its
@@ -374,8 +374,9 @@ def equivalent_cost_gap(prob, best, s2: float) -> float:
     (`noise_floor`) when that is larger. The excess is the misfit that noise
     does not explain (the model's and the solver's error, the noise in the
     measured drive), and minima whose costs differ by less than it cannot be
-    ranked by the data (measured: the truth's own cost lies 1.0-1.2x the
-    floor on the reference logs, experiments/results/identify_study.md)."""
+    ranked by the data (the fits from the truth in
+    experiments/results/identify_study.md show how far from the floor the
+    truth itself ends)."""
     return max(EQUIVALENT_CHI2 * s2, state_cost(best) - noise_floor(prob))
 
 

@@ -405,9 +405,8 @@ def _pad(th, batch=SCAN_BATCH):
 
 
 GRID_BATCH = 64
-"""Simulations per vmapped call of one log's grid (`_chunked`). Measured on a warm 30 s, 1 kHz log's grid
-(3 479 simulations, one core): 14.1 s at 16, 12.8 s at 32, 11.5 s at 64, with bit-equal costs
-(benchmarks/README.md). Logs batched together (`global_starts_many`) keep SCAN_BATCH points per call:
+"""Simulations per vmapped call of one log's grid (`_chunked`; the measurement behind it: benchmarks/README.md,
+"What the global phase costs"). Logs batched together (`global_starts_many`) keep SCAN_BATCH points per call:
 their batch is already logs x points wide, and its memory grows with both."""
 
 

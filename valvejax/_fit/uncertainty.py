@@ -303,10 +303,9 @@ def covering_scale(theta_a, theta_b, J, s2: float, p: int, transform=None) -> np
     little are equally supported by the data, so the interval spans both.
     With `transform` (the problem's `Transform`) in physical units, per
     physical parameter, as the errors it widens are (with Fc fitted as
-    Fs / (Fs/Fc) a well-determined Fc has a poorly determined ratio
-    coordinate: on a reference log, two minima 50 % apart in Fc were 4.5
-    linearised errors apart in the ratio's coordinate and 141 in Fc's,
-    benchmarks/README.md);
+    Fs / (Fs/Fc) a well-determined Fc can have a poorly determined ratio
+    coordinate, so minima far apart in Fc can be close in that coordinate:
+    benchmarks/README.md, "Covering other minima in physical units");
     without it, in the fit coordinates (the first `p` entries)."""
     C = s2 * inv_psd(np.asarray(J).T @ np.asarray(J))[:p, :p]
     ta, tb = np.asarray(theta_a, float)[:p], np.asarray(theta_b, float)[:p]

@@ -70,22 +70,3 @@ def test_fit_from_preset_finds_friction_far_from_it(seed, tmp_path):
     # the others where the fit says the log determines them, and never `ok` while far off
     for k in NAMES[1:]:
         assert abs(res.values[k] / truth[k] - 1) <= 0.10 or not res.identifiable[k], (k, res.values, truth)
-
-
-@pytest.mark.slow  # (one 21 s log at 2.5 kHz with every LuGre parameter fitted: about 90 s)
-def test_polish_round_steps_over_the_rugged_cost(tmp_path):
-    """Study seed 31 (experiments/identify_study.py), the log on which every start's forward-mode LM stopped
-    at a ridge of the stick-slip cost (best 1.33x the noise floor at commit a3157a8, vs +106 %, sigma0
-    +163 %; experiments/rugged_cost.py): the polish round (`lm.lm_coarse_to_fine`) brings the fit from the
-    preset near the floor, with the parameters the log determines (fitting from the truth: Fs, vs, sigma0)
-    near the truth."""
-    case = R.random_identification_case(31)
-    truth = {k: float(case.params[k]) for k in vj.LUGRE}
-    path = str(tmp_path / "id_031.csv")
-    R.write_csv(path, R.make_log(case))
-    res = vj.fit_many(vj.thesis(), [vj.read_log(path)], vj.LUGRE)[0]
-    assert res.initial["Fs"] != truth["Fs"]
-    assert res.noise_ratio < 1.1, res.noise_ratio
-    assert abs(res.values["Fs"] / truth["Fs"] - 1) <= 0.05, (res.values, truth)
-    for k in ("vs", "sigma0"):
-        assert abs(res.values[k] / truth[k] - 1) <= 0.15, (k, res.values, truth)

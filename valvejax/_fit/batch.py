@@ -54,8 +54,8 @@ from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._model.params import LUGRE, get_param, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
-from .fit import FitResult, finish, fit_stages, is_good, needs_polish, probe_and_restart, state_cost
-from .lm import COARSE_JAC_STEP, jacobian_broken, lm_continued, lm_solve, secant_problem, unpadded_state
+from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
+from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem, unpadded_state
 from .problem import make_problem, make_transform, pad_problem, residual, stack_problems, structure_key, windowed
 from .starts import (DEFAULT_RANGE, N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
                      second_opinion)
@@ -300,20 +300,6 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             tried[k].append(st)
             spent[k] += w
     best = {k: min(v, key=state_cost) for k, v in tried.items()}
-    polish = [(k, st) for k in subs if needs_polish(extra[k], best[k], subs[k][names], min_fit_pct)
-              for st in tried[k] if np.isfinite(state_cost(st))]
-    if polish:  # as `fit`: the polish round (`lm.lm_coarse_to_fine`), batched across logs
-        th = [np.asarray(st.theta) for _, st in polish]
-        for step in (COARSE_JAC_STEP, 0.0):
-            probs = [subs[k][names] if step == 0 else secant_problem(subs[k][names], step) for k, _ in polish]
-            sts, ws = _solve_grouped(probs, th, lm_kw, batch, max_batch, pad)
-            th = [np.asarray(st.theta) if np.all(np.isfinite(np.asarray(st.theta))) and np.isfinite(state_cost(st))
-                  else t for st, t in zip(sts, th)]
-            for (k, _), w in zip(polish, ws):
-                spent[k] += w
-        for (k, _), st in zip(polish, sts):
-            tried[k].append(st)
-        best = {k: min(v, key=state_cost) for k, v in tried.items()}
 
     def final(k):  # log k's probe and finish; its result is final (and reported) at once
         t0 = _time.perf_counter()

@@ -53,13 +53,13 @@ from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .._model.valve import Valve
 from .._solve.methods import FixedStep
-from .lm import CONVERGED_CODES, code_message, lm_coarse_to_fine, lm_continued, unpadded_state
+from .lm import CONVERGED_CODES, code_message, lm_continued, unpadded_state
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, pad_problem, real_rows,
                       residual_and_jacobian_phys, simulate_solutions)
 from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      second_opinion,
                      scan_starts)
-from .status import DETERMINED_REL_SE, OK_NOISE_RATIO, advice_for, classify, whiteness
+from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .uncertainty import (Probe, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
                           likelihood_probe)
 
@@ -323,23 +323,10 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             best = min(results, key=state_cost)
             if is_good(best, prob, min_fit_pct):
                 break
-    if needs_polish(extra, best, prob, min_fit_pct):  # the polish round: every start's end again, coarse to fine
-        for st in [s for s in results if np.isfinite(state_cost(s))]:
-            results.append(unpadded_state(sim, lm_coarse_to_fine(sim, st.theta, smoothing_s, max_iter=max_iter,
-                                                                 ftol=ftol, xtol=xtol, gtol=gtol, se_tol=se_tol)))
-        best = min(results, key=state_cost)
     best, pr = probe_and_restart(prob, names, best, results, run, sim=sim)
     return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
                   start_costs=[state_cost(st) for st in results], probe=pr, sim=sim)
 
-
-
-def needs_polish(global_starts: list, best, prob, min_fit_pct: float) -> bool:
-    """Whether a fit gets the polish round (`lm.lm_coarse_to_fine` from every
-    start's end): the global phase gave starts (a log with stick-slip and no
-    dither, `starts.searches_globally`) and the best end is not good at
-    OK_NOISE_RATIO times the noise floor (`is_good`)."""
-    return bool(global_starts) and not is_good(best, prob, min_fit_pct, noise_ratio=OK_NOISE_RATIO)
 
 
 def state_cost(s) -> float:

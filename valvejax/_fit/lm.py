@@ -232,16 +232,9 @@ def unpadded_state(prob: FitProblem, st: LMState) -> LMState:
                                                   jnp.asarray(np.asarray(st.J)[rows])))
 
 
-COARSE_JAC_STEP = 0.1
-"""The secant Jacobian's step (a fraction of each parameter) of the polish round (`lm_coarse_to_fine`).
-On a stick-slip log the cost is rugged on the scale of a slip: a forward-mode LM stops at the first ridge,
-while central differences over +-10 % step over the ridges (benchmarks/README.md, "Measurements behind
-the code's choices")."""
-
-
-def secant_problem(prob: FitProblem, step: float = JAC_REL_STEP) -> FitProblem:
-    """`prob` with the secant Jacobian (steps of `step`, default JAC_REL_STEP, of each parameter)."""
-    return dataclasses.replace(prob, jac_rel_step=float(step))
+def secant_problem(prob: FitProblem) -> FitProblem:
+    """`prob` with the secant Jacobian (steps of JAC_REL_STEP of each parameter)."""
+    return dataclasses.replace(prob, jac_rel_step=JAC_REL_STEP)
 
 
 def lm_continued(prob: FitProblem, theta0, smoothing_s=(), *, max_iter: int, ftol: float, xtol: float,
@@ -259,20 +252,6 @@ def lm_continued(prob: FitProblem, theta0, smoothing_s=(), *, max_iter: int, fto
                          se_tol=se_tol)
         st = eqx.tree_at(lambda x: x.it, st2, jnp.asarray(int(st.it) + int(st2.it)))
     return st
-
-
-def lm_coarse_to_fine(prob: FitProblem, theta0, smoothing_s=(), *, max_iter: int, ftol: float, xtol: float,
-                      gtol: float, se_tol: float = 0.0) -> LMState:
-    """The polish round's solve: `lm_continued` with the secant Jacobian of
-    steps COARSE_JAC_STEP (`secant_problem`), then `lm_continued` (forward
-    mode) from its end. Returns the last state (its Jacobian the forward-mode
-    one, for the covariance) with `it` the iterations of both."""
-    st1 = lm_continued(secant_problem(prob, COARSE_JAC_STEP), theta0, smoothing_s, max_iter=max_iter, ftol=ftol,
-                       xtol=xtol, gtol=gtol, se_tol=se_tol)
-    ok = np.all(np.isfinite(np.asarray(st1.theta))) and np.isfinite(float(st1.cost))
-    st2 = lm_continued(prob, st1.theta if ok else theta0, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol,
-                       gtol=gtol, se_tol=se_tol)
-    return eqx.tree_at(lambda x: x.it, st2, jnp.asarray(int(st1.it) + int(st2.it)))
 
 
 def _continued(prob, theta0, smoothing_s, *, max_iter, ftol, xtol, gtol, se_tol):

@@ -74,3 +74,31 @@ def test_covering_scale_spans_the_other_minimum_in_physical_units():
     got = covering_scale(ta, tb, J, s2, 2, tr)
     assert np.allclose(got, want, rtol=1e-4)
     assert got[0] * se_phys[0] >= 0.05 * (1 - 1e-6)  # Fc's widened error reaches the other minimum
+
+
+def test_covering_scale_is_finite_where_a_saturated_coordinate_has_infinite_variance():
+    """Study seed 0 at commit cae6b5c: Fc at Fs/Fc = 1 (its ratio coordinate saturated, dphys/dtheta = 0)
+    with a Jacobian column of zeros (infinite variance there) made 0 * inf = NaN of every standard error.
+    The coordinate a value does not depend on must leave it alone; what cannot be computed is unknown
+    (inf), never NaN."""
+    import valvejax as vj
+    from valvejax._fit.problem import make_transform
+    from valvejax._fit.uncertainty import covering_scale, inv_psd
+
+    tr, _ = make_transform(vj.thesis(), ("Fc", "Fs"))
+    tb = np.asarray(tr.to_theta([0.05, 0.05 * 1.0001]))
+    tb[0] = -845.0  # the ratio coordinate deep in its saturation (Fs/Fc = 1)
+    ta = tb.copy()
+    ta[1] += 0.3  # another minimum at a larger Fs
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(300, 2))
+    J[:, 0] = 0.0  # the log does not see the ratio coordinate
+    s2 = 1e-4
+    C = s2 * inv_psd(J.T @ J)
+    assert not np.isfinite(C[0, 0])
+    got = covering_scale(ta, tb, J, s2, 2, tr)
+    assert np.all(~np.isnan(got)) and np.all(got >= 1.0), got
+    dfs = abs(float(tr.to_phys(ta)[1]) - float(tr.to_phys(tb)[1]))
+    dfs_dth = float(np.asarray(tr.dphys_dtheta(tb))[1, 1]) if np.ndim(tr.dphys_dtheta(tb)) == 2 else \
+        float(np.asarray(tr.dphys_dtheta(tb))[1])
+    assert np.isclose(got[1], max(1.0, dfs / (abs(dfs_dth) * np.sqrt(C[1, 1]))), rtol=1e-6)

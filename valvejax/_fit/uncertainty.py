@@ -314,6 +314,23 @@ def covering_scale(theta_a, theta_b, J, s2: float, p: int, transform=None) -> np
     else:
         D = np.asarray(transform.dphys_dtheta(tb))
         D = np.diag(D) if D.ndim == 1 else D  # row: value, column: coordinate
-        se = np.sqrt(np.maximum(np.diag(D @ C @ D.T), 1e-300))
+        se = np.sqrt(np.maximum(_propagated_var(D, C), 1e-300))
         d = np.abs(np.asarray(transform.to_phys(ta)) - np.asarray(transform.to_phys(tb)))
-    return np.maximum(1.0, d / se)
+    with np.errstate(invalid="ignore"):
+        out = np.maximum(1.0, d / se)  # (an infinite error spans anything: no widening)
+    return np.where(np.isnan(out), np.inf, out)  # a factor that cannot be computed: the error is unknown
+
+
+def _propagated_var(D, C) -> np.ndarray:
+    """diag(D C D^T), each row over the coordinates it depends on (D != 0)
+    only: a coordinate with infinite variance (a degenerate covariance) that a
+    value does not depend on (a saturated bound: dphys/dtheta = 0) leaves that
+    value's variance alone instead of making it 0 * inf = NaN."""
+    out = np.empty(D.shape[0])
+    for k in range(D.shape[0]):
+        nz = np.flatnonzero(D[k] != 0)
+        dk = D[k, nz]
+        with np.errstate(invalid="ignore", over="ignore"):
+            v = float(dk @ C[np.ix_(nz, nz)] @ dk) if nz.size else 0.0
+        out[k] = np.inf if np.isnan(v) else v
+    return out

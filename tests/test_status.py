@@ -76,7 +76,7 @@ def test_covering_scale_spans_the_other_minimum_in_physical_units():
     assert got[0] * se_phys[0] >= 0.05 * (1 - 1e-6)  # Fc's widened error reaches the other minimum
 
 
-def test_covering_scale_is_finite_where_a_saturated_coordinate_has_infinite_variance():
+def test_covering_scale_is_never_nan_where_a_saturated_coordinate_has_infinite_variance():
     """Study seed 0 at commit cae6b5c: Fc at Fs/Fc = 1 (its ratio coordinate saturated, dphys/dtheta = 0)
     with a Jacobian column of zeros (infinite variance there) made 0 * inf = NaN of every standard error.
     The coordinate a value does not depend on must leave it alone; what cannot be computed is unknown

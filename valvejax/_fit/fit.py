@@ -369,7 +369,7 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
 
 def _unknown_as_inf(se):
     """Standard errors with NaN (a covariance that cannot be computed, or 0 x inf) as inf: unknown, never a
-    silent NaN (seed 0 of experiments/results/identify_study.md at commit a3157a8 reported vs +- NaN)."""
+    silent NaN (seed 0 of experiments/results/identify_study_a3157a8.md reported vs +- NaN)."""
     se = np.asarray(se, float)
     return np.where(np.isnan(se), np.inf, se)
 

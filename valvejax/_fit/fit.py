@@ -60,7 +60,7 @@ from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, 
                      second_opinion,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
-from .uncertainty import (Probe, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
+from .uncertainty import (Probe, covering_scale, unknown_as_inf, drive_noise_covariance, hac_covariance, inv_psd,
                           likelihood_probe)
 
 
@@ -367,13 +367,6 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
     return best, eqx.tree_at(lambda q: q.scale, pr, sc)
 
 
-def _unknown_as_inf(se):
-    """Standard errors with NaN (a covariance that cannot be computed, or 0 x inf) as inf: unknown, never a
-    silent NaN (seed 0 of experiments/results/identify_study_a3157a8.md reported vs +- NaN)."""
-    se = np.asarray(se, float)
-    return np.where(np.isnan(se), np.inf, se)
-
-
 def equivalent_cost_gap(prob, best, s2: float) -> float:
     """The largest cost gap (scaled cost units) over the best start's at which
     another start's minimum is equally supported: EQUIVALENT_CHI2 noise
@@ -467,8 +460,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
         else np.zeros((m, m))
     cov_hac_p = cov_hac_p + cov_drive
     cov_iid_p = cov_iid_p + cov_drive
-    se_iid = _unknown_as_inf(np.sqrt(np.maximum(np.diag(cov_iid_p), 0)))
-    se_hac = _unknown_as_inf(np.sqrt(np.maximum(np.diag(cov_hac_p), 0)))
+    se_iid = unknown_as_inf(np.sqrt(np.maximum(np.diag(cov_iid_p), 0)))
+    se_hac = unknown_as_inf(np.sqrt(np.maximum(np.diag(cov_hac_p), 0)))
     se = np.maximum(se_iid, se_hac)
     # the likelihood probe widens the errors where the cost is not quadratic over +-1 SE (stick-slip)
     if assess and ok and probe is None:
@@ -479,7 +472,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
         if probe.better_cost is not None and start_costs is not None:
             start_costs = list(start_costs) + [float(probe.better_cost)]
     with np.errstate(invalid="ignore"):
-        se = _unknown_as_inf(se * widen)  # (0 x inf: a zero error at a bound widened without limit)
+        se = unknown_as_inf(se * widen)  # (0 x inf: a zero error at a bound widened without limit)
     # the correlations: the HAC ones
     c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
     dc = np.sqrt(np.maximum(np.diag(c_hac), 1e-300))  # corr = cov / (sd sd^T), without overflow at an inf error

@@ -318,7 +318,15 @@ def covering_scale(theta_a, theta_b, J, s2: float, p: int, transform=None) -> np
         d = np.abs(np.asarray(transform.to_phys(ta)) - np.asarray(transform.to_phys(tb)))
     with np.errstate(invalid="ignore"):
         out = np.maximum(1.0, d / se)  # (an infinite error spans anything: no widening)
-    return np.where(np.isnan(out), np.inf, out)  # a factor that cannot be computed: the error is unknown
+    return unknown_as_inf(out)  # a factor that cannot be computed: the error is unknown
+
+
+def unknown_as_inf(x) -> np.ndarray:
+    """`x` with NaN as inf: a standard error or widening factor that cannot be
+    computed (a degenerate covariance, 0 x inf) is unknown, never a silent NaN
+    (seed 0 of experiments/results/identify_study_a3157a8.md reported vs +- NaN)."""
+    x = np.asarray(x, float)
+    return np.where(np.isnan(x), np.inf, x)
 
 
 def _propagated_var(D, C) -> np.ndarray:

@@ -59,3 +59,18 @@ def test_lean_reports_max_steps_and_nonfinite():
 
 # Forward-mode derivatives through the default (lean) engine are checked against
 # finite differences of tight solves in tests/test_gradients.py.
+
+
+def test_lean_writes_the_last_sample_when_its_time_rounds_past_the_end():
+    # ts = arange(1901) / 1000: t0 + 1900 (t1 - t0) / 1900 is one ulp above t1 = 1.9, so the last sample
+    # was never reached by the loop's steps and stayed 0 (an adaptive simulation of a log ended in a zero)
+    ts = np.arange(1901) / 1000.0
+    h = (ts[-1] - ts[0]) / (ts.shape[0] - 1)
+    assert ts[0] + (ts.shape[0] - 1) * h > ts[-1]  # the case this test is about
+    drive = vj.VoltageDrive(vj.PiecewiseLinear([0.0, 0.5, 3.0], [0.0, 0.0, 8.0]))
+    vl = vj.thesis()
+    a = vj.simulate(vl, drive, ts=ts, method=vj.Adaptive(engine="lean", rtol=1e-10, atol=1e-10))
+    b = vj.simulate(vl, drive, ts=ts, method=vj.Adaptive(engine="diffeqsolve", rtol=1e-10, atol=1e-10))
+    i_a, i_b = np.asarray(a.i), np.asarray(b.i)
+    assert i_b[-1] > 0.02  # the coil carries current at t1
+    np.testing.assert_allclose(i_a, i_b, rtol=0, atol=1e-9 * i_b[-1] + 1e-12)

@@ -120,7 +120,8 @@ def solve_tsit5(f, ts, y0, *, h_out_static, jump_ts=(), restart_at_jumps=True, r
         # sample times computed, not gathered: a dynamic slice of a long array
         # inside the loop doubles its cost on XLA:CPU
         idx = k + jnp.arange(K + 1)
-        tq = jnp.where(idx < n_out, t0 + idx * h_out, jnp.inf)
+        # the last sample is t1 itself: t0 + (n_out - 1) h_out can round one ulp past t1, where no step ends
+        tq = jnp.where(idx < n_out - 1, t0 + idx * h_out, jnp.where(idx == n_out - 1, t1, jnp.inf))
         t_end = jnp.where(hit, t_stop, t_new)
         ok = accept & (tq <= t_end)
         vals = tsit5_dense(jnp.minimum((tq - t) / jnp.where(h_eff > 0, h_eff, 1.0), 1.0), y, hk)

@@ -16,6 +16,7 @@ def test_ok_needs_every_piece_of_evidence():
         "bound": dict(at_bound=["Fc"]),
         "ill-conditioned": dict(reproducible=(0.9, 1e-4)),
         "ill-conditioned ": dict(reproducible=(0.1, 0.05)),
+        "moves Fs by 3": dict(reproducible=(0.1, 1e-4, 3.0, "Fs")),  # small output change, a large shift
         "did not stop": dict(converged=False),
         "misses something": dict(noise_ratio=4.0),
         "Fs = ": dict(values={"Fc": 0.3, "Fs": 0.29}),
@@ -24,6 +25,22 @@ def test_ok_needs_every_piece_of_evidence():
         st, why = S.classify(**dict(GOOD, **change))
         assert st == "suspect" and word.strip() in why, (word, why)
     assert S.classify(**dict(GOOD, finite=False))[0] == "failed"
+    assert S.classify(**dict(GOOD, reproducible=(0.1, 1e-4, 0.5, "Fs")))[0] == "ok"  # a shift within the error
+
+
+def test_solver_shift_is_the_least_squares_parameter_change():
+    # an output change that a parameter change d explains exactly gives |d|, whatever the columns' scales
+    from valvejax._fit.uncertainty import solver_shift
+
+    rng = np.random.default_rng(3)
+    J = rng.standard_normal((400, 4)) * np.array([1e6, 1.0, 1e-4, 30.0])
+    d = np.array([2e-7, -0.3, 5e3, 1e-2])
+    np.testing.assert_allclose(solver_shift(J, J @ d), np.abs(d), rtol=1e-8)
+    # a change the columns cannot explain (orthogonal to them) moves nothing
+    r = rng.standard_normal(400)
+    r -= J @ np.linalg.lstsq(J, r, rcond=None)[0]
+    assert np.all(solver_shift(J, r) <= 1e-8 * np.abs(d))
+    assert np.all(np.isinf(solver_shift(np.where(np.eye(400, 4) > 0, np.nan, J), J @ d)))
 
 
 def test_local_minimum_against_model_misses_something():

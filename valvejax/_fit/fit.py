@@ -52,7 +52,7 @@ from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
 from .._data.filters import lowpass
 from .._model.params import LUGRE, get_param, param_names, set_params
 from .._model.valve import Valve
-from .._solve.methods import FixedStep
+from .._solve.methods import STEP_POLICY, FixedStep
 from .lm import CONVERGED_CODES, code_message, lm_continued, unpadded_state
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, pad_problem, real_rows,
                       residual_and_jacobian_phys, simulate_solutions)
@@ -61,6 +61,7 @@ from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, 
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
 from .uncertainty import (Probe, covering_scale, unknown_as_inf, drive_noise_covariance, hac_covariance, inv_psd,
+                          solver_shift,
                           likelihood_probe)
 
 
@@ -115,7 +116,14 @@ class FitResult(eqx.Module):
     - `status`, `status_reason`: "ok", "suspect" or "failed" and why (`status.py`).
     - `noise_ratio`: cost / the noise floor estimated from the data.
     - `white`: whether every log's residual passes the whiteness test.
-    - `reproducibility`: (RMS change / noise std, max change / span) at a 4x finer step, or None.
+    - `reproducibility`: the model output of the fit's solver against an
+      independent one (`StepPolicy.for_check`: adaptive Tsit5 without dither,
+      a 4x finer step with): (RMS change / noise std, largest change / span,
+      the largest shift of an estimate that the change causes / its
+      statistical standard error), or None.
+    - `stderr_solver`: name -> the shift of the estimate that the solver's
+      error causes (the output change of `reproducibility` projected on the
+      Jacobian, linearised; physical units), added in quadrature to `stderr`.
     """
 
     valve: Valve
@@ -155,7 +163,8 @@ class FitResult(eqx.Module):
     status_reason: str = ""
     noise_ratio: float = float("nan")  # cost / the noise floor estimated from the data
     white: bool = False  # every log's residual passes the whiteness test
-    reproducibility: tuple[float, float] | None = None  # (RMS change / noise std, max change / span) at a 4x finer step
+    reproducibility: tuple[float, float, float] | None = None  # against STEP_POLICY.for_check: see the docstring
+    stderr_solver: dict[str, float] | None = None  # name -> the estimate's shift the solver's error causes (in stderr)
     se_widening: dict[str, float] | None = None  # name -> factor the likelihood probe widened its linearised error by
 
     def summary(self) -> str:
@@ -191,6 +200,7 @@ class FitResult(eqx.Module):
             "status": self.status, "status_reason": self.status_reason, "noise_ratio": self.noise_ratio,
             "white_residual": self.white, "stderr_valid": self.status == "ok",
             "reproducibility": None if self.reproducibility is None else list(self.reproducibility),
+            "stderr_solver": dict(self.stderr_solver or {}),
             "se_widening": None if self.se_widening is None else
             {k: (v if np.isfinite(v) else None) for k, v in self.se_widening.items()},
         }
@@ -473,6 +483,36 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
             start_costs = list(start_costs) + [float(probe.better_cost)]
     with np.errstate(invalid="ignore"):
         se = unknown_as_inf(se * widen)  # (0 x inf: a zero error at a bound widened without limit)
+    n_logs = [int(y.shape[0]) for y in prob.ys]
+    values_all = {nm: float(phys[k]) for k, nm in enumerate(names)}
+
+    def outputs(methods=None):  # (v, q, ok) of every log on its own samples (NumPy)
+        return [(np.asarray(sl.v)[:nk], np.asarray(sl.q)[:nk], int(sl.status) == 0)
+                for sl, nk in zip(simulate_solutions(sim, values_all, methods), n_logs)]
+
+    sols = outputs() if assess and np.all(np.isfinite(r)) else None
+    # the solver's own error: the fit's model against an independent solver (STEP_POLICY.for_check); its
+    # output change, projected on the Jacobian, is the shift it would cause in each estimate, added to the errors
+    repro, shift = None, np.zeros(m)
+    if sols is not None and all(isinstance(mt, FixedStep) for mt in prob.methods):
+        checks = tuple(STEP_POLICY.for_check(lg.dither_hz, mt) for lg, mt in zip(logs, prob.methods))
+        fine = outputs(checks)
+        if not all(fb[2] for fb in fine):  # the independent solver failed (max steps): the 4x finer step instead
+            fine = outputs(tuple(FixedStep(mt.dt / 4.0) for mt in prob.methods))
+        d_rms, d_max, dr = 0.0, 0.0, []
+        for (_, qa, _), (_, qb, _), sg, sp in zip(sols, fine, prob.sigmas, prob.spans):
+            dq = qb - qa
+            d_rms = max(d_rms, float(np.sqrt(np.mean((dq - np.mean(dq)) ** 2)) / max(float(sg), 1e-300)))
+            d_max = max(d_max, float(np.max(np.abs(dq - np.mean(dq))) / float(sp)))
+            dr.append(dq / float(sp))
+        dr = np.concatenate(dr)
+        if ok:
+            shift = solver_shift(Jph, dr)
+        stat = np.where(se[:p] > 0, se[:p], np.inf)
+        k_worst = int(np.argmax(shift[:p] / stat))
+        repro = (d_rms, d_max, float(shift[k_worst] / stat[k_worst]), names[k_worst])
+        with np.errstate(invalid="ignore"):
+            se = unknown_as_inf(np.sqrt(se * se + shift * shift))
     # the correlations: the HAC ones
     c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
     dc = np.sqrt(np.maximum(np.diag(c_hac), 1e-300))  # corr = cov / (sd sd^T), without overflow at an inf error
@@ -481,15 +521,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
     rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}
     ident, advice = {}, []
-    values_all = {**values}
-    n_logs = [int(y.shape[0]) for y in prob.ys]
-
-    def outputs(methods=None):  # (v, q) of every log on its own samples (NumPy)
-        return [(np.asarray(sl.v)[:nk], np.asarray(sl.q)[:nk])
-                for sl, nk in zip(simulate_solutions(sim, values_all, methods), n_logs)]
-
-    sols = outputs() if assess and np.all(np.isfinite(r)) else None
-    v_max = float(max(np.max(np.abs(v)) for v, _ in sols)) if sols is not None else None
+    v_max = float(max(np.max(np.abs(v)) for v, _, _ in sols)) if sols is not None else None
     dithered = any(lg.dither_hz is not None for lg in logs)
     vs_now = values.get("vs", float(get_param(prob.valve, "vs")) if "vs" in param_names(prob.valve) else None)
     for k, nm in enumerate(names):
@@ -560,15 +592,6 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
     floor = noise_floor(prob)
     ratio = cost_scaled / floor if floor > 0 else float("inf")
     white = all(whiteness(e)[0] for e in resid)
-    repro = None
-    if sols is not None and all(isinstance(mt, FixedStep) for mt in prob.methods):
-        fine = outputs(tuple(FixedStep(mt.dt / 4.0) for mt in prob.methods))
-        d_rms, d_max = 0.0, 0.0
-        for (_, qa), (_, qb), sg, sp in zip(sols, fine, prob.sigmas, prob.spans):
-            dq = qa - qb
-            d_rms = max(d_rms, float(np.sqrt(np.mean(dq * dq)) / max(float(sg), 1e-300)))
-            d_max = max(d_max, float(np.max(np.abs(dq)) / float(sp)))
-        repro = (d_rms, d_max)
     finite = np.isfinite(cost_scaled) and all(np.isfinite(f) for f in fitp)
     status, reason = classify(converged=converged, finite=finite, at_bound=[tr.bound_text(k, names, sig[k] < 0.5) for k in range(p) if at_bound[k]],
                               noise_ratio=ratio, white=white,
@@ -588,7 +611,8 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
                      log_paths=[lg.path for lg in logs], stderr_conditional=se_cond, theta=theta, jacobian=J,
                      spans=[float(sp) for sp in prob.spans], status=status, status_reason=reason,
                      noise_ratio=float(ratio), white=bool(white),
-                     reproducibility=None if repro is None else tuple(float(x) for x in repro),
+                     reproducibility=None if repro is None else (float(repro[0]), float(repro[1]), float(repro[2])),
+                     stderr_solver={nm: float(shift[k]) for k, nm in enumerate(names)},
                      se_widening={nm: float(widen[k]) for k, nm in enumerate(names)})
 
 

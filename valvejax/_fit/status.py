@@ -11,8 +11,9 @@ estimated from the data, or the residual is white. Otherwise it is
 - a local minimum: the starts ended at different costs, none near the floor;
 - the model misses something: every start ended at the same excess cost
   (then `valvejax diagnose` looks for the missing effect);
-- ill-conditioned: a marginal stick-slip event moves with the solver's step,
-  so no solver reproduces the log reliably;
+- ill-conditioned: a marginal stick-slip event moves with the solver (the
+  fit's against an independent one), so no solver reproduces the log
+  reliably; the estimates' shift it causes is part of their errors;
 - a parameter at its bound, or the optimiser did not stop by its rules.
 """
 
@@ -29,10 +30,14 @@ SAME_COST_RTOL = 0.05
 
 REPRODUCIBLE_SIGMA = 0.5
 """The model's output may move by at most this many noise stds (RMS) between
-the fit's step and a four times finer one for the log to count as reproducible..."""
+the fit's solver and an independent one (`StepPolicy.for_check`) for the log to count as reproducible..."""
 
 REPRODUCIBLE_SPAN = 0.01
-"""... and by at most this fraction of the output span at any sample (one slip moving)."""
+"""... by at most this fraction of the output span at any sample (one slip moving) ..."""
+
+REPRODUCIBLE_SHIFT_SE = 1.0
+"""... and the shift of an estimate that this change causes (projected on the Jacobian) may be at most this many
+of its statistical standard errors (beyond it the solver's error, not the noise, sets the estimate)."""
 
 DETERMINED_REL_SE = 0.05
 """A parameter is determined by the log when its relative standard error is at most this."""
@@ -67,7 +72,7 @@ def advice_for(name: str, *, dither: bool, v_max: float | None, vs: float | None
 
 
 def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: float, white: bool,
-             start_costs: list, reproducible: tuple[float, float] | None,
+             start_costs: list, reproducible: tuple | None,
              values: dict | None = None) -> tuple[str, str]:
     """(status, reason) of a fit from its evidence (see the module docstring).
 
@@ -82,18 +87,25 @@ def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: floa
     - `values`: the fitted values (a static level Fs below the Coulomb level Fc
       is not a physical LuGre law: the log cannot tell them apart there).
     - `reproducible`: (RMS change in noise stds, largest change as a fraction of
-      the span) of the model output between the fit's step and a four times
-      finer one (None: not checked).
+      the span, and optionally the largest shift of an estimate it causes in
+      statistical standard errors and that estimate's name) of the model
+      output between the fit's solver and an independent one (None: not
+      checked).
     """
     if not finite:
         return "failed", "the model or its fit is not finite"
     reasons = []
     if at_bound:
         reasons.append(f"{', '.join(at_bound)} at a bound of the physical range")
-    if reproducible is not None and (reproducible[0] > REPRODUCIBLE_SIGMA or reproducible[1] > REPRODUCIBLE_SPAN):
+    shift_se = reproducible[2] if reproducible is not None and len(reproducible) > 2 else 0.0
+    if reproducible is not None and (reproducible[0] > REPRODUCIBLE_SIGMA or reproducible[1] > REPRODUCIBLE_SPAN
+                                     or shift_se > REPRODUCIBLE_SHIFT_SE):
+        moved = (f", which moves {reproducible[3]} by {shift_se:.2g} of its statistical standard errors (included in "
+                 "its error)" if len(reproducible) > 3 and shift_se > REPRODUCIBLE_SHIFT_SE else "")
         reasons.append(f"ill-conditioned: the model output moves by {reproducible[0]:.2g} noise stds RMS "
-                       f"({100 * reproducible[1]:.2g} % of the span at worst) when the solver step is refined "
-                       "(a marginal stick-slip event), so the log cannot be reproduced at the solver's accuracy")
+                       f"({100 * reproducible[1]:.2g} % of the span at worst) between the fit's solver and an "
+                       f"independent one{moved} (a marginal stick-slip event), so the log cannot be reproduced at "
+                       "the solver's accuracy")
     if values and "Fc" in values and "Fs" in values and values["Fs"] < values["Fc"] * (1.0 - 1e-6):
         reasons.append(f"Fs = {values['Fs']:.4g} N below Fc = {values['Fc']:.4g} N (a static friction level below "
                        "the sliding one): the log does not tell them apart here")

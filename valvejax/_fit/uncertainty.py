@@ -342,3 +342,19 @@ def _propagated_var(D, C) -> np.ndarray:
             v = float(dk @ C[np.ix_(nz, nz)] @ dk) if nz.size else 0.0
         out[k] = np.inf if np.isnan(v) else v
     return out
+
+
+def solver_shift(J, dr) -> np.ndarray:
+    """The shift of each estimate that an output change `dr` would cause, to
+    first order: |J^+ dr| (least squares on column-equilibrated J; J the
+    residual's Jacobian in the estimates' units, dr the change in the
+    residual's scaling, e.g. an independent solver's output minus the fit's,
+    over the span). inf where it cannot be computed."""
+    J = np.asarray(J, dtype=float)
+    dr = np.asarray(dr, dtype=float)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(dr))):
+        return np.full(J.shape[1], np.inf)
+    cn = np.linalg.norm(J, axis=0)
+    cn = np.where(cn > 0, cn, 1.0)
+    d = np.abs(np.linalg.lstsq(J / cn, dr, rcond=1e-13)[0] / cn)
+    return np.where(np.isfinite(d), d, np.inf)

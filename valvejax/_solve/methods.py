@@ -111,6 +111,8 @@ class StepPolicy(eqx.Module):
       when the frequency is traced (the top of the amplifier ranges).
     - `closed_loop_dt_max_s`: the RK4 step bound of a closed-loop record
       (`for_closed_loop`).
+    - `check_rtol`: the tolerance of the adaptive solver a fit is checked
+      against (`for_check`).
     """
 
     rtol: float = eqx.field(static=True, default=1e-8)
@@ -130,6 +132,7 @@ class StepPolicy(eqx.Module):
     traced_dither_hz: float = eqx.field(static=True, default=350.0)
     traced_pwm_hz: float = eqx.field(static=True, default=400.0)
     closed_loop_dt_max_s: float = eqx.field(static=True, default=2.5e-4)
+    check_rtol: float = eqx.field(static=True, default=1e-9)
 
     def adaptive(self) -> Adaptive:
         """The adaptive method at this policy's tolerances."""
@@ -170,6 +173,18 @@ class StepPolicy(eqx.Module):
         if dither_hz is None:
             return self.adaptive()
         return FixedStep(_even_step(1.0 / fs, min(self.log_dt_max_s, 1.0 / (self.log_dither_steps * dither_hz))))
+
+    def for_check(self, dither_hz: float | None, fit_method: AbstractMethod) -> AbstractMethod:
+        """The independent solver a fit's reproducibility is checked against
+        (`fit`'s end state): adaptive Tsit5 at rtol = atol = `check_rtol`
+        without dither (another scheme and step sequence: a marginal slip that
+        moves with the scheme shows, while a 4x finer RK4 step can agree with
+        the fit's to 0.01 noise stds on such a log); with dither a 4x finer
+        step of the fit's fixed-step method (an adaptive solver must resolve
+        every dither period)."""
+        if dither_hz is None or not isinstance(fit_method, FixedStep):
+            return Adaptive(rtol=self.check_rtol, atol=self.check_rtol)
+        return FixedStep(fit_method.dt / 4.0)
 
     def for_fit(self, fs: float, dither_hz: float | None, dt_max_s: float | None = None) -> FixedStep:
         """The fit's model: fixed-step RK4 dividing the sample step evenly,

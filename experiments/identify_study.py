@@ -17,6 +17,7 @@ the undetermined parameters flagged, the worst cases, the time per log.
 
     python experiments/identify_study.py [--n 50] [--seed0 0] [--out experiments/results/identify_study.md]
         [--truth-from OLD.jsonl]   (step 1 copied from an earlier run's rows of the same seeds)
+        [--seeds S ...]            (these seeds only; the rows already in OUT.jsonl are kept)
 """
 
 import argparse
@@ -157,6 +158,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--seed0", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="*", default=None,
+                    help="run these seeds (instead of seed0 .. seed0 + n - 1)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_study.md"))
     ap.add_argument("--note", default="", help="a paragraph for the results file (machine, commit, load)")
     ap.add_argument("--truth-from", default=None, metavar="JSONL",
@@ -176,7 +179,7 @@ def main(argv=None):
                     r = json.loads(line)
                     done[r["seed"]] = r
     with tempfile.TemporaryDirectory() as tmp:
-        for s in range(a.seed0, a.seed0 + a.n):
+        for s in (a.seeds if a.seeds else range(a.seed0, a.seed0 + a.n)):
             if s in done:
                 rows.append(done[s])
                 continue

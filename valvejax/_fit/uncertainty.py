@@ -77,7 +77,8 @@ def inv_psd(H, rcond=1e-13):
         return inv_psd(np.where(np.isfinite(Hn), H, np.inf), rcond)
     w, V = np.linalg.eigh(Hn)
     w = np.maximum(w, rcond * max(float(w.max()), 1e-300))
-    return (V / w) @ V.T / np.outer(d, d)
+    with np.errstate(over="ignore"):  # a zero column's (d ~ 1e-150) variance overflows to inf: intended
+        return (V / w) @ V.T / np.outer(d, d)
 
 
 def hac_covariance(J, r, lags=None, segments=None):

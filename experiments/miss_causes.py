@@ -8,8 +8,9 @@ RMS difference, in output noise stds (offset removed), between
 - valvejax at the TRUE parameters (the fit's solver, `StepPolicy.for_fit`,
   and `StepPolicy.for_check`'s independent one) and the reference's clean
   output, with the log's drive (the filtered measured current when the log has
-  one) and, when the log has a current, with the true current: does the model
-  reproduce the log at the truth?
+  one) and, when the log has a current, with the raw measured current and with
+  the true current (sampled at the log's rate): does the model reproduce the
+  log at the truth?
 - valvejax at the study's estimate (`--rows`) and the clean output: is the
   estimate a different function, or an equally good one?
 
@@ -67,6 +68,8 @@ def one(seed, rows, tmp):
         except Exception as exc:  # noqa: BLE001
             vt[lab] = f"failed: {exc}"
     if lg["i"] is not None:
+        vt["fit solver, raw measured current"] = rms_sigma(
+            vj.simulate_log(tv, log, method=fm, current_cutoff_hz=None).q, lg["q_clean"], sd)
         lt = vj.log_from_arrays(t, lg["u"], lg["q"], i=lg["sim"].i)
         vt["fit solver, true current"] = rms_sigma(vj.simulate_log(tv, lt, method=fm, current_cutoff_hz=None).q,
                                                     lg["q_clean"], sd)

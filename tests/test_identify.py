@@ -444,3 +444,24 @@ def test_hac_covariance_is_scale_equivariant_and_survives_huge_columns():
     Jn[5, 2] = np.nan
     Cn = _func.hac_covariance(Jn, r)
     assert np.isinf(Cn[2, 2]) and np.isfinite(Cn[:2, :2]).all()
+
+
+def test_the_solver_check_enters_the_errors_and_the_status(monkeypatch):
+    """The end state's reproducibility check (`StepPolicy.for_check`): on a well-conditioned log the
+    independent solver moves no estimate by more than its statistical error; a coarser "check" solver
+    (twice the fit's RK4 step, patched in) moves the output more, and that shift is added in quadrature
+    to the statistical error, the estimates themselves unchanged."""
+    lg = _log(seed=11, scale=0.3, fs=500.0)
+    kw = dict(scan=False, multistart=0, max_iter=30)
+    base = vj.fit(vj.thesis(), lg, ("Fc", "Fs"), **kw)
+    assert base.reproducibility is not None and base.reproducibility[2] < 1.0, base.reproducibility
+    monkeypatch.setattr(vj.StepPolicy, "for_check", lambda self, dither_hz, m: vj.FixedStep(2.0 * m.dt))
+    res = vj.fit(vj.thesis(), lg, ("Fc", "Fs"), **kw)
+    assert res.values == base.values
+    assert res.reproducibility[0] > base.reproducibility[0]
+    for k in ("Fc", "Fs"):
+        stat2 = base.stderr[k] ** 2 - base.stderr_solver[k] ** 2
+        assert res.stderr_solver[k] > base.stderr_solver[k] > 0.0, (k, res.stderr_solver, base.stderr_solver)
+        np.testing.assert_allclose(res.stderr[k] ** 2, stat2 + res.stderr_solver[k] ** 2, rtol=1e-6)
+    if res.reproducibility[2] > 1.0:
+        assert res.status == "suspect" and "ill-conditioned" in res.status_reason

@@ -123,7 +123,8 @@ class FitResult(eqx.Module):
       statistical standard error), or None.
     - `stderr_solver`: name -> the shift of the estimate that the solver's
       error causes (the output change of `reproducibility` projected on the
-      Jacobian, linearised; physical units), added in quadrature to `stderr`.
+      Jacobian, linearised; physical units), added in quadrature to `stderr`;
+      None when not checked (a fit whose model is not fixed-step).
     """
 
     valve: Valve
@@ -612,7 +613,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
                      spans=[float(sp) for sp in prob.spans], status=status, status_reason=reason,
                      noise_ratio=float(ratio), white=bool(white),
                      reproducibility=None if repro is None else (float(repro[0]), float(repro[1]), float(repro[2])),
-                     stderr_solver={nm: float(shift[k]) for k, nm in enumerate(names)},
+                     stderr_solver=None if repro is None else {nm: float(shift[k]) for k, nm in enumerate(names)},
                      se_widening={nm: float(widen[k]) for k, nm in enumerate(names)})
 
 

@@ -178,10 +178,10 @@ class StepPolicy(eqx.Module):
         """The independent solver a fit's reproducibility is checked against
         (`fit`'s end state): adaptive Tsit5 at rtol = atol = `check_rtol`
         without dither (another scheme and step sequence: a marginal slip that
-        moves with the scheme shows, while a 4x finer RK4 step can agree with
-        the fit's to 0.01 noise stds on such a log); with dither a 4x finer
-        step of the fit's fixed-step method (an adaptive solver must resolve
-        every dither period)."""
+        moves with the scheme shows even where a finer step of the same RK4
+        agrees with the fit's, benchmarks/README.md, "Where the misses come
+        from"); with dither a 4x finer step of the fit's fixed-step method (an
+        adaptive solver must resolve every dither period)."""
         if dither_hz is None or not isinstance(fit_method, FixedStep):
             return Adaptive(rtol=self.check_rtol, atol=self.check_rtol)
         return FixedStep(fit_method.dt / 4.0)

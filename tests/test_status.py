@@ -119,3 +119,22 @@ def test_covering_scale_is_never_nan_where_a_saturated_coordinate_has_infinite_v
     dfs_dth = float(np.asarray(tr.dphys_dtheta(tb))[1, 1]) if np.ndim(tr.dphys_dtheta(tb)) == 2 else \
         float(np.asarray(tr.dphys_dtheta(tb))[1])
     assert np.isclose(got[1], max(1.0, dfs / (abs(dfs_dth) * np.sqrt(C[1, 1]))), rtol=1e-6)
+
+
+def test_a_start_whose_model_is_not_finite_ends_failed_not_raising(tmp_path):
+    """Every start non-finite in the first stage (Fc, Fs; here sigma0 = 1e7 N/m with a 1 ms RK4 step, which
+    is unstable): `fit` and `fit_many` end `failed` with the reason. (They raised an IndexError from the
+    first stage's shorter state before.)"""
+    import reference as R
+    import valvejax as vj
+
+    case = R.LogCase(seed=0, params=R.full_params({"Fc": 0.1, "Fs": 0.2}), knots=R.triangle_knots(3.3),
+                     protocol="triangle", fs=200.0, noise_pct=0.5)
+    log = vj.read_log(R.write_csv(str(tmp_path / "log.csv"), R.make_log(case)))
+    valve = vj.set_params(vj.thesis(), {"sigma0": 1e7})
+    kw = dict(guess=False, scan=False, multistart=0, search=None, method=vj.FixedStep(1e-3))
+    names = ("Fc", "Fs", "sigma0")
+    for res in (vj.fit(valve, log, names, **kw), vj.fit_many(valve, [log], names, **kw)[0]):
+        assert isinstance(res, vj.FitResult)
+        assert res.status == "failed" and "not finite" in res.status_reason
+        assert set(res.values) == {"Fc", "Fs", "sigma0"} and not np.isfinite(res.stderr["Fs"])

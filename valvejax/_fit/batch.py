@@ -174,9 +174,8 @@ def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch, pad=
     n_it = np.zeros(len(items), int)
     sts = [None] * len(items)
     wall = np.zeros(len(items))
-    alive = np.ones(len(items), bool)
     for names_k in stages:
-        idx = [j for j in range(len(items)) if alive[j]]
+        idx = list(range(len(items)))
         probs, th0 = [], []
         for j in idx:
             full, pr = subs[items[j].k][names], subs[items[j].k][names_k]
@@ -190,9 +189,8 @@ def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch, pad=
             sts[j] = st
             n_it[j] += int(st.it)
             wall[j] += w
-            if not np.isfinite(float(st.cost)):
-                alive[j] = False
-                continue
+            if not np.isfinite(float(st.cost)):  # as `fit`: the later stages from the same point, so that the
+                continue  # last state (of every fitted parameter, not finite) ends as `failed`
             ph = np.asarray(pr.transform.to_phys(st.theta[:len(names_k)]))
             ds[j].update({n: float(ph[m]) for m, n in enumerate(names_k)})
             offs[j] = np.asarray(st.theta[len(names_k):])

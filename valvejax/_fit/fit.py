@@ -316,8 +316,8 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             st = unpadded_state(pr, lm_continued(pr, th, smoothing_s, max_iter=max_iter, ftol=ftol, xtol=xtol,
                                                  gtol=gtol, se_tol=se_tol))
             n_it += int(st.it)
-            if not np.isfinite(float(st.cost)):
-                break
+            if not np.isfinite(float(st.cost)):  # the later stages from the same point: the last one's state
+                continue  # (of every fitted parameter, not finite) ends as `failed`
             ph = sub[names_k].transform.to_phys(np.asarray(st.theta[:len(names_k)]))
             d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
             offs = np.asarray(st.theta[len(names_k):])

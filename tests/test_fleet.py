@@ -251,3 +251,52 @@ def test_cluster_options_are_checked():
     assert main(["identify", "x.csv", "--workers", "0"]) == 2
     assert main(["identify", "x.csv", "--workers", "2", "--scheduler", "tcp://h:1"]) == 2
     assert main(["identify", "x.csv", "--joint", "--workers", "2"]) == 2
+
+
+def test_a_local_cluster_left_without_workers_is_started_again_and_then_given_up(monkeypatch, capsys):
+    """`Cluster.map` on a local cluster left without workers (a stressed run hung so: the nannies restarted
+    the killed workers, lost the new ones, and nothing came back): after `NO_WORKER_S` with none it starts
+    them again and the batch finishes (a real LocalCluster scaled to 0, so that nothing else brings them
+    back). The watch alone: every nanny closed restarts at once; a cluster that stays without workers ends
+    the map with the units left failed (`WorkerDied`) instead of hanging it; an existing cluster waits."""
+    import argparse
+
+    import cloudpickle
+
+    from valvejax._cli import fleet as F
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setattr(F, "NO_WORKER_S", 2.0)
+    with F.Cluster(argparse.Namespace(workers=2, scheduler=None)) as cl:
+        cl.client.wait_for_workers(2, timeout=120)
+        cl.cluster.scale(0)
+        t0 = time.time()
+        while cl.client.scheduler_info()["workers"] and time.time() - t0 < 60:
+            time.sleep(0.1)
+        assert not cl.client.scheduler_info()["workers"]
+        assert cl.map(_square_or_die, [(2,), (3,)]) == [4, 9]
+    assert "no worker connected (for 2 s): starting the cluster's workers again" in capsys.readouterr().err
+
+    class Stuck:  # a local cluster that never gets a worker back
+        workers = 2
+        cluster = type("C", (), {"scale": lambda self, n: None, "workers": {}})()
+        client = type("Cl", (), {"scheduler_info": lambda self: {"workers": {}}})()
+        said = []
+
+        def _say(self, text):
+            self.said.append(text)
+
+    watch = F._NoWorkerWatch(Stuck(), wait_s=0.05, check_s=0.0)
+    t0 = time.time()
+    while not watch.gave_up():
+        assert time.time() - t0 < 5
+        time.sleep(0.01)
+    assert watch.restarted and time.time() - t0 >= 0.1  # waited, restarted, waited again
+    closed = type("Closed", (Stuck,), {"said": []})()
+    nanny = type("N", (), {"status": "Status.closed"})()
+    closed.cluster = type("C", (), {"scale": lambda self, n: None, "workers": {0: nanny}})()
+    watch = F._NoWorkerWatch(closed, wait_s=600.0, check_s=0.0)
+    assert not watch.gave_up() and watch.restarted and "every nanny closed" in closed.said[0]  # at once
+    watch = F._NoWorkerWatch(type("Ext", (Stuck,), {"cluster": None})(), wait_s=0.0, check_s=0.0)
+    assert not any(watch.gave_up() for _ in range(3))  # an existing cluster's workers are its owner's to bring

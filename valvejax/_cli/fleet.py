@@ -26,14 +26,18 @@ What a worker gets (`WORKER_ENV`, `worker_setup`):
 
 Work units are plain data (paths, arrays, settings), never jitted functions.
 A task whose worker dies is submitted once more; if that worker dies too, the
-task's items are reported as failed (`WorkerDied`). What a task writes, it
-writes atomically itself, so nothing already written is lost.
+task's items are reported as failed (`WorkerDied`). A local cluster left with
+no worker at all (nannies that did not bring their killed workers back) gets
+its workers started again, and its units left fail if none comes back
+(`NO_WORKER_S`): a command never waits forever on a cluster of its own. What a
+task writes, it writes atomically itself, so nothing already written is lost.
 """
 
 import importlib.util
 import logging
 import os
 import sys
+import time
 
 from .._jit_cache import cache_root, enable_persistent_cache
 from .._results import UsageError, ValvejaxError
@@ -57,7 +61,30 @@ libraries, so that N workers use N cores."""
 RETRIES = 1
 """How many times a task is submitted again after its worker died."""
 
+NO_WORKER_S = 120.0
+"""How long `Cluster.map` waits, with work left, while no worker is connected: then a local cluster's workers
+are started again (once), and after as long again the units left are reported as failed (`WorkerDied`), so
+that a cluster whose nannies did not bring their workers back ends the command instead of hanging it."""
+
+POLL_S = 0.2
+"""`Cluster.map`'s polling interval (s) while no result is ready."""
+
+CLOSE_TIMEOUT_S = 60.0
+"""The longest wait (s) for the client and the local cluster to close at the end of a command."""
+
 _SETUP = {"done": False}
+
+
+DASK_LOG_ENV = "VALVEJAX_DASK_LOG_LEVEL"
+"""The environment variable with the level of Dask's own log messages in a local cluster (a `logging` level
+number, e.g. 20 for INFO; default: errors only)."""
+
+
+def _dask_log_level() -> int:
+    try:
+        return int(os.environ.get(DASK_LOG_ENV, logging.ERROR))
+    except ValueError:
+        raise UsageError(f"${DASK_LOG_ENV}: a logging level number (e.g. 20 for INFO, 40 for ERROR)") from None
 
 
 class WorkerDied(ValvejaxError):
@@ -187,7 +214,7 @@ class Cluster:
                                         "distributed.scheduler.worker-saturation": 1.0})
         self._config.__enter__()
         self.cluster = distributed.LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
-                                                dashboard_address=":0", silence_logs=logging.ERROR,
+                                                dashboard_address=":0", silence_logs=_dask_log_level(),
                                                 preload=[self.preload] if self.preload else None)
         self.client = distributed.Client(self.cluster)
         self.cluster.scale(self.workers)  # returns at once; the workers start while the command reads its input
@@ -198,7 +225,7 @@ class Cluster:
         for c in (self.client, self.cluster):
             if c is not None:
                 try:
-                    c.close()
+                    c.close(timeout=CLOSE_TIMEOUT_S)
                 except Exception:  # noqa: BLE001  (closing a broken cluster must not hide the real error)
                     pass
         if self._config is not None:
@@ -219,8 +246,9 @@ class Cluster:
         """`fn(*item)` for every item on the cluster, each a task (its
         arguments are sent as data). `on_done(k, value)` is called in this
         process as soon as item k is done, in completion order; value is the
-        result, the exception it raised, or a `WorkerDied`. **Returns:** the
-        values in the order of `items`."""
+        result, the exception it raised, or a `WorkerDied` (its worker died
+        on every try, or no worker was connected for `NO_WORKER_S` twice
+        over). **Returns:** the values in the order of `items`."""
         dist = self._distributed
         out = [None] * len(items)
         tries = [0] * len(items)
@@ -228,27 +256,88 @@ class Cluster:
         def submit(k):
             return self.client.submit(run_on_worker, fn, self.env, items[k], pure=False)
 
-        index = {}
-        queue = dist.as_completed()
-        for k in range(len(items)):
-            f = submit(k)
-            index[f.key] = k
-            queue.add(f)
-        for f in queue:
-            k = index.pop(f.key)
-            try:
-                value = f.result()
-            except (dist.KilledWorker, dist.comm.CommClosedError, OSError) as exc:
-                if tries[k] < RETRIES:
-                    tries[k] += 1
-                    self._say(f"work unit {k + 1} of {len(items)}: its worker died ({type(exc).__name__}); "
-                              "submitted again")
-                    g = submit(k)
-                    index[g.key] = k
-                    queue.add(g)
-                    continue
-                value = WorkerDied(f"its worker died {tries[k] + 1} times ({type(exc).__name__})")
+        def done(k, value):
             out[k] = value
             if on_done is not None:
                 on_done(k, value)
+
+        index, futures = {}, {}
+        queue = dist.as_completed()
+        for k in range(len(items)):
+            f = submit(k)
+            index[f.key], futures[f.key] = k, f
+            queue.add(f)
+        watch = _NoWorkerWatch(self, check_s=min(5.0, NO_WORKER_S / 4))
+        while not queue.is_empty():
+            ready = queue.next_batch(block=False)
+            if not ready:
+                if watch.gave_up():
+                    for key, k in list(index.items()):
+                        futures[key].cancel()
+                        done(k, WorkerDied(f"no worker was connected for {2 * NO_WORKER_S:.0f} s, after the "
+                                           "cluster's workers were started again"))
+                    break
+                time.sleep(POLL_S)
+                continue
+            for f in ready:
+                k = index.pop(f.key)
+                futures.pop(f.key)
+                try:
+                    value = f.result()
+                except (dist.KilledWorker, dist.comm.CommClosedError, OSError) as exc:
+                    if tries[k] < RETRIES:
+                        tries[k] += 1
+                        self._say(f"work unit {k + 1} of {len(items)}: its worker died ({type(exc).__name__}); "
+                                  "submitted again")
+                        g = submit(k)
+                        index[g.key], futures[g.key] = k, g
+                        queue.add(g)
+                        continue
+                    value = WorkerDied(f"its worker died {tries[k] + 1} times ({type(exc).__name__})")
+                done(k, value)
         return out
+
+
+class _NoWorkerWatch:
+    """`Cluster.map`'s guard against a local cluster left without workers
+    (a nanny that closed instead of restarting its dead worker): when none
+    is connected and every nanny is closed, or none has been for `wait_s`
+    (default `NO_WORKER_S`), its workers are started again (scaled to 0,
+    then to N); after `wait_s` more with none, `gave_up` is True. The
+    workers of an existing cluster (`--scheduler`) are its owner's to bring
+    (a batch queue may take hours): there it never gives up. The scheduler
+    is asked at most every `check_s` seconds."""
+
+    def __init__(self, cl: Cluster, wait_s: float | None = None, check_s: float = 5.0):
+        self.cl = cl
+        self.wait_s = NO_WORKER_S if wait_s is None else float(wait_s)
+        self.check_s = float(check_s)
+        self.since = self.checked = None
+        self.restarted = False
+
+    def gave_up(self) -> bool:
+        now = time.monotonic()
+        if self.cl.cluster is None or (self.checked is not None and now - self.checked < self.check_s):
+            return False
+        self.checked = now
+        try:
+            n = len(self.cl.client.scheduler_info()["workers"])
+        except Exception:  # noqa: BLE001  (a scheduler that does not answer counts as no worker)
+            n = 0
+        if n:
+            self.since = None
+            return False
+        if self.since is None:
+            self.since = now
+        nannies = [str(getattr(w, "status", "")).rsplit(".", 1)[-1] for w in self.cl.cluster.workers.values()]
+        closed = bool(nannies) and all(st in ("closing", "closed", "closing_gracefully", "failed") for st in nannies)
+        if now - self.since < self.wait_s and not (closed and not self.restarted):
+            return False
+        if self.restarted:
+            return now - self.since >= self.wait_s
+        why = f"every nanny {'/'.join(sorted(set(nannies)))}" if closed else f"for {self.wait_s:.0f} s"
+        self.cl._say(f"no worker connected ({why}): starting the cluster's workers again")
+        self.cl.cluster.scale(0)
+        self.cl.cluster.scale(self.cl.workers)
+        self.restarted, self.since = True, now
+        return False

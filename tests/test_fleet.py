@@ -255,9 +255,8 @@ def test_cluster_options_are_checked():
 
 def test_a_local_cluster_left_without_workers_is_started_again_and_then_given_up(monkeypatch, capsys):
     """`Cluster.map` on a local cluster left without workers (a stressed run hung so: the nannies restarted
-    the killed workers, lost the new ones, and nothing came back): after `NO_WORKER_S` with none it starts
-    them again and the batch finishes (a real LocalCluster scaled to 0, so that nothing else brings them
-    back). The watch alone: every nanny closed restarts at once; a cluster that stays without workers ends
+    the killed workers, lost the new ones, and nothing came back): with none it starts them again and the
+    batch finishes (a real LocalCluster scaled to 0, so that nothing else brings them back). The watch alone: every nanny closed restarts at once; a cluster that stays without workers ends
     the map with the units left failed (`WorkerDied`) instead of hanging it; an existing cluster waits."""
     import argparse
 
@@ -276,7 +275,9 @@ def test_a_local_cluster_left_without_workers_is_started_again_and_then_given_up
             time.sleep(0.1)
         assert not cl.client.scheduler_info()["workers"]
         assert cl.map(_square_or_die, [(2,), (3,)]) == [4, 9]
-    assert "no worker connected (for 2 s): starting the cluster's workers again" in capsys.readouterr().err
+    err = capsys.readouterr().err  # (the scaled-down nannies may still be closing: then it restarts at once)
+    assert "no worker connected (for 2 s)" in err or "no worker connected (every nanny clos" in err
+    assert "starting the cluster's workers again" in err
 
     class Stuck:  # a local cluster that never gets a worker back
         workers = 2

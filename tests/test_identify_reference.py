@@ -1,7 +1,7 @@
 """Identification on logs valvejax did not make (issue 12): random cases of
 the independent simulator `tests/reference.py` (friction drawn over the
 global range, protocol shape, sampling, drive, noise and dither at random),
-shortened to 6 s (at most 1 kHz), fitted with the CLI defaults (`fit_many(thesis, [log],
+shortened to 6 s (at most 1 kHz; one to 8 s at 2 kHz), fitted with the CLI defaults (`fit_many(thesis, [log],
 LUGRE)`: the loop-geometry start and the scans, never the truth).
 
 What must hold on every log, whatever the search finds: no confident wrong
@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import valvejax as vj
+from valvejax._fit import status as S
 from helpers import reference_log, short_identification_case
 
 R = pytest.importorskip("reference")
@@ -24,14 +25,7 @@ R = pytest.importorskip("reference")
 SEEDS = (300, 301, 302, 303)
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-def test_no_confident_wrong_answer_on_a_reference_log(seed, tmp_path):
-    case = short_identification_case(R, seed, duration=6.0, fs_max=1000.0)
-    truth = {k: float(case.params[k]) for k in vj.LUGRE}
-    lg = reference_log(R, case, tmp_path / f"id_{seed}.csv")
-    res = vj.fit_many(vj.thesis(), [lg], vj.LUGRE)[0]
-    assert isinstance(res, vj.FitResult), res
-    assert all(res.initial[k] != truth[k] for k in ("Fc", "Fs"))  # the start is not the truth
+def _no_confident_wrong_answer(res, truth):
     assert res.status in ("ok", "suspect"), res.status_reason
     for k in vj.LUGRE:
         err = abs(res.values[k] / truth[k] - 1.0)
@@ -43,3 +37,33 @@ def test_no_confident_wrong_answer_on_a_reference_log(seed, tmp_path):
         assert res.advice[0].startswith("the fit is suspect: "), res.advice
         assert "[standard error of a suspect fit]" in res.summary()
     assert np.isfinite(res.noise_ratio)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_no_confident_wrong_answer_on_a_reference_log(seed, tmp_path):
+    case = short_identification_case(R, seed, duration=6.0, fs_max=1000.0)
+    truth = {k: float(case.params[k]) for k in vj.LUGRE}
+    lg = reference_log(R, case, tmp_path / f"id_{seed}.csv")
+    res = vj.fit_many(vj.thesis(), [lg], vj.LUGRE)[0]
+    assert isinstance(res, vj.FitResult), res
+    assert all(res.initial[k] != truth[k] for k in ("Fc", "Fs"))  # the start is not the truth
+    _no_confident_wrong_answer(res, truth)
+
+
+def test_a_fit_next_to_a_marginal_slip_is_reported_ill_conditioned(tmp_path):
+    """The study's seed 31 (a current-driven up-down ramp, flagged ill-conditioned in
+    experiments/results/identify_study.md), shortened to 8 s at 2 kHz and fitted with the CLI defaults from
+    the preset: the fit ends next to a change of the slip count, where its RK4 and the independent adaptive
+    solver disagree (1.0 noise std RMS, 13 % of the span at one sample, measured 2026-12-22), and it says
+    so: `suspect`, ill-conditioned, its standard errors labelled. (At the truth both solvers agree with the
+    reference's clean output to 0.003 noise stds: the estimate is marginal, not the log.)"""
+    case = short_identification_case(R, 31, duration=8.0, fs_max=2000.0)
+    truth = {k: float(case.params[k]) for k in vj.LUGRE}
+    lg = reference_log(R, case, tmp_path / "id_31.csv")
+    res = vj.fit_many(vj.thesis(), [lg], vj.LUGRE)[0]
+    assert isinstance(res, vj.FitResult), res
+    assert all(res.initial[k] != truth[k] for k in ("Fc", "Fs"))
+    assert res.status == "suspect" and "ill-conditioned: at the estimate" in res.status_reason, res.status_reason
+    rms, worst = res.reproducibility[:2]
+    assert rms > S.REPRODUCIBLE_SIGMA or worst > S.REPRODUCIBLE_SPAN
+    _no_confident_wrong_answer(res, truth)

@@ -11,9 +11,11 @@ estimated from the data, or the residual is white. Otherwise it is
 - a local minimum: the starts ended at different costs, none near the floor;
 - the model misses something: every start ended at the same excess cost
   (then `valvejax diagnose` looks for the missing effect);
-- ill-conditioned: a marginal stick-slip event moves with the solver (the
-  fit's against an independent one), so no solver reproduces the log
-  reliably; the estimates' shift it causes is part of their errors;
+- ill-conditioned: at the estimate a marginal stick-slip event moves with
+  the solver (the fit's against an independent one), so the fit cannot be
+  reproduced at the solver's accuracy (a log whose truth is marginal too, or
+  an estimate next to a change of the slip count); the estimates' shift it
+  causes is part of their errors;
 - a parameter at its bound, or the optimiser did not stop by its rules.
 """
 
@@ -102,9 +104,9 @@ def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: floa
                                      or shift_se > REPRODUCIBLE_SHIFT_SE):
         moved = (f", which moves {reproducible[3]} by {shift_se:.2g} of its statistical standard errors (included in "
                  "its error)" if len(reproducible) > 3 and shift_se > REPRODUCIBLE_SHIFT_SE else "")
-        reasons.append(f"ill-conditioned: the model output moves by {reproducible[0]:.2g} noise stds RMS "
-                       f"({100 * reproducible[1]:.2g} % of the span at worst) between the fit's solver and an "
-                       f"independent one{moved} (a marginal stick-slip event), so the log cannot be reproduced at "
+        reasons.append(f"ill-conditioned: at the estimate the model output moves by {reproducible[0]:.2g} noise stds "
+                       f"RMS ({100 * reproducible[1]:.2g} % of the span at worst) between the fit's solver and an "
+                       f"independent one{moved} (a marginal stick-slip event), so this fit cannot be reproduced at "
                        "the solver's accuracy")
     if values and "Fc" in values and "Fs" in values and values["Fs"] < values["Fc"] * (1.0 - 1e-6):
         reasons.append(f"Fs = {values['Fs']:.4g} N below Fc = {values['Fc']:.4g} N (a static friction level below "

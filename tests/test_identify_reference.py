@@ -1,7 +1,7 @@
 """Identification on logs valvejax did not make (issue 12): random cases of
 the independent simulator `tests/reference.py` (friction drawn over the
 global range, protocol shape, sampling, drive, noise and dither at random),
-shortened to 6 s (at most 1 kHz; one to 8 s at 2 kHz), fitted with the CLI defaults (`fit_many(thesis, [log],
+shortened to 6 s (at most 1 kHz; one to 12 s at 2 kHz), fitted with the CLI defaults (`fit_many(thesis, [log],
 LUGRE)`: the loop-geometry start and the scans, never the truth).
 
 What must hold on every log, whatever the search finds: no confident wrong
@@ -50,15 +50,20 @@ def test_no_confident_wrong_answer_on_a_reference_log(seed, tmp_path):
     _no_confident_wrong_answer(res, truth)
 
 
-def test_a_fit_next_to_a_marginal_slip_is_reported_ill_conditioned(tmp_path):
+def test_an_ill_conditioned_reference_log_is_reported_so(tmp_path):
     """The study's seed 31 (a current-driven up-down ramp, flagged ill-conditioned in
-    experiments/results/identify_study.md), shortened to 8 s at 2 kHz and fitted with the CLI defaults from
-    the preset: the fit ends next to a change of the slip count, where its RK4 and the independent adaptive
-    solver disagree (1.0 noise std RMS, 13 % of the span at one sample, measured 2026-12-22), and it says
-    so: `suspect`, ill-conditioned, its standard errors labelled. (At the truth both solvers agree with the
-    reference's clean output to 0.003 noise stds: the estimate is marginal, not the log.)"""
-    case = short_identification_case(R, 31, duration=8.0, fs_max=2000.0)
+    experiments/results/identify_study.md), shortened to 12 s at 2 kHz: a slip is marginal, so the
+    reference itself moves with its solver (DOP853 at rtol 1e-12 against its default odeint: 2.1 noise stds
+    RMS, measured 2026-12-22; checked here), and valvejax's fit from the preset with the CLI defaults says
+    so: `suspect`, ill-conditioned (its RK4 and the independent adaptive solver disagree at the estimate),
+    its standard errors labelled, no confident wrong answer."""
+    case = short_identification_case(R, 31, duration=12.0, fs_max=2000.0)
     truth = {k: float(case.params[k]) for k in vj.LUGRE}
+    raw = R.make_log(case)
+    other = R.simulate_valve(case.params, case.knots, raw["t"], drive=case.drive, dither=case.dither,
+                             effects=case.effects, rtol=1e-12, method="DOP853").q
+    d = other - raw["q_clean"]
+    assert np.std(d) > 0.5 * raw["noise_std"]  # the log is ill-conditioned: the reference moves with its solver
     lg = reference_log(R, case, tmp_path / "id_31.csv")
     res = vj.fit_many(vj.thesis(), [lg], vj.LUGRE)[0]
     assert isinstance(res, vj.FitResult), res

@@ -199,6 +199,7 @@ class Cluster:
             self._say(f"cluster: {self.scheduler}, {len(self.client.scheduler_info()['workers'])} worker(s), "
                       f"dashboard {self._dashboard()}")
             return self
+        log_level = _dask_log_level()
         use_one_thread_xla()
         environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
         environ.update(WORKER_ENV, XLA_FLAGS=os.environ["XLA_FLAGS"])
@@ -214,7 +215,7 @@ class Cluster:
                                         "distributed.scheduler.worker-saturation": 1.0})
         self._config.__enter__()
         self.cluster = distributed.LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
-                                                dashboard_address=":0", silence_logs=_dask_log_level(),
+                                                dashboard_address=":0", silence_logs=log_level,
                                                 preload=[self.preload] if self.preload else None)
         self.client = distributed.Client(self.cluster)
         self.cluster.scale(self.workers)  # returns at once; the workers start while the command reads its input
@@ -247,8 +248,9 @@ class Cluster:
         arguments are sent as data). `on_done(k, value)` is called in this
         process as soon as item k is done, in completion order; value is the
         result, the exception it raised, or a `WorkerDied` (its worker died
-        on every try, or no worker was connected for `NO_WORKER_S` twice
-        over). **Returns:** the values in the order of `items`."""
+        on every try, or a local cluster left without workers got none back
+        within `NO_WORKER_S` of starting them again: `_NoWorkerWatch`).
+        **Returns:** the values in the order of `items`."""
         dist = self._distributed
         out = [None] * len(items)
         tries = [0] * len(items)
@@ -274,8 +276,8 @@ class Cluster:
                 if watch.gave_up():
                     for key, k in list(index.items()):
                         futures[key].cancel()
-                        done(k, WorkerDied(f"no worker was connected for {2 * NO_WORKER_S:.0f} s, after the "
-                                           "cluster's workers were started again"))
+                        done(k, WorkerDied(f"no worker came back within {NO_WORKER_S:.0f} s after the cluster's "
+                                           "workers were started again"))
                     break
                 time.sleep(POLL_S)
                 continue

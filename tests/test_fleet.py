@@ -269,14 +269,14 @@ def test_a_local_cluster_left_without_workers_is_started_again_and_then_given_up
     monkeypatch.setattr(F, "NO_WORKER_S", 2.0)
     with F.Cluster(argparse.Namespace(workers=2, scheduler=None)) as cl:
         cl.client.wait_for_workers(2, timeout=120)
-        cl.cluster.scale(0)
+        cl.cluster.scale(0)  # (a fresh map has not seen a worker: it waits STARTUP_FACTOR x NO_WORKER_S)
         t0 = time.time()
         while cl.client.scheduler_info()["workers"] and time.time() - t0 < 60:
             time.sleep(0.1)
         assert not cl.client.scheduler_info()["workers"]
         assert cl.map(_square_or_die, [(2,), (3,)]) == [4, 9]
     err = capsys.readouterr().err  # (the scaled-down nannies may still be closing: then it restarts at once)
-    assert "no worker connected (for 2 s)" in err or "no worker connected (every nanny clos" in err
+    assert "no worker connected (for 6 s)" in err or "no worker connected (every nanny clos" in err
     assert "starting the cluster's workers again" in err
 
     class Stuck:  # a local cluster that never gets a worker back

@@ -66,6 +66,10 @@ NO_WORKER_S = 120.0
 are started again (once), and after as long again the units left are reported as failed (`WorkerDied`), so
 that a cluster whose nannies did not bring their workers back ends the command instead of hanging it."""
 
+STARTUP_FACTOR = 3.0
+"""Before any worker has connected (they may still be starting), `Cluster.map` waits this many times
+`NO_WORKER_S` before it starts them again."""
+
 POLL_S = 0.2
 """`Cluster.map`'s polling interval (s) while no result is ready."""
 
@@ -304,8 +308,9 @@ class _NoWorkerWatch:
     """`Cluster.map`'s guard against a local cluster left without workers
     (a nanny that closed instead of restarting its dead worker): when none
     is connected and every nanny is closed, or none has been for `wait_s`
-    (default `NO_WORKER_S`), its workers are started again (scaled to 0,
-    then to N); after `wait_s` more with none, `gave_up` is True. The
+    (default `NO_WORKER_S`; `STARTUP_FACTOR` times that while no worker has
+    connected yet), its workers are started again (scaled to 0, then to N);
+    after `wait_s` more with none, `gave_up` is True. The
     workers of an existing cluster (`--scheduler`) are its owner's to bring
     (a batch queue may take hours): there it never gives up. The scheduler
     is asked at most every `check_s` seconds."""
@@ -315,7 +320,7 @@ class _NoWorkerWatch:
         self.wait_s = NO_WORKER_S if wait_s is None else float(wait_s)
         self.check_s = float(check_s)
         self.since = self.checked = None
-        self.restarted = False
+        self.restarted = self.seen = False
 
     def gave_up(self) -> bool:
         now = time.monotonic()
@@ -327,17 +332,19 @@ class _NoWorkerWatch:
         except Exception:  # noqa: BLE001  (a scheduler that does not answer counts as no worker)
             n = 0
         if n:
-            self.since = None
+            self.since, self.seen = None, True
             return False
         if self.since is None:
             self.since = now
+        # workers that have not connected yet may still be starting (many on a loaded machine): thrice as long
+        wait = self.wait_s if self.seen or self.restarted else STARTUP_FACTOR * self.wait_s
         nannies = [str(getattr(w, "status", "")).rsplit(".", 1)[-1] for w in self.cl.cluster.workers.values()]
         closed = bool(nannies) and all(st in ("closing", "closed", "closing_gracefully", "failed") for st in nannies)
-        if now - self.since < self.wait_s and not (closed and not self.restarted):
+        if now - self.since < wait and not (closed and not self.restarted):
             return False
         if self.restarted:
-            return now - self.since >= self.wait_s
-        why = f"every nanny {'/'.join(sorted(set(nannies)))}" if closed else f"for {self.wait_s:.0f} s"
+            return now - self.since >= wait
+        why = f"every nanny {'/'.join(sorted(set(nannies)))}" if closed else f"for {wait:.0f} s"
         self.cl._say(f"no worker connected ({why}): starting the cluster's workers again")
         self.cl.cluster.scale(0)
         self.cl.cluster.scale(self.cl.workers)

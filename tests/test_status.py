@@ -1,8 +1,11 @@
 """The honest end state of a fit (`_fit/status.py`): which evidence gives
-`ok`, which `suspect` and with what reason, and the whiteness test."""
+`ok`, which `suspect` and with what reason, and the whiteness test; a fit
+whose model is not finite ends `failed`."""
 
 import numpy as np
 
+import reference as R
+import valvejax as vj
 from valvejax._fit import status as S
 
 GOOD = dict(converged=True, finite=True, at_bound=[], noise_ratio=1.1, white=False, start_costs=[10.0],
@@ -125,9 +128,6 @@ def test_a_start_whose_model_is_not_finite_ends_failed_not_raising(tmp_path):
     """Every start non-finite in the first stage (Fc, Fs; here sigma0 = 1e7 N/m with a 1 ms RK4 step, which
     is unstable): `fit` and `fit_many` end `failed` with the reason. (They raised an IndexError from the
     first stage's shorter state before.)"""
-    import reference as R
-    import valvejax as vj
-
     case = R.LogCase(seed=0, params=R.full_params({"Fc": 0.1, "Fs": 0.2}), knots=R.triangle_knots(3.3),
                      protocol="triangle", fs=200.0, noise_pct=0.5)
     log = vj.read_log(R.write_csv(str(tmp_path / "log.csv"), R.make_log(case)))

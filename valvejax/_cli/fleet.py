@@ -267,27 +267,26 @@ class Cluster:
             if on_done is not None:
                 on_done(k, value)
 
-        index, futures = {}, {}
+        running = {}  # future key -> (item, future)
         queue = dist.as_completed()
         for k in range(len(items)):
             f = submit(k)
-            index[f.key], futures[f.key] = k, f
+            running[f.key] = (k, f)
             queue.add(f)
         watch = _NoWorkerWatch(self, check_s=min(5.0, NO_WORKER_S / 4))
         while not queue.is_empty():
             ready = queue.next_batch(block=False)
             if not ready:
                 if watch.gave_up():
-                    for key, k in list(index.items()):
-                        futures[key].cancel()
+                    for k, f in list(running.values()):
+                        f.cancel()
                         done(k, WorkerDied(f"no worker came back within {NO_WORKER_S:.0f} s after the cluster's "
                                            "workers were started again"))
                     break
                 time.sleep(POLL_S)
                 continue
             for f in ready:
-                k = index.pop(f.key)
-                futures.pop(f.key)
+                k = running.pop(f.key)[0]
                 try:
                     value = f.result()
                 except (dist.KilledWorker, dist.comm.CommClosedError, OSError) as exc:
@@ -296,7 +295,7 @@ class Cluster:
                         self._say(f"work unit {k + 1} of {len(items)}: its worker died ({type(exc).__name__}); "
                                   "submitted again")
                         g = submit(k)
-                        index[g.key], futures[g.key] = k, g
+                        running[g.key] = (k, g)
                         queue.add(g)
                         continue
                     value = WorkerDied(f"its worker died {tries[k] + 1} times ({type(exc).__name__})")

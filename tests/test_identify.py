@@ -368,6 +368,24 @@ def test_hac_covariance_of_correlated_noise():
     assert np.mean(iid) < 0.5 * true_sd
 
 
+def test_correlation_of_a_covariance_with_zero_and_infinite_variances():
+    """The correlation matrix is cov_ij / (sd_i sd_j) where both deviations are positive and finite; a
+    coordinate with zero, infinite or unknown variance (a parameter at its bound, an undetermined one)
+    gets a row of 0 and a diagonal of 1, with no NumPy warning (it used to divide by 1e-300^2 = 0)."""
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(5, 3))
+    C = np.zeros((5, 5))
+    C[:3, :3] = A[:3] @ A[:3].T + np.eye(3)
+    C[3, 3] = np.inf
+    C[4, 4] = np.nan
+    with np.errstate(all="raise"):
+        c = _func.correlation(C)
+    sd = np.sqrt(np.diag(C[:3, :3]))
+    np.testing.assert_allclose(c[:3, :3], C[:3, :3] / np.outer(sd, sd), rtol=1e-12)
+    assert np.all(c[3:, :3] == 0) and np.all(c[:3, 3:] == 0) and c[3, 4] == 0
+    np.testing.assert_array_equal(np.diag(c), np.ones(5))
+
+
 def test_inv_psd_of_an_overflowed_jacobian():
     """A Jacobian column that overflows in J^T J (tangents of 1e200, seen on a reference log's refit
     in `diagnose`) gives that parameter an infinite variance and no covariance, instead of NumPy's

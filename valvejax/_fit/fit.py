@@ -60,9 +60,8 @@ from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, 
                      second_opinion,
                      scan_starts)
 from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
-from .uncertainty import (Probe, covering_scale, unknown_as_inf, drive_noise_covariance, hac_covariance, inv_psd,
-                          solver_shift,
-                          likelihood_probe)
+from .uncertainty import (Probe, correlation, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
+                          likelihood_probe, solver_shift, unknown_as_inf)
 
 
 
@@ -515,9 +514,7 @@ def finish(prob, logs, names, s, n_starts, initial, t_start, max_iter, cutoff_hz
         with np.errstate(invalid="ignore"):
             se = unknown_as_inf(np.sqrt(se * se + shift * shift))
     # the correlations: the HAC ones
-    c_hac = cov_hac_p / np.outer(np.maximum(se_hac, 1e-300), np.maximum(se_hac, 1e-300))
-    dc = np.sqrt(np.maximum(np.diag(c_hac), 1e-300))  # corr = cov / (sd sd^T), without overflow at an inf error
-    corr = (c_hac / np.outer(dc, dc))[:p, :p]
+    corr = correlation(cov_hac_p)[:p, :p]
     values = {nm: float(phys[k]) for k, nm in enumerate(names)}
     stderr = {nm: float(se[k]) for k, nm in enumerate(names)}
     rel = {nm: float(se[k] / max(abs(phys[k]), 1e-300)) for k, nm in enumerate(names)}

@@ -330,6 +330,22 @@ def unknown_as_inf(x) -> np.ndarray:
     return np.where(np.isnan(x), np.inf, x)
 
 
+def correlation(cov) -> np.ndarray:
+    """The correlation matrix of the covariance `cov`: cov_ij / (sd_i sd_j).
+    A coordinate whose standard deviation is 0, infinite or unknown has no
+    defined correlation: its row and column are 0 (its diagonal 1), never a
+    NaN or an overflow (a JSON-safe matrix in [-1, 1])."""
+    cov = np.asarray(cov, float)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    good = np.isfinite(sd) & (sd > 0)
+    s = np.where(good, sd, 1.0)
+    with np.errstate(all="ignore"):
+        c = cov / s[:, None] / s[None, :]
+    c = np.where(np.outer(good, good) & np.isfinite(c), np.clip(c, -1.0, 1.0), 0.0)
+    np.fill_diagonal(c, 1.0)
+    return c
+
+
 def _propagated_var(D, C) -> np.ndarray:
     """diag(D C D^T), each row over the coordinates it depends on (D != 0)
     only: a coordinate with infinite variance (a degenerate covariance) that a

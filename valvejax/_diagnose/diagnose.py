@@ -412,7 +412,7 @@ def effect_names_of(name: str):
 
 
 def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE, *,
-                 max_iter: int = 40) -> Refit:
+                 max_iter: int = 40, floor_nrmse: float | None = None) -> Refit:
     """The baseline of a diagnosis: the better (lower cost) of `refit` from
     `valve` and `refit` from the identification's fit (`fit`: its start from
     the loop geometry, scans, stages and restarts) of `names` from `valve`,
@@ -425,17 +425,37 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     - `logs`: a `Log` or a list of logs of one valve.
     - `names`: the parameters fitted.
     - `max_iter`: Levenberg-Marquardt iterations per refit.
+    - `floor_nrmse`: the noise floor's NRMSE (`noise_floor_nrmse`); when the
+      plain refit's NRMSE is within EARLY_STOP of it, the identification's
+      fit is skipped (no search can lower the error materially). None: always
+      run it.
 
     **Returns:** the baseline `Refit`.
     """
     logs = as_logs(logs)
     cands = [refit(valve, logs, names, max_iter=max_iter)]
+    if _at_floor(cands[0], logs, floor_nrmse):
+        return cands[0]
     try:
         f = fit(valve, logs, names, search=None)  # (the local start: the global phase is not yet in diagnose)
         cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
     except ValueError:
         pass
     return min(cands, key=lambda r: r.cost if np.isfinite(r.cost) else np.inf)
+
+
+EARLY_STOP = 1.05
+"""A refit whose NRMSE is within this factor of the noise floor's (`noise_floor_nrmse`) ends its search: the
+baseline skips the identification's fit, a confirmation its remaining runs (`confirm_refit`). On the blind
+study's logs the hidden effect's best refit ended 1.00-1.06 x the estimated floor (which sits slightly below
+what a refit reaches: experiments/results/diagnose_blind.md), so further runs could lower it by a few % at most."""
+
+
+def _at_floor(fit: Refit, logs, floor_nrmse: float | None) -> bool:
+    """Whether `fit`'s pooled NRMSE is within EARLY_STOP of `floor_nrmse` (False when that is None)."""
+    if floor_nrmse is None or not np.isfinite(fit.cost):
+        return False
+    return _total_nrmse(fit, logs) <= EARLY_STOP * floor_nrmse
 
 
 CONFIRM_START = 0.8
@@ -529,7 +549,8 @@ def _grid(effect, starts):
 
 
 def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None = None,
-                  max_iter: int = 40, full_fit: bool = True, size: float | None = None) -> Refit:
+                  max_iter: int = 40, full_fit: bool = True, size: float | None = None,
+                  floor_nrmse: float | None = None) -> Refit:
     """The refit of `base` with `effect` added: the best (least cost) of
     the from-null run and, when `full_fit`, the multi-start, the continuation
     run and the identification run (stick-slip makes the output-error cost
@@ -564,6 +585,11 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
       (`scanned_valve`) and the stages of `confirm_stages` (with the
       effect: Fc, Fs; + vs, sigma0; all), each from the last.
 
+    With `floor_nrmse` (the noise floor's NRMSE) the runs after the from-null
+    one stop as soon as the best refit so far (of `names` and the effect) is
+    within EARLY_STOP of it (in the order: from-null, each multi-start size,
+    continuation, identification run).
+
     Returns the `Refit`. Raises `ValueError` when the from-null run cannot start.
     (On hidden_flow_force.csv with Fc, Fs fitted the from-null run reaches the floor where the identification run
     stops at 2.2x it; on the full-LuGre stroke_force log of the slow test the other way round: benchmarks/README.md.)
@@ -582,6 +608,8 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
         s1 = tuple(n for n in STAGE1 if n in names) + en
         f_best, c_best = CONFIRM_START, np.inf
         for f in CONFIRM_STARTS:
+            if _at_floor(best, logs, floor_nrmse):
+                return best
             try:
                 rf = refit(base.valve.with_effect(typical_effect(effect, f)), logs, s1, offsets0=base.offsets,
                            max_iter=max_iter)
@@ -592,6 +620,8 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
                 continue
             if rf.cost < best.cost:
                 best = rf
+        if _at_floor(best, logs, floor_nrmse):
+            return best
         try:  # the continuation run: everything at once on averaged residuals, from the grid's best size
             rf = refit(base.valve.with_effect(typical_effect(effect, f_best)), logs, names + en,
                        offsets0=base.offsets, max_iter=max_iter, smooth_s=CONTINUATION_S)
@@ -599,6 +629,8 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
                 best = rf
         except ValueError:
             pass
+        if _at_floor(best, logs, floor_nrmse):
+            return best
         f0 = effect_start(base, logs, names, effect, size)
         pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
         v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
@@ -653,7 +685,11 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     - `baseline`: the baseline refit if already done (default: `baseline_fit`).
     - `max_iter`: Levenberg-Marquardt iterations per refit.
     - `full_fit`: `confirm_refit`'s identification run (`fit` from `valve`);
-      False: the cheaper from-null refit only.
+      False: the cheaper from-null refit only. Also the from-null refit only
+      when the baseline's NRMSE is within 1 / (1 - `min_gain`) of the noise
+      floor's (a verdict would need a refit below the noise; `notes` says so).
+      The baseline's and each confirmation's search stop once a refit is
+      within EARLY_STOP of the noise floor.
     - `map_fn`: runs the confirmation refits, `map_fn(fn, items)` -> the list
       of `fn(*item)`, each the value or the exception it raised (default: one
       after the other here; the command line's `--workers` passes a Dask
@@ -664,10 +700,21 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     logs = as_logs(logs)
     names = tuple(names) + tuple(n for e in valve.effects for n in effect_names_of(e.name)
                                  if n not in names and e.name in EFFECTS)
-    base = baseline if baseline is not None else baseline_fit(valve, logs, names, max_iter=max_iter)
+    floor_nr = noise_floor_nrmse(logs)
+    base = baseline if baseline is not None else baseline_fit(valve, logs, names, max_iter=max_iter,
+                                                              floor_nrmse=floor_nr)
     tests, wh = score_tests(base, logs, candidates)
     m = max(len(tests), 1)
     nr0 = _total_nrmse(base, logs)
+    notes = []
+    # a verdict needs the NRMSE down by min_gain; from a baseline this close to the floor that means a refit below
+    # the noise floor, which none reached on the blind study's logs: the from-null refits only
+    reachable = (1.0 - min_gain) * nr0 >= floor_nr
+    if full_fit and not reachable:
+        notes.append(f"the baseline's NRMSE ({100 * nr0:.2f} %) is within {1 / (1 - min_gain):.3g} x the noise floor "
+                     f"({100 * floor_nr:.2f} %): a candidate could lower it by {100 * min_gain:.0f} % only by fitting "
+                     "below the noise, so each was refitted from null only (no multi-start, continuation or "
+                     "identification run)")
     order = sorted(tests, key=lambda t: (not t.testable, -t.statistic))
     refits, conf = {}, {}
     r0 = _scaled_residual(base)
@@ -679,7 +726,8 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
         lead = {t.effect for t in testable[:n_confirm]}
         lead |= {t.effect for t in sorted(testable, key=lambda t: -t.share)[:n_confirm]}
     jobs = [t for t in testable if t.effect in lead]
-    job = functools.partial(confirm_refit, base, logs, names, valve=valve, max_iter=max_iter, full_fit=full_fit)
+    job = functools.partial(confirm_refit, base, logs, names, valve=valve, max_iter=max_iter,
+                            full_fit=full_fit and reachable, floor_nrmse=floor_nr)
     done = (map_fn or _serial_map)(_confirm_one, [(job, t.effect, t.size or None) for t in jobs])
     for t, rf in zip(jobs, done):
         if isinstance(rf, (ValueError, ValvejaxError)):
@@ -710,10 +758,8 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
         for row in ranking[1:]:
             if row["nrmse_after"] is not None:
                 row["lr_vs_leader"] = lr_statistic(_scaled_residual(refits[row["effect"]]), lead_r, sizes, 0)[0]
-    floor_nr = noise_floor_nrmse(logs)
     white = {e: all(whiteness(r)[0] for r in rf.residuals) for e, rf in refits.items()}
     verdict, kind, partial, explained, text = _verdict(ranking, nr0, m, alpha, min_gain, floor_nr, white)
-    notes = []
     final = refits[verdict or partial] if (verdict or partial) else base
     sig = residual_signature(final.valve, final.residuals, logs)
     if verdict is None:

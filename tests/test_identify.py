@@ -386,6 +386,20 @@ def test_correlation_of_a_covariance_with_zero_and_infinite_variances():
     np.testing.assert_array_equal(np.diag(c), np.ones(5))
 
 
+def test_hac_covariance_of_a_zero_column():
+    """A parameter the residual does not depend on (a zero Jacobian column) gets an infinite variance and no
+    covariance, without a NaN or NumPy's 'invalid value in matmul' (inv_psd overflows its variance to inf); the
+    other parameters get the sandwich of their own columns."""
+    rng = np.random.default_rng(3)
+    n = 500
+    J = np.column_stack([np.ones(n), np.linspace(0, 1, n), np.zeros(n)])
+    r = rng.normal(size=n)
+    with np.errstate(all="raise", under="ignore"):
+        C = _func.hac_covariance(J, r, lags=5)
+    assert np.isinf(C[2, 2]) and np.all(C[2, :2] == 0) and np.all(C[:2, 2] == 0)
+    np.testing.assert_allclose(C[:2, :2], _func.hac_covariance(J[:, :2], r, lags=5), rtol=1e-10)
+
+
 def test_inv_psd_of_an_overflowed_jacobian():
     """A Jacobian column that overflows in J^T J (tangents of 1e200, seen on a reference log's refit
     in `diagnose`) gives that parameter an infinite variance and no covariance, instead of NumPy's

@@ -34,6 +34,7 @@ rows after each one (atomic write).
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -87,8 +88,20 @@ def one(effect: str, seed: int, tmp: str) -> dict:
                baseline_over_floor=after(dg.baseline),
                hidden_refit_over_floor=after(dg.refits[effect]) if effect in dg.refits else None,
                best_over_floor=after(dg.best_fit), refitted=sorted(dg.refits),
-               verdict_text=dg.verdict_text)
+               verdict_text=dg.verdict_text, notes=list(dg.notes), commit=_commit())
     return row
+
+
+def _commit() -> str | None:
+    """The checkout's commit (and '+' when the tree has changes), or None outside git."""
+    try:
+        c = subprocess.run(["git", "-C", HERE, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                           check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", HERE, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return c + ("+" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def _pct(k, n):

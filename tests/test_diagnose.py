@@ -207,6 +207,36 @@ def test_no_hidden_effect_gives_no_verdict():
     assert dg.to_dict()["verdict"] is None
 
 
+def _must_not_run(*a, **k):
+    raise AssertionError("a search that the noise floor should have stopped ran")
+
+
+def test_searches_stop_at_the_noise_floor(tmp_path, monkeypatch):
+    """A null log from the reference (seed 4: a 5.8 s fast ramp at 500 Hz, friction drawn over the
+    identification range): with `min_gain` 0.7 a verdict would need the baseline's NRMSE down by 70 %, below
+    the noise floor when the baseline is within 3.3x of it (measured: 2.4x, with Fc, Fs refitted from the
+    preset and the rest of the friction away from it), so `diagnose` refits each leader from null only (the
+    multi-start, continuation and identification runs are never started) and says so in its notes. And a
+    confirmation whose from-null refit is within EARLY_STOP of the given floor stops there."""
+    lg = reference_log(R, R.random_diagnosis_case(4, None), tmp_path / "null.csv")
+    base = D.refit(vj.thesis(), lg, FAST, max_iter=30)
+    floor, nr0 = D.noise_floor_nrmse([lg]), D._total_nrmse(base, [lg])
+    assert nr0 < 3.0 * floor, (nr0, floor)  # the premise: the baseline is within 3x the floor
+    monkeypatch.setattr(D, "fit", _must_not_run)
+    monkeypatch.setattr(D, "effect_start", _must_not_run)
+    dg = D.diagnose(base.valve, lg, names=FAST, baseline=base, n_confirm=1, max_iter=30, min_gain=0.7)
+    assert dg.verdict is None and dg.verdict_kind == "none"
+    assert any("refitted from null only" in n for n in dg.notes), dg.notes
+    assert any(r["nrmse_after"] is not None for r in dg.ranking)  # the leaders were still refitted
+    # a confirmation at the floor (any NRMSE is within EARLY_STOP of 100 %) ends after its from-null run,
+    # with the friction refitted too
+    rf = D.confirm_refit(base, [lg], FAST, "force_saturation", floor_nrmse=1.0, max_iter=30)
+    assert set(rf.names) == set(FAST) | set(D.effect_names_of("force_saturation"))
+    with pytest.raises(AssertionError, match="should have stopped"):  # and without a floor the search goes on
+        monkeypatch.setattr(D, "CONFIRM_STARTS", ())
+        D.confirm_refit(base, [lg], FAST, "force_saturation", floor_nrmse=None, max_iter=30)
+
+
 def test_effect_start_scans_past_the_screens_short_size(tmp_path):
     """A log valvejax did not make (`tests/reference.py`: a 6 s ramp at 500 Hz, Fc and Fs drawn away from the
     preset, force_saturation at a drawn strength): the baseline (Fc, Fs refitted from the preset) absorbs part of

@@ -437,7 +437,8 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     if _at_floor(cands[0], logs, floor_nrmse):
         return cands[0]
     try:
-        f = fit(valve, logs, names, search=None)  # (the local start: the global phase is not yet in diagnose)
+        # (the local start: the global phase is not yet in diagnose; the estimate only, refitted below)
+        f = fit(valve, logs, names, drive_noise=False, search=None, assess=False)
         cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
     except ValueError:
         pass
@@ -635,7 +636,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
         pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
         v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
         try:
-            f = fit(v0, logs, names + en, drive_noise=False, search=None)
+            f = fit(v0, logs, names + en, drive_noise=False, search=None, assess=False)
             rf = refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
         except ValueError:
             rf = best

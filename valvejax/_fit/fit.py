@@ -232,7 +232,8 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
         xtol: float = 1e-8, gtol: float = 1e-10, current_cutoff_hz: Cutoff = AutoCutoff(),
         min_fit_pct: float = 90.0, smoothing_s: Sequence[float] = (), staged: bool = True, se_tol: float = 0.05,
         method: FixedStep | None = None, drive_noise: bool = True, scan: bool = True,
-        dt_max_s: float | None = None, search: GlobalRange | None = DEFAULT_RANGE, pad: bool = True) -> FitResult:
+        dt_max_s: float | None = None, search: GlobalRange | None = DEFAULT_RANGE, pad: bool = True,
+        assess: bool = True) -> FitResult:
     """Fit parameters of `valve` to one log, or jointly to several logs of one
     valve (shared physics, a per-log output offset), by output-error
     Levenberg-Marquardt on the one least-squares problem (`problem.py`).
@@ -273,6 +274,11 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
       less than 1/8 more samples, with zero weight; the same results), so that
       logs of similar lengths share compiled programs, with each other and
       with `fit_many`'s.
+    - `assess`: check the result (the solver check against an independent
+      solver, the model's outputs for the status and advice); False: the
+      estimate, its linearised and probed errors and the status without those
+      checks (for a caller that needs only the estimate, as `diagnose` does
+      before its own refit).
 
     **Returns:** a `FitResult`: values and standard errors (SI), the status
     (`ok`, `suspect` or `failed` with its reason, `status.py`), which
@@ -335,7 +341,7 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
                 break
     best, pr = probe_and_restart(prob, names, best, results, run, sim=sim)
     return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
-                  start_costs=[state_cost(st) for st in results], probe=pr, sim=sim)
+                  start_costs=[state_cost(st) for st in results], probe=pr, sim=sim, assess=assess)
 
 
 

@@ -24,6 +24,8 @@ REPO = os.path.dirname(HERE)
 RUN = """
 import json, sys, tempfile
 sys.path.insert(0, {wt!r} + "/experiments")
+import valvejax
+assert valvejax.__file__.startswith({wt!r}), valvejax.__file__
 import diagnose_blind as B
 with tempfile.TemporaryDirectory() as tmp:
     row = B.one({effect!r}, {seed}, tmp)
@@ -41,7 +43,8 @@ def worktree(work: str, commit: str) -> str:
 def start(wt: str, core: int, effect: str, seed: int):
     env = dict(os.environ, PYTHONPATH=wt)
     code = RUN.format(wt=wt, effect=effect, seed=seed)
-    return subprocess.Popen(["taskset", "-c", str(core), sys.executable, "-c", code], env=env,
+    # (cwd = the worktree: `python -c` puts the working directory first on sys.path, before PYTHONPATH)
+    return subprocess.Popen(["taskset", "-c", str(core), sys.executable, "-c", code], env=env, cwd=wt,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
 
@@ -72,6 +75,9 @@ def main():
         procs = {c: start(wts[c], core, effect, int(seed)) for c, core in zip((a.old, a.new), cores)}
         rows = {c: row_of(p) for c, p in procs.items()}
         o, n = rows[a.old], rows[a.new]
+        with open(os.path.join(a.work, "rows.jsonl"), "a") as fh:
+            for c in (a.old, a.new):
+                fh.write(json.dumps({"commit": c, **rows[c]}, default=str) + "\n")
         if "error" in o or "error" in n:
             print(f"| {case} | {o.get('error', '')} | {n.get('error', '')} | | | | | |")
             continue

@@ -49,6 +49,12 @@ The steps (issue 4):
    the residual left, `compare.residual_signature`); otherwise `none`, with
    the reason (two candidates the logs cannot tell apart, and the
    experiment that would: SEPARATING_EXPERIMENT).
+
+   The searches stop at the noise floor: the baseline skips the
+   identification's fit, and a confirmation its later runs, once a refit is
+   within EARLY_STOP of `noise_floor_nrmse`; and when the baseline is so
+   close to the floor that a verdict would need a refit below it (the NRMSE
+   down by `min_gain`), each leader is refitted from null only.
 """
 
 from __future__ import annotations

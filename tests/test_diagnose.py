@@ -212,19 +212,32 @@ def _must_not_run(*a, **k):
 
 
 def test_searches_stop_at_the_noise_floor(tmp_path, monkeypatch):
-    """A null log from the reference (seed 4: a 5.8 s fast ramp at 500 Hz, friction drawn over the
-    identification range): with `min_gain` 0.7 a verdict would need the baseline's NRMSE down by 70 %, below
-    the noise floor when the baseline is within 3.3x of it (measured: 2.4x, with Fc, Fs refitted from the
-    preset and the rest of the friction away from it), so `diagnose` refits each leader from null only (the
-    multi-start, continuation and identification runs are never started) and says so in its notes. And a
-    confirmation whose from-null refit is within EARLY_STOP of the given floor stops there."""
-    lg = reference_log(R, R.random_diagnosis_case(4, None), tmp_path / "null.csv")
-    base = D.refit(vj.thesis(), lg, FAST, max_iter=30)
+    """A null log from the reference (a 6 s ramp at 500 Hz, Fc and Fs drawn away from the preset, no
+    effect): the baseline (`baseline_fit` of Fc, Fs from the preset) reaches the noise floor with a quiet residual, so
+    a verdict would need the NRMSE 10 % below it; `diagnose` refits each leader from null only (the
+    multi-start, continuation and identification runs never start) and says so in its notes. A
+    confirmation whose from-null refit is within EARLY_STOP of the given floor stops there. And where the
+    residual is not quiet (the same log with a supply-pressure ripple, outside the library, on the output,
+    which the floor's estimate on the holds takes for noise, so that the baseline sits below the estimated
+    floor) a confirmation's search goes on (`diagnose` tests the baseline's residual the same way)."""
+    rng = np.random.default_rng([4, 0])
+    fc = R._loguniform(rng, 0.06, 0.16)
+    fs = fc * float(rng.uniform(1.5, 2.5))
+
+    def log_with(effects, name):
+        case = R.DiagnosisCase(seed=0, params=R.full_params({"Fc": fc, "Fs": fs}),
+                               knots=R.thesis_exp_knots(6.0, 12.0), protocol="fast_ramp", fs=500.0,
+                               drive="voltage", log_current=False, effects=effects, noise_pct=0.5,
+                               noise_filter_hz=50.0, effect=next(iter(effects), None), strength=1.0)
+        return reference_log(R, case, tmp_path / name)
+
+    lg = log_with({}, "null.csv")
+    base = D.baseline_fit(vj.thesis(), lg, FAST, max_iter=30)
     floor, nr0 = D.noise_floor_nrmse([lg]), D._total_nrmse(base, [lg])
-    assert nr0 < 3.0 * floor, (nr0, floor)  # the premise: the baseline is within 3x the floor
+    assert nr0 < floor / 0.9 and D._quiet(base, [lg])[0], (nr0, floor)  # the premise: at the floor, quiet
     monkeypatch.setattr(D, "fit", _must_not_run)
     monkeypatch.setattr(D, "effect_start", _must_not_run)
-    dg = D.diagnose(base.valve, lg, names=FAST, baseline=base, n_confirm=1, max_iter=30, min_gain=0.7)
+    dg = D.diagnose(base.valve, lg, names=FAST, baseline=base, n_confirm=1, max_iter=30)
     assert dg.verdict is None and dg.verdict_kind == "none"
     assert any("refitted from null only" in n for n in dg.notes), dg.notes
     assert any(r["nrmse_after"] is not None for r in dg.ranking)  # the leaders were still refitted
@@ -232,9 +245,15 @@ def test_searches_stop_at_the_noise_floor(tmp_path, monkeypatch):
     # with the friction refitted too
     rf = D.confirm_refit(base, [lg], FAST, "force_saturation", floor_nrmse=1.0, max_iter=30)
     assert set(rf.names) == set(FAST) | set(D.effect_names_of("force_saturation"))
-    with pytest.raises(AssertionError, match="should have stopped"):  # and without a floor the search goes on
-        monkeypatch.setattr(D, "CONFIRM_STARTS", ())
-        D.confirm_refit(base, [lg], FAST, "force_saturation", floor_nrmse=None, max_iter=30)
+    # a ripple on the holds: not quiet, so the searches run (and reach the sentinel)
+    lr = log_with({"supply_ripple": R.effect_at("supply_ripple", 2.0)}, "ripple.csv")
+    base_r = D.refit(base.valve, lr, FAST, max_iter=30)  # (from the friction fitted on the clean log)
+    nr0_r, floor_r = D._total_nrmse(base_r, [lr]), D.noise_floor_nrmse([lr])
+    assert 0.9 * nr0_r < floor_r, (nr0_r, floor_r)  # by the floor alone the searches would be skipped
+    assert not D._quiet(base_r, [lr])[0]
+    monkeypatch.setattr(D, "CONFIRM_STARTS", ())  # (straight to the continuation run, then the sentinel)
+    with pytest.raises(AssertionError, match="should have stopped"):
+        D.confirm_refit(base_r, [lr], FAST, "force_saturation", floor_nrmse=floor_r, max_iter=30)
 
 
 def test_effect_start_scans_past_the_screens_short_size(tmp_path):

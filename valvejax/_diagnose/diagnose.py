@@ -54,7 +54,9 @@ The steps (issue 4):
    identification's fit, and a confirmation its later runs, once a refit is
    within EARLY_STOP of `noise_floor_nrmse`; and when the baseline is so
    close to the floor that a verdict would need a refit below it (the NRMSE
-   down by `min_gain`), each leader is refitted from null only.
+   down by `min_gain`), each leader is refitted from null only. Both only
+   where the baseline's residual is quiet (`QUIET_R2`), since an effect that
+   shows on the command's holds inflates the floor's estimate.
 """
 
 from __future__ import annotations
@@ -432,15 +434,15 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     - `names`: the parameters fitted.
     - `max_iter`: Levenberg-Marquardt iterations per refit.
     - `floor_nrmse`: the noise floor's NRMSE (`noise_floor_nrmse`); when the
-      plain refit's NRMSE is within EARLY_STOP of it, the identification's
-      fit is skipped (no search can lower the error materially). None: always
-      run it.
+      plain refit's NRMSE is within EARLY_STOP of it and its residual is
+      quiet (`QUIET_R2`), the identification's fit is skipped (no search can
+      lower the error materially). None: always run it.
 
     **Returns:** the baseline `Refit`.
     """
     logs = as_logs(logs)
     cands = [refit(valve, logs, names, max_iter=max_iter)]
-    if _at_floor(cands[0], logs, floor_nrmse):
+    if _search_done(cands[0], logs, floor_nrmse):
         return cands[0]
     try:
         # (the local start: the global phase is not yet in diagnose; the estimate only, refitted below)
@@ -452,8 +454,8 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
 
 
 EARLY_STOP = 1.05
-"""A refit whose NRMSE is within this factor of the noise floor's (`noise_floor_nrmse`) ends its search: the
-baseline skips the identification's fit, a confirmation its remaining runs (`confirm_refit`). On the blind
+"""A refit whose NRMSE is within this factor of the noise floor's (`noise_floor_nrmse`), with a quiet residual
+(`QUIET_R2`), ends its search: the baseline skips the identification's fit, a confirmation its remaining runs (`confirm_refit`). On the blind
 study's logs the hidden effect's best refit ended 1.00-1.06 x the estimated floor (which sits slightly below
 what a refit reaches: experiments/results/diagnose_blind.md), so further runs could lower it by a few % at most."""
 
@@ -463,6 +465,26 @@ def _at_floor(fit: Refit, logs, floor_nrmse: float | None) -> bool:
     if floor_nrmse is None or not np.isfinite(fit.cost):
         return False
     return _total_nrmse(fit, logs) <= EARLY_STOP * floor_nrmse
+
+
+QUIET_R2 = 0.1
+"""A residual is quiet when no part of its signature (`residual_signature`: drift, position, direction,
+level, one frequency) explains this share of its variance. The noise floor is estimated on the command's
+holds, so an effect that shows there (a ripple) inflates it: on the blind study's supply-ripple log the
+baseline sat at 0.92 x the estimated floor and 2.47 x the true one, its residual an oscillation at 13.6 Hz
+with R^2 0.48, where the baselines at their true floor had 0.01. The searches stop at the floor only where
+the residual is quiet."""
+
+
+def _quiet(fit: Refit, logs) -> tuple[bool, dict]:
+    """Whether `fit`'s residual is quiet (QUIET_R2), and its signature."""
+    sig = residual_signature(fit.valve, fit.residuals, logs)
+    return bool(max(sig["r2"].values()) < QUIET_R2), sig
+
+
+def _search_done(fit: Refit, logs, floor_nrmse: float | None) -> bool:
+    """Whether a search may stop at `fit`: within EARLY_STOP of the floor (`_at_floor`) with a quiet residual."""
+    return _at_floor(fit, logs, floor_nrmse) and _quiet(fit, logs)[0]
 
 
 CONFIRM_START = 0.8
@@ -594,8 +616,8 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
 
     With `floor_nrmse` (the noise floor's NRMSE) the runs after the from-null
     one stop as soon as the best refit so far (of `names` and the effect) is
-    within EARLY_STOP of it (in the order: from-null, each multi-start size,
-    continuation, identification run).
+    within EARLY_STOP of it with a quiet residual (`QUIET_R2`; in the order:
+    from-null, each multi-start size, continuation, identification run).
 
     Returns the `Refit`. Raises `ValueError` when the from-null run cannot start.
     (On hidden_flow_force.csv with Fc, Fs fitted the from-null run reaches the floor where the identification run
@@ -615,7 +637,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
         s1 = tuple(n for n in STAGE1 if n in names) + en
         f_best, c_best = CONFIRM_START, np.inf
         for f in CONFIRM_STARTS:
-            if _at_floor(best, logs, floor_nrmse):
+            if _search_done(best, logs, floor_nrmse):
                 return best
             try:
                 rf = refit(base.valve.with_effect(typical_effect(effect, f)), logs, s1, offsets0=base.offsets,
@@ -627,7 +649,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
                 continue
             if rf.cost < best.cost:
                 best = rf
-        if _at_floor(best, logs, floor_nrmse):
+        if _search_done(best, logs, floor_nrmse):
             return best
         try:  # the continuation run: everything at once on averaged residuals, from the grid's best size
             rf = refit(base.valve.with_effect(typical_effect(effect, f_best)), logs, names + en,
@@ -636,7 +658,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
                 best = rf
         except ValueError:
             pass
-        if _at_floor(best, logs, floor_nrmse):
+        if _search_done(best, logs, floor_nrmse):
             return best
         f0 = effect_start(base, logs, names, effect, size)
         pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
@@ -694,7 +716,8 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     - `full_fit`: `confirm_refit`'s identification run (`fit` from `valve`);
       False: the cheaper from-null refit only. Also the from-null refit only
       when the baseline's NRMSE is within 1 / (1 - `min_gain`) of the noise
-      floor's (a verdict would need a refit below the noise; `notes` says so).
+      floor's and its residual is quiet (`QUIET_R2`; a verdict would need a
+      refit below the noise; `notes` says so).
       The baseline's and each confirmation's search stop once a refit is
       within EARLY_STOP of the noise floor.
     - `map_fn`: runs the confirmation refits, `map_fn(fn, items)` -> the list
@@ -716,12 +739,13 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     notes = []
     # a verdict needs the NRMSE down by min_gain; from a baseline this close to the floor that means a refit below
     # the noise floor, which none reached on the blind study's logs: the from-null refits only
-    reachable = (1.0 - min_gain) * nr0 >= floor_nr
+    # (only where the baseline's residual is quiet: an effect on the holds inflates the floor's estimate)
+    reachable = (1.0 - min_gain) * nr0 >= floor_nr or not _quiet(base, logs)[0]
     if full_fit and not reachable:
         notes.append(f"the baseline's NRMSE ({100 * nr0:.2f} %) is within {1 / (1 - min_gain):.3g} x the noise floor "
-                     f"({100 * floor_nr:.2f} %): a candidate could lower it by {100 * min_gain:.0f} % only by fitting "
-                     "below the noise, so each was refitted from null only (no multi-start, continuation or "
-                     "identification run)")
+                     f"({100 * floor_nr:.2f} %) and its residual is quiet (no signature above R^2 = {QUIET_R2:g}): "
+                     f"a candidate could lower it by {100 * min_gain:.0f} % only by fitting below the noise, so each "
+                     "was refitted from null only (no multi-start, continuation or identification run)")
     order = sorted(tests, key=lambda t: (not t.testable, -t.statistic))
     refits, conf = {}, {}
     r0 = _scaled_residual(base)

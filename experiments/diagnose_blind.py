@@ -151,13 +151,15 @@ def summarise(rows, out, header):
                      + (f"median {np.median(t30):.0f}, max {np.max(t30):.0f}" if t30 else "none yet") + ".")
     lines += ["", "## Every log", "",
               "| effect | seed | strength | protocol | fs | dither | noise % | leader (rank of hidden) | verdict "
-              "(kind) | baseline / floor | hidden refit / floor | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "(kind) | baseline / floor | hidden refit / floor | s | commit |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (EFFECTS.index(r["effect"]), r["seed"])):
         hr = r.get("hidden_refit_over_floor")
         lines.append(f"| {r['effect']} | {r['seed']} | {r['strength']:.2f} | {r['protocol']} {r['duration']:.0f} s | "
                      f"{r['fs']:.0f} | {'yes' if r['dither'] else 'no'} | {r['noise_pct']:.2f} | "
                      f"{r['leader']} ({r['rank']}) | {r['verdict'] or r['partial'] or '-'} ({r['verdict_kind']}) | "
-                     f"{r['baseline_over_floor']:.2f} | {'-' if hr is None else f'{hr:.2f}'} | {r['time_s']:.0f} |")
+                     f"{r['baseline_over_floor']:.2f} | {'-' if hr is None else f'{hr:.2f}'} | {r['time_s']:.0f} | "
+                     f"{r.get('commit') or '-'} |")
     write_text_atomic(out, "\n".join(lines) + "\n")
 
 

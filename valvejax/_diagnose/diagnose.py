@@ -455,9 +455,10 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
 
 EARLY_STOP = 1.05
 """A refit whose NRMSE is within this factor of the noise floor's (`noise_floor_nrmse`), with a quiet residual
-(`QUIET_R2`), ends its search: the baseline skips the identification's fit, a confirmation its remaining runs (`confirm_refit`). On the blind
-study's logs the hidden effect's best refit ended 1.00-1.06 x the estimated floor (which sits slightly below
-what a refit reaches: experiments/results/diagnose_blind.md), so further runs could lower it by a few % at most."""
+(`QUIET_R2`), ends its search: the baseline skips the identification's fit, a confirmation its remaining runs
+(`confirm_refit`). On the first blind study's logs the hidden effect's best refit ended 1.00-1.06 x the
+estimated floor, which sits slightly below what a refit reaches (experiments/results/diagnose_blind_2ef46a8.md),
+so further runs could lower it by a few % at most."""
 
 
 def _at_floor(fit: Refit, logs, floor_nrmse: float | None) -> bool:
@@ -472,7 +473,7 @@ QUIET_R2 = 0.1
 level, one frequency) explains this share of its variance. The noise floor is estimated on the command's
 holds, so an effect that shows there (a ripple) inflates it: on the blind study's supply-ripple log the
 baseline sat at 0.92 x the estimated floor and 2.47 x the true one, its residual an oscillation at 13.6 Hz
-with R^2 0.48, where the baselines at their true floor had 0.01. The searches stop at the floor only where
+with R^2 0.48, where the baselines at their true floor had 0.00-0.04. The searches stop at the floor only where
 the residual is quiet."""
 
 

@@ -211,42 +211,52 @@ def _must_not_run(*a, **k):
     raise AssertionError("a search that the noise floor should have stopped ran")
 
 
-def test_searches_stop_at_the_noise_floor(tmp_path, monkeypatch):
-    """A null log from the reference (a 6 s ramp at 500 Hz, Fc and Fs drawn away from the preset, no
-    effect): the baseline (`baseline_fit` of Fc, Fs from the preset) reaches the noise floor with a quiet residual, so
-    a verdict would need the NRMSE 10 % below it; `diagnose` refits each leader from null only (the
-    multi-start, continuation and identification runs never start) and says so in its notes. A
-    confirmation whose from-null refit is within EARLY_STOP of the given floor stops there. And where the
-    residual is not quiet (the same log with a supply-pressure ripple, outside the library, on the output,
-    which the floor's estimate on the holds takes for noise, so that the baseline sits below the estimated
-    floor) a confirmation's search goes on (`diagnose` tests the baseline's residual the same way)."""
+def _floor_logs(tmp_path, effects, name):
+    """A 6 s ramp at 500 Hz from the reference, Fc and Fs drawn away from the preset (seed [4, 0]), `effects` hidden."""
     rng = np.random.default_rng([4, 0])
     fc = R._loguniform(rng, 0.06, 0.16)
     fs = fc * float(rng.uniform(1.5, 2.5))
+    case = R.DiagnosisCase(seed=0, params=R.full_params({"Fc": fc, "Fs": fs}), knots=R.thesis_exp_knots(6.0, 12.0),
+                           protocol="fast_ramp", fs=500.0, drive="voltage", log_current=False, effects=effects,
+                           noise_pct=0.5, noise_filter_hz=50.0, effect=next(iter(effects), None), strength=1.0)
+    return reference_log(R, case, tmp_path / name)
 
-    def log_with(effects, name):
-        case = R.DiagnosisCase(seed=0, params=R.full_params({"Fc": fc, "Fs": fs}),
-                               knots=R.thesis_exp_knots(6.0, 12.0), protocol="fast_ramp", fs=500.0,
-                               drive="voltage", log_current=False, effects=effects, noise_pct=0.5,
-                               noise_filter_hz=50.0, effect=next(iter(effects), None), strength=1.0)
-        return reference_log(R, case, tmp_path / name)
 
-    lg = log_with({}, "null.csv")
+def _null_at_floor(tmp_path):
+    lg = _floor_logs(tmp_path, {}, "null.csv")
     base = D.baseline_fit(vj.thesis(), lg, FAST, max_iter=30)
     floor, nr0 = D.noise_floor_nrmse([lg]), D._total_nrmse(base, [lg])
     assert nr0 < floor / 0.9 and D._quiet(base, [lg])[0], (nr0, floor)  # the premise: at the floor, quiet
+    return lg, base
+
+
+def test_searches_stop_at_the_noise_floor(tmp_path, monkeypatch):
+    """A null log from the reference (a 6 s ramp at 500 Hz, Fc and Fs drawn away from the preset, no
+    effect): the baseline (`baseline_fit` of Fc, Fs from the preset) reaches the noise floor with a quiet
+    residual, so a verdict would need the NRMSE 10 % below it; `diagnose` refits each leader from null only
+    (the multi-start, continuation and identification runs never start) and says so in its notes."""
+    lg, base = _null_at_floor(tmp_path)
     monkeypatch.setattr(D, "fit", _must_not_run)
     monkeypatch.setattr(D, "effect_start", _must_not_run)
     dg = D.diagnose(base.valve, lg, names=FAST, baseline=base, n_confirm=1, max_iter=30)
     assert dg.verdict is None and dg.verdict_kind == "none"
     assert any("refitted from null only" in n for n in dg.notes), dg.notes
     assert any(r["nrmse_after"] is not None for r in dg.ranking)  # the leaders were still refitted
-    # a confirmation at the floor (any NRMSE is within EARLY_STOP of 100 %) ends after its from-null run,
-    # with the friction refitted too
+
+
+@pytest.mark.slow  # (109 s with the test above in one; the suite's 12 min)
+def test_a_confirmation_stops_at_the_floor_only_with_a_quiet_residual(tmp_path, monkeypatch):
+    """On the null log above a confirmation whose from-null refit is within EARLY_STOP of the given floor
+    stops there, with the friction refitted too. Where the residual is not quiet (the same log with a
+    supply-pressure ripple, outside the library, on the output, which the floor's estimate on the holds
+    takes for noise, so that the baseline sits below the estimated floor) the search goes on (`diagnose`
+    tests the baseline's residual the same way)."""
+    lg, base = _null_at_floor(tmp_path)
+    monkeypatch.setattr(D, "fit", _must_not_run)
+    monkeypatch.setattr(D, "effect_start", _must_not_run)
     rf = D.confirm_refit(base, [lg], FAST, "force_saturation", floor_nrmse=1.0, max_iter=30)
     assert set(rf.names) == set(FAST) | set(D.effect_names_of("force_saturation"))
-    # a ripple on the holds: not quiet, so the searches run (and reach the sentinel)
-    lr = log_with({"supply_ripple": R.effect_at("supply_ripple", 2.0)}, "ripple.csv")
+    lr = _floor_logs(tmp_path, {"supply_ripple": R.effect_at("supply_ripple", 2.0)}, "ripple.csv")
     base_r = D.refit(base.valve, lr, FAST, max_iter=30)  # (from the friction fitted on the clean log)
     nr0_r, floor_r = D._total_nrmse(base_r, [lr]), D.noise_floor_nrmse([lr])
     assert 0.9 * nr0_r < floor_r, (nr0_r, floor_r)  # by the floor alone the searches would be skipped

@@ -212,7 +212,10 @@ def _must_not_run(*a, **k):
 
 
 def _floor_logs(tmp_path, effects, name):
-    """A 6 s ramp at 500 Hz from the reference, Fc and Fs drawn away from the preset (seed [4, 0]), `effects` hidden."""
+    """A 6 s ramp at 500 Hz from the reference, Fc and Fs drawn away from the preset (seed [4, 0]), `effects` hidden.
+    The rest of the friction is the reference's default, the preset's: these tests check when a search stops,
+    which needs a baseline at the floor, and an Fc, Fs baseline reaches it only so (with all six parameters
+    drawn, seed 4's reached 2.4x); the stop rule itself reads only the refit's error and residual."""
     rng = np.random.default_rng([4, 0])
     fc = R._loguniform(rng, 0.06, 0.16)
     fs = fc * float(rng.uniform(1.5, 2.5))
@@ -226,7 +229,7 @@ def _null_at_floor(tmp_path):
     lg = _floor_logs(tmp_path, {}, "null.csv")
     base = D.baseline_fit(vj.thesis(), lg, FAST, max_iter=30)
     floor, nr0 = D.noise_floor_nrmse([lg]), D._total_nrmse(base, [lg])
-    assert nr0 < floor / 0.9 and D._quiet(base, [lg])[0], (nr0, floor)  # the premise: at the floor, quiet
+    assert nr0 < floor / 0.9 and D._quiet(base, [lg]), (nr0, floor)  # the premise: at the floor, quiet
     return lg, base
 
 
@@ -260,7 +263,7 @@ def test_a_confirmation_stops_at_the_floor_only_with_a_quiet_residual(tmp_path, 
     base_r = D.refit(base.valve, lr, FAST, max_iter=30)  # (from the friction fitted on the clean log)
     nr0_r, floor_r = D._total_nrmse(base_r, [lr]), D.noise_floor_nrmse([lr])
     assert 0.9 * nr0_r < floor_r, (nr0_r, floor_r)  # by the floor alone the searches would be skipped
-    assert not D._quiet(base_r, [lr])[0]
+    assert not D._quiet(base_r, [lr])
     monkeypatch.setattr(D, "CONFIRM_STARTS", ())  # (straight to the continuation run, then the sentinel)
     with pytest.raises(AssertionError, match="should have stopped"):
         D.confirm_refit(base_r, [lr], FAST, "force_saturation", floor_nrmse=floor_r, max_iter=30)

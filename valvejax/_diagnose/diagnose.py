@@ -477,15 +477,14 @@ with R^2 0.48, where the baselines at their true floor had 0.00-0.04. The search
 the residual is quiet."""
 
 
-def _quiet(fit: Refit, logs) -> tuple[bool, dict]:
-    """Whether `fit`'s residual is quiet (QUIET_R2), and its signature."""
-    sig = residual_signature(fit.valve, fit.residuals, logs)
-    return bool(max(sig["r2"].values()) < QUIET_R2), sig
+def _quiet(fit: Refit, logs) -> bool:
+    """Whether `fit`'s residual is quiet (QUIET_R2)."""
+    return bool(max(residual_signature(fit.valve, fit.residuals, logs)["r2"].values()) < QUIET_R2)
 
 
 def _search_done(fit: Refit, logs, floor_nrmse: float | None) -> bool:
     """Whether a search may stop at `fit`: within EARLY_STOP of the floor (`_at_floor`) with a quiet residual."""
-    return _at_floor(fit, logs, floor_nrmse) and _quiet(fit, logs)[0]
+    return _at_floor(fit, logs, floor_nrmse) and _quiet(fit, logs)
 
 
 CONFIRM_START = 0.8
@@ -741,7 +740,7 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     # a verdict needs the NRMSE down by min_gain; from a baseline this close to the floor that means a refit below
     # the noise floor, which none reached on the blind study's logs: the from-null refits only
     # (only where the baseline's residual is quiet: an effect on the holds inflates the floor's estimate)
-    reachable = (1.0 - min_gain) * nr0 >= floor_nr or not _quiet(base, logs)[0]
+    reachable = (1.0 - min_gain) * nr0 >= floor_nr or not _quiet(base, logs)
     if full_fit and not reachable:
         notes.append(f"the baseline's NRMSE ({100 * nr0:.2f} %) is within {1 / (1 - min_gain):.3g} x the noise floor "
                      f"({100 * floor_nr:.2f} %) and its residual is quiet (no signature above R^2 = {QUIET_R2:g}): "

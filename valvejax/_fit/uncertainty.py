@@ -90,13 +90,12 @@ def hac_covariance(J, r, lags=None, segments=None):
     maximum and scaled back, the data-driven bandwidth weighing the columns as
     unscaled (the same covariance as on J itself, without overflow where a
     forward-mode Jacobian grew to 1e200; the bandwidth, like Andrews's, depends
-    on the columns' units); a column that is not finite, or whose inverse
-    information overflows (a zero column), gets an infinite variance and no
-    covariance; NaN throughout when r is not finite."""
+    on the columns' units); a column that is not finite, or zero, gets an
+    infinite variance and no covariance; NaN throughout when r is not finite."""
     J = np.asarray(J, dtype=float)
     r = np.asarray(r, dtype=float)
     m = J.shape[1]
-    ok = np.all(np.isfinite(J), axis=0)
+    ok = np.all(np.isfinite(J), axis=0) & np.any(J != 0, axis=0)  # (a zero column's variance would be inf x 0)
     if not np.all(np.isfinite(r)) or not ok.any():
         return np.full((m, m), np.nan)
     if not ok.all():
@@ -115,14 +114,6 @@ def hac_covariance(J, r, lags=None, segments=None):
         bw = andrews_bandwidth(G[a:b], D) if lags is None else float(lags)  # the bandwidth of the unscaled scores
         S = S + long_run_scores(G[a:b], bw)
     Hi = inv_psd(Jn.T @ Jn)
-    fin = np.all(np.isfinite(Hi), axis=1)  # (a zero column's variance overflows to inf in inv_psd)
-    if not fin.all():  # those get an infinite variance and no covariance, the rest its own sandwich
-        out = np.zeros((m, m))
-        out[np.diag_indices(m)] = np.inf
-        g = np.flatnonzero(fin)
-        with np.errstate(over="ignore", under="ignore"):
-            out[np.ix_(g, g)] = Hi[np.ix_(g, g)] @ S[np.ix_(g, g)] @ Hi[np.ix_(g, g)] / np.outer(D[g], D[g])
-        return out
     with np.errstate(over="ignore", under="ignore"):  # a variance below 1e-308 is 0
         return Hi @ S @ Hi / np.outer(D, D)
 

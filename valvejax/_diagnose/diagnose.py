@@ -33,7 +33,8 @@ The steps (issue 4):
    sees only the rest; or every testable candidate), each with its effect on
    (`confirm_refit`: the best of a from-null run, a grid multi-start, a
    continuation run and the identification engine, `fit` from `valve` with
-   the effect started at `effect_start`'s size; likelihood ratio on the
+   its global phase and the effect started at `effect_start`'s size;
+   likelihood ratio on the
    prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
    evidence: refitted candidates first, by their error after, then the
    others by score statistic. The verdict (`verdict_kind`, `_verdict`):
@@ -423,7 +424,8 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
                  max_iter: int = 40, floor_nrmse: float | None = None) -> Refit:
     """The baseline of a diagnosis: the better (lower cost) of `refit` from
     `valve` and `refit` from the identification's fit (`fit`: its start from
-    the loop geometry, scans, stages and restarts) of `names` from `valve`,
+    the loop geometry, scans, its global phase over `DEFAULT_RANGE` where it
+    applies, stages and restarts) of `names` from `valve`,
     so that a missing effect is not looked for next to a friction that the
     plain refit left in a wrong minimum.
 
@@ -445,8 +447,8 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     if _search_done(cands[0], logs, floor_nrmse):
         return cands[0]
     try:
-        # (the local start: the global phase is not yet in diagnose; the estimate only, refitted below)
-        f = fit(valve, logs, names, drive_noise=False, search=None, assess=False)
+        # (identification's global phase over DEFAULT_RANGE included; the estimate only, refitted below)
+        f = fit(valve, logs, names, drive_noise=False, assess=False)
         cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
     except ValueError:
         pass
@@ -600,8 +602,9 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
       `effect_start`'s (a log grid of sizes, with the sign of the screen's
       estimate `size` when given, each with a start scan of Fc, Fs; never
       the truth); then `fit`
-      (identification's loop-geometry guess, scans, stages, second opinion
-      and restarts) of `names` and the effect from `valve` (the model the
+      (identification's loop-geometry guess, scans, its global phase over
+      `DEFAULT_RANGE` where it applies, stages and restarts) of `names` and
+      the effect from `valve` (the model the
       diagnosis started from; default the baseline's valve) with the effect
       at that start, and a `refit` from its result with diagnosis's solver,
       so that its cost compares with the baseline's.
@@ -664,7 +667,7 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
         pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
         v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
         try:
-            f = fit(v0, logs, names + en, drive_noise=False, search=None, assess=False)
+            f = fit(v0, logs, names + en, drive_noise=False, assess=False)
             rf = refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
         except ValueError:
             rf = best

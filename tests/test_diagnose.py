@@ -295,6 +295,24 @@ def test_effect_start_scans_past_the_screens_short_size(tmp_path):
     assert abs(np.log(f0 / strength)) < np.log(hi / lo) / (n - 1), (f0, strength)  # within one grid step
 
 
+@pytest.mark.slow  # (about 2.5 min: a full-LuGre baseline and one identification run)
+def test_identification_run_searches_the_friction_globally(tmp_path):
+    """A blind study log (`random_diagnosis_case(1, "flow_force")`: a 7 s ramp at 500 Hz, all six friction
+    parameters and the flow force's strength drawn; Fs/Fc 1.86, far from the preset): the preset's refit of
+    LuGre stops in another valley (Fs 0.39 for 0.60), and at 2f64ecb, where a confirmation's identification run
+    had the local start only, the refit with the flow force stayed there (4.4x the noise floor's NRMSE; the
+    diagnosis said `partial`: coil_drift). With identification's global phase (`identification_refit`) it
+    reaches the floor and the strength (measured: 1.02x the floor, Kf 11.76 for 11.81)."""
+    case = R.random_diagnosis_case(1, "flow_force")
+    lg = reference_log(R, case, tmp_path / "flow_force.csv")
+    floor = D.noise_floor_nrmse([lg])
+    base = D.baseline_fit(vj.thesis(), lg, D.LUGRE, floor_nrmse=floor)
+    rf = D.identification_refit(base, [lg], D.LUGRE, "flow_force")
+    assert D._total_nrmse(rf, [lg]) < D.FLOOR_FACTOR * floor, (D._total_nrmse(rf, [lg]), floor)
+    kf = case.effects["flow_force"]["Kf"]  # (the reference's own value, N/(m bar), as valvejax's Kf)
+    assert abs(rf.values["flow_force.Kf"] / kf - 1.0) < 0.15, (rf.values, kf)
+
+
 class FlowMeterCyclicError(AbstractEffect):
     """Outside the library: a turbine flow meter's cyclic error, y_m = y + a sin(2 pi y / P) (L/min)."""
 

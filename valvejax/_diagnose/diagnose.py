@@ -52,7 +52,7 @@ The steps (issue 4):
    experiment that would: SEPARATING_EXPERIMENT).
 
    The searches stop at the noise floor: the baseline skips the
-   identification's fit, and a confirmation its later runs, once a refit is
+   identification fits, and a confirmation its later runs, once a refit is
    within EARLY_STOP of `noise_floor_nrmse`; and when the baseline is so
    close to the floor that a verdict would need a refit below it (the NRMSE
    down by `min_gain`), each leader is refitted from null only. Both only
@@ -86,7 +86,7 @@ from .._fit.fit import FitResult, finish, fit, fit_stages
 from .._fit.status import whiteness
 from .._fit.lm import lm_continued, unpadded_state
 from .._fit.problem import FitProblem, make_problem, make_transform, pad_problem, residual, simulate_outputs
-from .._fit.starts import scan_starts
+from .._fit.starts import DEFAULT_RANGE, scan_starts, searches_globally
 from .compare import DIAG_METHOD, residual_signature
 from .statistics import Whitener, lm_statistic, lr_statistic
 
@@ -422,12 +422,16 @@ def effect_names_of(name: str):
 
 def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] = LUGRE, *,
                  max_iter: int = 40, floor_nrmse: float | None = None) -> Refit:
-    """The baseline of a diagnosis: the better (lower cost) of `refit` from
-    `valve` and `refit` from the identification's fit (`fit`: its start from
-    the loop geometry, scans, its global phase over `DEFAULT_RANGE` where it
-    applies, stages and restarts) of `names` from `valve`,
-    so that a missing effect is not looked for next to a friction that the
-    plain refit left in a wrong minimum.
+    """The baseline of a diagnosis: the best (lowest cost) of `refit` from
+    `valve` and `refit` from each of two identification fits of `names` from
+    `valve` (`fit`: its start from the loop geometry, scans, stages and
+    restarts), one with the local start only (`search=None`) and one with the
+    global phase over `DEFAULT_RANGE` (where it applies,
+    `searches_globally`), so that a missing effect is not looked for next to
+    a friction that the plain refit left in a wrong minimum. Both, because on
+    a log with a missing effect each ended lower on some blind log
+    (benchmarks/README.md, "The global phase in the diagnosis"), and the
+    baseline decides which candidates are screened in.
 
     **Arguments:**
 
@@ -436,28 +440,33 @@ def baseline_fit(valve: Valve, logs: Log | Sequence[Log], names: Sequence[str] =
     - `names`: the parameters fitted.
     - `max_iter`: Levenberg-Marquardt iterations per refit.
     - `floor_nrmse`: the noise floor's NRMSE (`noise_floor_nrmse`); when the
-      plain refit's NRMSE is within EARLY_STOP of it and its residual is
-      quiet (`QUIET_R2`), the identification's fit is skipped (no search can
-      lower the error materially). None: always run it.
+      best refit so far is within EARLY_STOP of it with a quiet residual
+      (`QUIET_R2`), the identification fits left are skipped (no search can
+      lower the error materially). None: always run them.
 
     **Returns:** the baseline `Refit`.
     """
     logs = as_logs(logs)
     cands = [refit(valve, logs, names, max_iter=max_iter)]
-    if _search_done(cands[0], logs, floor_nrmse):
-        return cands[0]
-    try:
-        # (identification's global phase over DEFAULT_RANGE included; the estimate only, refitted below)
-        f = fit(valve, logs, names, drive_noise=False, assess=False)
-        cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
-    except ValueError:
-        pass
-    return min(cands, key=lambda r: r.cost if np.isfinite(r.cost) else np.inf)
+    searches = (None, DEFAULT_RANGE) if searches_globally(names, DEFAULT_RANGE, logs) else (None,)
+    for search in searches:  # the local start, then the global phase (each ends at a different cost on some log)
+        if _search_done(min(cands, key=_cost_of), logs, floor_nrmse):
+            break
+        try:  # (the estimate only, refitted below)
+            f = fit(valve, logs, names, drive_noise=False, search=search, assess=False)
+            cands.append(refit(f.valve, logs, names, offsets0=f.offsets, max_iter=max_iter))
+        except ValueError:
+            pass
+    return min(cands, key=_cost_of)
+
+
+def _cost_of(r: Refit) -> float:
+    return r.cost if np.isfinite(r.cost) else np.inf
 
 
 EARLY_STOP = 1.05
 """A refit whose NRMSE is within this factor of the noise floor's (`noise_floor_nrmse`), with a quiet residual
-(`QUIET_R2`), ends its search: the baseline skips the identification's fit, a confirmation its remaining runs
+(`QUIET_R2`), ends its search: the baseline skips the identification fits left, a confirmation its remaining runs
 (`confirm_refit`). On the first blind study's logs the hidden effect's best refit ended 1.00-1.06 x the
 estimated floor, which sits slightly below what a refit reaches (experiments/results/diagnose_blind_2ef46a8.md),
 so further runs could lower it by a few % at most."""
@@ -595,19 +604,15 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
     - `full_fit`, continuation: everything at once from the grid's size whose
       stage 1 fitted best, first on residuals averaged over CONTINUATION_S
       (s), then raw (`refit`'s smooth_s).
-    - `full_fit`, identification run: the identification engine
-      with the effect on, because stick-slip makes the output-error cost
-      rough and the baseline's friction has absorbed the missing effect, so
-      a refit next to it stops short of the optimum. The effect's start is
+    - `full_fit`, identification run (`identification_refit`): the
+      identification engine with its global phase and the effect on,
+      because stick-slip makes the output-error cost rough and the
+      baseline's friction has absorbed the missing effect, so a refit next
+      to it stops short of the optimum. The effect's start is
       `effect_start`'s (a log grid of sizes, with the sign of the screen's
       estimate `size` when given, each with a start scan of Fc, Fs; never
-      the truth); then `fit`
-      (identification's loop-geometry guess, scans, its global phase over
-      `DEFAULT_RANGE` where it applies, stages and restarts) of `names` and
-      the effect from `valve` (the model the
-      diagnosis started from; default the baseline's valve) with the effect
-      at that start, and a `refit` from its result with diagnosis's solver,
-      so that its cost compares with the baseline's.
+      the truth), `fit` starts from `valve` (the model the diagnosis
+      started from; default the baseline's valve).
     - the from-null run: stage 1 the effect (and offsets) alone,
       the rest at the baseline (its start picked by cost among START_FACTORS
       x guess); stage 2 the effect with the damping DAMPING (sigma1, sigma2,
@@ -663,17 +668,35 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
             pass
         if _search_done(best, logs, floor_nrmse):
             return best
-        f0 = effect_start(base, logs, names, effect, size)
-        pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
-        v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
         try:
-            f = fit(v0, logs, names + en, drive_noise=False, assess=False)
-            rf = refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
+            rf = identification_refit(base, logs, names, effect, valve=valve, size=size, max_iter=max_iter)
         except ValueError:
             rf = best
         if rf.cost < best.cost:
             best = rf
     return best
+
+
+def identification_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None = None,
+                         size: float | None = None, max_iter: int = 40) -> Refit:
+    """The identification run of a confirmation (`confirm_refit`): `fit` of
+    `names` and `effect`'s parameters from `valve` (default the baseline's
+    valve) with the effect at `effect_start`'s size (never the truth), with
+    identification's loop-geometry guess, start scans, global phase over
+    `DEFAULT_RANGE` (where it applies: Fc, Fs and vs or sigma0 fitted, no
+    dither), stages and restarts; then a `refit` from its estimate with the
+    diagnosis's solver, so that its cost compares with the baseline's.
+    Raises `ValueError` when a fit cannot start."""
+    logs = as_logs(logs)
+    names = tuple(names)
+    cls = EFFECTS[effect]
+    en = tuple(effect_names_of(effect))
+    f0 = effect_start(base, logs, names, effect, size)
+    null = base.valve.with_effect(cls.null())
+    pick = {n: float(get_param(null.with_effect(typical_effect(effect, f0)), n)) for n in en}
+    v0 = set_params((base.valve if valve is None else valve).with_effect(cls.null()), pick)
+    f = fit(v0, logs, names + en, drive_noise=False, assess=False)
+    return refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
 
 
 def _confirm_one(job, effect, size):

@@ -295,12 +295,12 @@ def test_effect_start_scans_past_the_screens_short_size(tmp_path):
     assert abs(np.log(f0 / strength)) < np.log(hi / lo) / (n - 1), (f0, strength)  # within one grid step
 
 
-@pytest.mark.slow  # (about 2.5 min: a full-LuGre baseline and one identification run)
+@pytest.mark.slow  # (292 s beside two study processes on 2 cores: a full-LuGre baseline and an identification run)
 def test_identification_run_searches_the_friction_globally(tmp_path):
     """A blind study log (`random_diagnosis_case(1, "flow_force")`: a 7 s ramp at 500 Hz, all six friction
-    parameters and the flow force's strength drawn; Fs/Fc 1.86, far from the preset): the preset's refit of
-    LuGre stops in another valley (Fs 0.39 for 0.60), and at 2f64ecb, where a confirmation's identification run
-    had the local start only, the refit with the flow force stayed there (4.4x the noise floor's NRMSE; the
+    parameters and the flow force's strength drawn; Fs/Fc 1.86, far from the preset): at 2f64ecb, where the
+    baseline's fit and a confirmation's identification run had the local start only, the baseline stopped in
+    another valley (Fs 0.39 for 0.60) and the refit with the flow force stayed there (4.4x the noise floor's NRMSE; the
     diagnosis said `partial`: coil_drift). With identification's global phase (`identification_refit`) it
     reaches the floor and the strength (measured: 1.02x the floor, Kf 11.76 for 11.81)."""
     case = R.random_diagnosis_case(1, "flow_force")

@@ -1,6 +1,7 @@
 """Friction identification on synthetic logs from known parameters."""
 
 import dataclasses
+import warnings
 
 import equinox as eqx
 import jax
@@ -497,3 +498,39 @@ def test_the_solver_check_enters_the_errors_and_the_status(monkeypatch):
         np.testing.assert_allclose(res.stderr[k] ** 2, stat2 + res.stderr_solver[k] ** 2, rtol=1e-6)
     if res.reproducibility[2] > 1.0:
         assert res.status == "suspect" and "ill-conditioned" in res.status_reason
+
+
+def test_likelihood_probe_with_a_zero_jacobian_column():
+    """A parameter whose Jacobian column is zero (a log that does not move it, or one at a bound where its
+    coordinate saturates) has no profile direction: the probe gives it an infinite scale (flat) and probes the
+    others in the subspace that holds it at its value, as if it were not fitted, without NumPy warnings.
+    The same for a column so small that its standard error spans the coordinate's range. (Before, its huge
+    variance entered every profile direction, each probe point threw sigma2 across its range and read as a
+    wall at the first level: scale 1 for every parameter, where without sigma2 Fc's cost does not rise by s2
+    within +-30 SE (scale inf) and Fs's scale is 10 on this log at the preset.)"""
+    lg = shipped_log()
+    valve = vj.thesis()
+    full = ("Fc", "Fs", "sigma2")
+    jac = eqx.filter_jit(_fproblem.residual_and_jacobian)
+
+    def setup(names):
+        prob = _fproblem.make_problem(valve, lg, names)
+        th = np.concatenate([prob.transform.to_theta([float(vj.get_param(valve, n)) for n in names]),
+                             np.zeros(prob.n_off)])
+        r, J = (np.array(a) for a in jac(prob, jnp.asarray(th)))
+        return prob, th, r, J
+
+    prob3, th3, r, J3 = setup(full)
+    prob2, th2, r2, J2 = setup(("Fc", "Fs"))
+    s2 = float(r @ r) / (r.size - J3.shape[1])
+    p2 = _func.likelihood_probe(prob2, th2, J2, s2)
+    for f in (0.0, 1e-9):  # sigma2's column zeroed, or so small that its standard error spans its range
+        J = J3.copy()
+        J[:, 2] *= f
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            p3 = _func.likelihood_probe(prob3, th3, J, s2)
+        assert np.isinf(p3.scale[2])
+        np.testing.assert_allclose(p3.scale[:2], p2.scale, rtol=1e-6)
+        np.testing.assert_allclose(p3.delta_chi2[:2], p2.delta_chi2, rtol=1e-6)
+        assert np.all(np.isfinite(p3.delta_chi2[:2]))

@@ -224,6 +224,44 @@ class Probe(eqx.Module):
     n_sim: int
 
 
+FLAT_THETA_SD = 40.0
+"""A parameter whose linearised standard error in the fit coordinate (`Transform`: a sigmoid's argument, whose
++-37 span all of float64's (0, 1)) exceeds this spans its whole range within one standard error: the
+probe treats it as flat (`profile_directions`)."""
+
+
+def profile_directions(J, s2: float, p: int):
+    """(D, flat): row k of D is the profile direction of parameter k (of the
+    first `p` columns of J; the rest are nuisance offsets), one linearised
+    standard error long, C[:, k] / sqrt(C_kk) with C = s2 (J^T J)^-1 over the
+    columns that are finite and not zero; `flat[k]` marks a parameter whose
+    column is not, or whose standard error even so exceeds FLAT_THETA_SD (a
+    direction that `inv_psd` clipped: moving along it would throw the others'
+    coordinates across their whole range): it has no direction (a zero row),
+    and the others' directions hold it at its value."""
+    m = J.shape[1]
+    ok = np.all(np.isfinite(J), axis=0) & np.any(J != 0, axis=0)
+    ok[p:] = True  # (the offsets' columns are never zero)
+    while True:
+        g = np.flatnonzero(ok)
+        if g.size == 0:
+            return np.zeros((p, p)), np.ones(p, bool)
+        C = s2 * inv_psd(J[:, g].T @ J[:, g])
+        v = np.diag(C)
+        if not np.isfinite(v).all():
+            ok[g[~np.isfinite(v)]] = False
+            continue
+        wide = np.where(g < p, v, 0.0)
+        if wide.max() <= FLAT_THETA_SD ** 2:
+            break
+        ok[g[np.argmax(wide)]] = False  # (the widest only: its partners may be determined without it)
+    D = np.zeros((p, m))
+    gp = g[g < p]  # the parameters with a direction (their positions in g come first: g is sorted)
+    sd = np.sqrt(np.maximum(np.diag(C)[:gp.size], 1e-300))
+    D[np.ix_(gp, g)] = (C[:gp.size, :] / sd[:, None])
+    return D[:, :p], ~ok[:p]
+
+
 def likelihood_probe(prob: FitProblem, theta, J, s2: float, levels=PROBE_LEVELS) -> Probe:
     """Check the linearisation behind the standard errors where the cost is
     rough (stick-slip): for each fitted parameter k, move along its profile
@@ -252,10 +290,8 @@ def likelihood_probe(prob: FitProblem, theta, J, s2: float, levels=PROBE_LEVELS)
     p = len(prob.names)
     theta = np.asarray(theta, float)
     J = np.asarray(J, float)
-    C = s2 * inv_psd(J.T @ J)
     th = theta[:p]
-    sd = np.sqrt(np.maximum(np.diag(C)[:p], 1e-300))
-    D = (C[:p, :p] / sd[None, :]).T  # row k: the profile direction of parameter k, one SE long
+    D, flat = profile_directions(J, s2, p)
 
     def costs(rows):
         rows = np.asarray(rows, float)
@@ -271,7 +307,7 @@ def likelihood_probe(prob: FitProblem, theta, J, s2: float, levels=PROBE_LEVELS)
     d1 = np.full((p, 2), np.nan)
     lam_side = np.full((p, 2), np.inf)
     best_c, best_th = c0 - s2, None
-    active = [(k, j) for k in range(p) for j in range(2)]
+    active = [(k, j) for k in range(p) for j in range(2) if not flat[k]]
     for lam in levels:
         if not active:
             break

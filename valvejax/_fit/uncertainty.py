@@ -275,7 +275,10 @@ def likelihood_probe(prob: FitProblem, theta, J, s2: float, levels=PROBE_LEVELS)
     reaches it); `scale` is its half-width over the linearised one, never
     below 1. A level that never reaches it gives inf: the cost is flat over
     +-max(levels) standard errors, so the log does not determine the
-    parameter, however small its linearised error.
+    parameter, however small its linearised error. A parameter without a
+    profile direction (`profile_directions`: its column zero or not finite,
+    or its standard error beyond FLAT_THETA_SD) gets inf too, and the others
+    are probed holding it at its value.
 
     **Arguments:**
 

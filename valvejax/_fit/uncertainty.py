@@ -81,6 +81,13 @@ def inv_psd(H, rcond=1e-13):
         return (V / w) @ V.T / np.outer(d, d)
 
 
+def usable_columns(J) -> np.ndarray:
+    """Which columns of a Jacobian carry information: finite and not all zero
+    (the others get an infinite variance and no covariance)."""
+    J = np.asarray(J, dtype=float)
+    return np.all(np.isfinite(J), axis=0) & np.any(J != 0, axis=0)
+
+
 def hac_covariance(J, r, lags=None, segments=None):
     """Newey-West sandwich covariance of least-squares estimates: H^-1 S H^-1
     with H = J^T J and S the long-run covariance of the scores J_t r_t
@@ -95,7 +102,7 @@ def hac_covariance(J, r, lags=None, segments=None):
     J = np.asarray(J, dtype=float)
     r = np.asarray(r, dtype=float)
     m = J.shape[1]
-    ok = np.all(np.isfinite(J), axis=0) & np.any(J != 0, axis=0)  # (a zero column's variance would be inf x 0)
+    ok = usable_columns(J)  # (a zero column's variance would be inf x 0)
     if not np.all(np.isfinite(r)) or not ok.any():
         return np.full((m, m), np.nan)
     if not ok.all():
@@ -240,7 +247,7 @@ def profile_directions(J, s2: float, p: int):
     coordinates across their whole range): it has no direction (a zero row),
     and the others' directions hold it at its value."""
     m = J.shape[1]
-    ok = np.all(np.isfinite(J), axis=0) & np.any(J != 0, axis=0)
+    ok = usable_columns(J)
     ok[p:] = True  # (the offsets' columns are never zero)
     while True:
         g = np.flatnonzero(ok)

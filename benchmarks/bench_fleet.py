@@ -56,9 +56,9 @@ def n_entries(cache):
     return sum(len(fs) for _, _, fs in os.walk(cache)) if os.path.isdir(cache) else 0
 
 
-def identify(logs, out, cache, *extra, xla_flags=None):
+def identify(logs, out, cache, *extra, xla_flags=None, env_extra=None):
     """Run the CLI; returns wall s, CPU s (this process's waited-for descendants), new cache entries, stderr."""
-    env = {**os.environ, "VALVEJAX_CACHE_DIR": cache}
+    env = {**os.environ, "VALVEJAX_CACHE_DIR": cache, **(env_extra or {})}
     env.pop("XLA_FLAGS", None)
     if xla_flags:
         env["XLA_FLAGS"] = xla_flags
@@ -244,12 +244,20 @@ def main():
     # a fresh worker's first work unit against its later ones, with the warm shared cache and without a cache
     logs = make_logs(os.path.join(work, "logs_32"), 32, seed0=151)
     cold = {}
-    for label, c in (("shared cache (warm)", cache), ("no cache", "off")):
-        out = os.path.join(work, f"first_{c == 'off'}")
+    no_store = {"VALVEJAX_EXPORTED": "off"}
+    for label, c, env_extra, warm_up in (
+            ("shared cache (warm) and its exported programs", cache, None, False),
+            ("shared cache (warm), exported programs off (`VALVEJAX_EXPORTED=off`)", cache, no_store, True),
+            ("no cache", "off", None, False)):
+        out = os.path.join(work, f"first_{len(cold)}")
+        if warm_up:  # the plain programs' compilations into the cache first (the store's runs compiled others)
+            shutil.rmtree(out, ignore_errors=True)
+            identify(logs, out, c, *QUICK, "--workers", "1", env_extra=env_extra)
         shutil.rmtree(out, ignore_errors=True)
-        r = identify(logs, out, c, *QUICK, "--workers", "1")
+        r = identify(logs, out, c, *QUICK, "--workers", "1", env_extra=env_extra)
         first, later = unit_times(out, 16)
         cold[label] = (first, later, r["new_entries"])
+        print(label, first, later, flush=True)
     bvo = batch_vs_one_by_one(logs, cache)
     ovh = task_overhead()
     elapsed = time.perf_counter() - t_start
@@ -261,7 +269,9 @@ def main():
         f"Machine: {os.cpu_count()} cores (this project's shared CPU), no GPU. Measured in one run of "
         f"{elapsed / 60:.0f} min; every command a subprocess, as a user runs it. Logs from the independent reference "
         "simulator: 4 s triangle ramps at 250 Hz (1000 samples), friction drawn over the identification range.",
-        "Work units of at most 16 logs of one length: 200 logs are 13 units (12 of 16, one of 8), 32 are 2.", "",
+        "Work units of at most 16 logs of one length: 200 logs are 13 units (12 of 16, one of 8), 32 are 2.",
+        "The command line keeps its programs exported (`valvejax/_exported.py`) beside the compilation cache: "
+        "'cache entries' count both.", "",
         "| setting | run | logs | wall s | CPU s | logs/min | logs per core-minute | x serial | results = serial |"
         " new cache entries |", "|---|---|---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in rows:

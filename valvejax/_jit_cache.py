@@ -29,6 +29,8 @@ import platform
 import jax
 import jax.numpy as jnp
 
+from ._exported import use_store
+
 
 def _as_array(x):
     if isinstance(x, bool) or not isinstance(x, (int, float)):
@@ -126,18 +128,36 @@ def cache_dir(root: str | None) -> str | None:
     return None if root is None else os.path.join(root, cpu_key())
 
 
-def enable_persistent_cache(root: str | None, min_compile_time_s: float = 0.0) -> str | None:
+EXPORTED_SUBDIR = "exported"
+"""The folder of the store of exported programs (`_exported`) inside a CPU's cache folder."""
+
+EXPORTED_ENV = "VALVEJAX_EXPORTED"
+"""The environment variable that turns the store of exported programs off ("off", "0", "no"); default on
+wherever `enable_persistent_cache` is asked for it (the command line and its Dask workers)."""
+
+
+def exported_on(environ=os.environ) -> bool:
+    """Whether $VALVEJAX_EXPORTED leaves the store of exported programs on (default)."""
+    return environ.get(EXPORTED_ENV, "on").strip().lower() not in ("off", "0", "no", "false")
+
+
+def enable_persistent_cache(root: str | None, min_compile_time_s: float = 0.0, exported: bool = False) -> str | None:
     """Point JAX's persistent compilation cache at this CPU's folder under
     `root` (`cache_dir`), caching every program whose compilation takes at
-    least `min_compile_time_s` (0: all, the small ones too). Call it before
-    the first compilation. **Returns:** the folder, or None (no root, or the
-    folder cannot be made: the process runs without the cache)."""
+    least `min_compile_time_s` (0: all, the small ones too). With `exported`,
+    the fit's programs are also kept as `jax.export` programs in its
+    `EXPORTED_SUBDIR` (`_exported.use_store`: a fresh process then skips their
+    tracing and lowering), unless $VALVEJAX_EXPORTED is off; without, no store. Call it before the first
+    compilation. **Returns:** the folder, or None (no root, or the folder
+    cannot be made: the process runs without the cache)."""
     d = cache_dir(root)
+    use_store(os.path.join(d, EXPORTED_SUBDIR) if exported and exported_on() and d is not None else None)
     if d is None:
         return None
     try:
         os.makedirs(d, exist_ok=True)
     except OSError:
+        use_store(None)
         return None
     jax.config.update("jax_compilation_cache_dir", d)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))

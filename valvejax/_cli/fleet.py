@@ -157,7 +157,7 @@ def worker_setup(env: dict):
         name = get_worker().name
         if isinstance(name, int):
             _pin_to_cpu(name)
-    enable_persistent_cache(env.get("cache_root"))
+    enable_persistent_cache(env.get("cache_root"), exported=True)
 
 
 def run_on_worker(fn, env, item):

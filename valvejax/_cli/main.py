@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         _stop_on_sigint(args)
     try:
         check_out(args)
-        enable_persistent_cache(cache_root())
+        enable_persistent_cache(cache_root(), exported=True)
         return int(args.run(args) or 0)
     except UsageError as exc:
         if debug:

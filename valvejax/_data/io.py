@@ -12,7 +12,6 @@ import io
 import json
 import math
 import os
-import tempfile
 
 import numpy as np
 from jaxtyping import ArrayLike, Float  # noqa: F401
@@ -21,26 +20,11 @@ from .._model.params import thesis, valve_from_dict, valve_to_dict
 from .._model.axis import Axis
 from .._model.valve import Valve
 from .._results import LogError, ValveFileError
+from .atomic import write_bytes_atomic, write_text_atomic
 from .log import ClosedLoopLog, Log, parse_log_text
 
 DATA_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data")
 """The folder of the data shipped in the package (valvejax/data)."""
-
-
-def write_text_atomic(path, text: str) -> None:
-    """Write `text` to `path` atomically (temp file in the same folder + rename)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _strict(obj):

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._exported import exported_jit
 from .._jit_cache import release_if_needed
 from .._data.log import Log
 from .._data.preprocess import AutoCutoff, Cutoff, as_cutoff
@@ -63,7 +64,7 @@ from .starts import (DEFAULT_RANGE, N_RESTARTS, GlobalRange, global_starts_many,
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 
 
-@eqx.filter_jit
+@exported_jit
 def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float, gtol: float, se_tol: float):
     """`lm_solve` vmapped over the leading axis of `batched` and `theta0s`."""
 
@@ -73,7 +74,7 @@ def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float,
     return jax.vmap(one)(batched, theta0s)
 
 
-@eqx.filter_jit
+@exported_jit
 def _start_ok_batch(batched, shared, theta0s):
     """Whether each element's residual at its start is finite (primal only)."""
 

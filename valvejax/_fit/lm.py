@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._exported import exported_jit
 from .._jit_cache import dynamic
 from .._results import CONVERGED, LM_RESULTS, message
 from .least_squares import AbstractLeastSquares
@@ -94,7 +95,7 @@ def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xto
         jnp.asarray(x, dtype=jnp.float64) for x in (ftol, xtol, gtol, se_tol)))
 
 
-@eqx.filter_jit
+@exported_jit
 def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
     # One site of each evaluation in the program (XLA compiles every copy of the simulation): the first
     # pass of the loop (`ready` False) evaluates the residual and Jacobian at theta0 through the same

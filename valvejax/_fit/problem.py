@@ -25,6 +25,7 @@ import numpy as np
 import scipy.special
 
 from .. import _metrics as metrics
+from .._exported import exported_jit
 from .._custom_types import Array, Float
 from .._data.filters import noise_std
 from .._data.log import Log, as_logs, check_output_moves
@@ -322,7 +323,7 @@ def profiled_cost(prob: FitProblem, th):
     return jnp.where(bad | ~jnp.isfinite(c), jnp.inf, c)
 
 
-@eqx.filter_jit
+@exported_jit
 def profiled_costs(prob: FitProblem, thetas):
     """`profiled_cost` vmapped over the rows of `thetas` (points x parameters)."""
     return jax.vmap(lambda th: profiled_cost(prob, th))(thetas)
@@ -482,7 +483,7 @@ def noise_floor(prob: FitProblem) -> float:
     return float(sum(n * (float(sig) / float(s)) ** 2 for n, s, sig in zip(ns, prob.spans, prob.sigmas)))
 
 
-@eqx.filter_jit
+@exported_jit
 def residual_and_jacobian_phys(prob: FitProblem, p, offs):
     """Scaled residuals and their Jacobian in physical coordinates: d r / d p
     (parameter units) and d r / d offset (output units), also at a bound."""

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._exported import exported_jit
 from .._data.log import Log
 from .._data.preprocess import AutoCutoff, Cutoff
 from .._data.filters import detect_segments, lowpass
@@ -391,7 +392,7 @@ def decimate_log(lg: Log, fs_max_hz: float) -> Log:
 grid_costs = profiled_costs  # the grid's costs: the problem's profiled cost (`problem.profiled_costs`)
 
 
-@eqx.filter_jit
+@exported_jit
 def grid_costs_batch(batched, shared, thetas):
     """`grid_costs` vmapped over problems stacked by `problem.stack_problems`
     (thetas: logs x points x parameters)."""

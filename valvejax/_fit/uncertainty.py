@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._exported import exported_jit
 from .._data.preprocess import AutoCutoff, Cutoff, current_noise_std, current_spline
 from .._model.params import set_params
 from .._solve.methods import FixedStep
@@ -139,7 +140,7 @@ def _drive_q(prob: FitProblem, k: int, p):
     return q_of, d0.cur.coef
 
 
-@eqx.filter_jit
+@exported_jit
 def _drive_jvps(prob: FitProblem, k: int, p, coef_tangents):
     """d q_k / d (current spline coefficients) applied to each tangent (rows:
     draws), log k's model output divided by its span: shape (draws, n_k)."""
@@ -147,7 +148,7 @@ def _drive_jvps(prob: FitProblem, k: int, p, coef_tangents):
     return jax.vmap(lambda tc: jax.jvp(q_of, (c0,), (tc,))[1])(coef_tangents)
 
 
-@eqx.filter_jit
+@exported_jit
 def _drive_vjps(prob: FitProblem, k: int, p, cotangents):
     """(d q_k / d coefficients)^T applied to each row of `cotangents` (n_k
     values each: the Jacobian's columns), shape (rows, *coef.shape)."""

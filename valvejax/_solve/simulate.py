@@ -35,6 +35,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from .._exported import exported_jit
 from .._jit_cache import dynamic
 from .._drives import AbstractDrive, AveragedPWM, CurrentDrive, FourierPWM, SineDither, VoltageDrive
 from .._model.valve import Valve, evaluate
@@ -175,7 +176,7 @@ def _adaptive(valve, drive, ts, y0, method: Adaptive, adjoint, h_out: float):
     return ys, status, sol.stats["num_steps"]
 
 
-@eqx.filter_jit
+@exported_jit
 def integrate(valve: Valve, drive: AbstractDrive, ts, y0, method, adjoint, h_out: float, throw: bool = False):
     ts_j = jnp.asarray(ts)
     if y0 is None:  # built here, not eagerly: ~0.5 ms of dispatch per call

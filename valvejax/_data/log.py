@@ -287,6 +287,15 @@ def parse_log_text(raw: bytes, path: str = "<text>", *, time: str = "t", voltage
             raise LogError(f"{path}: missing column {name!r} ({role}); the header (line {header_line}) has "
                            f"{names}; map another name with --{role} / {role}=...")
         j = names.index(name)
+        cells_j = [cells[j] if j < len(cells) else "" for _, cells in rows]
+        if decimal_comma:
+            cells_j = [c.replace(",", ".") for c in cells_j]
+        try:  # every cell read by `float`, at C speed; any failure: the row-by-row pass below names it
+            vals = np.fromiter(map(float, cells_j), dtype=float, count=len(cells_j))
+            if np.all(np.isfinite(vals)):
+                return vals
+        except ValueError:
+            pass
         vals = np.empty(len(rows))
         for r, (ln_no, cells) in enumerate(rows):
             cell = cells[j] if j < len(cells) else ""

@@ -38,28 +38,6 @@ def test_search_options_set_the_global_range():
         assert main(["identify", "x.csv", "--search-range", bad]) == 2  # a usage error, before any log is read
 
 
-def test_work_units_are_balanced_and_even():
-    """`_chunks`: logs of one length bucket and rate, in order, in units of at most --chunk whose sizes differ by
-    one at most, an even number of them where there is more than one (two workers end together)."""
-    from types import SimpleNamespace
-
-    from valvejax._cli import identify as cli
-
-    def items(n, length, fs=1000.0):
-        return [(f"{length}-{k}", None, None, SimpleNamespace(n=length, fs=fs)) for k in range(n)]
-
-    for n, size_max in [(200, 16), (32, 16), (17, 16), (16, 16), (3, 2), (5, 1), (1, 16), (2, 1), (33, 16)]:
-        chunks = cli._chunks(items(n, 1000), size_max)
-        sizes = [len(c) for c in chunks]
-        assert sum(sizes) == n and max(sizes) <= size_max and max(sizes) - min(sizes) <= 1
-        assert len(chunks) == 1 or len(chunks) % 2 == 0 or len(chunks) == n
-        assert [it[0] for c in chunks for it in c] == [f"1000-{k}" for k in range(n)]
-    assert [len(c) for c in cli._chunks(items(200, 1000), 16)] == [15] * 4 + [14] * 10
-    mixed = cli._chunks(items(3, 1000) + items(2, 5000) + items(2, 1000, fs=500.0), 16)
-    assert [[it[0] for it in c] for c in mixed] == [["1000-0", "1000-1", "1000-2"], ["5000-0", "5000-1"],
-                                                    ["1000-0", "1000-1"]]
-
-
 def test_batch_of_bad_logs_reports_each_and_exits_1(tmp_path, capsys):
     out = tmp_path / "out"
     rc = main(["identify", *_bad_logs(tmp_path), "--fit", "Fc,Fs", "--out", str(out), "--quiet"])

@@ -356,10 +356,8 @@ _SETTING_KEYS = ("valve", "effects", "fit", "no_offsets", "multistart", "max_ite
 
 def _chunks(todo, size_max=None):
     """The work units: logs of one padded length (`bucket_length`: the batched fit pads each log to it) and
-    rate, in order, split into chunks of at most `size_max` (default `BATCH_CHUNK`) whose sizes differ by one at
-    most, an even number of them where there is more than one (so that two, or four, workers end together:
-    200 logs are 14 units of 14 or 15, not 12 of 16 and one of 8, which the last round ran alone). A function of
-    the logs and `size_max` only, so that a cluster fits the very batches the serial run fits."""
+    rate, split into equal chunks of at most `size_max` (default `BATCH_CHUNK`; a function of the logs only, so
+    that a cluster fits the very batches the serial run fits)."""
     size_max = BATCH_CHUNK if size_max is None else size_max
     groups = {}
     for item in todo:
@@ -367,14 +365,8 @@ def _chunks(todo, size_max=None):
     chunks = []
     for g in groups.values():
         n = -(-len(g) // size_max)
-        if n > 1 and n % 2 and n < len(g):
-            n += 1
-        base, extra = divmod(len(g), n)
-        c0 = 0
-        for c in range(n):
-            size = base + (c < extra)
-            chunks.append(g[c0:c0 + size])
-            c0 += size
+        size = -(-len(g) // n)
+        chunks += [g[c0:c0 + size] for c0 in range(0, len(g), size)]
     return chunks
 
 

@@ -38,7 +38,7 @@ law_exported = X.exported_jit(_law)
 
 def _fresh(fn):
     """The same function in a new `ExportedJit`: nothing in memory, as in a fresh process."""
-    return X.ExportedJit(fn=fn.fn, name=fn.name, jitted=eqx.filter_jit(fn.fn), programs={})
+    return X.ExportedJit(fn=fn.fn, name=fn.name, jitted=eqx.filter_jit(fn.fn), programs=X._Programs())
 
 
 @pytest.fixture
@@ -101,6 +101,15 @@ def _with_fn(law, g, x):
     return law.gain * g(x)
 
 
+class Fixed(eqx.Module):
+    c: np.ndarray = eqx.field(static=True)
+
+
+def _scaled(fixed, x):
+    return fixed.c[0] * x
+
+
+@pytest.mark.filterwarnings("ignore:A JAX array is being set as static")
 def test_calls_it_cannot_key_exactly_go_to_filter_jit(store):
     f = X.exported_jit(_with_fn)
     law = Law(jnp.asarray(2.0), 1.0, "a")
@@ -113,6 +122,12 @@ def test_calls_it_cannot_key_exactly_go_to_filter_jit(store):
     assert _entries(store) == []
     with pytest.raises(ValueError, match="module-level"):
         X.exported_jit(lambda v: v)
+    # an array in a static field prints with a few digits: never a key
+    f2 = X.exported_jit(_scaled)
+    for c in (0.1234567891, 0.1234567899):
+        assert np.array_equal(f2(Fixed(np.array([c])), x), c * x)
+    assert _entries(store) == []
+    hash(law_exported)  # the wrapper stays hashable (as a static value itself)
 
 
 def _checked(x):

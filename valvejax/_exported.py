@@ -30,8 +30,8 @@ everything that decides what tracing `fn` would produce:
 
 A call whose static values cannot be written down exactly is never looked up:
 a function, a class, an object without a value repr (all of them show `<` in
-their repr) or an elided array (`...`) among them sends the call to
-`eqx.filter_jit`, as does a call under a trace (its arrays are tracers),
+their repr), an elided sequence (`...`) or an array (printed with a few
+digits) among them sends the call to `eqx.filter_jit`, as does a call under a trace (its arrays are tracers),
 with keyword arguments, with `jax_disable_jit`, `jax_debug_nans` or
 `jax_debug_infs` on, or without a store. A program `jax.export` refuses
 (one with a host callback, such as `eqx.error_if`'s) is marked in the store
@@ -69,7 +69,9 @@ _PACKAGES = ("jax", "jaxlib", "equinox", "diffrax", "lineax", "optimistix", "num
 
 _SUFFIX = ".jaxexport"
 _REFUSED = ".refused"
-_NOT_EXACT = re.compile(r"<|\.\.\.")
+_NOT_EXACT = re.compile(r"<|\.\.\.|array\(|Array\(")
+"""What marks a static value whose repr is not exact: a function, class or object without a value repr (`<`), an
+elided sequence, or an array (NumPy and JAX print them with a few digits)."""
 
 
 def use_store(folder: str | None) -> str | None:
@@ -124,6 +126,17 @@ class _Leaf:
     """Marks where an array goes in a stored program's output skeleton."""
 
 
+class _Programs:
+    """An `ExportedJit`'s programs in memory: key -> (jitted exported call, output leaves, output treedef), or None
+    (filter_jit runs it). Hashed and compared by identity, so that the static field stays hashable."""
+
+    def __init__(self):
+        self.by_key = {}
+
+    def clear(self):
+        self.by_key.clear()
+
+
 def _aval(x):
     return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=bool(getattr(x, "weak_type", False)))
 
@@ -137,7 +150,7 @@ class ExportedJit(eqx.Module):
     fn: Callable = eqx.field(static=True)
     name: str = eqx.field(static=True)
     jitted: Any = eqx.field(static=True)
-    programs: dict = eqx.field(static=True)  # key -> (jitted exported call, output leaves, output treedef) or None
+    programs: _Programs = eqx.field(static=True)
 
     def __call__(self, *args, **kwargs):
         folder = _STORE["dir"]
@@ -157,9 +170,9 @@ class ExportedJit(eqx.Module):
         config = [(o, str(getattr(jax.config, o, None))) for o in _CONFIG]
         key = hashlib.sha256(f"{code_version()}|{self.name}|{text}|{config}|{os.environ.get('EQX_ON_ERROR')}"
                              .encode()).hexdigest()[:40]
-        if key not in self.programs:
-            self.programs[key] = self._program(folder, key, treedef, static, avals)
-        program = self.programs[key]
+        if key not in self.programs.by_key:
+            self.programs.by_key[key] = self._program(folder, key, treedef, static, avals)
+        program = self.programs.by_key[key]
         if program is None:
             return self.jitted(*args)
         call, out_leaves, out_def = program
@@ -216,4 +229,4 @@ def exported_jit(fn: Callable) -> ExportedJit:
     name = f"{fn.__module__}.{fn.__qualname__}"
     if "<" in name:
         raise ValueError(f"exported_jit: {name} is not a module-level function (its name is not unique)")
-    return ExportedJit(fn=fn, name=name, jitted=eqx.filter_jit(fn), programs={})
+    return ExportedJit(fn=fn, name=name, jitted=eqx.filter_jit(fn), programs=_Programs())

@@ -14,6 +14,10 @@ if _OWNER:
     os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="valvejax-test-jax-cache-")
 _ROOT = os.environ[_CACHE_ENV]
 os.environ.setdefault("VALVEJAX_CACHE_DIR", _ROOT)  # the CLI's cache (in its CPU-keyed subfolder)
+# The CLI's exported programs off here: the command-line tests then run the very programs the library tests
+# compiled into the shared cache (an exported program's call is another program, compiled again). The store is
+# tested in test_exported.py, and the fleet tests (their own cache) turn it on: serial exports, workers load.
+os.environ.setdefault("VALVEJAX_EXPORTED", "off")
 
 from valvejax._cli.fleet import use_one_thread_xla  # noqa: E402  (computes nothing: XLA starts later)
 from valvejax._jit_cache import cache_dir, enable_persistent_cache  # noqa: E402

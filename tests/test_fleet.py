@@ -39,7 +39,8 @@ def fleet(tmp_path_factory):
     bad = d / "bad.csv"
     bad.write_text("t,u,q\n0,0,0\n0.01,nan,0\n" + "\n".join(f"{k / 100},1,0" for k in range(2, 50)))
     logs.insert(2, str(bad))
-    env = {**os.environ, "VALVEJAX_CACHE_DIR": str(d / "cache"), "PYTHONPATH": ""}
+    env = {**os.environ, "VALVEJAX_CACHE_DIR": str(d / "cache"), "PYTHONPATH": "",
+           "VALVEJAX_EXPORTED": "on"}  # the command line's default: the serial run exports, the workers load
     env.pop("XLA_FLAGS", None)
     serial = d / "serial"
     p = _identify(logs, serial, env)

@@ -444,8 +444,9 @@ def _grid_setup(valve, logs, names, base, search: GlobalRange, offsets, current_
         lv = {"vs": a, "sigma0": b}
         for d in ds:
             p = {"Fc": fc, "Fs": fc + d, **{n: lv[n] for n in ("vs", "sigma0") if n in gn}}
-            rows.append(prob.transform.to_theta([p[n] for n in gn]))
-    return prob, np.stack(rows), levels, len(ds), (fc, fs)
+            rows.append([p[n] for n in gn])
+    # (one call on all rows: `to_theta` is elementwise, and one call per row cost ~0.1 ms, 0.3 s per log)
+    return prob, prob.transform.to_theta(np.asarray(rows, float)), levels, len(ds), (fc, fs)
 
 
 def _levels_to_starts(valve, logs, names, base, search, costs, levels, n_line, geom, sk):

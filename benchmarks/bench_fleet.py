@@ -15,6 +15,8 @@ a first run warmed (unless said otherwise), and every run's summary.csv and
 valve files are compared with the serial run's.
 
     python benchmarks/bench_fleet.py [--n-quick 200] [--n-default 32] [--out benchmarks/results/bench_fleet.md]
+    python benchmarks/bench_fleet.py --only-scale 200 [--pairs 2] --keep DIR    (CLI defaults, serial / 2 workers)
+    python benchmarks/bench_fleet.py --only-chunks --keep DIR                   (--chunk 16 against --chunk 1)
 """
 
 import argparse
@@ -174,34 +176,65 @@ def main():
     ap.add_argument("--only-scale", type=int, default=0, metavar="N",
                     help="only the CLI defaults on N logs, serial and 2 workers, with the cache of an earlier run "
                     "(--keep), appended to --out")
+    ap.add_argument("--pairs", type=int, default=2, help="with --only-scale: serial / 2-worker pairs, in alternation")
+    ap.add_argument("--only-chunks", action="store_true",
+                    help="only --chunk 16 against --chunk 1 at the CLI defaults on --n-default logs, serial, appended to --out")
     a = ap.parse_args()
     if a.only_scale:
         work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
         cache = os.path.join(work, "cache")
         logs = make_logs(os.path.join(work, "logs_200"), a.only_scale)  # the first N of the quick runs' logs
-        walls, ref, same = {}, None, "yes"
-        for tag, opts in (("serial", []), ("2 workers", ["--workers", "2"]), ("serial, again", [])):
-            out = os.path.join(work, f"scale_{len(walls)}")
+        runs, ref, same = [], None, "yes"
+        # serial and 2 workers in alternation (the host's speed drifts: each 2-worker run is compared with the
+        # serial runs beside it); the first serial run compiles what the cache lacks
+        for k in range(2 * a.pairs):
+            tag, opts = ("serial", []) if k % 2 == 0 else ("Dask, 2 workers", ["--workers", "2"])
+            out = os.path.join(work, f"scale_{k}")
             shutil.rmtree(out, ignore_errors=True)
             r = identify(logs, out, cache, *opts)
-            walls[tag] = r
             res = results(out)
             if ref is not None and res != ref:
                 same = "NO"
             ref = ref or res
+            runs.append((tag, r, time.strftime("%H:%M")))
             print(tag, r["wall"], r["cpu"], r["new_entries"], flush=True)
-        s_, w_, s2 = walls["serial"], walls["2 workers"], walls["serial, again"]
-        lines = [f"## The issue's batch at the CLI defaults: {a.only_scale} logs (units of 16; the cache warm from the "
-                 "runs above)", "",
-                 "| run | wall s | CPU s | logs/min | x serial | new cache entries |", "|---|---:|---:|---:|---:|---:|",
-                 f"| serial | {s_['wall']:.0f} | {s_['cpu']:.0f} | {60 * a.only_scale / s_['wall']:.2f} | 1.00 | "
-                 f"{s_['new_entries']} |",
-                 f"| Dask, 2 workers | {w_['wall']:.0f} | {w_['cpu']:.0f} | {60 * a.only_scale / w_['wall']:.2f} | "
-                 f"{s_['wall'] / w_['wall']:.2f} | {w_['new_entries']} |",
-                 f"| serial, again (nothing left to compile) | {s2['wall']:.0f} | {s2['cpu']:.0f} | "
-                 f"{60 * a.only_scale / s2['wall']:.2f} | {s2['wall'] / w_['wall']:.2f} (2 workers over this) | "
-                 f"{s2['new_entries']} |", "",
-                 f"Results equal to the serial run's (summary.csv, valve files but their wall time): {same}.", ""]
+        lines = [f"## The issue's batch at the CLI defaults: {a.only_scale} logs, serial and 2 workers in alternation "
+                 f"(units of 16; `--only-scale {a.only_scale} --pairs {a.pairs}`)", "",
+                 "| run | ended | wall s | CPU s | logs/min | serial wall / this (2 workers: each serial run beside it) "
+                 "| new cache entries |", "|---|---|---:|---:|---:|---|---:|"]
+        for k, (tag, r, end) in enumerate(runs):
+            ratio = ""
+            if k % 2:
+                beside = [runs[j][1]["wall"] for j in (k - 1, k + 1) if j < len(runs)]
+                ratio = ", ".join(f"{w / r['wall']:.2f}" for w in beside)
+            lines.append(f"| {tag} | {end} | {r['wall']:.0f} | {r['cpu']:.0f} | {60 * a.only_scale / r['wall']:.2f} | "
+                         f"{ratio} | {r['new_entries']} |")
+        lines += ["", f"Results equal to the first serial run's (summary.csv, valve files but their wall time): {same}.",
+                  ""]
+        with open(a.out, "a") as fh:
+            fh.write("\n" + "\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return
+    if a.only_chunks:
+        work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
+        cache = os.path.join(work, "cache")
+        logs = make_logs(os.path.join(work, f"logs_{a.n_default}"), a.n_default)
+        sizes = (16, 1)
+        walls = {s: [] for s in sizes}
+        for rep in range(3):  # rep 0 compiles what the cache lacks (not counted)
+            for s in sizes:
+                out = os.path.join(work, f"chunk_{s}")
+                shutil.rmtree(out, ignore_errors=True)
+                r = identify(logs, out, cache, "--chunk", str(s))
+                if rep:
+                    walls[s].append(r["wall"])
+                print(rep, s, r["wall"], r["cpu"], r["new_entries"], flush=True)
+        lines = [f"## Vmapped batch against log by log at the CLI defaults (`--only-chunks`, {a.n_default} logs, serial, "
+                 "warm, in alternation)", "",
+                 "| `--chunk` | wall s (each run) | median |", "|---:|---|---:|"]
+        for s in sizes:
+            lines.append(f"| {s} | {', '.join(f'{w:.1f}' for w in walls[s])} | {np.median(walls[s]):.1f} |")
+        lines += ["", f"Log by log over batched: {np.median(walls[1]) / np.median(walls[16]):.2f}x the wall time.", ""]
         with open(a.out, "a") as fh:
             fh.write("\n" + "\n".join(lines) + "\n")
         print("\n".join(lines))

@@ -165,6 +165,13 @@ def eigen_section(ev, n):
             f"{'yes' if r1 == r2 else 'no'}.", ""]
 
 
+def append_section(path, lines):
+    """Append a section's lines to the results file and print them."""
+    with open(path, "a") as fh:
+        fh.write("\n" + "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-quick", type=int, default=200)
@@ -211,10 +218,7 @@ def main():
                          f"{ratio} | {r['new_entries']} |")
         lines += ["", f"Results equal to the first serial run's (summary.csv, valve files but their wall time): {same}.",
                   ""]
-        with open(a.out, "a") as fh:
-            fh.write("\n" + "\n".join(lines) + "\n")
-        print("\n".join(lines))
-        return
+        return append_section(a.out, lines)
     if a.only_chunks:
         work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
         cache = os.path.join(work, "cache")
@@ -235,18 +239,12 @@ def main():
         for s in sizes:
             lines.append(f"| {s} | {', '.join(f'{w:.1f}' for w in walls[s])} | {np.median(walls[s]):.1f} |")
         lines += ["", f"Log by log over batched: {np.median(walls[1]) / np.median(walls[16]):.2f}x the wall time.", ""]
-        with open(a.out, "a") as fh:
-            fh.write("\n" + "\n".join(lines) + "\n")
-        print("\n".join(lines))
-        return
+        return append_section(a.out, lines)
     if a.only_eigen:
         work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
         logs = make_logs(os.path.join(work, f"logs_{a.n_quick}"), a.n_quick)
         lines = eigen_section(eigen_threads(logs, work, os.path.join(work, "cache")), a.n_quick)
-        with open(a.out, "a") as fh:
-            fh.write("\n" + "\n".join(lines) + "\n")
-        print("\n".join(lines))
-        return
+        return append_section(a.out, lines)
     work = a.keep or tempfile.mkdtemp(prefix="bench_fleet_")
     cache = os.path.join(work, "cache")
     rows = []

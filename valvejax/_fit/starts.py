@@ -445,7 +445,7 @@ def _grid_setup(valve, logs, names, base, search: GlobalRange, offsets, current_
         for d in ds:
             p = {"Fc": fc, "Fs": fc + d, **{n: lv[n] for n in ("vs", "sigma0") if n in gn}}
             rows.append([p[n] for n in gn])
-    # (one call on all rows: `to_theta` is elementwise, and one call per row cost ~0.1 ms, 0.3 s per log)
+    # (one call on all rows: `to_theta` is elementwise; benchmarks/results/bench_fleet.md has the cost of a call per row)
     return prob, prob.transform.to_theta(np.asarray(rows, float)), levels, len(ds), (fc, fs)
 
 

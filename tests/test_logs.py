@@ -9,6 +9,8 @@ from valvejax._data import preprocess as logs
 from valvejax._data import filters as _dfilt
 from valvejax._data import preprocess as _dprep
 
+import reference as R
+
 HEADER = "t,u,i,q\n"
 
 
@@ -194,3 +196,34 @@ def test_command_referenced_current_keeps_ramp_corners_and_is_linear():
     lgd = vj.synthetic_log(vl, cmd, fs=2000.0, noise_i_A=2e-5, noise_y=0.03, seed=3, dither=d)
     exd = (np.asarray(jax_map(cmd, lgd.t)) + np.asarray(jax_map(d, lgd.t))) / float(vl.R)
     assert np.max(np.abs(_dprep.current_for_drive(lgd) - exd)) < 0.05 * 2.4e-3
+
+
+@pytest.mark.parametrize("drive", ["voltage", "current"])
+def test_drive_current_follows_the_command_through_the_coil_lag(tmp_path, drive):
+    """The reference's coil (tests/reference.py, independent of valvejax) under a voltage with a clipped
+    88 Hz dither, its current logged with 5e-5 A noise: `command_lag` finds L / R (1 ms) within 10 %, the
+    command reference carries the dither, and the drive current is closer to the true current than the raw
+    measured one and than half the static reference's drive (the static reference plus its rest low-passed
+    at 3x the dither frequency, the drive before the lag: the clipped dither's harmonics above that are
+    filtered out). Under a current-controlled amplifier (u = the command, the dither only in the current)
+    the lag is below 5 % of L / R, the reference does not carry the dither, and the rest at 3x the dither
+    frequency keeps it (the reference alone is 3e-3 A off)."""
+    case = R.LogCase(seed=5, params=R.full_params({"Fc": 0.05, "Fs": 0.08}), knots=R.triangle_knots(3.0),
+                     protocol="triangle", fs=2000.0, drive=drive, dither=(4.0, 88.0, 0.3), current_noise_A=5e-5)
+    d = R.make_log(case)
+    lg = vj.read_log(R.write_csv(str(tmp_path / "log.csv"), d))
+    true_i = np.asarray(d["sim"].i)
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))
+    lag, carries = _dprep.command_lag(lg)
+    err = rms(_dprep.current_for_drive(lg) - true_i)
+    raw = rms(np.asarray(lg.i) - true_i)
+    coil = case.params["L"] / case.params["R"]
+    if drive == "voltage":
+        st = _dprep.command_reference(lg, lg.i, 0.0)
+        static = st + _dfilt.lowpass(np.asarray(lg.i) - st, lg.fs, 3.0 * lg.dither_hz, long_pad="odd")
+        assert abs(lag / coil - 1) < 0.1, lag
+        assert carries is True
+        assert err < 0.6 * raw and err < 0.5 * rms(static - true_i), (err, raw, rms(static - true_i))
+    else:
+        assert lag < 0.05 * coil and carries is False, (lag, carries)
+        assert err < 1.5 * raw, (err, raw)

@@ -12,6 +12,8 @@ import warnings
 
 import equinox as eqx
 import numpy as np
+import scipy.optimize
+import scipy.signal
 
 from .._custom_types import ArrayLike, Float
 from .._drives import AbstractDrive, CurrentDrive, VoltageDrive
@@ -62,12 +64,100 @@ def as_cutoff(cutoff_hz: float | AutoCutoff | str | None, stacklevel: int = 3) -
     return cutoff_hz
 
 
-def command_reference(log: Log, i):
+REFERENCE_LAG_MAX_S = 1.0
+"""The largest first-order lag (s) `command_lag` considers."""
+
+LAG_CHI2 = 10.83
+"""`command_lag` keeps a lag only when it lowers the squared error of the fit by more than this many of the
+rest's variances (the 0.1 % point of chi-square with one degree of freedom): otherwise the lag is 0."""
+
+DITHER_LEFT_SHARE = 0.01
+"""The command reference carries the dither when the current minus the reference keeps at most this share of
+the current's power within 1 Hz of the dither frequency (`command_lag`)."""
+
+_LAGS: dict = {}  # (n, fs, hash(u), hash(i)) -> command_lag's result (the search is repeated for every problem)
+
+
+def _lagged(u, h: float, lag_s: float):
+    """u (V) through a first-order lag of time constant lag_s (s), unit gain, u linear between samples h (s)
+    apart (the exact discretisation), starting at rest at u[0]."""
+    u = np.asarray(u, float)
+    if lag_s <= 0.0:
+        return u
+    a = float(np.exp(-h / lag_s))
+    g = lag_s * (1.0 - a) / h
+    b = np.asarray([1.0 - g, g - a])
+    zi = scipy.signal.lfiltic(b, [1.0, -a], [u[0]], [u[0]])
+    return scipy.signal.lfilter(b, [1.0, -a], u, zi=zi)[0]
+
+
+def _reference_basis(log: Log, lag_s: float):
+    y = _lagged(log.u, 1.0 / log.fs, lag_s)
+    return np.stack([np.ones_like(y), y], axis=1)
+
+
+def command_lag(log: Log) -> tuple[float, bool | None]:
+    """How the logged current follows the logged command: the time constant
+    (s) of the first-order lag that fits `log.i` best (`command_reference`),
+    and, on a log with dither, whether the reference carries the dither (the
+    rest keeps at most DITHER_LEFT_SHARE of the current's power at the dither
+    frequency: a voltage across the coil logged with its dither) or not (a
+    current-controlled amplifier whose command does not show the dither);
+    None without dither.
+
+    The lag: a bounded scalar search over log(lag) in [0.05 / fs,
+    REFERENCE_LAG_MAX_S], the gain and offset by linear least squares at
+    each; 0 when the static fit (the current follows the command within a
+    sample) is as good (`LAG_CHI2`). A coil driven by a voltage lags by L / R (1 ms for the
+    thesis valve). Cached per log (by the contents of u and i).
+
+    **Arguments:**
+
+    - `log`: a log with a current column.
+
+    **Returns:** (lag in s, carries the dither or None).
+    """
+    i = np.asarray(log.i, float)
+    key = (log.n, log.fs, hash(np.asarray(log.u, float).tobytes()), hash(i.tobytes()))
+    if key in _LAGS:
+        return _LAGS[key]
+
+    def sse(lag_s):
+        A = _reference_basis(log, lag_s)
+        r = i - A @ np.linalg.lstsq(A, i, rcond=None)[0]
+        return float(r @ r)
+
+    h = 1.0 / log.fs
+    res = scipy.optimize.minimize_scalar(lambda x: sse(float(np.exp(x))), method="bounded",
+                                         bounds=(np.log(0.05 * h), np.log(REFERENCE_LAG_MAX_S)),
+                                         options=dict(xatol=1e-3))
+    lag = float(np.exp(res.x))
+    s_lag, s_0 = sse(lag), sse(0.0)
+    if not (s_0 - s_lag) * log.n > LAG_CHI2 * s_lag:  # the lag's one parameter must be significant
+        lag = 0.0
+    carries = None
+    if log.dither_hz is not None:
+        f = np.fft.rfftfreq(log.n, h)
+        near = np.abs(f - log.dither_hz) < 1.0
+        rest = i - command_reference(log, i, lag)
+        p_rest = float(np.sum(np.abs(np.fft.rfft(rest - rest.mean())[near]) ** 2))
+        p_i = float(np.sum(np.abs(np.fft.rfft(i - i.mean())[near]) ** 2))
+        carries = bool(p_rest <= DITHER_LEFT_SHARE * p_i)
+    if len(_LAGS) > 256:
+        _LAGS.clear()
+    _LAGS[key] = (lag, carries)
+    return lag, carries
+
+
+def command_reference(log: Log, i, lag_s: float | None = None):
     """The part of a current series i (A; or columns of series) that follows
-    the logged command: its least-squares fit b0 + b1 u(t) (a
-    current-controlled amplifier's static gain and offset; linear in i)."""
-    u = np.asarray(log.u, float)
-    A = np.stack([np.ones_like(u), u], axis=1)
+    the logged command: its least-squares fit b0 + b1 (u through a first-order
+    lag)(t), the lag `lag_s` (s; default `command_lag(log)`'s, fitted on the
+    log's own current, so that the reference is linear in i): a current-
+    controlled amplifier's static gain and offset (lag 0), or a coil's
+    current under the voltage (lag L / R)."""
+    lag = command_lag(log)[0] if lag_s is None else float(lag_s)
+    A = _reference_basis(log, lag)
     b = np.linalg.lstsq(A, np.asarray(i, float), rcond=None)[0]
     return A @ b
 
@@ -77,13 +167,17 @@ def filter_current(log: Log, i: Float[ArrayLike, " n *columns"], cutoff_hz: Cuto
     """A current series i (A) at log.t as the model's drive (linear in i; a
     2-D i is filtered column by column).
 
-    reference=True (default): the fit to the command (`command_reference`)
-    plus the rest (i minus that fit: measurement noise, dither, amplifier
-    lag) zero-phase low-passed (5th-order Butterworth, filtfilt) at the
-    cutoff; `AutoCutoff()`: REF_RESIDUAL_HZ (1 Hz) without dither, 3x the dither
-    frequency with dither (capped below Nyquist). The command's ramp corners
-    stay sharp. reference=False: the whole current low-passed (`AutoCutoff()`: 20 Hz,
-    the thesis's Appendix, or 3x the dither frequency). cutoff None: unfiltered.
+    reference=True (default): the fit to the command (`command_reference`:
+    the command through the first-order lag that fits the log's current,
+    `command_lag`) plus the rest (i minus that fit: measurement noise, the
+    dither where the command does not carry it, amplifier lag) zero-phase
+    low-passed (5th-order Butterworth, filtfilt) at the cutoff; `AutoCutoff()`:
+    REF_RESIDUAL_HZ (1 Hz) without dither and with a dither that the reference
+    carries (a voltage-driven coil logged with its dithered voltage), 3x the
+    dither frequency otherwise (capped below Nyquist). The command's ramp
+    corners stay sharp. reference=False: the whole current low-passed
+    (`AutoCutoff()`: 20 Hz, the thesis's Appendix, or 3x the dither frequency).
+    cutoff None: unfiltered.
 
     Why: the thesis's 20 Hz low-pass of the whole current rounds the ramp
     corners, and on slow ramps with long holds even a few Hz of filtered
@@ -91,7 +185,10 @@ def filter_current(log: Log, i: Float[ArrayLike, " n *columns"], cutoff_hz: Cuto
     small vibrating forces) and the staircase after it; with the command
     reference and its rest at 1 Hz the model at the true parameters sits at
     the data's noise floor (benchmarks/README.md, "Measurements behind the
-    code's choices").
+    code's choices"). The lag: a coil's current lags its voltage by L / R,
+    and under a clipped dither it holds harmonics far above 3x the dither
+    frequency, which a static reference leaves in the rest and the low-pass
+    removes (benchmarks/README.md, "The lagged command reference").
 
     **Arguments:**
 
@@ -106,11 +203,15 @@ def filter_current(log: Log, i: Float[ArrayLike, " n *columns"], cutoff_hz: Cuto
     cutoff_hz = as_cutoff(cutoff_hz)
     i = np.asarray(i, float)
     if reference and log.u is not None:
-        fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)
+        lag, carries = command_lag(log) if log.i is not None else (0.0, None)
+        if isinstance(cutoff_hz, AutoCutoff) and carries:  # the rest is noise (and slow drift): as without dither
+            fc = REF_RESIDUAL_HZ if REF_RESIDUAL_HZ < 0.45 * log.fs else None
+        else:
+            fc = current_cutoff_hz(log, cutoff_hz, default_hz=REF_RESIDUAL_HZ)
         if fc is None:
             return i
-        ref = command_reference(log, i)
-        pad = "even" if log.dither_hz is None else "odd"  # the rest: noise, or the dither
+        ref = command_reference(log, i, lag)
+        pad = "even" if log.dither_hz is None or carries else "odd"  # the rest: noise, or the dither
         return ref + lowpass(i - ref, log.fs, fc, long_pad=pad)
     fc = current_cutoff_hz(log, cutoff_hz)
     return i if fc is None else lowpass(i, log.fs, fc)

@@ -12,11 +12,12 @@ import pytest
 
 import valvejax as vj
 from valvejax import _exported as X
+from valvejax._diagnose import diagnose as D
 from valvejax._fit import batch as _batch, lm as _lm, problem as _problem, starts as _starts, uncertainty as _unc
 from valvejax._solve import simulate as _sim
 
 import reference as R
-from helpers import reference_log
+from helpers import reference_log, shipped_log
 
 TRACES = []
 
@@ -181,3 +182,24 @@ def test_a_batched_fit_through_the_store_equals_the_plain_one(store, tmp_path):
         f.programs.clear()
     loaded = _fit_two(logs)
     assert plain == exported == loaded
+
+
+def test_the_diagnosis_programs_go_through_the_store(store):
+    """The diagnosis's compiled functions (the score tests' effect outputs and their Jacobian, the refit's
+    cost, the fit evaluation's outputs) are stored programs, not `eqx.filter_jit` lambdas that every process
+    traces again, and their results through the store equal the plain ones."""
+    lg = shipped_log()
+    base = D.refit(vj.thesis(), [lg], ("Fc", "Fs"), max_iter=5)
+    X.use_store(None)
+    plain, _ = D.score_tests(base, [lg], ["flow_force", "stroke_force"])
+    prob = D.refit_problem(vj.thesis(), [lg], ("Fc", "Fs"))
+    c_plain = D._cost(prob, [0.0, 0.0, 0.0])
+    X.use_store(str(store))
+    stored, _ = D.score_tests(base, [lg], ["flow_force", "stroke_force"])
+    assert [a.statistic for a in plain] == [b.statistic for b in stored]
+    assert D._cost(prob, [0.0, 0.0, 0.0]) == c_plain
+    D.evaluate_fit(vj.thesis(), [lg])
+    for fn in (D._cost_jit, D._outputs_jit, D._eta_jac, D._eta_out, D._eta_out_many):
+        assert isinstance(fn, X.ExportedJit) and fn.programs.by_key, fn
+        assert all(v is not None for v in fn.programs.by_key.values()), fn.name
+    assert len(_entries(store)) >= 5

@@ -72,6 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
+from .._exported import exported_jit
 from .._jit_cache import release_if_needed
 from .._data.filters import noise_std
 from .._data.log import Log, as_logs
@@ -108,7 +109,10 @@ def refit_problem(valve, logs, names, *, offsets: bool = True) -> FitProblem:
     return make_problem(valve, logs, names, offsets=offsets, method=DIAG_METHOD)
 
 
-_cost_jit = eqx.filter_jit(lambda prob, theta: jnp.sum(residual(prob, theta) ** 2))
+@exported_jit
+def _cost_jit(prob, theta):
+    """The scaled cost (sum of squared residuals) of `prob` at `theta` (compiled; its programs exported)."""
+    return jnp.sum(residual(prob, theta) ** 2)
 
 
 def _cost(prob, theta) -> float:
@@ -184,7 +188,10 @@ def evaluate_fit(valve, logs, offsets=None) -> dict:
     return {"nrmse": nr, "fit_pct": fp, "residuals": res}
 
 
-_outputs_jit = eqx.filter_jit(lambda prob: simulate_outputs(prob, {}))
+@exported_jit
+def _outputs_jit(prob):
+    """`simulate_outputs` of `prob` at its valve (compiled; its programs exported)."""
+    return simulate_outputs(prob, {})
 
 
 # ------------------------------------------------------------ score tests
@@ -212,9 +219,19 @@ def _eta_outputs(prob, full, scales, a):
     return jnp.concatenate([o / sp for o, sp in zip(outs, prob.spans)])
 
 
-_eta_jac = eqx.filter_jit(jax.jacfwd(_eta_outputs, argnums=3))
-_eta_out = eqx.filter_jit(_eta_outputs)
-_eta_out_many = eqx.filter_jit(jax.vmap(_eta_outputs, in_axes=(None, None, None, 0)))
+@exported_jit
+def _eta_jac(prob, full, scales, a):
+    """d `_eta_outputs` / d a, forward mode (compiled; its programs exported)."""
+    return jax.jacfwd(_eta_outputs, argnums=3)(prob, full, scales, a)
+
+
+_eta_out = exported_jit(_eta_outputs)
+
+
+@exported_jit
+def _eta_out_many(prob, full, scales, a_rows):
+    """`_eta_outputs` at each row of `a_rows` (vmapped; compiled; its programs exported)."""
+    return jax.vmap(_eta_outputs, in_axes=(None, None, None, 0))(prob, full, scales, a_rows)
 
 
 def _with_null(valve, candidates):

@@ -75,7 +75,7 @@ DITHER_LEFT_SHARE = 0.01
 """The command reference carries the dither when the current minus the reference keeps at most this share of
 the current's power within 1 Hz of the dither frequency (`command_lag`)."""
 
-_LAGS: dict = {}  # (n, fs, hash(u), hash(i)) -> command_lag's result (the search is repeated for every problem)
+_LAGS: dict = {}  # (n, fs, dither_hz, hash(u), hash(i)) -> command_lag's result (asked for by every problem)
 
 
 def _lagged(u, h: float, lag_s: float):
@@ -109,7 +109,7 @@ def command_lag(log: Log) -> tuple[float, bool | None]:
     REFERENCE_LAG_MAX_S], the gain and offset by linear least squares at
     each; 0 when the static fit (the current follows the command within a
     sample) is as good (`LAG_CHI2`). A coil driven by a voltage lags by L / R (1 ms for the
-    thesis valve). Cached per log (by the contents of u and i).
+    thesis valve). Cached per log (by its dither frequency and the contents of u and i).
 
     **Arguments:**
 
@@ -118,7 +118,7 @@ def command_lag(log: Log) -> tuple[float, bool | None]:
     **Returns:** (lag in s, carries the dither or None).
     """
     i = np.asarray(log.i, float)
-    key = (log.n, log.fs, hash(np.asarray(log.u, float).tobytes()), hash(i.tobytes()))
+    key = (log.n, log.fs, log.dither_hz, hash(np.asarray(log.u, float).tobytes()), hash(i.tobytes()))
     if key in _LAGS:
         return _LAGS[key]
 

@@ -22,7 +22,8 @@ R = pytest.importorskip("reference")
 
 # the first four of a fixed sequence, not picked by outcome (303 was a confident wrong answer, Fs 0.659 for
 # 1.014 N reported `ok`, before the second-opinion start and Fc = Fs / ratio; now `suspect`, Fs flagged)
-SEEDS = (300, 301, 302, 303)
+SEEDS = (300, 301, 302, 303, 315)  # 315: the first seed after them with a dither on a voltage-driven coil logged
+# with its current (the lagged command reference's case, benchmarks/README.md), not picked by outcome
 
 
 def _no_confident_wrong_answer(res, truth):

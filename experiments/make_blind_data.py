@@ -1,6 +1,7 @@
-"""Write the shipped blind log (valvejax/data/blind.csv) and its answer
-(valvejax/data/blind_answer.json), meant for the demo and notebook 03 (issue 13,
-point 6: a log whose effect and strength were drawn at random; neither uses it yet).
+"""Write the shipped blind log (valvejax/data/blind.csv), a held-out log of the
+same valve (blind_heldout.csv) and their answer (blind_answer.json), for the
+demo and notebook 03 (issue 13, point 6: a log whose effect and strength were
+drawn at random).
 
 The log comes from the independent simulator `tests/reference.py`
 (`random_diagnosis_case`): friction over the identification range, the effect
@@ -17,6 +18,7 @@ after the diagnosis, to say whether it was right.
     python experiments/make_blind_data.py
 """
 
+import dataclasses
 import json
 import os
 import sys
@@ -30,6 +32,7 @@ import reference as R  # noqa: E402
 DATA = os.path.join(HERE, "..", "valvejax", "data")
 DRAW = 20261225
 SEED0 = 1000
+HELDOUT_SEED = 50000  # the held-out log's noise seed: the fit log's plus this
 HIDDEN_KEYS = ("truth", "effects", "hidden effect", "case")  # the `#` lines that would give the answer away
 
 
@@ -44,13 +47,21 @@ def pick():
     raise RuntimeError("no seed with a fast ramp without dither at 500 Hz")
 
 
-def main():
-    effect, case = pick()
+def write(case, name):
+    """Simulate and write `case` as valvejax/data/`name` without the `#` lines that give the answer away."""
     lg = R.make_log(case)
     truth_meta = {k: lg["meta"].pop(k) for k in HIDDEN_KEYS if k in lg["meta"]}
     lg["meta"]["source"] = ("tests/reference.py (independent NumPy/SciPy simulator, not valvejax); synthetic; "
                             "the hidden effect and the friction are in blind_answer.json")
-    path = R.write_csv(os.path.join(DATA, "blind.csv"), lg)
+    return R.write_csv(os.path.join(DATA, name), lg), lg, truth_meta
+
+
+def main():
+    effect, case = pick()
+    path, lg, truth_meta = write(case, "blind.csv")
+    held = dataclasses.replace(case, seed=case.seed + HELDOUT_SEED, knots=R.triangle_knots(4.5, 12.0),
+                               protocol="triangle")
+    write(held, "blind_heldout.csv")
     answer = {"effect": effect, "strength_x_typical": float(case.strength), "seed": int(case.seed),
               "draw": DRAW, "friction": {k: float(case.params[k]) for k in R.FRICTION_NAMES},
               "effect_params": {n: {k: float(v) for k, v in p.items()} for n, p in case.effects.items()},

@@ -64,9 +64,10 @@ def test_demo_step_quick(tmp_path):
 
     ctx = {"quick": True}
     r = demo_step(str(tmp_path), ctx)
-    assert r["results"]["verdict"] == "flow_force"
+    answer = json.loads(open(os.path.join(DATA, "blind_answer.json"), encoding="utf-8").read())
+    assert r["results"]["verdict"] == answer["effect"] and r["results"]["judged"] == "right"
     j = r["results"]["journal"]["versions"]
-    assert j[-1]["nrmse"] < 0.5 * j[0]["nrmse"] and j[-1]["heldout_nrmse"] < 0.5 * j[0]["heldout_nrmse"]
+    assert j[-1]["nrmse"] < 0.6 * j[0]["nrmse"] and j[-1]["heldout_nrmse"] < 0.6 * j[0]["heldout_nrmse"]
     for f in r["figures"]:
         assert os.path.exists(os.path.join(tmp_path, f))
     assert "diagnosed_valve" in ctx

@@ -4,10 +4,12 @@ PNGs, and the friction identified from the shipped log is near the
 parameters its `#` metadata says it was generated with."""
 
 import json
+import pathlib
 import re
 
 import pytest
 
+import valvejax as vj
 from valvejax._cli.main import main
 
 import helpers
@@ -78,10 +80,15 @@ def test_demo_identified_friction_is_near_the_shipped_logs_parameters(demo):
 def test_demo_diagnosis_and_recommendation_match_their_files(demo):
     out, report, res = demo
     dg = json.loads((out / "diagnose" / "diagnosis.json").read_text())
-    assert dg["verdict"] == res["diagnose"]["verdict"] == "flow_force"
-    assert dg["verdict_text"] in _section(report, "diagnose")
-    j = res["diagnose"]["journal"]["versions"]
-    assert j[-1]["nrmse"] < 0.5 * j[0]["nrmse"]
+    # the shipped blind log (independent simulator, effect and friction drawn at random): its answer is read here,
+    # not by the diagnosis (the demo reads it only after its verdict)
+    answer = json.loads((pathlib.Path(vj.__file__).parent / "data" / "blind_answer.json").read_text())
+    assert dg["verdict"] == res["diagnose"]["verdict"] == answer["effect"] == res["diagnose"]["hidden"]
+    assert dg["verdict_kind"] == "supported" and res["diagnose"]["judged"] == "right"
+    sec = _section(report, "diagnose")
+    assert dg["verdict_text"] in sec and "the verdict: right" in sec
+    j = res["diagnose"]["journal"]["versions"]  # the error falls on the fit log and on the held-out log
+    assert j[-1]["nrmse"] < 0.6 * j[0]["nrmse"] and j[-1]["heldout_nrmse"] < 0.6 * j[0]["heldout_nrmse"]
     rec = json.loads((out / "optimise" / "recommendation.json").read_text())
     o = res["optimise"]
     for k in ("amplitude_pct", "frequency_hz", "hysteresis_pct", "vibration_pct", "baseline_hysteresis_pct"):

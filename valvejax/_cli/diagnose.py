@@ -9,7 +9,7 @@ import sys
 import time
 
 from .._data.io import load_valve, save_valve, write_json_atomic
-from .._data.io import read_log
+from .._data.io import read_json, read_log, shipped_path
 from .._diagnose.diagnose import diagnose, refit
 from .._diagnose.journal import Journal
 from .._data.log import ClosedLoopLog
@@ -131,23 +131,30 @@ def _run_closed_loop(args, axis, recs, errors, cands, cluster):
     return 1 if errors else 0
 
 
-DEMO_EFFECT = "flow_force"
+DEMO_LOG = "blind"
+"""The demo's shipped log: `blind.csv` (and `blind_heldout.csv`), from the independent reference simulator with its
+friction and a hidden effect drawn at random (`experiments/make_blind_data.py`); the answer, `blind_answer.json`,
+is read only after the diagnosis."""
 
 
 def demo_step(out_dir, ctx):
-    """Compare the thesis valve with a shipped log that has a hidden effect,
-    diagnose, add the effect, refit, and show the error falling."""
+    """Compare the thesis valve, refitted, with the shipped blind log, diagnose
+    it, add the supported effect, refit, show the error falling on the log and
+    on a held-out log, then read the answer and say whether the verdict is right.
+    The leaders are refitted from the baseline (`full_fit=False`; `valvejax
+    diagnose` runs the full search): one leader by each screen when quick, two
+    otherwise."""
     quick = bool(ctx.get("quick"))
     sub = os.path.join(out_dir, "diagnose")
-    here = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data")
-    lg = read_log(os.path.join(here, f"hidden_{DEMO_EFFECT}.csv"))
-    ho = read_log(os.path.join(here, f"hidden_{DEMO_EFFECT}_heldout.csv"))
+    lg = read_log(shipped_path(f"{DEMO_LOG}.csv"))
+    ho = read_log(shipped_path(f"{DEMO_LOG}_heldout.csv"))
     valve = thesis()  # the model the user has: the thesis valve (its friction is refitted below)
-    names = ("Fc", "Fs") if quick else ("Fc", "Fs", "vs", "sigma0", "sigma1", "sigma2")
-    base = refit(valve, lg, names, max_iter=15 if quick else 40)
+    names = LUGRE  # the friction was drawn at random: all six are refitted
+    max_iter = 20 if quick else 40
+    base = refit(valve, lg, names, max_iter=max_iter)
     c, figs = compare_to(sub, base.valve, [lg], prefix="before_")
-    dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=2, max_iter=15 if quick else 40,
-                         full_fit=not quick, baseline=base)  # quick: flow_force needs no identification run
+    dg, f2 = diagnose_to(sub, base.valve, [lg], names=names, n_confirm=1 if quick else 2, max_iter=max_iter,
+                         full_fit=False, baseline=base)
     j = Journal()
     j.record("baseline (LuGre)", base, lg, heldout=ho)
     if dg.verdict or dg.partial:
@@ -155,14 +162,26 @@ def demo_step(out_dir, ctx):
     j.save(os.path.join(sub, "journal.json"))
     figs = figs + f2 + [plot_journal(j, os.path.join(sub, "journal.png"))]
     rel = [os.path.relpath(f, out_dir) for f in figs]
-    lines = [f"shipped log hidden_{DEMO_EFFECT}.csv vs the thesis valve refitted: fit {c['logs'][0]['fit_pct']:.2f} %, "
-             f"residual correlates with {c['residual_signature']['strongest_text']}",
+    answer = read_json(shipped_path(f"{DEMO_LOG}_answer.json"))  # read only now, after the diagnosis
+    hidden = answer["effect"]
+    if dg.verdict is not None:
+        judged = "right" if dg.verdict == hidden else "wrong"
+    elif dg.partial is not None:
+        judged = "partial on the hidden effect" if dg.partial == hidden else "partial on another effect"
+    else:
+        judged = "right (none named)" if hidden is None else "no effect named"
+    lines = [f"shipped log {DEMO_LOG}.csv (independent simulator, friction and hidden effect drawn at random) vs the "
+             f"thesis valve refitted: fit {c['logs'][0]['fit_pct']:.2f} %, residual correlates with "
+             f"{c['residual_signature']['strongest_text']}",
              f"diagnosis: {dg.verdict_text}"]
     lines += [f"journal: {e['label']}: NRMSE {100 * e['nrmse']:.2f} %, held-out {100 * e['heldout_nrmse']:.2f} %"
               for e in j.entries]
+    lines.append(f"the answer ({DEMO_LOG}_answer.json, read after the diagnosis): {hidden or 'none'} at "
+                 f"{answer['strength_x_typical']:.2f} x typical; the verdict: {judged}")
     ctx["diagnosed_valve"] = dg.best_fit.valve
     return {"summary": lines, "figures": rel,
-            "results": {"verdict": dg.verdict, "verdict_kind": dg.verdict_kind, "ranking": [{k: r[k] for k in ("effect", "statistic", "p_value",
-                                                                               "nrmse_before", "nrmse_after")}
-                                                            for r in dg.ranking],
+            "results": {"verdict": dg.verdict, "verdict_kind": dg.verdict_kind, "hidden": hidden,
+                        "hidden_strength_x_typical": answer["strength_x_typical"], "judged": judged,
+                        "ranking": [{k: r[k] for k in ("effect", "statistic", "p_value", "nrmse_before",
+                                                       "nrmse_after")} for r in dg.ranking],
                         "journal": j.to_dict()}}

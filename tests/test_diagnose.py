@@ -133,7 +133,10 @@ def test_verdict_is_the_best_refit_or_none():
     v, kind, part, _, text = D._verdict(rows, 0.0170, 10, 0.01, 0.1, floor)
     assert v is None and kind == "none" and part is None
     assert "cannot tell them apart" in text and D.SEPARATING_EXPERIMENT in text and "magnetic_hysteresis" in text
-    rows[1]["lr_vs_leader"] = 20.0  # above chi2(1) at 0.01 / 10 (9.14): the leader is ahead
+    rows[1]["lr_vs_leader"] = 20.0  # above chi2(1) at 0.01 / 10 (9.14), but both within the floor: a tie
+    v, kind, part, _, text = D._verdict(rows, 0.0170, 10, 0.01, 0.1, floor)
+    assert v is None and kind == "none" and "cannot tell them apart" in text and "excess error" in text
+    rows[1]["nrmse_after"] = 0.0150  # the runner-up leaves an excess (0.56 of the floor's), the leader none
     assert D._verdict(rows, 0.0170, 10, 0.01, 0.1, floor)[0] == "force_saturation"
     rows = [_row("sensor_lag", 32.7, 0.0260)]  # significant, but less than 10 % better: weak only
     v, kind, part, _, text = D._verdict(rows, 0.0269, 10, 0.01, 0.1, floor)
@@ -142,6 +145,27 @@ def test_verdict_is_the_best_refit_or_none():
     rows = [_row("sensor_lag", 32.7, 0.0128, lr=5.0, delta_bic=-2.0)]  # at the floor, but not significant
     v, kind, *_ = D._verdict(rows, 0.0269, 10, 0.01, 0.1, floor)
     assert v is None and kind == "none"
+
+
+def test_a_leader_whose_runner_up_leaves_as_much_excess_error_is_a_tie():
+    """The blind log force_saturation 1 (tests/reference.py, 6.3 s at 1 kHz, 0.43x typical) diagnosed with the
+    baseline's local fit left out (2026-12-25): stroke_force 0.93 %, force_saturation 0.94 %, the estimated floor
+    0.77 %, a whitened cost difference far above the critical value; the hidden force_saturation's refit had
+    stopped at 1.25x the true floor. Its runner-up leaves 1.07x the leader's excess over the floor: a tie, not
+    `supported` (it was a wrong verdict). The blind study's flow_force 0 (leader 1.010x, runner-up 1.048x the
+    floor, ratio 4.7, its right verdict) stays `supported`."""
+    f = 0.0077
+    rows = [_row("stroke_force", 2024.9, 0.0093, lr=4444.8, delta_bic=-3353.9, nrmse_before=0.0277),
+            dict(_row("force_saturation", 1500.0, 0.0094, nrmse_before=0.0277), lr_vs_leader=200.0)]
+    v, kind, part, _, text = D._verdict(rows, 0.0277, 10, 0.01, 0.1, f)
+    assert v is None and part is None and kind == "none", text
+    assert "cannot tell them apart" in text and "1.07 x the leader's excess" in text, text
+    f = 0.01613
+    rows = [_row("flow_force", 300.0, 1.010 * f, nrmse_before=0.0268),
+            dict(_row("coil_drift", 100.0, 1.048 * f, nrmse_before=0.0268), lr_vs_leader=200.0)]
+    v, kind, *_ = D._verdict(rows, 0.0268, 10, 0.01, 0.1, f)
+    assert v == "flow_force" and kind == "supported"
+    assert D._clear_of(rows[0], rows[1], f)[1] == pytest.approx((1.048 ** 2 - 1) / (1.010 ** 2 - 1))
 
 
 def test_a_significant_refit_above_the_floor_is_partial():

@@ -42,7 +42,8 @@ The steps (issue 4):
    likelihood ratio against the baseline at `alpha` after a Bonferroni
    correction over the candidates, BIC down by more than 10, the NRMSE by
    at least `min_gain`), fits clearly better than the runner-up (the
-   runner-up's whitened excess cost above the chi^2(1) critical value), AND
+   runner-up's whitened excess cost above the chi^2(1) critical value, and
+   its excess error over the noise floor RUNNER_EXCESS times the leader's), AND
    brings the error close to the noise floor estimated from the data (NRMSE
    within FLOOR_FACTOR of `noise_floor_nrmse`) or leaves a white residual;
    `partial` when it is significant and ahead only: it explains a share of
@@ -870,6 +871,30 @@ SEPARATING_EXPERIMENT = ("ramps at two or more rates, reversals at several ampli
 """The advice when two candidates fit a log equally well."""
 
 
+RUNNER_EXCESS = 2.0
+"""The leader beats the runner-up only when the runner-up leaves at least this many times the leader's excess
+over the noise floor (NRMSE^2 - floor^2, counted from 0), plus TIE_FLOOR_SHARE of the floor's NRMSE^2 (`_clear_of`):
+the likelihood ratio between two refits assumes that each reached its optimum, and a refit that stopped short of
+it loses to a wrong effect by a significant margin (2026-12-25, blind log force_saturation 1 with the baseline's
+local fit left out: stroke_force 0.93 % against force_saturation 0.94 %, estimated floor 0.77 %, excess ratio
+1.07, the hidden effect's refit 1.25x the true floor; on the blind study's five right verdicts the ratio was
+4.7-inf: benchmarks/README.md, "Where a diagnosis's time goes")."""
+
+TIE_FLOOR_SHARE = 0.02
+"""See RUNNER_EXCESS: two refits within the noise floor (no excess left by either) are a tie."""
+
+
+def _clear_of(leader, runner, floor_nr) -> tuple[bool, float]:
+    """(whether `runner` leaves RUNNER_EXCESS times `leader`'s excess over the
+    floor plus TIE_FLOOR_SHARE of the floor's NRMSE^2, the ratio of the two
+    excesses); True when no floor is known (`floor_nr` 0)."""
+    f2 = float(floor_nr) ** 2
+    ea = max(leader["nrmse_after"] ** 2 - f2, 0.0)
+    eb = max(runner["nrmse_after"] ** 2 - f2, 0.0)
+    ratio = eb / ea if ea > 0 else (np.inf if eb > 0 else 1.0)
+    return (f2 <= 0.0 or eb >= RUNNER_EXCESS * ea + TIE_FLOOR_SHARE * f2), float(ratio)
+
+
 def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
     """(verdict, kind, partial, explained_pct, text) from the ranking (best
     refit first, see `diagnose`). The leader (the best refitted candidate)
@@ -877,8 +902,9 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
     against the baseline at `alpha` after a Bonferroni correction, Delta BIC
     below -10, the NRMSE down by `min_gain`), it beats the runner-up (the
     runner-up's `lr_vs_leader`, its whitened excess cost over the leader's,
-    above the chi^2(1) critical value at alpha / m; None when there is no
-    runner-up), and its NRMSE is within FLOOR_FACTOR of `floor_nr` or its
+    above the chi^2(1) critical value at alpha / m, and the runner-up leaving
+    RUNNER_EXCESS times the leader's excess over the noise floor, `_clear_of`;
+    no runner-up: ahead), and its NRMSE is within FLOOR_FACTOR of `floor_nr` or its
     residual is white (`white`: effect -> bool): `supported`. Significant and
     ahead but above the floor: `partial` (explained_pct its share of the
     excess error nr0^2 - floor_nr^2). Otherwise `none`, the text saying why
@@ -889,7 +915,9 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
     leader = ranking[0] if ranking and ranking[0]["nrmse_after"] is not None else None  # the best refit
     runner = ranking[1] if len(ranking) > 1 and ranking[1]["nrmse_after"] is not None else None
     crit = float(stats.chi2.isf(alpha / max(m, 1), 1))
-    ahead = runner is None or runner.get("lr_vs_leader") is None or runner["lr_vs_leader"] > crit
+    lr_ahead = runner is None or runner.get("lr_vs_leader") is None or runner["lr_vs_leader"] > crit
+    clear, ratio = _clear_of(leader, runner, floor_nr) if leader is not None and runner is not None else (True, np.inf)
+    ahead = lr_ahead and clear
     if leader is not None and _supported(leader, m, alpha, min_gain) and ahead:
         best = leader
         near = best["nrmse_after"] <= FLOOR_FACTOR * floor_nr or bool(white.get(best["effect"], False))
@@ -909,10 +937,12 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
                     f"but its refit stays above {FLOOR_FACTOR:g} x the floor with a non-white residual: something "
                     "remains (another effect, or a refit that did not reach the optimum)")
     elif leader is not None and _supported(leader, m, alpha, min_gain):
+        why = (f"whitened cost difference {runner['lr_vs_leader']:.1f} against {crit:.1f} needed" if not lr_ahead else
+               f"the runner-up leaves {ratio:.2f} x the leader's excess error over the noise floor "
+               f"({100 * floor_nr:.2f} %) against {RUNNER_EXCESS:g} x needed")
         text = (f"no candidate effect is supported by the data: {leader['effect']} and {runner['effect']} fit these "
                 f"logs equally well (NRMSE {100 * leader['nrmse_after']:.2f} % and {100 * runner['nrmse_after']:.2f} "
-                f"%, whitened cost difference {runner['lr_vs_leader']:.1f} against {crit:.1f} needed): the logs cannot "
-                f"tell them apart; to separate them, record {SEPARATING_EXPERIMENT}")
+                f"%, {why}): the logs cannot tell them apart; to separate them, record {SEPARATING_EXPERIMENT}")
     else:
         weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
                 and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]

@@ -135,7 +135,7 @@ def test_verdict_is_the_best_refit_or_none():
     assert "cannot tell them apart" in text and D.SEPARATING_EXPERIMENT in text and "magnetic_hysteresis" in text
     rows[1]["lr_vs_leader"] = 20.0  # above chi2(1) at 0.01 / 10 (9.14), but both within the floor: a tie
     v, kind, part, _, text = D._verdict(rows, 0.0170, 10, 0.01, 0.1, floor)
-    assert v is None and kind == "none" and "cannot tell them apart" in text and "excess error" in text
+    assert v is None and kind == "none" and "cannot tell them apart" in text and "both within the noise floor" in text
     rows[1]["nrmse_after"] = 0.0150  # the runner-up leaves an excess (0.56 of the floor's), the leader none
     assert D._verdict(rows, 0.0170, 10, 0.01, 0.1, floor)[0] == "force_saturation"
     rows = [_row("sensor_lag", 32.7, 0.0260)]  # significant, but less than 10 % better: weak only

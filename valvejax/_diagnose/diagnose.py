@@ -873,12 +873,10 @@ SEPARATING_EXPERIMENT = ("ramps at two or more rates, reversals at several ampli
 
 RUNNER_EXCESS = 2.0
 """The leader beats the runner-up only when the runner-up leaves at least this many times the leader's excess
-over the noise floor (NRMSE^2 - floor^2, counted from 0), plus TIE_FLOOR_SHARE of the floor's NRMSE^2 (`_clear_of`):
-the likelihood ratio between two refits assumes that each reached its optimum, and a refit that stopped short of
-it loses to a wrong effect by a significant margin (2026-12-25, blind log force_saturation 1 with the baseline's
-local fit left out: stroke_force 0.93 % against force_saturation 0.94 %, estimated floor 0.77 %, excess ratio
-1.07, the hidden effect's refit 1.25x the true floor; on the blind study's five right verdicts the ratio was
-4.7-inf: benchmarks/README.md, "Where a diagnosis's time goes")."""
+over the noise floor (NRMSE^2 - floor^2, counted from 0), plus TIE_FLOOR_SHARE of the floor's NRMSE^2 (`_clear_of`).
+The likelihood ratio between two refits assumes that each reached its optimum; a refit that stopped short of it
+can lose to a wrong effect by a significant margin while both leave nearly the same excess (the blind log and the
+study's ratios behind the factor: benchmarks/README.md, "Where a diagnosis's time goes")."""
 
 TIE_FLOOR_SHARE = 0.02
 """See RUNNER_EXCESS: two refits within the noise floor (no excess left by either) are a tie."""
@@ -887,11 +885,12 @@ TIE_FLOOR_SHARE = 0.02
 def _clear_of(leader, runner, floor_nr) -> tuple[bool, float]:
     """(whether `runner` leaves RUNNER_EXCESS times `leader`'s excess over the
     floor plus TIE_FLOOR_SHARE of the floor's NRMSE^2, the ratio of the two
-    excesses); True when no floor is known (`floor_nr` 0)."""
+    excesses, inf when the leader leaves none); True when no floor is known
+    (`floor_nr` 0)."""
     f2 = float(floor_nr) ** 2
     ea = max(leader["nrmse_after"] ** 2 - f2, 0.0)
     eb = max(runner["nrmse_after"] ** 2 - f2, 0.0)
-    ratio = eb / ea if ea > 0 else (np.inf if eb > 0 else 1.0)
+    ratio = eb / ea if ea > 0 else np.inf  # (the leader within the floor)
     return (f2 <= 0.0 or eb >= RUNNER_EXCESS * ea + TIE_FLOOR_SHARE * f2), float(ratio)
 
 
@@ -937,9 +936,13 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
                     f"but its refit stays above {FLOOR_FACTOR:g} x the floor with a non-white residual: something "
                     "remains (another effect, or a refit that did not reach the optimum)")
     elif leader is not None and _supported(leader, m, alpha, min_gain):
-        why = (f"whitened cost difference {runner['lr_vs_leader']:.1f} against {crit:.1f} needed" if not lr_ahead else
-               f"the runner-up leaves {ratio:.2f} x the leader's excess error over the noise floor "
-               f"({100 * floor_nr:.2f} %) against {RUNNER_EXCESS:g} x needed")
+        if not lr_ahead:
+            why = f"whitened cost difference {runner['lr_vs_leader']:.1f} against {crit:.1f} needed"
+        elif np.isfinite(ratio):
+            why = (f"the runner-up leaves {ratio:.2f} x the leader's excess error over the noise floor "
+                   f"({100 * floor_nr:.2f} %) against {RUNNER_EXCESS:g} x needed")
+        else:
+            why = f"both within the noise floor ({100 * floor_nr:.2f} %)"
         text = (f"no candidate effect is supported by the data: {leader['effect']} and {runner['effect']} fit these "
                 f"logs equally well (NRMSE {100 * leader['nrmse_after']:.2f} % and {100 * runner['nrmse_after']:.2f} "
                 f"%, {why}): the logs cannot tell them apart; to separate them, record {SEPARATING_EXPERIMENT}")

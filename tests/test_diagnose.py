@@ -168,6 +168,35 @@ def test_a_leader_whose_runner_up_leaves_as_much_excess_error_is_a_tie():
     assert D._clear_of(rows[0], rows[1], f)[1] == pytest.approx((1.048 ** 2 - 1) / (1.010 ** 2 - 1))
 
 
+def test_a_leader_whose_twin_is_a_candidate_is_not_named():
+    """A documented limit, tested as such (`AbstractEffect.twins`): position_friction and pressure_friction
+    both scale the friction by a function of the spool position alone, so a refit cannot rank them. The blind
+    study's pressure_friction 3 (tests/reference.py, 4.9 s at 500 Hz, 1.70x typical; diagnose_blind_8d2cc68.md):
+    position_friction at 0.81 % (floor 0.80 %), the hidden pressure_friction's own search stopped at 1.09 %, a
+    wrong `supported` verdict before this rule. Now `none`, saying what would tell them apart, either way round;
+    a leader without a twin among the candidates is named as before."""
+    assert vj.EFFECTS["position_friction"].twins.keys() == {"pressure_friction"}
+    assert vj.EFFECTS["pressure_friction"].twins.keys() == {"position_friction"}
+    f = 0.0080
+    for lead, twin in (("position_friction", "pressure_friction"), ("pressure_friction", "position_friction")):
+        rows = [_row(lead, 7.6, 0.0081, lr=1200.8, delta_bic=-968.2, nrmse_before=0.0112),
+                dict(_row(twin, 3.0, 0.0109, nrmse_before=0.0112), lr_vs_leader=500.0),
+                dict(_row("sensor_lag", 2.0, 0.0111, nrmse_before=0.0112), lr_vs_leader=600.0)]
+        v, kind, part, _, text = D._verdict(rows, 0.0112, 10, 0.01, 0.1, f)
+        assert v is None and part is None and kind == "none", text
+        assert f"{lead} fits best" in text and f"{twin} is its twin" in text and "another load or supply pressure" in text
+        rows[1]["nrmse_after"] = None  # the twin not refitted (no screen led with it): still a twin among the candidates
+        v, kind, _, _, text = D._verdict(rows, 0.0112, 10, 0.01, 0.1, f)
+        assert v is None and kind == "none" and f"{twin}: not refitted" in text
+        rows[1]["nrmse_after"] = 0.0081  # a tie (the blind study's position_friction 1): the twin's advice, not
+        # SEPARATING_EXPERIMENT's rates, reversals and holds, which change neither friction gain's shape in x
+        v, kind, _, _, text = D._verdict(rows, 0.0112, 10, 0.01, 0.1, f)
+        assert v is None and "cannot tell them apart" in text and f"{twin} is its twin" in text
+        assert D.SEPARATING_EXPERIMENT not in text
+        rows = [rows[0], rows[2]]  # no twin among the candidates (e.g. `candidates` left it out): named
+        assert D._verdict(rows, 0.0112, 10, 0.01, 0.1, f)[:2] == (lead, "supported")
+
+
 def test_a_significant_refit_above_the_floor_is_partial():
     """Issue 13's rule: significance is not enough. The force_saturation case of the slow test (the
     refit lowers the NRMSE from 7.58 % to 2.92 %, floor 1.17 %): `partial`, no verdict, with the share

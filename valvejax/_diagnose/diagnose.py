@@ -33,9 +33,8 @@ The steps (issue 4):
    sees only the rest; or every testable candidate), each with its effect on
    (`confirm_refit`: the best of a from-null run, a grid multi-start, a
    continuation run and the identification engine, `fit` from `valve` with
-   its global phase and the effect started at `effect_start`'s size; then
-   each refitted once more from the friction of the best one's refit,
-   `cross_refits`, keeping the lower end; likelihood ratio on the
+   its global phase and the effect started at `effect_start`'s size;
+   likelihood ratio on the
    prewhitened residuals, Delta BIC, NRMSE after) and ranks by the
    evidence: refitted candidates first, by their error after, then the
    others by score statistic. The verdict (`verdict_kind`, `_verdict`):
@@ -51,7 +50,10 @@ The steps (issue 4):
    the excess error and something remains (`remaining`: the signature of
    the residual left, `compare.residual_signature`); otherwise `none`, with
    the reason (two candidates the logs cannot tell apart, and the
-   experiment that would: SEPARATING_EXPERIMENT).
+   experiment that would: SEPARATING_EXPERIMENT; or a leader whose twin is
+   among the candidates, `AbstractEffect.twins`: position_friction and
+   pressure_friction, whose refits cannot be ranked, with what would tell
+   them apart).
 
    The searches stop at the noise floor: the baseline skips the
    identification fits, and a confirmation its later runs, once a refit is
@@ -718,57 +720,6 @@ def identification_refit(base: Refit, logs, names, effect: str, *, valve: Valve 
     return refit(f.valve, logs, names + en, offsets0=f.offsets, max_iter=max_iter)
 
 
-CROSS_PASSES = 2
-"""How many times `cross_refits` refits the other candidates from the leader's refit (again when the leader changed)."""
-
-
-def cross_refit(leader: Refit, leader_effect: str, logs, names, effect: str, *, max_iter: int = 40) -> Refit:
-    """`effect` refitted from the friction of another candidate's refit: `leader`
-    (the refit with `leader_effect` on) with that effect removed and `effect` added
-    at null; stage 1 the effect (and the offsets) alone, from `leader`'s offsets
-    (`refit`'s START_FACTORS pick of its size), stage 2 `names` and the effect.
-
-    Why: the verdict compares candidates' refits by their cost (the likelihood
-    ratio, the excess over the noise floor), which assumes that each reached its
-    optimum. A candidate whose own search stopped in another valley loses to a
-    leader that found the friction's basin, even where it explains the log as well
-    (the blind study: pressure_friction hidden, its search stopped at 1.38x the
-    noise floor, position_friction named `supported` at 1.03x;
-    experiments/results/diagnose_blind_8d2cc68.md). From the leader's friction the
-    candidate starts in that basin. Raises `ValueError` when a refit cannot start."""
-    logs = as_logs(logs)
-    names = tuple(names)
-    en = tuple(effect_names_of(effect))
-    v0 = leader.valve.without_effect(leader_effect).with_effect(EFFECTS[effect].null())
-    rf = refit(v0, logs, en, offsets0=leader.offsets, max_iter=max_iter)
-    return refit(rf.valve, logs, names + en, offsets0=rf.offsets, max_iter=max_iter)
-
-
-def cross_refits(refits: dict, logs, names, *, max_iter: int = 40) -> list[tuple[str, str, Refit]]:
-    """Each refitted candidate other than the leader (the least cost) refitted
-    from the leader's friction (`cross_refit`); where that ends lower than the
-    candidate's own refit, it replaces it in `refits` (in place). When the
-    leader changes, once more from the new leader's (CROSS_PASSES in all; a pair
-    is refitted once). Returns (leader, effect, refit) for each replacement."""
-    out, tried = [], set()
-    for _ in range(CROSS_PASSES):
-        if len(refits) < 2:
-            break
-        lead = min(refits, key=lambda e: _cost_of(refits[e]))
-        for e in [e for e in refits if e != lead and (lead, e) not in tried]:
-            tried.add((lead, e))
-            try:
-                rf = cross_refit(refits[lead], lead, logs, names, e, max_iter=max_iter)
-            except ValueError:
-                continue
-            if _cost_of(rf) < _cost_of(refits[e]):
-                refits[e] = rf
-                out.append((lead, e, rf))
-        if min(refits, key=lambda e: _cost_of(refits[e])) == lead:
-            break
-    return out
-
-
 def _confirm_one(job, effect, size):
     """One confirmation refit (`confirm_refit` with the leader's `size`)."""
     return job(effect, size=size)
@@ -856,26 +807,19 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     job = functools.partial(confirm_refit, base, logs, names, valve=valve, max_iter=max_iter,
                             full_fit=full_fit and reachable, floor_nrmse=floor_nr)
     done = (map_fn or _serial_map)(_confirm_one, [(job, t.effect, t.size or None) for t in jobs])
-
-    def confirmation(t, rf):
-        lr, dbic, _ = lr_statistic(r0, _scaled_residual(rf), sizes, t.dof)
-        return {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, t.dof)), "delta_bic": dbic, "dof": t.dof,
-                "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in effect_names_of(t.effect)}}
-
     for t, rf in zip(jobs, done):
         if isinstance(rf, (ValueError, ValvejaxError)):
             conf[t.effect] = {"error": str(rf)}
             continue
         if isinstance(rf, BaseException):
             raise rf
-        conf[t.effect] = confirmation(t, rf)
+        r1 = _scaled_residual(rf)
+        d = t.dof
+        lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
+        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
+                          "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
+                                                                            effect_names_of(t.effect)}}
         refits[t.effect] = rf
-    by_name = {t.effect: t for t in jobs}
-    for lead_e, e, rf in cross_refits(refits, logs, names, max_iter=max_iter):
-        notes.append(f"{e}'s refit from the friction of {lead_e}'s refit reached NRMSE {100 * _total_nrmse(rf, logs):.2f} % "
-                     f"(its own search: {100 * conf[e]['nrmse_after']:.2f} %); the lower is kept")
-        conf[e] = {**confirmation(by_name[e], rf), "from_leader": lead_e}
-        refits[e] = rf
     ranking = []
     for t in order:
         c = conf.get(t.effect, {})
@@ -883,7 +827,7 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
                         "p_value_adjusted": min(1.0, t.p_value * m), "dof": t.dof, "score": t.mode,
                         "testable": t.testable, "share": t.share, "size": t.size, "nrmse_before": nr0, "nrmse_after": c.get("nrmse_after"),
                         "lr": c.get("lr"), "lr_p_value": c.get("lr_p_value"), "delta_bic": c.get("delta_bic"),
-                        "params_after": c.get("params"), "from_leader": c.get("from_leader"), "note": t.note})
+                        "params_after": c.get("params"), "note": t.note})
     # best first by the evidence: the refitted candidates by their error after, then the rest by score
     ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
                                 else -r["statistic"]))
@@ -967,7 +911,9 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
     ahead but above the floor: `partial` (explained_pct its share of the
     excess error nr0^2 - floor_nr^2). Otherwise `none`, the text saying why
     (two candidates the log cannot tell apart, with the experiment that
-    would; a weak improvement)."""
+    would; a leader whose twin, `AbstractEffect.twins`, is among the
+    candidates, `_twin_of`, with what would tell them apart; a weak
+    improvement)."""
     white = white or {}
     verdict, partial, explained, kind, text = None, None, None, "none", ""
     leader = ranking[0] if ranking and ranking[0]["nrmse_after"] is not None else None  # the best refit
@@ -976,7 +922,14 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
     lr_ahead = runner is None or runner.get("lr_vs_leader") is None or runner["lr_vs_leader"] > crit
     clear, ratio = _clear_of(leader, runner, floor_nr) if leader is not None and runner is not None else (True, np.inf)
     ahead = lr_ahead and clear
-    if leader is not None and _supported(leader, m, alpha, min_gain) and ahead:
+    twin = _twin_of(leader, ranking) if leader is not None else None
+    if leader is not None and _supported(leader, m, alpha, min_gain) and ahead and twin is not None:
+        r, why = twin
+        other = "not refitted" if r["nrmse_after"] is None else f"NRMSE {100 * r['nrmse_after']:.2f} %"
+        text = (f"no candidate effect is supported by the data: {leader['effect']} fits best (NRMSE {100 * nr0:.2f} % "
+                f"-> {100 * leader['nrmse_after']:.2f} %, noise floor {100 * floor_nr:.2f} %; {r['effect']}: {other}), "
+                f"but {r['effect']} is its twin: {why}")
+    elif leader is not None and _supported(leader, m, alpha, min_gain) and ahead:
         best = leader
         near = best["nrmse_after"] <= FLOOR_FACTOR * floor_nr or bool(white.get(best["effect"], False))
         ev = (f"likelihood ratio {best['lr']:.1f}, Delta BIC {best['delta_bic']:.1f}, score statistic "
@@ -1004,7 +957,9 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
             why = f"both within the noise floor ({100 * floor_nr:.2f} %)"
         text = (f"no candidate effect is supported by the data: {leader['effect']} and {runner['effect']} fit these "
                 f"logs equally well (NRMSE {100 * leader['nrmse_after']:.2f} % and {100 * runner['nrmse_after']:.2f} "
-                f"%, {why}): the logs cannot tell them apart; to separate them, record {SEPARATING_EXPERIMENT}")
+                f"%, {why}): the logs cannot tell them apart; "
+                + (f"{runner['effect']} is its twin: {twin[1]}" if twin is not None and twin[0] is runner
+                   else f"to separate them, record {SEPARATING_EXPERIMENT}"))
     else:
         weak = [r for r in ranking if r["nrmse_after"] is not None and r["lr_p_value"] is not None
                 and r["lr_p_value"] * m < alpha and r["delta_bic"] < -10]
@@ -1015,6 +970,20 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
                      f"{100 * w['nrmse_after']:.2f} % with a significant likelihood ratio, but "
                      f"{_why_not(w, m, alpha, min_gain)}: not enough to name it")
     return verdict, kind, partial, explained, text
+
+
+def _twin_of(leader, ranking):
+    """(row, why) of the first testable candidate in `ranking` that the leader's
+    effect lists as its twin (`AbstractEffect.twins`), else None. A leader with
+    a twin among the candidates is not named: the two change the model through
+    the same quantity with shapes so alike that the refits' ranking rests on
+    which search reached its optimum."""
+    cls = EFFECTS.get(leader["effect"])
+    tw = getattr(cls, "twins", None) or {}
+    for r in ranking:
+        if r["effect"] in tw and r.get("testable", True):
+            return r, tw[r["effect"]]
+    return None
 
 
 def _why_not(r, m, alpha, min_gain):

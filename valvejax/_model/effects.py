@@ -62,7 +62,7 @@ class AbstractEffect(eqx.Module):
     `friction_gain`, `spool_force`, `position`, `output` (each gets the
     quantity in SI and a `Ctx`), and with `n_states` > 0 `state_rhs` and
     `init_state`. Optional diagnosis metadata: `typical`, `bounds`,
-    `nonnegative`, `score`, `needs_voltage_drive`, `signature`.
+    `nonnegative`, `score`, `needs_voltage_drive`, `signature`, `twins`.
 
     **Arguments:** none here; the fields are the effect's parameters (SI).
     """
@@ -76,6 +76,9 @@ class AbstractEffect(eqx.Module):
     score: ClassVar[str] = "derivative"  # or "secant" (degenerate derivative at null)
     needs_voltage_drive: ClassVar[bool] = False  # invisible in current-driven logs
     signature: ClassVar[str] = ""  # what it looks like in the residuals
+    # effects that change the model through the same quantity with a shape so alike that a refit cannot rank
+    # them against this one: {name: why, and what would tell them apart} (`diagnose._verdict`'s twin rule)
+    twins: ClassVar[dict] = {}
 
     @classmethod
     def null(cls):

@@ -24,6 +24,15 @@ def _output_pressure_bar(ctx, p_full_bar, x_full):
     return p_full_bar * (ctx.x / x_full) ** 2
 
 
+_FRICTION_OF_X = ("both scale the friction levels by a function of the spool position alone (exp(kx x), and exp(kp p) "
+                  "with the pressure p of a fixed load orifice, p = p_full (x / x_full)^2, or the output pressure of a "
+                  "pressure valve, itself a function of x), so a refit of one can stop short where the other's reaches "
+                  "the noise floor (the blind study, experiments/results/diagnose_blind_8d2cc68.md: pressure_friction "
+                  "hidden, position_friction named at 1.03x the floor while pressure_friction's own search stopped at "
+                  "1.38x); to tell them apart, record the valve at another load or supply pressure")
+"""Why position_friction and pressure_friction are twins (`AbstractEffect.twins`)."""
+
+
 # ---------------------------------------------------------------------------
 # The candidate library (contract.md names). Each class documents its
 # equation, its parameters (SI), its null value (off) and `typical`, a
@@ -266,6 +275,7 @@ class PositionFriction(AbstractEffect):
     typical: ClassVar[dict] = {"kx": 3000.0}
     bounds: ClassVar[dict] = {"kx": (-20000.0, 20000.0)}
     signature: ClassVar[str] = "hysteresis band widens (or narrows) with position"
+    twins: ClassVar[dict] = {"pressure_friction": _FRICTION_OF_X}
 
     @classmethod
     def null(cls):
@@ -293,6 +303,7 @@ class PressureFriction(AbstractEffect):
     typical: ClassVar[dict] = {"kp": 5e-3}
     bounds: ClassVar[dict] = {"kp": (-0.05, 0.05)}
     signature: ClassVar[str] = "hysteresis band widens at high pressure (high output)"
+    twins: ClassVar[dict] = {"position_friction": _FRICTION_OF_X}
 
     @classmethod
     def null(cls):

@@ -13,10 +13,13 @@ not of the search:
   the same noise draw at every strength) is simulated by the reference at strengths
   STRENGTHS x typical, 0x the control (no effect: the refit should reach about 1.0x the floor);
 - LuGre alone (the six friction parameters and the log's offset) is refitted with
-  `vj.refit` from the **true** friction. Near the fade point the effect is small, so the
-  best LuGre-only fit lies next to the truth's friction and this refit finds it (far above
-  it, a refit from the truth may stop in a local minimum and overstate the excess error:
-  that side does not decide the fade point);
+  `vj.refit` from the **true** friction and from the friction fitted at the strength before
+  (a continuation along the strengths), and, where both leave FADE or more, `diagnose`'s own
+  baseline (`baseline_fit` from the thesis preset, as the CLI runs it) is tried too; the least
+  is kept. A refit can stop above the best LuGre-only fit (the first run, refits from the
+  truth only, put coil_drift 0 at 1.20x at 0.4x typical, where the diagnosis's baseline had
+  found 1.01x at 0.47x), so each ratio is an upper bound of the best baseline's and each
+  fade point a lower bound: below it no verdict is possible on that log;
 - baseline / floor: the refit's RMS residual over the RMS of the reference's noise, both
   per clean span (as `diagnose_blind.py` computes it);
 - the fade point: the strength where baseline / floor crosses FADE (1.11), interpolated
@@ -47,6 +50,7 @@ import numpy as np
 
 import valvejax as vj
 from valvejax._data.io import write_text_atomic
+from valvejax._diagnose import diagnose as D
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
@@ -72,8 +76,11 @@ def _commit() -> str | None:
         return None
 
 
-def one(effect: str, seed: int, k: float, tmp: str) -> dict:
-    """The baseline / floor of (effect, seed) at k x typical."""
+def one(effect: str, seed: int, k: float, tmp: str, prev: dict | None = None) -> dict:
+    """The baseline / floor of (effect, seed) at k x typical: the least of LuGre refitted
+    from the true friction, from `prev` (the friction fitted at the strength before, when
+    given), and, where both leave FADE or more, `diagnose`'s own baseline (`baseline_fit`
+    from the thesis preset, the CLI's: its refit, local fit and global phase)."""
     case0 = R.random_diagnosis_case(seed, effect)
     case = dataclasses.replace(case0, effects={effect: R.effect_at(effect, k)}, strength=float(k))
     lg_d = R.make_log(case)
@@ -85,12 +92,23 @@ def one(effect: str, seed: int, k: float, tmp: str) -> dict:
                fs=case.fs, dither=case.dither is not None, noise_pct=case.noise_pct, floor=floor,
                drawn_strength=case0.strength)
     t0 = time.perf_counter()
+
+    def ratio(rf):
+        return _rms(np.concatenate([np.asarray(r, float) for r in rf.residuals])) / span / floor
+
     try:
         log = vj.read_log(path)
         truth = {n: float(case.params[n]) for n in R.FRICTION_NAMES}
-        rf = vj.refit(vj.set_params(vj.thesis(), truth), [log], vj.LUGRE)
-        res = np.concatenate([np.asarray(r, float) for r in rf.residuals])
-        row.update(baseline_over_floor=_rms(res) / span / floor, time_s=time.perf_counter() - t0, commit=_commit())
+        fits = {"truth": vj.refit(vj.set_params(vj.thesis(), truth), [log], vj.LUGRE)}
+        if prev:
+            fits["previous"] = vj.refit(vj.set_params(vj.thesis(), prev), [log], vj.LUGRE)
+        if min(ratio(f) for f in fits.values()) >= FADE:
+            fits["cli_baseline"] = D.baseline_fit(vj.thesis(), [log], vj.LUGRE, floor_nrmse=D.noise_floor_nrmse([log]))
+        ratios = {n: ratio(f) for n, f in fits.items()}
+        best = min(ratios, key=ratios.get)
+        row.update(baseline_over_floor=ratios[best], ratios=ratios, best_start=best,
+                   fit_values={n: float(fits[best].values[n]) for n in vj.LUGRE},
+                   time_s=time.perf_counter() - t0, commit=_commit())
     except Exception as exc:  # a row, the study goes on
         row.update(error=f"{type(exc).__name__}: {exc}", time_s=time.perf_counter() - t0)
     return row
@@ -120,7 +138,8 @@ def summarise(rows, out, header):
     if failed:
         lines += [f"Refits that raised: {len(failed)} (" + "; ".join(
             f"{r['effect']} seed {r['seed']} at {r['strength']:g}x: {r['error'][:80]}" for r in failed) + ").", ""]
-    lines += ["## Fade point per effect (strength x typical where LuGre alone leaves 1.11x the noise floor)", "",
+    lines += ["## Fade point per effect (strength x typical where LuGre alone leaves 1.11x the noise floor; "
+              "a lower bound: see the docstring)", "",
               "| effect | cases | fade points (per case) | median | cases fading above 1x |",
               "|---|---|---|---|---|"]
     per_case = {}
@@ -138,15 +157,19 @@ def summarise(rows, out, header):
         txt = ", ".join(f"{f:.2g}" if isinstance(f, float) else f for f in fps)
         lines.append(f"| {eff} | {len(cases)} | {txt} | {np.median(num):.2g} | {sum(v > 1.0 for v in num)} |")
     lines += ["", "## Every case: baseline / floor at each strength", "",
+              "The least of the refits (see the docstring); p: the refit from the friction fitted at the strength "
+              "before was least, c: `diagnose`'s baseline (`baseline_fit`) was; otherwise the refit from the true "
+              "friction. \"-\": not run (the case stops two strengths after its crossing).", "",
               "| effect | seed | protocol | fs | dither | noise % | drawn strength | "
               + " | ".join(f"{k:g}x" for k in STRENGTHS) + " | s (median) |",
               "|---|---|---|---|---|---|---|" + "---|" * len(STRENGTHS) + "---|"]
     for (eff, s), rr in sorted(per_case.items(), key=lambda kv: (list(R.LIBRARY).index(kv[0][0]), kv[0][1])):
-        by = {r["strength"]: r["baseline_over_floor"] for r in rr}
+        tag = {"truth": "", "previous": "p", "cli_baseline": "c"}
+        by = {r["strength"]: f"{r['baseline_over_floor']:.3f}{tag[r.get('best_start', 'truth')]}" for r in rr}
         r0 = rr[0]
         lines.append(f"| {eff} | {s} | {r0['protocol']} {r0['duration']:.0f} s | {r0['fs']:.0f} | "
                      f"{'yes' if r0['dither'] else 'no'} | {r0['noise_pct']:.2f} | {r0['drawn_strength']:.2f} | "
-                     + " | ".join(f"{by[k]:.3f}" if k in by else "-" for k in STRENGTHS)
+                     + " | ".join(by.get(k, "-") for k in STRENGTHS)
                      + f" | {np.median([r['time_s'] for r in rr]):.0f} |")
     write_text_atomic(out, "\n".join(lines) + "\n")
 
@@ -172,13 +195,14 @@ def main():
     tmp = tempfile.mkdtemp()
     for seed in [int(s) for s in a.seeds.split(",") if s]:
         for eff in [e for e in a.effects.split(",") if e]:
-            n_above = 0
+            n_above, last = 0, None
             for k in STRENGTHS:  # ascending; stop once two strengths are at or above FADE (the point is bracketed)
                 if n_above >= 2:
                     break
-                prev = [r for r in rows if (r["effect"], r["seed"], r["strength"]) == (eff, seed, float(k))]
-                row = prev[0] if prev else one(eff, seed, k, tmp)
-                if not prev:
+                had = [r for r in rows if (r["effect"], r["seed"], r["strength"]) == (eff, seed, float(k))]
+                row = had[0] if had else one(eff, seed, k, tmp, prev=last)
+                last = row.get("fit_values")
+                if not had:
                     with open(jl, "a", encoding="utf-8") as fh:
                         fh.write(json.dumps(row) + "\n")
                         fh.flush()

@@ -11,7 +11,7 @@ are the ten of the library, two outside it (supply-pressure ripple on the flow,
 friction periodic in position) and none (null).
 
 valvejax then runs what `valvejax diagnose LOG --valve thesis.json` runs, with
-the CLI defaults: `diagnose(thesis(), [log])` (the baseline LuGre refitted from
+the CLI defaults (and, since 2026-12-25, its one-thread XLA and persistent compilation cache): `diagnose(thesis(), [log])` (the baseline LuGre refitted from
 the thesis preset, score tests and secant screen of every library effect, the
 3 + 3 leaders refitted, alpha 0.01, 40 LM iterations per refit).
 
@@ -42,7 +42,9 @@ import time
 import numpy as np
 
 import valvejax as vj
+from valvejax._cli.fleet import use_one_thread_xla
 from valvejax._data.io import write_text_atomic
+from valvejax._jit_cache import cache_root, enable_persistent_cache
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
@@ -184,6 +186,11 @@ def main():
     if a.summarise:
         summarise(rows, a.out, header)
         return
+    # as `valvejax diagnose` runs (since 2026-12-25): one-thread XLA, the persistent compilation cache and the
+    # exported programs ($VALVEJAX_CACHE_DIR, default ~/.cache/valvejax/jax), so that a study process loads what an
+    # earlier one compiled (a first diagnosis spent about 45 % of its time compiling: benchmarks/README.md)
+    use_one_thread_xla()
+    enable_persistent_cache(cache_root(), exported=True)
     k, n = (int(v) for v in a.shard.split("/"))
     effects = [e for e in a.effects.split(",") if e]
     done = {(r["effect"], r["seed"]) for r in rows}

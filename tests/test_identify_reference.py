@@ -22,8 +22,9 @@ R = pytest.importorskip("reference")
 
 # the first four of a fixed sequence, not picked by outcome (303 was a confident wrong answer, Fs 0.659 for
 # 1.014 N reported `ok`, before the second-opinion start and Fc = Fs / ratio; now `suspect`, Fs flagged)
-SEEDS = (300, 301, 302, 303, 315)  # 315: the first seed after them with a dither on a voltage-driven coil logged
-# with its current (the lagged command reference's case, benchmarks/README.md), not picked by outcome
+SEEDS = (300, 301, 302, 303, pytest.param(315, marks=pytest.mark.slow))  # 315: the first seed after them with a
+# dither on a voltage-driven coil logged with its current (the lagged command reference's case, benchmarks/README.md),
+# not picked by outcome; `slow` since 2026-12-25 (46 s of the suite's 12 min; the four above stay in the default suite)
 
 
 def _no_confident_wrong_answer(res, truth):

@@ -41,7 +41,6 @@ import argparse
 import dataclasses
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -55,25 +54,10 @@ from valvejax._diagnose import diagnose as D
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 import reference as R  # noqa: E402
+from diagnose_blind import _commit, _rms  # noqa: E402  (the blind study's helpers: the same error measure)
 
 STRENGTHS = (0.0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.0)  # x typical; 0: the control (no effect: about 1.0 expected)
 FADE = 1.0 / (1.0 - 0.1)  # `diagnose`'s min_gain 0.1: a baseline below this x the floor carries no verdict
-
-
-def _rms(a):
-    a = np.asarray(a, float)
-    return float(np.sqrt(np.mean(a * a)))
-
-
-def _commit() -> str | None:
-    try:
-        c = subprocess.run(["git", "-C", HERE, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                           check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", HERE, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return c + ("+" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def one(effect: str, seed: int, k: float, tmp: str, prev: dict | None = None) -> dict:
@@ -186,9 +170,11 @@ def main():
     rows = [json.loads(x) for x in open(jl)] if os.path.exists(jl) else []
     header = a.header or ("# Where each effect fades into the noise (issue 13)\n\n"
                           "`python experiments/fade_study.py` (see its docstring): the blind study's cases of "
-                          "`tests/reference.py` at strengths 0.05-3x typical, LuGre alone refitted from the true "
-                          "friction; baseline / floor from the reference's clean output and noise. Below 1.11x "
-                          "no verdict is possible (`diagnose`'s min_gain).")
+                          "`tests/reference.py` at strengths 0.05-3x typical (0x: the control), LuGre alone "
+                          "refitted: the least of the refits from the true friction and from the strength before, and "
+                          "`diagnose`'s baseline where both leave 1.11x; baseline / floor from the reference's clean "
+                          "output and noise. Below 1.11x no verdict is possible (`diagnose`'s min_gain), so a fade "
+                          "point is a lower bound.")
     if a.summarise:
         summarise(rows, a.out, header)
         return

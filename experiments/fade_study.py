@@ -83,14 +83,24 @@ def one(effect: str, seed: int, k: float, tmp: str, prev: dict | None = None) ->
     try:
         log = vj.read_log(path)
         truth = {n: float(case.params[n]) for n in R.FRICTION_NAMES}
-        fits = {"truth": vj.refit(vj.set_params(vj.thesis(), truth), [log], vj.LUGRE)}
+        fits, failed = {}, {}
+        starts = {"truth": lambda: vj.refit(vj.set_params(vj.thesis(), truth), [log], vj.LUGRE)}
         if prev:
-            fits["previous"] = vj.refit(vj.set_params(vj.thesis(), prev), [log], vj.LUGRE)
-        if min(ratio(f) for f in fits.values()) >= FADE:
-            fits["cli_baseline"] = D.baseline_fit(vj.thesis(), [log], vj.LUGRE, floor_nrmse=D.noise_floor_nrmse([log]))
+            starts["previous"] = lambda: vj.refit(vj.set_params(vj.thesis(), prev), [log], vj.LUGRE)
+        starts["cli_baseline"] = lambda: D.baseline_fit(vj.thesis(), [log], vj.LUGRE,
+                                                        floor_nrmse=D.noise_floor_nrmse([log]))
+        for name, run in starts.items():
+            if name == "cli_baseline" and fits and min(ratio(f) for f in fits.values()) < FADE:
+                break
+            try:  # a start whose model fails is reported, the others count
+                fits[name] = run()
+            except ValueError as exc:
+                failed[name] = str(exc)
+        if not fits:
+            raise ValueError("; ".join(f"{k}: {v}" for k, v in failed.items()))
         ratios = {n: ratio(f) for n, f in fits.items()}
         best = min(ratios, key=ratios.get)
-        row.update(baseline_over_floor=ratios[best], ratios=ratios, best_start=best,
+        row.update(baseline_over_floor=ratios[best], ratios=ratios, best_start=best, failed_starts=failed,
                    fit_values={n: float(fits[best].values[n]) for n in vj.LUGRE},
                    time_s=time.perf_counter() - t0, commit=_commit())
     except Exception as exc:  # a row, the study goes on

@@ -106,6 +106,12 @@ def _commit() -> str | None:
         return None
 
 
+def rows_of(out: str):
+    """(the rows' file OUT.jsonl, its rows so far): one JSON object per line, [] before the first."""
+    jl = out + ".jsonl"
+    return jl, [json.loads(x) for x in open(jl)] if os.path.exists(jl) else []
+
+
 def _pct(k, n):
     return f"{k}/{n} = {100.0 * k / n:.0f} %" if n else "-"
 
@@ -175,8 +181,7 @@ def main():
     ap.add_argument("--summarise", action="store_true", help="only rewrite the markdown from the rows")
     ap.add_argument("--header", default=None, help="the markdown's first paragraph (default: the setup)")
     a = ap.parse_args()
-    jl = a.out + ".jsonl"
-    rows = [json.loads(x) for x in open(jl)] if os.path.exists(jl) else []
+    jl, rows = rows_of(a.out)
     header = a.header or ("# Blind diagnosis: hidden effects the code does not know (issue 13)\n\n"
                           "`python experiments/diagnose_blind.py` (see its docstring): logs from "
                           "`tests/reference.py` (`random_diagnosis_case`), diagnosed as `valvejax diagnose LOG "

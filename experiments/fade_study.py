@@ -54,7 +54,7 @@ from valvejax._diagnose import diagnose as D
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 import reference as R  # noqa: E402
-from diagnose_blind import _commit, _rms  # noqa: E402  (the blind study's helpers: the same error measure)
+from diagnose_blind import _commit, _rms, rows_of  # noqa: E402  (the blind study's helpers: the same error measure)
 
 STRENGTHS = (0.0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.0)  # x typical; 0: the control (no effect: about 1.0 expected)
 FADE = 1.0 / (1.0 - 0.1)  # `diagnose`'s min_gain 0.1: a baseline below this x the floor carries no verdict
@@ -176,8 +176,7 @@ def main():
     ap.add_argument("--summarise", action="store_true")
     ap.add_argument("--header", default=None)
     a = ap.parse_args()
-    jl = a.out + ".jsonl"
-    rows = [json.loads(x) for x in open(jl)] if os.path.exists(jl) else []
+    jl, rows = rows_of(a.out)
     header = a.header or ("# Where each effect fades into the noise (issue 13)\n\n"
                           "`python experiments/fade_study.py` (see its docstring): the blind study's cases of "
                           "`tests/reference.py` at strengths 0.05-3x typical (0x: the control), LuGre alone "

@@ -27,9 +27,8 @@ def _output_pressure_bar(ctx, p_full_bar, x_full):
 _FRICTION_OF_X = ("both scale the friction levels by a function of the spool position alone (exp(kx x), and exp(kp p) "
                   "with the pressure p of a fixed load orifice, p = p_full (x / x_full)^2, or the output pressure of a "
                   "pressure valve, itself a function of x), so a refit of one can stop short where the other's reaches "
-                  "the noise floor (the blind study, experiments/results/diagnose_blind_8d2cc68.md: pressure_friction "
-                  "hidden, position_friction named at 1.03x the floor while pressure_friction's own search stopped at "
-                  "1.38x); to tell them apart, record the valve at another load or supply pressure")
+                  "the noise floor (experiments/results/diagnose_blind_8d2cc68.md); to tell them apart, record the "
+                  "valve at another load or supply pressure")
 """Why position_friction and pressure_friction are twins (`AbstractEffect.twins`)."""
 
 

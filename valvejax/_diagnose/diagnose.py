@@ -952,7 +952,8 @@ def _verdict(ranking, nr0, m, alpha, min_gain, floor_nr=0.0, white=None):
             why = f"whitened cost difference {runner['lr_vs_leader']:.1f} against {crit:.1f} needed"
         elif np.isfinite(ratio):
             why = (f"the runner-up leaves {ratio:.2f} x the leader's excess error over the noise floor "
-                   f"({100 * floor_nr:.2f} %) against {RUNNER_EXCESS:g} x needed")
+                   f"({100 * floor_nr:.2f} %) against {RUNNER_EXCESS:g} x plus {100 * TIE_FLOOR_SHARE:g} % of the "
+                   "floor's squared NRMSE needed")
         else:
             why = f"both within the noise floor ({100 * floor_nr:.2f} %)"
         text = (f"no candidate effect is supported by the data: {leader['effect']} and {runner['effect']} fit these "

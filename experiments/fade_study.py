@@ -143,13 +143,20 @@ def summarise(rows, out, header):
         cases = sorted(s for (e, s) in per_case if e == eff)
         if not cases:
             continue
-        fps = []
+        fps, unfinished = [], 0
         for s in cases:
             rr = per_case[(eff, s)]
-            fps.append(fade_point([r["strength"] for r in rr], [r["baseline_over_floor"] for r in rr]))
+            ks, rs = [r["strength"] for r in rr], [r["baseline_over_floor"] for r in rr]
+            if max(ks) < STRENGTHS[-1] and not any(k > 0 and v >= FADE for k, v in zip(ks, rs)):
+                unfinished += 1  # stopped before its crossing and before the last strength: no fade point yet
+                continue
+            fps.append(fade_point(ks, rs))
+        if not fps:
+            continue
         num = [f if isinstance(f, float) else (0.0 if f.startswith("<") else np.inf) for f in fps]
         txt = ", ".join(f"{f:.2g}" if isinstance(f, float) else f for f in fps)
-        lines.append(f"| {eff} | {len(cases)} | {txt} | {np.median(num):.2g} | {sum(v > 1.0 for v in num)} |")
+        txt += f" ({unfinished} unfinished)" if unfinished else ""
+        lines.append(f"| {eff} | {len(fps)} | {txt} | {np.median(num):.2g} | {sum(v > 1.0 for v in num)} |")
     lines += ["", "## Every case: baseline / floor at each strength", "",
               "The least of the refits (see the docstring); p: the refit from the friction fitted at the strength "
               "before was least, c: `diagnose`'s baseline (`baseline_fit`) was; otherwise the refit from the true "

@@ -979,8 +979,7 @@ def _twin_of(leader, ranking):
     a twin among the candidates is not named: the two change the model through
     the same quantity with shapes so alike that the refits' ranking rests on
     which search reached its optimum."""
-    cls = EFFECTS.get(leader["effect"])
-    tw = getattr(cls, "twins", None) or {}
+    tw = EFFECTS[leader["effect"]].twins if leader["effect"] in EFFECTS else {}
     for r in ranking:
         if r["effect"] in tw and r.get("testable", True):
             return r, tw[r["effect"]]

@@ -41,6 +41,48 @@ def test_global_range_default_and_grid():
     assert d[0] == pytest.approx(0.025) and d[-1] == pytest.approx(0.1) and len(d) == g.d_factors[2]
 
 
+def test_the_grid_in_two_passes():
+    """`GlobalRange.passes` and `starts._two_pass` on a rough synthetic grid (levels x line, as the real
+    one: a level's floor plus line costs that jump by 2-4x between neighbours)."""
+    rng = np.random.default_rng(5)
+    g = _fstarts.GlobalRange()
+    n_levels, n_line = g.n_vs * g.n_sigma0, g.d_factors[2]
+    grid = (1.0 + rng.uniform(0, 3, n_levels))[:, None] * rng.uniform(1, 4, (n_levels, n_line))
+    grid[7, 10] = np.nan  # a failed simulation
+    calls = []
+
+    def costs_of(rows):
+        calls.append([r.copy() for r in rows])
+        return [grid.ravel()[r] for r in rows]
+
+    out = _fstarts._two_pass(g, n_levels, n_line, costs_of)[0].reshape(n_levels, n_line)
+    first, second = calls[0][0], calls[1][0]
+    assert len(calls) == 2 and np.array_equal(first, g.passes(n_levels, n_line))
+    assert np.array_equal(np.unique(first % n_line), np.arange(0, n_line, g.coarse_stride))  # every 2nd point
+    assert np.intersect1d(first, second).size == 0
+    coarse = grid[:, ::g.coarse_stride]
+    fine = np.argsort(np.min(np.where(np.isfinite(coarse), coarse, np.inf), axis=1), kind="stable")[:g.n_fine]
+    assert set(second // n_line) == set(fine)  # the rest of the n_fine best levels' lines
+    done = np.zeros((n_levels, n_line), bool)
+    done[:, ::g.coarse_stride] = True
+    done[fine] = True
+    assert np.array_equal(out[done], grid[done], equal_nan=True) and np.all(np.isinf(out[~done]))
+    # the levels that rank best on the whole grid are among those completed, so they rank the same
+    full_rank = np.argsort(np.nanmin(grid, axis=1), kind="stable")
+    two_rank = np.argsort(np.min(np.where(np.isfinite(out), out, np.inf), axis=1), kind="stable")
+    k = next(j for j in range(n_levels) if full_rank[j] not in fine)  # the first level the second pass left out
+    assert k >= g.n_starts and np.array_equal(two_rank[:k], full_rank[:k])
+    # two logs at once: each log's second pass its own levels
+    calls.clear()
+    two = _fstarts._two_pass(g, n_levels, n_line, lambda rows: [grid.ravel()[r] * (1 + m) for m, r in enumerate(rows)],
+                             n_logs=2)
+    assert np.array_equal(two[1][np.isfinite(two[1])], 2 * two[0][np.isfinite(two[0])])
+    # one pass (coarse_stride 1): the whole grid, no second pass
+    calls.clear()
+    whole = _fstarts._two_pass(_fstarts.GlobalRange(coarse_stride=1), n_levels, n_line, costs_of)[0]
+    assert len(calls) == 1 and np.array_equal(whole, grid.ravel(), equal_nan=True)
+
+
 def test_global_phase_applies_only_where_it_can_rank():
     lg, dithered = vj.shipped_log("ramp_valve_A.csv"), vj.shipped_log("ramp_valve_A_dither.csv")
     assert lg.dither_hz is None and dithered.dither_hz is not None

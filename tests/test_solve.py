@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 import valvejax as vj
+from valvejax._signals import LogSignal
+from valvejax._solve import rk4
 
 
 def _batch(values):
@@ -61,3 +63,22 @@ def test_uneven_ts_rejected_for_fixed_step():
     with pytest.raises(ValueError, match="uniformly"):
         vj.simulate(vj.thesis(), vj.VoltageDrive(vj.thesis_sim(scale=0.1)), ts=np.array([0, 0.1, 0.3]),
                     method=vj.FixedStep())
+
+
+def test_a_logs_voltage_is_presampled_as_the_loop_would_evaluate_it():
+    """A voltage-driven log without a current column (`VoltageDrive` of a `LogSignal`) is sampled before the
+    RK4 loop (`rk4.presampled`), as a current drive is; the outputs match the loop that evaluates the
+    voltage at every stage (`rk4._rk4_direct`) to rounding carried through the stick-slip. A formula drive
+    (a ramp) stays in the loop."""
+    valve = vj.thesis()
+    t = np.arange(0.0, 3.0 + 5e-4, 1e-3)
+    u = np.interp(t, [0.0, 0.2, 1.5, 2.8, 3.0], [0.0, 0.0, 9.0, 1.0, 1.0])
+    drive = vj.VoltageDrive(LogSignal.of(t, u))
+    assert rk4.presampled(drive) and not rk4.presampled(vj.VoltageDrive(vj.thesis_sim(scale=0.05)))
+    ts, y0, method = jnp.asarray(t), valve.init_state(), vj.FixedStep(5e-4)
+    a = np.asarray(rk4.rk4_solve(valve, drive, ts, y0, method, 1e-3)[0])
+    b = np.asarray(rk4._rk4_direct(valve, drive, ts, y0, method, 1e-3)[0])
+    assert np.ptp(a[:, 0]) > 0.5 * np.ptp(b[:, 0]) > 0  # the spool moves
+    scale = np.max(np.abs(b), axis=0)
+    assert np.all(np.max(np.abs(a - b), axis=0) <= 1e-4 * scale)
+    assert np.max(np.abs(a[:, 0] - b[:, 0])) <= 1e-6 * scale[0]

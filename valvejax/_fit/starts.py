@@ -317,6 +317,10 @@ class GlobalRange:
        simulations (SCAN_BATCH per log when logs are batched together),
        on the logs decimated (block means) to at most `fs_max_hz` and RK4
        at `dt_s`;
+       in two passes: first every `coarse_stride`-th point of each level's
+       line, then the whole line of the `n_fine` levels whose coarse points
+       reach the lowest costs (each level ranked by the least cost
+       evaluated on its line);
     3. the `n_starts` (vs, sigma0) levels whose line scans reach the lowest
        costs each become a start: `scan_starts` around the geometry guess at
        those vs, sigma0, on the fit's own model.
@@ -326,7 +330,12 @@ class GlobalRange:
     from the truth's Fc, Fs (or sigma1, sigma2) with the preset's vs and
     sigma0; the basin in (vs, sigma0) is about a factor 2 wide, hence levels
     about a factor 2 apart (benchmarks/README.md, "Measurements behind the
-    code's choices").
+    code's choices"). Why two passes: the line's cost is rough (neighbouring
+    points 2 % apart differ by 2-4x), so a level's least cost needs the whole
+    line, but only for the levels that can rank among the best; on the
+    identification study's logs without dither the two passes chose the same
+    `n_starts` levels, in the same order, as the whole grid, for 0.63 of its
+    simulations (benchmarks/README.md, "What the global phase costs").
 
     **Arguments:**
 
@@ -336,6 +345,9 @@ class GlobalRange:
     - `sigma0`: the range of sigma0 (N/m), default (1e4, 1e6).
     - `n_vs`, `n_sigma0`: the grid's levels.
     - `d_factors`: the Fs - Fc line scan at each level: (lo, hi, points).
+    - `coarse_stride`: the first pass evaluates every this-th point of each
+      line (1: the whole grid in one pass).
+    - `n_fine`: the levels whose whole line the second pass evaluates.
     - `n_starts`: the grid's levels that become starts.
     - `fs_max_hz`: the decimated logs' largest sampling rate (Hz).
     - `dt_s`: the grid's RK4 step (s).
@@ -348,6 +360,8 @@ class GlobalRange:
     n_vs: int = 7
     n_sigma0: int = 7
     d_factors: tuple[float, float, int] = (0.5, 2.0, 71)
+    coarse_stride: int = 2
+    n_fine: int = 12
     n_starts: int = 3
     fs_max_hz: float = 1000.0
     dt_s: float = 1e-3
@@ -363,6 +377,24 @@ class GlobalRange:
         fc = float(np.clip(fc, *self.Fc))
         ratio = float(np.clip(fs / fc, *self.Fs_over_Fc)) if fc > 0 and np.isfinite(fs) else 1.5
         return fc, fc * ratio
+
+    def passes(self, n_levels: int, n_line: int, coarse_costs=None) -> np.ndarray:
+        """The grid's rows (level-major, `n_line` points per level) of a pass:
+        with `coarse_costs` None the first pass (every `coarse_stride`-th
+        point of each line); else the second, the rest of the lines of the
+        `n_fine` levels whose least `coarse_costs` (the first pass's, in its
+        rows' order) are lowest (none when the first pass was the whole grid)."""
+        stride = max(int(self.coarse_stride), 1)
+        coarse = np.arange(0, n_line, stride)
+        if coarse_costs is None:
+            return (np.arange(n_levels)[:, None] * n_line + coarse[None, :]).ravel()
+        rest = np.setdiff1d(np.arange(n_line), coarse)
+        if rest.size == 0:
+            return np.zeros(0, int)
+        c = np.asarray(coarse_costs, float).reshape(n_levels, coarse.size)
+        best = np.min(np.where(np.isfinite(c), c, np.inf), axis=1)
+        fine = np.argsort(best, kind="stable")[:max(int(self.n_fine), 0)]
+        return (np.sort(fine)[:, None] * n_line + rest[None, :]).ravel()
 
     def line(self, fc: float, fs: float):
         """The Fs - Fc values (N) of one level's line scan around the geometry's (Fc, Fs)."""
@@ -417,6 +449,21 @@ def _chunked(prob, th, batch: int = GRID_BATCH):
                            for k in range(0, th.shape[0], batch)])[:n]
 
 
+def _two_pass(search: GlobalRange, n_levels: int, n_line: int, costs_of, n_logs: int = 1) -> list[np.ndarray]:
+    """The grid's costs of `n_logs` logs of one structure (per log: levels x
+    line, flattened; inf where not evaluated) by `search.passes`;
+    costs_of(rows) evaluates rows[m] of log m's grid for every log at once."""
+    out = [np.full(n_levels * n_line, np.inf) for _ in range(n_logs)]
+    first = search.passes(n_levels, n_line)
+    for o, c in zip(out, costs_of([first] * n_logs)):
+        o[first] = c
+    second = [search.passes(n_levels, n_line, o[first]) for o in out]
+    if second[0].size:
+        for o, rows, c in zip(out, second, costs_of(second)):
+            o[rows] = c
+    return out
+
+
 def searches_globally(names, search, logs=()) -> bool:
     """Whether the global phase applies: a `GlobalRange`, Fc and Fs fitted,
     vs or sigma0 too, and no log with dither (the dither keeps the spool
@@ -465,7 +512,7 @@ def _levels_to_starts(valve, logs, names, base, search, costs, levels, n_line, g
             d["sigma0"] = float(b)
         out.append(scan_starts(valve, logs, names, d, **sk)[0][0])
     info = {"levels": levels, "level_costs": best, "grid_costs": per, "order": order, "geometry": geom,
-            "n_sim": int(per.size)}
+            "n_sim": int(np.isfinite(per).sum())}
     return out, info
 
 
@@ -480,7 +527,8 @@ def global_starts(valve, logs, names, base: dict, search: GlobalRange = DEFAULT_
         return [], {}
     prob, th, levels, n_line, geom = _grid_setup(valve, logs, names, base, search, offsets, current_cutoff_hz, pad)
     sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s, pad=pad)
-    return _levels_to_starts(valve, logs, names, base, search, _chunked(prob, th), levels, n_line, geom, sk)
+    costs = _two_pass(search, len(levels), n_line, lambda rows: [_chunked(prob, th[rows[0]])])[0]
+    return _levels_to_starts(valve, logs, names, base, search, costs, levels, n_line, geom, sk)
 
 
 def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_RANGE, *, offsets=True,
@@ -503,19 +551,24 @@ def global_starts_many(valve, logs, names, bases, search: GlobalRange = DEFAULT_
             out[k] = exc
     costs = {}
     for idx in groups.values():
+        n_levels, n_line = len(setups[idx[0]][2]), setups[idx[0]][3]
         if len(idx) == 1:
-            costs[idx[0]] = _chunked(setups[idx[0]][0], setups[idx[0]][1])
+            prob, th = setups[idx[0]][:2]
+            costs[idx[0]] = _two_pass(search, n_levels, n_line, lambda rows: [_chunked(prob, th[rows[0]])])[0]
             continue
         batched, shared = stack_problems([setups[k][0] for k in idx])
-        ths = []
-        for k in idx:
-            th, n = _pad(setups[k][1])
-            ths.append(th)
-        ths = np.stack(ths)
-        c = np.concatenate([np.asarray(grid_costs_batch(batched, shared, jnp.asarray(ths[:, j:j + SCAN_BATCH])))
-                            for j in range(0, ths.shape[1], SCAN_BATCH)], axis=1)[:, :n]
-        for m, k in enumerate(idx):
-            costs[k] = c[m]
+
+        def costs_of(rows, idx=idx, batched=batched, shared=shared):  # (one vmapped call per SCAN_BATCH rows)
+            ths = []
+            for k, rk in zip(idx, rows):
+                th, n = _pad(setups[k][1][rk])
+                ths.append(th)
+            ths = np.stack(ths)
+            return list(np.concatenate([np.asarray(grid_costs_batch(batched, shared, jnp.asarray(ths[:, j:j + SCAN_BATCH])))
+                                        for j in range(0, ths.shape[1], SCAN_BATCH)], axis=1)[:, :n])
+
+        for k, c in zip(idx, _two_pass(search, n_levels, n_line, costs_of, len(idx))):
+            costs[k] = c
     sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s, pad=pad)
     for k, (prob, th, levels, n_line, geom) in setups.items():
         try:

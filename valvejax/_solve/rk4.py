@@ -9,8 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._drives import AbstractDrive
+from .._drives import AbstractDrive, AveragedPWM, VoltageDrive
 from .._model.valve import evaluate
+from .._signals import LogSignal
 from .methods import FixedStep, LockedRK4
 
 
@@ -51,6 +52,12 @@ forward-mode Jacobian compile and run faster than with the substeps written out,
 (`benchmarks/bench_substeps.py` compares the two)."""
 
 
+OUTER_UNROLL = 1
+"""Samples per iteration of the outer `lax.scan` over output samples (`rk4_solve`: its `unroll`); the outputs
+are the same bit for bit whatever its value (`benchmarks/bench_outer_unroll.py` measures run and compile
+times)."""
+
+
 class _FrozenCurrent(AbstractDrive):
     """A current drive whose current (A) and voltage (V) are values sampled
     beforehand (inside `_rk4_presampled`)."""
@@ -69,11 +76,33 @@ class _FrozenCurrent(AbstractDrive):
         return self.i
 
 
+class _FrozenVoltage(AbstractDrive):
+    """A voltage drive whose voltage (V) is a value sampled beforehand (inside `_rk4_presampled`)."""
+
+    u: jnp.ndarray
+
+    def voltage(self, t):
+        return self.u
+
+    def command(self, t):
+        return self.u
+
+
+def presampled(drive) -> bool:
+    """Whether `rk4_solve` samples the drive beforehand: a current drive (a
+    measured current's spline: the fits), or a voltage drive of a log's
+    samples (`VoltageDrive` of a `LogSignal`, averaged PWM, no dither formula:
+    a voltage-driven log without a current column), whose lookups inside the
+    loop cost more than the physics (`benchmarks/results/bench_presampled_voltage.md`)."""
+    return drive.current_driven or (isinstance(drive, VoltageDrive) and isinstance(drive.cmd, LogSignal)
+                                    and drive.dither is None and isinstance(drive.pwm, AveragedPWM))
+
+
 def rk4_solve(valve, drive, ts, y0, method: FixedStep, h_out: float):
-    """Current drives (a measured current's spline: the fits) are presampled;
-    voltage drives are evaluated in the loop: formulas (ramps, sine dither)
-    are cheaper there than rows read from an array (see `benchmarks/results/bench_simulate.md`)."""
-    if drive.current_driven:
+    """Drives of sampled signals (`presampled`) are presampled; other voltage
+    drives are evaluated in the loop: formulas (ramps, sine dither) are
+    cheaper there than rows read from an array (see `benchmarks/results/bench_simulate.md`)."""
+    if presampled(drive):
         return _rk4_presampled(valve, drive, ts, y0, method, h_out)
     return _rk4_direct(valve, drive, ts, y0, method, h_out)
 
@@ -100,13 +129,14 @@ def _rk4_direct(valve, drive, ts, y0, method: FixedStep, h_out: float):
         return y1, y1
 
     ys0 = y0 / scale
-    _, ys = jax.lax.scan(outer, ys0, ts[:-1])
+    _, ys = jax.lax.scan(outer, ys0, ts[:-1], unroll=OUTER_UNROLL)
     ys = jnp.concatenate([ys0[None], ys]) * scale
     return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
 
 
 def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
-    """RK4 at h = h_out / n_sub between samples for a current drive. The drive is evaluated
+    """RK4 at h = h_out / n_sub between samples for a drive of sampled signals
+    (`presampled`: a current drive, or a log's voltage). The drive is evaluated
     beforehand on the grid of stage times (every h/2), vectorised, and enters
     the loop as scanned rows: inside the loop the vector field then does no
     signal lookups or sines (faster, same outputs). One sample per iteration of
@@ -120,11 +150,14 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
     m = 2 * np.arange(n_sub)[:, None] + np.arange(3)[None, :]
     tt = t0s[:, None, None] + jnp.asarray(m * (h / 2))[None]
     uu = jax.vmap(jax.vmap(jax.vmap(drive.voltage)))(tt)
-    ii = jax.vmap(jax.vmap(jax.vmap(drive.current)))(tt)
+    ii = jax.vmap(jax.vmap(jax.vmap(drive.current)))(tt) if drive.current_driven else uu  # (ii unused then)
 
     def substep(y, xs):
         t, u3, i3 = xs
-        d = [_FrozenCurrent(u3[m], i3[m]) for m in range(3)]
+        if drive.current_driven:
+            d = [_FrozenCurrent(u3[m], i3[m]) for m in range(3)]
+        else:
+            d = [_FrozenVoltage(u3[m]) for m in range(3)]
         return rk4_step(valve, d[0], scale, t, y, h, d[1], d[2]), None
 
     @jax.checkpoint
@@ -141,7 +174,7 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
         return y1, y1
 
     ys0 = y0 / scale
-    _, ys = jax.lax.scan(outer, ys0, (t0s, uu, ii))
+    _, ys = jax.lax.scan(outer, ys0, (t0s, uu, ii), unroll=OUTER_UNROLL)
     ys = jnp.concatenate([ys0[None], ys]) * scale
     return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
 

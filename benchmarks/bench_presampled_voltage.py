@@ -12,7 +12,8 @@ stage (`rk4._rk4_direct`, the path before), side by side in one process.
    dither, each path cold then warm; estimates and costs compared.
 3. `vj.diagnose(vj.thesis(), [log])` (the CLI default) on a blind log of `experiments/diagnose_blind.py`
    (`random_diagnosis_case(5, "coil_drift")`: a 4.7 s fast ramp at 1 kHz, voltage-driven, no current
-   column), each path once after a first (cold) diagnosis with the new path.
+   column), a first diagnosis with the new path, then each path once; switching the path clears JAX's
+   caches (`use`), so every one of these times includes its compilations (no persistent cache here).
 
 Writes benchmarks/results/bench_presampled_voltage.md.
 """
@@ -158,9 +159,11 @@ def main():
             log = vj.read_log(path)
             lines += ["", f"## 3. `diagnose(thesis, [log])` on a blind log ({case.protocol}, {case.duration:.1f} s at "
                       f"{case.fs:g} Hz, coil_drift at {case.strength:.3g})", "",
+                      "Every time includes the diagnosis's compilations (switching the path clears JAX's "
+                      "caches; no persistent cache).", "",
                       "| path | time (s) | leader | verdict | verdict kind |", "|---|---|---|---|---|"]
             d0, _ = timed(lambda: vj.diagnose(vj.thesis(), [log]))
-            lines.append(f"| presampled, first call (compilation included) | {d0:.1f} | | | |")
+            lines.append(f"| presampled, the first call | {d0:.1f} | | | |")
             for k, f in PATHS:
                 use(f)
                 d, dg = timed(lambda: vj.diagnose(vj.thesis(), [log]))

@@ -52,12 +52,6 @@ forward-mode Jacobian compile and run faster than with the substeps written out,
 (`benchmarks/bench_substeps.py` compares the two)."""
 
 
-OUTER_UNROLL = 1
-"""Samples per iteration of the outer `lax.scan` over output samples (`rk4_solve`: its `unroll`); the outputs
-are the same bit for bit whatever its value (`benchmarks/bench_outer_unroll.py` measures run and compile
-times)."""
-
-
 class _FrozenCurrent(AbstractDrive):
     """A current drive whose current (A) and voltage (V) are values sampled
     beforehand (inside `_rk4_presampled`)."""
@@ -129,7 +123,7 @@ def _rk4_direct(valve, drive, ts, y0, method: FixedStep, h_out: float):
         return y1, y1
 
     ys0 = y0 / scale
-    _, ys = jax.lax.scan(outer, ys0, ts[:-1], unroll=OUTER_UNROLL)
+    _, ys = jax.lax.scan(outer, ys0, ts[:-1])
     ys = jnp.concatenate([ys0[None], ys]) * scale
     return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
 
@@ -174,7 +168,7 @@ def _rk4_presampled(valve, drive, ts, y0, method: FixedStep, h_out: float):
         return y1, y1
 
     ys0 = y0 / scale
-    _, ys = jax.lax.scan(outer, ys0, (t0s, uu, ii), unroll=OUTER_UNROLL)
+    _, ys = jax.lax.scan(outer, ys0, (t0s, uu, ii))
     ys = jnp.concatenate([ys0[None], ys]) * scale
     return ys, jnp.asarray(0), jnp.asarray(n_sub * (ts.shape[0] - 1))
 

@@ -2,7 +2,9 @@
 scaling), written as one `lax.while_loop` under one `eqx.filter_jit`: each
 iteration takes the residual and its forward-mode Jacobian (`jax.jacfwd`) in
 one pass (or the secant one, `FitProblem.jac_rel_step`, when the forward-mode
-one is broken: `jacobian_broken`); rejected steps cost a primal residual only.
+one is broken: `jacobian_broken`); rejected steps cost a primal residual only
+(in a vmapped batch, where a `lax.cond` runs both branches, the trial point is
+evaluated in one pass instead: `lm_solve(one_pass=True)`).
 The start is evaluated by the loop's first pass, through the accepted step's
 branch, so that the compiled program holds two copies of the simulation (the
 trial residual; the residual with its Jacobian), not three
@@ -82,7 +84,7 @@ GN_REJECT_FLOOR_SE = 1.0  # see code 9
 
 
 def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xtol: float, gtol: float,
-             se_tol: float = 0.0) -> LMState:
+             se_tol: float = 0.0, *, one_pass: bool = False) -> LMState:
     """Levenberg-Marquardt in one while_loop (Nielsen 1999 damping update)
     on any `AbstractLeastSquares` problem, from `theta0`. The limits
     (`max_iter`; `ftol`, `xtol`, `gtol`, `se_tol`, see the stop codes in
@@ -90,13 +92,21 @@ def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xto
     parameters, each log's span: `_jit_cache.dynamic`) enter the compiled loop as
     arrays, not as static values, so one compilation serves every problem of
     one structure: every limit (a refit, a fit's stage, another `max_iter`)
-    and every valve of one preset and effects, whatever its values."""
+    and every valve of one preset and effects, whatever its values.
+
+    `one_pass=True` (static): every iteration evaluates the residual and its
+    Jacobian at the trial point in one pass, accepted or not, where the default
+    evaluates the trial residual alone and the Jacobian only for an accepted
+    step. The same iterates in exact arithmetic; for a vmapped batch
+    (`batch._lm_batch`), where both branches of a `lax.cond` with a batched
+    predicate run for every element, it saves the separate primal simulation
+    (benchmarks/bench_lm_one_pass.py)."""
     return _lm_solve(dynamic(prob), theta0, jnp.asarray(max_iter, dtype=jnp.int64), *(
-        jnp.asarray(x, dtype=jnp.float64) for x in (ftol, xtol, gtol, se_tol)))
+        jnp.asarray(x, dtype=jnp.float64) for x in (ftol, xtol, gtol, se_tol)), bool(one_pass))  # (positional: `exported_jit` stores calls without keywords)
 
 
 @exported_jit
-def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
+def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol, one_pass: bool = False):
     # One site of each evaluation in the program (XLA compiles every copy of the simulation): the first
     # pass of the loop (`ready` False) evaluates the residual and Jacobian at theta0 through the same
     # `lax.cond` branch that later passes use for an accepted step, and skips the trial residual.
@@ -121,14 +131,19 @@ def _lm_solve(prob, theta0, max_iter, ftol, xtol, gtol, se_tol):
         A = H + s.lam * jnp.diag(D)
         delta = jnp.where(first, 0.0, -jnp.linalg.solve(jnp.where(first, jnp.eye(A.shape[0]), A), g))
         th_t = s.theta + delta
-        # primal only (the Jacobian only for accepted steps); none on the first pass
-        r_t = jax.lax.cond(first, lambda: s.r, lambda: prob.residual(th_t))
-        c_t = jnp.sum(r_t * r_t)
         pred = -(2.0 * g @ delta + delta @ H @ delta)
-        rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
-        acc0 = first | (jnp.isfinite(c_t) & (rho > 1e-4))
-        r_t, J_t = jax.lax.cond(acc0, lambda: prob.residual_and_jacobian(th_t), lambda: (s.r, s.J))
-        c_j = jnp.sum(r_t * r_t)
+        if one_pass:  # (static) the residual with its Jacobian at every trial point (on the first pass, theta0)
+            r_t, J_t = prob.residual_and_jacobian(th_t)
+            c_t = c_j = jnp.sum(r_t * r_t)
+            rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
+            acc0 = first | (jnp.isfinite(c_t) & (rho > 1e-4))
+        else:  # primal only (the Jacobian only for accepted steps); none on the first pass
+            r_t = jax.lax.cond(first, lambda: s.r, lambda: prob.residual(th_t))
+            c_t = jnp.sum(r_t * r_t)
+            rho = (s.cost - c_t) / jnp.maximum(pred, 1e-300)
+            acc0 = first | (jnp.isfinite(c_t) & (rho > 1e-4))
+            r_t, J_t = jax.lax.cond(acc0, lambda: prob.residual_and_jacobian(th_t), lambda: (s.r, s.J))
+            c_j = jnp.sum(r_t * r_t)
         # the first pass: the starting state (code 6 when the start is not finite)
         # the damping multiplies diag(H) (Marquardt scaling), so lam is dimensionless: 1e-3 (it was
         # 1e-3 max diag(H), ~800 on a 15 s log: the first ~8 iterations were near-zero steps)

@@ -4,6 +4,7 @@ a benchmark can time another version of valvejax imported from a worktree)."""
 
 import time
 
+import jax
 import jax.numpy as jnp
 
 LM_LIMITS = (1e-10, 1e-10, 1e-10, 0.0)
@@ -22,3 +23,10 @@ def lower_and_compile(jitted, *args):
     t1 = time.perf_counter()
     comp = low.compile()
     return t1 - t0, time.perf_counter() - t1, comp
+
+
+def timed(f, *args):
+    """(wall seconds, result) of `f(*args)`, its arrays ready."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f(*args))
+    return time.perf_counter() - t0, out

@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from valvejax._cli.fleet import use_one_thread_xla
+from valvejax._data.io import write_text_atomic
 
 use_one_thread_xla()  # as the command line (one thread per process)
 
@@ -99,11 +100,7 @@ def main():
               f"(range {min(ratios):.2f}-{max(ratios):.2f}x). Median warm time of a 30 s log: one pass "
               f"{np.median([r['one'] for r in rows]):.1f} s, two passes {np.median([r['two'] for r in rows]):.1f} s "
               "(issue 12's target: 3 s)."]
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    tmp_out = a.out + ".tmp"
-    with open(tmp_out, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(tmp_out, a.out)
+    write_text_atomic(a.out, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -27,8 +27,10 @@ import tempfile
 import time
 
 import numpy as np
+from _timing import timed
 
 from valvejax._cli.fleet import use_one_thread_xla
+from valvejax._data.io import write_text_atomic
 
 use_one_thread_xla()
 
@@ -59,12 +61,6 @@ def batched_lm(batched, shared, theta0s, max_iter, one_pass: bool):
 @eqx.filter_jit
 def single_lm(prob, theta0, max_iter, one_pass: bool):
     return lm_solve(prob, theta0, max_iter, *LIMITS, one_pass=one_pass)
-
-
-def timed(f, *args):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(f(*args))
-    return time.perf_counter() - t0, out
 
 
 def main():
@@ -121,10 +117,7 @@ def main():
             lines.append(f"| {mode} | {'one pass' if op else 'two branches'} | {cold[(mode, op)]:.1f} | {w:.2f} | "
                          f"{w0 / w:.2f}x | {its} | {dc:.1e} | {dth:.1e} |")
     lines.append(f"\nTotal {(time.time() - t_start) / 60:.1f} min.")
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    with open(a.out + ".tmp", "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-    os.replace(a.out + ".tmp", a.out)
+    write_text_atomic(a.out, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

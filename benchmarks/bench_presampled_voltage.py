@@ -28,8 +28,10 @@ import tempfile
 import time
 
 import numpy as np
+from _timing import timed
 
 from valvejax._cli.fleet import use_one_thread_xla
+from valvejax._data.io import write_text_atomic
 
 use_one_thread_xla()
 
@@ -73,12 +75,6 @@ def compiled(log, names, path_fn):
     fj = jax.jit(lambda t: residual_and_jacobian(prob, t)).lower(th).compile()
     use(PRESAMPLED)
     return fr, fj, th
-
-
-def timed(f, *args):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(f(*args))
-    return time.perf_counter() - t0, out
 
 
 def main():
@@ -173,10 +169,7 @@ def main():
                              f"{dg.verdict_kind} |")
                 print(lines[-1], flush=True)
     lines.append(f"\nTotal {(time.time() - t_start) / 60:.1f} min.")
-    tmp_out = a.out + ".tmp"
-    with open(tmp_out, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(tmp_out, a.out)
+    write_text_atomic(a.out, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

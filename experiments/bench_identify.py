@@ -245,10 +245,10 @@ def report(rows, args, total_s):
     L = []
     L.append("# Identification speed: valvejax vs SciPy, end to end (issue 12)")
     L.append("")
-    L.append(f"Run {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}: `nice -n 10 taskset -c 1 python "
+    L.append(f"Run {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}: `python "
              f"experiments/bench_identify.py {' '.join(sys.argv[1:])}`; total {total_s / 60:.1f} min. Machine: "
-             f"{platform.machine()} CPU, {os.cpu_count()} cores, shared with other jobs; run under `taskset -c 1` "
-             f"(one core, affinity {sorted(os.sched_getaffinity(0))}). jax {vj._jax.__version__}, scipy "
+             f"{platform.machine()} CPU, {os.cpu_count()} cores, shared with other jobs; CPU affinity "
+             f"{sorted(os.sched_getaffinity(0))}, niceness {os.nice(0)}. jax {vj._jax.__version__}, scipy "
              f"{scipy.__version__}, numpy {np.__version__}, Python {platform.python_version()}.")
     L.append("")
     L.append("**Logs.** `tests/reference.py` (independent simulator), `random_identification_case(seed)` with the "

@@ -67,9 +67,8 @@ def test_structure_key_groups_logs_of_one_padded_length(logs):
 
 def test_batched_fit_equals_one_by_one(logs, monkeypatch):
     """A few LM iterations from the same start: the vmapped solve of the three
-    logs padded to one length (its trial points in one pass, `one_pass`)
-    follows the same path as the unbatched, unpadded one on each log (two
-    branches), and as `fit` (float rounding only)."""
+    logs padded to one length follows the same path as the unbatched,
+    unpadded one on each log, and as `fit` (float rounding only)."""
     sizes, run_chunk = [], _fbatch._run_chunk
     monkeypatch.setattr(_fbatch, "_run_chunk", lambda probs, *a, **k: sizes.append(len(probs)) or run_chunk(probs, *a, **k))
     many = vj.fit_many(vj.thesis(), logs, NAMES, **KW)

@@ -69,7 +69,7 @@ def _lm_batch(batched, shared, theta0s, max_iter: int, ftol: float, xtol: float,
     """`lm_solve` vmapped over the leading axis of `batched` and `theta0s`."""
 
     def one(b, th):
-        return lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol, se_tol, one_pass=True)
+        return lm_solve(eqx.combine(b, shared), th, max_iter, ftol, xtol, gtol, se_tol)
 
     return jax.vmap(one)(batched, theta0s)
 

@@ -3,8 +3,9 @@ scaling), written as one `lax.while_loop` under one `eqx.filter_jit`: each
 iteration takes the residual and its forward-mode Jacobian (`jax.jacfwd`) in
 one pass (or the secant one, `FitProblem.jac_rel_step`, when the forward-mode
 one is broken: `jacobian_broken`); rejected steps cost a primal residual only
-(in a vmapped batch, where a `lax.cond` runs both branches, the trial point is
-evaluated in one pass instead: `lm_solve(one_pass=True)`).
+(in a vmapped batch a `lax.cond` runs both branches; `lm_solve(one_pass=True)`
+evaluates the trial point in one pass instead, measured but not the default:
+see its docstring).
 The start is evaluated by the loop's first pass, through the accepted step's
 branch, so that the compiled program holds two copies of the simulation (the
 trial residual; the residual with its Jacobian), not three
@@ -97,10 +98,13 @@ def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xto
     `one_pass=True` (static): every iteration evaluates the residual and its
     Jacobian at the trial point in one pass, accepted or not, where the default
     evaluates the trial residual alone and the Jacobian only for an accepted
-    step. The same iterates in exact arithmetic; for a vmapped batch
-    (`batch._lm_batch`), where both branches of a `lax.cond` with a batched
-    predicate run for every element, it saves the separate primal simulation
-    (benchmarks/bench_lm_one_pass.py)."""
+    step. The same iterates in exact arithmetic; for a vmapped batch, where
+    both branches of a `lax.cond` with a batched predicate run for every
+    element, it saves the separate primal simulation
+    (benchmarks/bench_lm_one_pass.py). Not used by default: its rounding
+    differs, and on the reference log of
+    `test_no_confident_wrong_answer_on_a_reference_log[301]` the batched fit
+    then ended `ok` at another minimum of equal cost with Fc 45 % off."""
     return _lm_solve(dynamic(prob), theta0, jnp.asarray(max_iter, dtype=jnp.int64), *(
         jnp.asarray(x, dtype=jnp.float64) for x in (ftol, xtol, gtol, se_tol)), bool(one_pass))  # (positional: `exported_jit` stores calls without keywords)
 

@@ -262,6 +262,29 @@ def test_transform_numpy_path_matches_jax():
                                rtol=1e-12)
 
 
+def test_held_bounds_and_restate_give_the_state_in_the_fit_coordinates():
+    """A fit under narrowed bounds (`with_bounds`: the rival fit of `fit.stribeck_alternative` holds vs) has
+    the fit's structure, and `restate` takes its state to the fit's own coordinates: the same physical point,
+    and the Jacobian there equals the fit problem's own (forward mode) at the restated theta."""
+    lg = _log(seed=2, scale=0.3)
+    names = ("Fc", "Fs", "vs")
+    prob = _fproblem.make_problem(vj.thesis(), [lg], names)
+    held = _fproblem.with_bounds(prob, {"vs": (3e-4, 3e-4 * 1.001), "not fitted": (0.0, 1.0)})
+    assert _fproblem.structure_key(held) == _fproblem.structure_key(prob)
+    k = names.index("vs")
+    assert np.isclose(held.transform.lo[k], 3e-4) and np.isclose(held.transform.hi[k], 3.003e-4)
+    th = np.concatenate([held.transform.to_theta([0.1, 0.2, 1e-4]), [0.0]])  # vs outside the band: clipped onto it
+    assert 3e-4 <= held.transform.to_phys(th[:3])[k] <= 3.003e-4
+    st = _flm.lm_solve(held, jnp.asarray(th), 3, 1e-6, 1e-8, 1e-10, 0.0)
+    out = _fproblem.restate(prob, st, held.transform)
+    np.testing.assert_allclose(prob.transform.to_phys(np.asarray(out.theta[:3])),
+                               held.transform.to_phys(np.asarray(st.theta[:3])), rtol=1e-9)
+    r, J = _fproblem.residual_and_jacobian(prob, out.theta)
+    np.testing.assert_allclose(np.asarray(out.r), np.asarray(r), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(out.J), np.asarray(J), rtol=1e-6, atol=1e-9 * float(np.max(np.abs(J))))
+    assert float(out.cost) == float(st.cost)
+
+
 def _covered(res, truth, k=3.0):
     return {n: abs(res.values[n] - v) <= k * res.stderr[n] for n, v in truth.items()}
 

@@ -74,3 +74,23 @@ def test_an_ill_conditioned_reference_log_is_reported_so(tmp_path):
     rms, worst = res.reproducibility[:2]
     assert rms > S.REPRODUCIBLE_SIGMA or worst > S.REPRODUCIBLE_SPAN
     _no_confident_wrong_answer(res, truth)
+
+
+
+WRONG_301 = {"Fc": 0.16044, "Fs": 0.17572, "vs": 2.5474e-05, "sigma0": 98332.7, "sigma1": 1321.05, "sigma2": 47.134}
+
+
+def test_a_rival_with_the_stribeck_drop_not_passed_is_fitted_before_an_ok(tmp_path):
+    """Reference seed 301 (the first test's), the fit started at the minimum that the batched fit with the
+    LM's one pass (`lm_solve(one_pass=True)`) reached on 2026-12-25, WRONG_301: vs far below the fastest
+    slide, so the fit reads Fc from the slides. Alone, that minimum ends `ok` with Fc = 0.1605 N +- 0.7 %, 45 %
+    off the truth's 0.110 N (measured with `stribeck_alternative` switched off). The log's slides stay below
+    the truth's vs (7.5e-4 m/s), so a large vs with Fc anywhere below explains the log as well;
+    `stribeck_alternative`'s fit (vs held above the slides) finds it, and there is no confident wrong answer."""
+    case = short_identification_case(R, 301, duration=6.0, fs_max=1000.0)
+    truth = {k: float(case.params[k]) for k in vj.LUGRE}
+    lg = reference_log(R, case, tmp_path / "id_301.csv")
+    res = vj.fit(vj.set_params(vj.thesis(), WRONG_301), [lg], vj.LUGRE, guess=False, scan=False, search=None)
+    assert res.n_starts >= 3  # the start, its second opinion and the rival (held, then free where it wins)
+    _no_confident_wrong_answer(res, truth)
+    assert not (res.identifiable["Fc"] and abs(res.values["Fc"] / truth["Fc"] - 1.0) > 0.10), res.summary()

@@ -57,9 +57,10 @@ from .._model.valve import Valve
 from .._solve.methods import FixedStep
 from .fit import FitResult, finish, fit_stages, is_good, probe_and_restart, state_cost
 from .lm import jacobian_broken, lm_continued, lm_solve, secant_problem, unpadded_state
-from .problem import make_problem, make_transform, pad_problem, residual, stack_problems, structure_key, windowed
-from .starts import (DEFAULT_RANGE, N_RESTARTS, GlobalRange, global_starts_many, initial_guess, multistart_points, scan_starts,
-                     second_opinion)
+from .problem import (make_problem, make_transform, pad_problem, residual, restate, stack_problems, structure_key,
+                      windowed, with_bounds)
+from .starts import (DEFAULT_RANGE, N_RESTARTS, GlobalRange, global_starts_many, initial_guess,
+                     multistart_points, scan_starts, second_opinion)
 
 N_FALLBACK_STARTS = N_RESTARTS  # fit's seeded retries when the first start is not good
 
@@ -164,6 +165,7 @@ class _Start(NamedTuple):
 
     k: int
     start: dict
+    bounds: dict | None = None  # bounds replaced (`problem.with_bounds`); the final state restated
 
 
 def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch, pad=True):
@@ -179,7 +181,7 @@ def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch, pad=
         idx = list(range(len(items)))
         probs, th0 = [], []
         for j in idx:
-            full, pr = subs[items[j].k][names], subs[items[j].k][names_k]
+            full, pr = subs[items[j].k][names], with_bounds(subs[items[j].k][names_k], items[j].bounds)
             fixed = {n: v for n, v in ds[j].items() if n not in names_k}
             if fixed:
                 pr = eqx.tree_at(lambda q: q.valve, pr, set_params(full.valve, fixed))
@@ -195,6 +197,11 @@ def _run_starts(items, subs, names, stages, n_off, lm_kw, batch, max_batch, pad=
             ph = np.asarray(pr.transform.to_phys(st.theta[:len(names_k)]))
             ds[j].update({n: float(ph[m]) for m, n in enumerate(names_k)})
             offs[j] = np.asarray(st.theta[len(names_k):])
+    for j, it in enumerate(items):  # a constrained run's state in the fit's own coordinates
+        if it.bounds:
+            full = subs[it.k][names]
+            sts[j] = restate(pad_problem(full) if batch and pad else full, sts[j],
+                             with_bounds(full, it.bounds).transform)
     return [eqx.tree_at(lambda x: x.it, st, jnp.asarray(int(n))) for st, n in zip(sts, n_it)], list(wall)
 
 
@@ -300,15 +307,19 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
             spent[k] += w
     best = {k: min(v, key=state_cost) for k, v in tried.items()}
 
+    sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
+
     def final(k):  # log k's probe and finish; its result is final (and reported) at once
         t0 = _time.perf_counter()
         try:
-            def run_one(d, k=k):
-                return _run_starts([_Start(k, d)], **run)[0][0]
+            def run_one(d, bounds=None, k=k):
+                return _run_starts([_Start(k, d, bounds)], **run)[0][0]
 
             sim = pad_problem(subs[k][names]) if batch and pad else None  # (its probe and finish: the padded length's
             # compiled programs)
-            best[k], pr = probe_and_restart(subs[k][names], names, best[k], tried[k], run_one, sim=sim)
+            best[k], pr = probe_and_restart(
+                subs[k][names], names, best[k], tried[k], run_one, sim=sim,
+                scan=lambda b: scan_starts(valve, [logs[k]], names, b, pad=batch and pad, **sk)[0] if scan else [b])
             res = finish(subs[k][names], [logs[k]], names, best[k], len(tried[k]), geom[k], t0,
                          max_iter, cutoff_hz=current_cutoff_hz, start_costs=[state_cost(st) for st in tried[k]],
                          probe=pr, sim=sim)
@@ -320,7 +331,6 @@ def fit_many(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LU
 
     pending = list(subs)
     if multistart is None:  # fit's retries: round r for the logs still not good after round r - 1
-        sk = dict(offsets=offsets, current_cutoff_hz=current_cutoff_hz, method=method, dt_max_s=dt_max_s)
         pts = {k: (scanned[k][1:] if scan else scan_starts(valve, [logs[k]], names, bases[k], pad=batch and pad,
                                                           **sk)[0])
                + multistart_points(names, bases[k], N_FALLBACK_STARTS) if not extra[k] else [] for k in subs}

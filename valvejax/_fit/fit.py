@@ -55,11 +55,11 @@ from .._model.valve import Valve
 from .._solve.methods import STEP_POLICY, FixedStep
 from .lm import CONVERGED_CODES, code_message, lm_continued, unpadded_state
 from .problem import (FitProblem, make_problem, make_transform, noise_floor, pad_problem, real_rows,
-                      residual_and_jacobian_phys, simulate_solutions)
+                      residual_and_jacobian_phys, restate, simulate_solutions, with_bounds)
 from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      second_opinion,
                      scan_starts)
-from .status import DETERMINED_REL_SE, advice_for, classify, whiteness
+from .status import DETERMINED_REL_SE, OK_NOISE_RATIO, advice_for, classify, whiteness
 from .uncertainty import (Probe, correlation, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
                           likelihood_probe, solver_shift, unknown_as_inf)
 
@@ -308,13 +308,13 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
     solve = {k: pad_problem(v) if pad else v for k, v in sub.items()}  # what the LM solves
     sim = solve[names]
 
-    def run(d):
+    def run(d, bounds=None):  # (physical start, bounds replaced: `with_bounds`) -> final state
         d = dict(d)
         offs = np.zeros(prob.n_off)
         n_it, st = 0, None
         for names_k in stages:
             fixed = {n: v for n, v in d.items() if n not in names_k}
-            pr = solve[names_k]
+            pr = with_bounds(solve[names_k], bounds)
             if fixed:
                 pr = eqx.tree_at(lambda q: q.valve, pr, set_params(prob.valve, fixed))
             th = jnp.asarray(np.concatenate([pr.transform.to_theta([d[n] for n in names_k]), offs]))
@@ -323,9 +323,11 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             n_it += int(st.it)
             if not np.isfinite(float(st.cost)):  # the later stages from the same point: the last one's state
                 continue  # (of every fitted parameter, not finite) ends as `failed`
-            ph = sub[names_k].transform.to_phys(np.asarray(st.theta[:len(names_k)]))
+            ph = pr.transform.to_phys(np.asarray(st.theta[:len(names_k)]))
             d.update({n: float(ph[k]) for k, n in enumerate(names_k)})
             offs = np.asarray(st.theta[len(names_k):])
+        if bounds:
+            st = restate(sim, st, pr.transform)
         return eqx.tree_at(lambda x: x.it, st, jnp.asarray(n_it))
 
     if multistart is None and not extra:  # (the global phase's starts are the second opinions)
@@ -339,7 +341,9 @@ def fit(valve: Valve, logs: Log | Sequence[Log], params: Sequence[str] = LUGRE, 
             best = min(results, key=state_cost)
             if is_good(best, prob, min_fit_pct):
                 break
-    best, pr = probe_and_restart(prob, names, best, results, run, sim=sim)
+    best, pr = probe_and_restart(
+        prob, names, best, results, run, sim=sim, rivals=assess,
+        scan=lambda b: scan_starts(valve, logs, names, b, pad=pad, **sk)[0] if scan else [b])
     return finish(prob, logs, names, best, len(results), base, t_start, max_iter, current_cutoff_hz, drive_noise,
                   start_costs=[state_cost(st) for st in results], probe=pr, sim=sim, assess=assess)
 
@@ -351,7 +355,8 @@ def state_cost(s) -> float:
     return c if np.isfinite(c) else np.inf
 
 
-def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
+def probe_and_restart(prob, names, best, results: list, run, sim=None, rivals: bool = True,
+                      scan=None) -> tuple:
     """The likelihood probe at the best LM state (`probe_state`); a probed
     point below its cost is one more start (`run`: physical values -> final
     state, appended to `results`). After a restart that wins, the errors are
@@ -359,7 +364,12 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
     cost is at most `equivalent_cost_gap` above the best's
     (`covering_scale`: equally supported minima). Used by `fit` and
     `fit_many`. `sim`: `prob` padded (`pad_problem`), whose costs are
-    `prob`'s, to evaluate them on. Returns (best state, probe)."""
+    `prob`'s, to evaluate them on. With `rivals`, a candidate `ok` fit also
+    runs the fit of the rival explanation `stribeck_alternative` (`run(start,
+    bounds=...)`) from the best start of `scan` (physical start -> `scan_starts`'
+    starts, best first) around its start, one more of `results`; where it wins,
+    the fit from it with vs free too.
+    Returns (best state, probe)."""
     sim = prob if sim is None else sim
     pr = probe_state(sim, best)
     first = None
@@ -368,6 +378,16 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
         results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
         old, best = best, min(results, key=state_cost)
         if best is not old:
+            first, pr = pr, probe_state(sim, best)
+    alt = stribeck_alternative(prob, sim, names, best) if rivals else None
+    if alt is not None:  # (before the covering: the alternative is one of the starts it spans)
+        start, bounds = alt
+        results.append(run((scan(start) if scan is not None else [start])[0], bounds))
+        old, best = best, min(results, key=state_cost)
+        if best is not old:  # the rival wins: its fit with vs free too (it was held)
+            ph = prob.transform.to_phys(np.asarray(best.theta[:len(names)]))
+            results.append(run({n: float(ph[k]) for k, n in enumerate(names)}))
+            best = min(results, key=state_cost)
             first, pr = pr, probe_state(sim, best)
     if pr is None:
         return best, pr
@@ -381,6 +401,56 @@ def probe_and_restart(prob, names, best, results: list, run, sim=None) -> tuple:
         if other is not best and state_cost(other) - state_cost(best) <= tol:
             sc = np.maximum(sc, covering_scale(other.theta, best.theta, best.J, s2, len(names), prob.transform))
     return best, eqx.tree_at(lambda q: q.scale, pr, sc)
+
+
+STRIBECK_SEEN = 3.0
+"""The Stribeck drop counts as passed (Fc, the level beyond it, as seen) where the spool slides faster than this
+many vs (as `status.advice_for` says)."""
+STRIBECK_ALT_X = 0.25
+"""The rival fit holds vs at v_max / STRIBECK_ALT_X (`stribeck_alternative`)."""
+STRIBECK_ALT_BAND = 1e-3
+"""... within this relative band (a narrow bound: the same compiled programs as the fit's)."""
+
+
+def stribeck_alternative(prob, sim, names, best) -> tuple[dict, dict] | None:
+    """The start of the rival explanation "the spool never passes the Stribeck
+    drop", when the best state (physical values from `prob`'s transform) is a
+    candidate `ok` fit (its cost within OK_NOISE_RATIO of the noise floor, or
+    a white residual) whose vs lies below the fastest sliding velocity v_max
+    (simulated on `sim`, the padded problem) over STRIBECK_SEEN: there the fit
+    reads Fc, the friction beyond the drop, from the slides. A log whose slides
+    stay slow shows the friction curve g(v) (eq. 6) only on [0, v_max]; a small
+    vs with Fc near g(v_max), and a large vs with Fc far below, describe it
+    alike (reference seed 301 of tests/test_identify_reference.py: Fc 0.160 N
+    with SE 0.6 % at vs = 2.5e-5 m/s, against the truth's 0.110 N at vs =
+    7.5e-4 m/s, Fc undetermined, at a lower cost). The rival's start keeps the
+    best's values and holds vs at vs_r = v_max /
+    STRIBECK_ALT_X (the drop not passed: g falls by 6 % of Fs - Fc at v_max),
+    by bounds a relative STRIBECK_ALT_BAND wide (an LM with vs only bounded
+    below from there slides to that bound and stops short of the rival's
+    minimum on that log; with vs held, the scan and the LM reach it: vs held at
+    3e-4, 6e-4, 1.2e-3 and 2.4e-3 m/s all ended at or below the best's cost,
+    measured 2026-12-25). Returns (start, bounds) for `run`, or None when not
+    applicable. Its end is one more of the fit's starts: where it ends within
+    `equivalent_cost_gap` of the best the errors span it, where lower it wins.
+    """
+    if not {"Fc", "Fs", "vs"} <= set(names) or not np.isfinite(state_cost(best)):
+        return None
+    p = len(names)
+    ph = prob.transform.to_phys(np.asarray(best.theta[:p]))
+    d = {n: float(ph[k]) for k, n in enumerate(names)}
+    r, k0, white = np.asarray(best.r), 0, True
+    for y in prob.ys:
+        white = white and whiteness(r[k0:k0 + y.shape[0]])[0]
+        k0 += y.shape[0]
+    if not (state_cost(best) <= OK_NOISE_RATIO * noise_floor(prob) or white):
+        return None
+    v_max = max(float(np.max(np.abs(np.asarray(sl.v)[:y.shape[0]])))
+                for sl, y in zip(simulate_solutions(sim, d), prob.ys))
+    if not v_max > STRIBECK_SEEN * d["vs"]:
+        return None
+    vs_r = v_max / STRIBECK_ALT_X
+    return dict(d, vs=vs_r), {"vs": (vs_r, vs_r * (1.0 + STRIBECK_ALT_BAND))}
 
 
 def equivalent_cost_gap(prob, best, s2: float) -> float:

@@ -505,6 +505,45 @@ def residual_and_jacobian_phys(prob: FitProblem, p, offs):
     return r, Jp
 
 
+def with_bounds(prob: FitProblem, bounds: dict | None) -> FitProblem:
+    """`prob` with the bounds of the named fitted parameters replaced by
+    `bounds` (name -> (lo, hi), physical units, within the problem's own;
+    names it does not fit are ignored): the same structure (the bounds are
+    arrays), so the same compiled programs. A narrow (lo, hi) holds a parameter
+    (`fit.stribeck_alternative`: the fit of a rival hypothesis); the states
+    are in this problem's coordinates until `restate`d."""
+    if not bounds or not any(n in prob.names for n in bounds):
+        return prob
+    lo, hi = np.array(prob.transform.lo, dtype=float), np.array(prob.transform.hi, dtype=float)
+    for n, (a, b) in bounds.items():
+        if n in prob.names:
+            k = prob.names.index(n)
+            a, b = max(float(a), lo[k]), min(float(b), hi[k])
+            lo[k], hi[k] = (a, b) if b > a else (lo[k], hi[k])
+    dt = np.asarray(prob.transform.lo).dtype
+    return eqx.tree_at(lambda q: (q.transform.lo, q.transform.hi), prob, (lo.astype(dt), hi.astype(dt)))
+
+
+def restate(sim: FitProblem, st, tr_from: Transform):
+    """An LM state `st` (unpadded rows) solved in the coordinates of `tr_from`
+    (`with_bounds`), in `sim`'s coordinates: theta mapped through the
+    physical values, the Jacobian evaluated again there (`residual_and_jacobian_phys`
+    on `sim`, padded or not, its rows of the logs' samples) and taken to
+    `sim`'s coordinates. The residual and the cost are those of the same point."""
+    p = len(sim.names)
+    th = np.asarray(st.theta, dtype=float)
+    ph = np.asarray(tr_from.to_phys(th[:p]))
+    th_new = np.concatenate([sim.transform.to_theta(ph), th[p:]])
+    if not np.isfinite(float(st.cost)):
+        return eqx.tree_at(lambda x: x.theta, st, jnp.asarray(th_new))
+    _, Jph = residual_and_jacobian_phys(sim, jnp.asarray(ph), jnp.asarray(th[p:]))
+    Jph = np.asarray(Jph)[real_rows(sim)]
+    D = np.asarray(sim.transform.dphys_dtheta(th_new[:p]))
+    D = np.diag(D) if D.ndim == 1 else D
+    J = np.concatenate([Jph[:, :p] @ D, Jph[:, p:]], axis=1)
+    return eqx.tree_at(lambda x: (x.theta, x.J), st, (jnp.asarray(th_new), jnp.asarray(J)))
+
+
 # ------------------------------------------- stacking problems for batched solves
 
 PAD_MANTISSA_BITS = 3

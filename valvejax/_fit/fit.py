@@ -21,7 +21,10 @@ the best is not "good" (converged, fit % >= min_fit_pct and its cost below
 NOISE_RATIO_LIMIT times the noise floor estimated from the data,
 `problem.noise_floor`) `fit` restarts from the scan's other minima and
 seeded points. Every start that ends within `equivalent_cost_gap` of the
-best widens the errors to span it (`probe_and_restart`). When both Fc and
+best widens the errors to span it (`probe_and_restart`). A fit that could
+end `ok` while its vs lies well below the fastest slide (so that it reads Fc
+from the slides) also fits the rival explanation, the Stribeck drop not passed
+(`stribeck_alternative`: vs held above the slides), as one more start. When both Fc and
 Fs are fitted, Fc is fitted as Fs / (Fs/Fc) with the ratio on `problem.FS_OVER_FC_BOUNDS` (eq. 6: a static
 level at or above the sliding one).
 

@@ -62,7 +62,7 @@ from .problem import (FitProblem, make_problem, make_transform, noise_floor, pad
 from .starts import (DEFAULT_RANGE, N_RESTARTS, NOISE_RATIO_LIMIT, GlobalRange, global_starts, initial_guess, multistart_points,
                      second_opinion,
                      scan_starts)
-from .status import DETERMINED_REL_SE, OK_NOISE_RATIO, advice_for, classify, whiteness
+from .status import DETERMINED_REL_SE, advice_for, at_floor, classify, whiteness
 from .uncertainty import (Probe, correlation, covering_scale, drive_noise_covariance, hac_covariance, inv_psd,
                           likelihood_probe, solver_shift, unknown_as_inf)
 
@@ -418,24 +418,19 @@ STRIBECK_ALT_BAND = 1e-3
 def stribeck_alternative(prob, sim, names, best) -> tuple[dict, dict] | None:
     """The start of the rival explanation "the spool never passes the Stribeck
     drop", when the best state (physical values from `prob`'s transform) is a
-    candidate `ok` fit (its cost within OK_NOISE_RATIO of the noise floor, or
-    a white residual) whose vs lies below the fastest sliding velocity v_max
-    (simulated on `sim`, the padded problem) over STRIBECK_SEEN: there the fit
-    reads Fc, the friction beyond the drop, from the slides. A log whose slides
-    stay slow shows the friction curve g(v) (eq. 6) only on [0, v_max]; a small
-    vs with Fc near g(v_max), and a large vs with Fc far below, describe it
-    alike (reference seed 301 of tests/test_identify_reference.py: Fc 0.160 N
-    with SE 0.6 % at vs = 2.5e-5 m/s, against the truth's 0.110 N at vs =
-    7.5e-4 m/s, Fc undetermined, at a lower cost). The rival's start keeps the
-    best's values and holds vs at vs_r = v_max /
-    STRIBECK_ALT_X (the drop not passed: g falls by 6 % of Fs - Fc at v_max),
-    by bounds a relative STRIBECK_ALT_BAND wide (an LM with vs only bounded
-    below from there slides to that bound and stops short of the rival's
-    minimum on that log; with vs held, the scan and the LM reach it: vs held at
-    3e-4, 6e-4, 1.2e-3 and 2.4e-3 m/s all ended at or below the best's cost,
-    measured 2026-12-25). Returns (start, bounds) for `run`, or None when not
-    applicable. Its end is one more of the fit's starts: where it ends within
-    `equivalent_cost_gap` of the best the errors span it, where lower it wins.
+    candidate `ok` fit (`status.at_floor`) whose vs lies below the fastest
+    sliding velocity v_max (simulated on `sim`, the padded problem) over
+    STRIBECK_SEEN: there the fit reads Fc, the friction beyond the drop, from
+    the slides. A log whose slides stay slow shows the friction curve g(v)
+    (eq. 6) only on [0, v_max]; a small vs with Fc near g(v_max), and a large
+    vs with Fc far below, describe it alike. The rival's start keeps the best's
+    values and holds vs at vs_r = v_max / STRIBECK_ALT_X (the drop not passed:
+    g falls by 6 % of Fs - Fc at v_max), by bounds a relative
+    STRIBECK_ALT_BAND wide: held, not only bounded below (why, and the case
+    behind it: benchmarks/README.md, "The rival fit"). Returns (start, bounds)
+    for `run`, or None when not applicable. Its end is one more of the fit's
+    starts: where it ends within `equivalent_cost_gap` of the best the errors
+    span it, where lower it wins.
     """
     if not {"Fc", "Fs", "vs"} <= set(names) or not np.isfinite(state_cost(best)):
         return None
@@ -446,7 +441,7 @@ def stribeck_alternative(prob, sim, names, best) -> tuple[dict, dict] | None:
     for y in prob.ys:
         white = white and whiteness(r[k0:k0 + y.shape[0]])[0]
         k0 += y.shape[0]
-    if not (state_cost(best) <= OK_NOISE_RATIO * noise_floor(prob) or white):
+    if not at_floor(state_cost(best) / noise_floor(prob), white):
         return None
     v_max = max(float(np.max(np.abs(np.asarray(sl.v)[:y.shape[0]])))
                 for sl, y in zip(simulate_solutions(sim, d), prob.ys))

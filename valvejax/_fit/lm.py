@@ -102,9 +102,8 @@ def lm_solve(prob: AbstractLeastSquares, theta0, max_iter: int, ftol: float, xto
     both branches of a `lax.cond` with a batched predicate run for every
     element, it saves the separate primal simulation
     (benchmarks/bench_lm_one_pass.py). Not used by default: its rounding
-    differs, and on the reference log of
-    `test_no_confident_wrong_answer_on_a_reference_log[301]` the batched fit
-    then ended `ok` at another minimum of equal cost with Fc 45 % off."""
+    differs, and a batched fit can end at another minimum of equal cost
+    (benchmarks/README.md, "The LM's trial point in a vmapped batch")."""
     return _lm_solve(dynamic(prob), theta0, jnp.asarray(max_iter, dtype=jnp.int64), *(
         jnp.asarray(x, dtype=jnp.float64) for x in (ftol, xtol, gtol, se_tol)), bool(one_pass))  # (positional: `exported_jit` stores calls without keywords)
 

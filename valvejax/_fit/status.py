@@ -73,6 +73,12 @@ def advice_for(name: str, *, dither: bool, v_max: float | None, vs: float | None
     return base
 
 
+def at_floor(noise_ratio: float, white: bool) -> bool:
+    """The evidence an `ok` needs on the misfit: the cost within OK_NOISE_RATIO of the noise floor, or a
+    white residual (`classify`; `fit.stribeck_alternative` asks it of a fit before its status)."""
+    return noise_ratio <= OK_NOISE_RATIO or white
+
+
 def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: float, white: bool,
              start_costs: list, reproducible: tuple | None,
              values: dict | None = None) -> tuple[str, str]:
@@ -113,8 +119,7 @@ def classify(*, converged: bool, finite: bool, at_bound: list, noise_ratio: floa
                        "the sliding one): the log does not tell them apart here")
     if not converged:
         reasons.append("the optimiser did not stop by its rules (see message)")
-    at_floor = noise_ratio <= OK_NOISE_RATIO or white
-    if not at_floor:
+    if not at_floor(noise_ratio, white):
         costs = sorted(float(c) for c in start_costs if np.isfinite(c))
         if len(costs) >= 2 and costs[-1] > (1.0 + SAME_COST_RTOL) * costs[0]:
             reasons.append(f"local minimum: the {len(costs)} starts ended at different costs (best {costs[0]:.4g}, "

@@ -46,7 +46,9 @@ def test_diagnose_cli_contract_and_bad_log(tmp_path, valve_file, capsys):
     assert [r["effect"] for r in d["ranking"]][0] == "flow_force"
     for r in d["ranking"]:
         assert {"effect", "statistic", "p_value", "nrmse_before", "nrmse_after"} <= set(r)
-    assert 1 <= sum(r["nrmse_after"] is not None for r in d["ranking"]) <= 2  # the leader by statistic and by share
+    # the leaders by statistic and by share, then (a supported leader) the third candidate too (`check_refit`)
+    assert all(r["nrmse_after"] is not None for r in d["ranking"])
+    assert any("were refitted too before a verdict" in n for n in d["notes"]), d["notes"]
     vl = vj.load_valve(tmp_path / "diagnosed.valve.json")
     assert [e.name for e in vl.effects] == ["flow_force"]
 

@@ -100,6 +100,9 @@ def test_hidden_flow_force_is_found_and_the_error_falls_to_the_noise_floor():
     floor = _dsyn.hidden_noise_floor(lg, 0.5)
     assert dg.ranking[0]["effect"] == "flow_force"
     assert dg.verdict == "flow_force"
+    # before naming it, every other testable candidate was refitted (`check_refit`) and fits worse
+    assert all(r["nrmse_after"] is not None for r in dg.ranking if r["testable"])
+    assert any("were refitted too before a verdict" in n for n in dg.notes), dg.notes
     assert dg.verdict_text.startswith("flow_force is supported:")
     assert dg.best_fit is dg.refits["flow_force"]
     assert [e.name for e in dg.best_fit.valve.effects] == ["flow_force"]
@@ -364,6 +367,24 @@ def test_identification_run_searches_the_friction_globally(tmp_path):
     assert D._total_nrmse(rf, [lg]) < D.FLOOR_FACTOR * floor, (D._total_nrmse(rf, [lg]), floor)
     kf = case.effects["flow_force"]["Kf"]  # (the reference's own value, N/(m bar), as valvejax's Kf)
     assert abs(rf.values["flow_force.Kf"] / kf - 1.0) < 0.15, (rf.values, kf)
+
+
+@pytest.mark.slow  # (202-426 s on one core: a full-LuGre baseline, six confirmations, six checks)
+def test_a_leader_is_checked_against_every_candidate_before_it_is_named(tmp_path):
+    """The blind log flow_force 6 (`random_diagnosis_case(6, "flow_force")`: a 7.3 s ramp at 500 Hz, the flow force
+    at 2.08x typical, the friction drawn): the baseline's friction absorbs the flow force so far that neither screen
+    shortlists it (score statistic 0.8, share 2e-5, ranked 10th), and at f15b52d magnetic_hysteresis, refitted from
+    the shortlist, was named `supported` (a wrong verdict; `diagnose_blind_f15b52d.md`). With every candidate outside
+    the shortlist refitted (`check_refit`) the flow force reaches the floor as well, and the two cannot be told apart
+    on this one ramp: no effect is named."""
+    case = R.random_diagnosis_case(6, "flow_force")
+    lg = reference_log(R, case, tmp_path / "flow_force.csv")
+    dg = D.diagnose(vj.thesis(), [lg])
+    note = [n for n in dg.notes if "were refitted too before a verdict" in n]
+    assert note and "flow_force" in note[0], dg.notes  # outside the shortlist: checked, not confirmed
+    floor = D.noise_floor_nrmse([lg])
+    assert D._total_nrmse(dg.refits["flow_force"], [lg]) < D.FLOOR_FACTOR * floor
+    assert dg.verdict_kind != "supported" or dg.verdict == "flow_force", dg.verdict_text
 
 
 class FlowMeterCyclicError(AbstractEffect):

@@ -46,6 +46,12 @@ The steps (issue 4):
    its excess error over the noise floor RUNNER_EXCESS times the leader's), AND
    brings the error close to the noise floor estimated from the data (NRMSE
    within FLOOR_FACTOR of `noise_floor_nrmse`) or leaves a white residual;
+   and, when the shortlist gives it, beats every other candidate as well:
+   before a leader is named `supported`, the testable candidates outside the
+   shortlist are refitted too (`check_refit`: everything at once, the
+   effect from null) and the verdict is taken again over all of them (a screen can miss the hidden effect when the baseline's
+   friction absorbs its signature, and a flexible effect then wins against
+   the shortlist alone);
    `partial` when it is significant and ahead only: it explains a share of
    the excess error and something remains (`remaining`: the signature of
    the residual left, `compare.residual_signature`); otherwise `none`, with
@@ -698,6 +704,19 @@ def confirm_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None 
     return best
 
 
+def check_refit(base: Refit, logs, names, effect: str, *, max_iter: int = 40, size: float | None = None) -> Refit:
+    """The refit that checks a candidate outside the shortlist before a leader
+    is named (`diagnose`): `names` and the effect at once, from the baseline
+    with the effect at null (`refit` starts it at the best of START_FACTORS
+    times its guess, by cost). One Levenberg-Marquardt run, so one program
+    per candidate to compile, where `confirm_refit`'s from-null run has five
+    and a scan (benchmarks/README.md, "Every candidate before a verdict").
+    `size` is not used (the signature of `confirm_refit`'s jobs). Raises
+    `ValueError` when the refit cannot start."""
+    null = base.valve.with_effect(EFFECTS[effect].null())
+    return refit(null, logs, tuple(names) + tuple(effect_names_of(effect)), offsets0=base.offsets, max_iter=max_iter)
+
+
 def identification_refit(base: Refit, logs, names, effect: str, *, valve: Valve | None = None,
                          size: float | None = None, max_iter: int = 40) -> Refit:
     """The identification run of a confirmation (`confirm_refit`): `fit` of
@@ -755,7 +774,9 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
       `n_confirm` largest score statistics and the `n_confirm` largest shares
       of the residual along the effect's direction (`ScoreTest.share`: the
       baseline's friction absorbs part of a missing effect's signature, and
-      the score statistic sees only the rest).
+      the score statistic sees only the rest). A leader that the shortlist
+      would name `supported` is checked against the rest: every other
+      testable candidate is refitted (`check_refit`) before the verdict.
     - `alpha`: the significance level (Bonferroni-corrected over the candidates).
     - `min_gain`: the relative NRMSE drop a verdict needs.
     - `baseline`: the baseline refit if already done (default: `baseline_fit`).
@@ -803,41 +824,56 @@ def diagnose(valve: Valve, logs: Log | Sequence[Log], *, names: Sequence[str] = 
     else:
         lead = {t.effect for t in testable[:n_confirm]}
         lead |= {t.effect for t in sorted(testable, key=lambda t: -t.share)[:n_confirm]}
-    jobs = [t for t in testable if t.effect in lead]
-    job = functools.partial(confirm_refit, base, logs, names, valve=valve, max_iter=max_iter,
-                            full_fit=full_fit and reachable, floor_nrmse=floor_nr)
-    done = (map_fn or _serial_map)(_confirm_one, [(job, t.effect, t.size or None) for t in jobs])
-    for t, rf in zip(jobs, done):
-        if isinstance(rf, (ValueError, ValvejaxError)):
-            conf[t.effect] = {"error": str(rf)}
-            continue
-        if isinstance(rf, BaseException):
-            raise rf
-        r1 = _scaled_residual(rf)
-        d = t.dof
-        lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
-        conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
-                          "nrmse_after": _total_nrmse(rf, logs), "params": {k: rf.values[k] for k in
-                                                                            effect_names_of(t.effect)}}
-        refits[t.effect] = rf
-    ranking = []
-    for t in order:
-        c = conf.get(t.effect, {})
-        ranking.append({"effect": t.effect, "statistic": t.statistic, "p_value": t.p_value,
-                        "p_value_adjusted": min(1.0, t.p_value * m), "dof": t.dof, "score": t.mode,
-                        "testable": t.testable, "share": t.share, "size": t.size, "nrmse_before": nr0, "nrmse_after": c.get("nrmse_after"),
-                        "lr": c.get("lr"), "lr_p_value": c.get("lr_p_value"), "delta_bic": c.get("delta_bic"),
-                        "params_after": c.get("params"), "note": t.note})
-    # best first by the evidence: the refitted candidates by their error after, then the rest by score
-    ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
-                                else -r["statistic"]))
-    if len(ranking) > 1 and ranking[0]["nrmse_after"] is not None:  # the runner-ups against the leader
-        lead_r = _scaled_residual(refits[ranking[0]["effect"]])
-        for row in ranking[1:]:
-            if row["nrmse_after"] is not None:
-                row["lr_vs_leader"] = lr_statistic(_scaled_residual(refits[row["effect"]]), lead_r, sizes, 0)[0]
-    white = {e: all(whiteness(r)[0] for r in rf.residuals) for e, rf in refits.items()}
-    verdict, kind, partial, explained, text = _verdict(ranking, nr0, m, alpha, min_gain, floor_nr, white)
+    def confirm(jobs, job):
+        done = (map_fn or _serial_map)(_confirm_one, [(job, t.effect, t.size or None) for t in jobs])
+        for t, rf in zip(jobs, done):
+            if isinstance(rf, (ValueError, ValvejaxError)):
+                conf[t.effect] = {"error": str(rf)}
+                continue
+            if isinstance(rf, BaseException):
+                raise rf
+            r1 = _scaled_residual(rf)
+            d = t.dof
+            lr, dbic, _ = lr_statistic(r0, r1, sizes, d)
+            conf[t.effect] = {"lr": lr, "lr_p_value": float(stats.chi2.sf(lr, d)), "delta_bic": dbic, "dof": d,
+                              "nrmse_after": _total_nrmse(rf, logs),
+                              "params": {k: rf.values[k] for k in effect_names_of(t.effect)}}
+            refits[t.effect] = rf
+
+    def judge():
+        ranking = []
+        for t in order:
+            c = conf.get(t.effect, {})
+            ranking.append({"effect": t.effect, "statistic": t.statistic, "p_value": t.p_value,
+                            "p_value_adjusted": min(1.0, t.p_value * m), "dof": t.dof, "score": t.mode,
+                            "testable": t.testable, "share": t.share, "size": t.size, "nrmse_before": nr0,
+                            "nrmse_after": c.get("nrmse_after"), "lr": c.get("lr"),
+                            "lr_p_value": c.get("lr_p_value"), "delta_bic": c.get("delta_bic"),
+                            "params_after": c.get("params"), "note": t.note})
+        # best first by the evidence: the refitted candidates by their error after, then the rest by score
+        ranking.sort(key=lambda r: (r["nrmse_after"] is None, r["nrmse_after"] if r["nrmse_after"] is not None
+                                    else -r["statistic"]))
+        if len(ranking) > 1 and ranking[0]["nrmse_after"] is not None:  # the runner-ups against the leader
+            lead_r = _scaled_residual(refits[ranking[0]["effect"]])
+            for row in ranking[1:]:
+                if row["nrmse_after"] is not None:
+                    row["lr_vs_leader"] = lr_statistic(_scaled_residual(refits[row["effect"]]), lead_r, sizes, 0)[0]
+        white = {e: all(whiteness(r)[0] for r in rf.residuals) for e, rf in refits.items()}
+        return ranking, _verdict(ranking, nr0, m, alpha, min_gain, floor_nr, white)
+
+    confirm([t for t in testable if t.effect in lead],
+            functools.partial(confirm_refit, base, logs, names, valve=valve, max_iter=max_iter,
+                              full_fit=full_fit and reachable, floor_nrmse=floor_nr))
+    ranking, (verdict, kind, partial, explained, text) = judge()
+    rest = [t for t in testable if t.effect not in conf]
+    if kind == "supported" and rest:
+        # a leader is named only when it beats every candidate: a screen can miss the hidden effect (its signature
+        # absorbed by the baseline's friction), and a flexible effect then wins against the shortlist alone
+        leader = verdict
+        confirm(rest, functools.partial(check_refit, base, logs, names, max_iter=max_iter))
+        ranking, (verdict, kind, partial, explained, text) = judge()
+        notes.append(f"{leader} led the shortlist, so the {len(rest)} candidates outside it "
+                     f"({', '.join(t.effect for t in rest)}) were refitted too before a verdict (`check_refit`)")
     final = refits[verdict or partial] if (verdict or partial) else base
     sig = residual_signature(final.valve, final.residuals, logs)
     if verdict is None:

@@ -369,7 +369,7 @@ def test_identification_run_searches_the_friction_globally(tmp_path):
     assert abs(rf.values["flow_force.Kf"] / kf - 1.0) < 0.15, (rf.values, kf)
 
 
-@pytest.mark.slow  # (202-426 s on one core: a full-LuGre baseline, six confirmations, six checks)
+@pytest.mark.slow  # (488 s on one core, a fresh compilation cache: a full-LuGre baseline, 4 confirmations, 6 checks)
 def test_a_leader_is_checked_against_every_candidate_before_it_is_named(tmp_path):
     """The blind log flow_force 6 (`random_diagnosis_case(6, "flow_force")`: a 7.3 s ramp at 500 Hz, the flow force
     at 2.08x typical, the friction drawn): the baseline's friction absorbs the flow force so far that neither screen

@@ -49,9 +49,10 @@ The steps (issue 4):
    and, when the shortlist gives it, beats every other candidate as well:
    before a leader is named `supported`, the testable candidates outside the
    shortlist are refitted too (`check_refit`: everything at once, the
-   effect from null) and the verdict is taken again over all of them (a screen can miss the hidden effect when the baseline's
-   friction absorbs its signature, and a flexible effect then wins against
-   the shortlist alone);
+   effect from null) and the verdict is taken again over all of them (a
+   screen can miss the hidden effect when the baseline's friction absorbs
+   its signature, and a flexible effect then wins against the shortlist
+   alone);
    `partial` when it is significant and ahead only: it explains a share of
    the excess error and something remains (`remaining`: the signature of
    the residual left, `compare.residual_signature`); otherwise `none`, with
